@@ -9,7 +9,8 @@ Implements, from the paper (Zhao et al., "GasMono", ICCV 2023), Sec. 3.3:
     scales and iterations, distilled with log(|d_best - d| + 1) (`isd_select`, `isd_loss`);
   * Eq. 8 -- the total loss (`total_loss`);
 and the standard depth metrics (Eigen et al. 2014, as Monodepth2 computes them) with
-per-image median scaling (`depth_metrics`, `evaluate_depth`, `scale_statistics`).
+per-image median scaling (`depth_metrics`, `evaluate_depth`, `scale_statistics`,
+`evaluate_predictions`).
 
 Every function is a pure function of tensors and explicit scalars.
 """
@@ -24,6 +25,7 @@ LAMBDA_SMOOTH = 0.001  # weight of L_smooth, Eq. 8 (Monodepth2's disparity_smoot
 MU_ISD = 0.1  # weight of L_ISD, Eq. 8
 NORM_EPS = 1e-7  # Monodepth2: guards the mean-normalisation of disparity
 DELTA_BASE = 1.25  # threshold of the delta < 1.25^k accuracies
+DISP_EPS = 1e-8  # guards 1 / disparity in evaluation
 
 
 def ssim(x, y):
@@ -135,3 +137,32 @@ def scale_statistics(ratios):
     r = torch.as_tensor(ratios, dtype=torch.float64)  # (N,)
     med = r.median()
     return med.item(), (r / med).std(unbiased=False).item()
+
+
+def crop_mask(crop, shape):
+    """Boolean (H,W) mask, True inside crop = (top, bottom, left, right); everywhere when crop is None."""
+    mask = torch.zeros(shape, dtype=torch.bool)
+    top, bottom, left, right = crop if crop is not None else (0, shape[0], 0, shape[1])
+    mask[top:bottom, left:right] = True
+    return mask
+
+
+def evaluate_predictions(gt_depths, pred_disps, min_depth, max_depth, crop=None, median_scaling=True):
+    """Score a test set as Monodepth2/GasMono do: each disparity (h,w) is resized bilinearly to its GT (H,W),
+    inverted to depth and scored by `evaluate_depth` inside `crop`. Returns the mean of every metric over
+    images, num_images, ratio_median and the paper's scale_std."""
+    per_image, ratios = [], []
+    for gt, disp in zip(gt_depths, pred_disps):
+        gt = torch.as_tensor(gt, dtype=torch.float64)  # (H,W)
+        disp = torch.as_tensor(disp, dtype=torch.float64)[None, None]  # (1,1,h,w)
+        disp = F.interpolate(disp, size=gt.shape, mode="bilinear", align_corners=False)[0, 0]  # (H,W)
+        pred = 1.0 / disp.clamp_min(DISP_EPS)  # (H,W)
+        metrics, ratio = evaluate_depth(gt, pred, min_depth, max_depth, crop_mask(crop, gt.shape), median_scaling)
+        per_image.append(metrics)
+        ratios.append(ratio)
+    if not per_image:
+        raise ValueError("no test image to evaluate")
+    result = {key: sum(m[key] for m in per_image) / len(per_image) for key in per_image[0]}
+    result["num_images"] = len(per_image)
+    result["ratio_median"], result["scale_std"] = scale_statistics(ratios)
+    return result
