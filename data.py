@@ -1,0 +1,1028 @@
+"""Synthetic indoor sequences and the training-data reader of GasMono.
+
+Implements, for the paper (Zhao et al., "GasMono", ICCV 2023):
+  * DESIGN.md "Synthetic sequences" -- rendered rooms of different sizes (so the arbitrary
+    per-sequence scale of COLMAP, Sec. 3.1, really differs), walls from strongly textured to almost
+    textureless (the low-texture challenge, Sec. 1), boxes inside, and handheld trajectories of
+    2-3 degrees rotation per frame (NYUv2 averages 2.28, Sec. 1), with GT depth, poses and intrinsics;
+    rendered by vectorised ray casting against axis-aligned boxes, with view-independent
+    (Lambertian) shading so that brightness constancy, the premise of Eq. 1 and Eq. 4, holds,
+    and mip-mapped textures (anti-aliasing, so that warped images match at low resolution too);
+  * the training sample of Sec. 3.1 and Sec. 4.1 -- target frame 0 with neighbours -1 and +1,
+    K at the network resolution, relative poses E_{t->s} = E_s E_t^-1 (Sec. 3.1) from ground truth
+    and from COLMAP coarse poses (`MonoDataset`), split files (`read_split`);
+  * Monodepth2's colour augmentation, which GasMono's training code inherits;
+  * the real datasets of Sec. 4.1 -- NYUv2 raw training sequences (the authors' normalised intrinsics),
+    NYUv2's 654 labelled test images, 7-Scenes (test: the first of every 10 frames of the test sequences)
+    and ScanNet (zero-shot test) -- and their evaluation protocols as named data (`EVAL_PROTOCOLS`;
+    the scoring itself is losses.evaluate_predictions).
+
+On-disk layout (shared with the NYUv2 reader):
+  <root>/<scene>/<frame:06d>.jpg        RGB frames
+  <root>/<scene>/depth/<frame:06d>.png  GT depth, uint16 millimetres, 0 = invalid
+  <root>/<scene>/intrinsics.txt         `fx fy cx cy` in pixels of the stored jpgs
+  <root>/<scene>/poses_gt.txt           GT cam_from_world in poses.txt format
+  <root>/{train,val,test}_files.txt     lines `scene frame l`; test scenes are never in train/val
+  <root>/colmap/<scene>/poses.txt       coarse poses written by `python poses.py`
+
+World frame of the renderer: metres, z up; a room spans [0, size] on every axis.
+Camera frame (OpenCV/COLMAP): x right, y down, z forward; pixel centres at integer coordinates.
+"""
+import argparse
+import math
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+import poses
+
+# --- rooms and boxes (DESIGN.md "Synthetic sequences"; ranges are this project's choice) ---
+ROOM_SIZE_RANGE = (2.5, 8.0)  # room length and width (m): the per-sequence scale really differs
+ROOM_HEIGHT_RANGE = (2.5, 4.0)  # ceiling height (m)
+NUM_BOXES_RANGE = (2, 5)  # boxes per room, inclusive
+CABINET_PROBABILITY = 0.5  # a box is a tall cabinet against a wall, else a low free-standing box
+LOW_BOX_SIZE_RANGE = (0.3, 1.2)  # footprint sides of free-standing boxes (m)
+LOW_BOX_HEIGHT_RANGE = (0.3, 0.9)  # below CAMERA_HEIGHT_RANGE, so the camera never enters one
+CABINET_DEPTH_RANGE = (0.3, 0.5)  # thinner than WALL_MARGIN, so the camera never enters one
+CABINET_WIDTH_RANGE = (0.5, 1.5)
+CABINET_HEIGHT_RANGE = (1.2, 2.2)
+# --- surfaces: textures live in surface coordinates (metres), so every view sees the same texel ---
+TEXELS_PER_METRE = 100  # 1 cm texels
+PLANE_AXES = ((1, 2), (0, 2), (0, 1))  # world axes (u, v) of a face whose normal is x, y, z; walls: v = up
+TEXTURED_KINDS = ("noise", "checker", "stripes")
+WALL_KINDS = ("plain", "posters") + TEXTURED_KINDS
+FLOOR_KINDS = ("planks", "checker", "noise")
+BOX_KINDS = ("plain",) + TEXTURED_KINDS
+DARK_COLOUR_RANGE = (0.05, 0.45)  # textured surfaces blend a dark and a light colour ...
+LIGHT_COLOUR_RANGE = (0.5, 0.95)  # ... so that the texture shows in grey (SIFT, COLMAP) as well as colour
+PLAIN_VARIATION = 0.02  # relative albedo variation of "almost textureless" surfaces
+NOISE_OCTAVES = 5  # fractal value noise: lattice halved per octave ...
+NOISE_PERSISTENCE = 0.75  # ... and amplitude times this per octave (strong fine detail) ...
+NOISE_MIN_CELL_M = 0.02  # ... down to this cell: finer ones only alias (a pixel covers 1-2 cm at 320x256, 2-4 m)
+NOISE_CONTRAST = 2.0  # stretch of the noise blend weight around 1/2
+GRAIN_CELL_M = 0.05  # fine grain that keeps flat checker/stripe cells from being textureless ...
+GRAIN_AMPLITUDE = 0.4  # ... as a relative albedo variation
+POSTERS_RANGE = (1, 3)  # posters per "posters" wall, inclusive
+# --- light: one fixed point light; Lambertian shading is view-independent (brightness constancy) ---
+AMBIENT = 0.3
+DIFFUSE = 0.8
+LIGHT_RANGE_M = 3.0  # distance at which the diffuse term falls to half: 1 / (1 + (r / range)^2)
+LIGHT_BELOW_CEILING_M = 0.6
+# --- handheld trajectories ---
+WALL_MARGIN = 0.8  # the camera keeps this far from every wall (m)
+CAMERA_HEIGHT_RANGE = (1.2, 1.6)  # handheld camera height (m)
+BOB_M = 0.02  # vertical hand bob amplitude (m)
+PATH_WOBBLE = 0.2  # relative radius modulation of the elliptic floor path
+PATH_SAMPLES = 2048  # samples of the floor path for arc-length parametrisation
+TRANSLATION_PER_FRAME_RANGE = (0.02, 0.05)  # mean camera speed (m per frame)
+SPEED_VARIATION = 0.3  # relative speed modulation along the path
+ROTATION_PER_FRAME_RANGE = (2.0, 3.0)  # mean degrees per frame; NYUv2 averages 2.28 (GasMono Sec. 1)
+PITCH_MEAN_DEG = -5.0  # looking roughly horizontally, slightly down
+PITCH_AMPLITUDE_DEG = 4.0
+ROLL_AMPLITUDE_DEG = 2.0
+START_YAW_SPREAD_DEG = 30.0  # the first view looks towards the room centre, within this spread
+SIGNAL_PERIODS = (20.0, 80.0)  # periods (frames) of the smooth random signals driving the hand
+SIGNAL_COMPONENTS = 3
+RATE_CALIBRATION_STEPS = 3  # fixed-point steps scaling the yaw rate to the target mean rotation
+FOCAL_FRACTION = 0.8  # fx = fy = 0.8 W (NYUv2: fx = 0.81 W, DESIGN.md)
+MIP_LEVELS = 7  # texture pyramid levels for anti-aliasing (footprints up to 64 texels per pixel)
+MIN_INCIDENCE_COS = 0.05  # caps the footprint growth at grazing angles
+RAY_EPS = 1e-9  # replaces zero ray components in the slab test
+# --- files ---
+JPEG_QUALITY = 95
+DEPTH_PNG_SCALE = 1000.0  # stored depth unit: millimetres
+UINT16_MAX = 65535
+SPLIT_NAMES = ("train", "val", "test")
+TEST_FRACTION = 0.2  # default share of held-out test scenes
+VAL_EVERY = 10  # validation frames: frame % VAL_EVERY == VAL_OFFSET, in training scenes
+VAL_OFFSET = 5
+SIDE = "l"  # the monocular split-file side column (Monodepth2 format)
+# --- statistics ---
+LOW_TEXTURE_GRADIENT = 0.01  # low texture: mean |grad I| (intensity in [0,1] per pixel) below this
+LOW_TEXTURE_WINDOW = 7  # ... over a 7x7 window
+SOBEL_NORM = 8.0  # a 3x3 Sobel response of a unit ramp
+# --- colour augmentation (Monodepth2: ColorJitter(0.2, 0.2, 0.2, 0.1) on half of the samples; hue left out) ---
+BRIGHTNESS_JITTER = 0.2
+CONTRAST_JITTER = 0.2
+SATURATION_JITTER = 0.2
+AUGMENT_PROBABILITY = 0.5
+LUMA_WEIGHTS = (0.299, 0.587, 0.114)  # ITU-R 601 grey, as torchvision
+
+
+# ---------------------------------------------------------------------------
+# Textures (surface coordinates in metres)
+# ---------------------------------------------------------------------------
+
+def texel_coords(shape):
+    """Surface coordinates (u, v) in metres of the texel centres of a (h, w) texture."""
+    v, u = np.meshgrid((np.arange(shape[0]) + 0.5) / TEXELS_PER_METRE,
+                       (np.arange(shape[1]) + 0.5) / TEXELS_PER_METRE, indexing="ij")  # (h,w)
+    return u, v
+
+
+def value_noise(rng, shape, cell_m):
+    """Fractal value noise in [0,1]: bicubic random lattices of `cell_m` metres, halved per octave."""
+    total = np.zeros(shape, np.float32)  # (h,w)
+    for octave in range(NOISE_OCTAVES):
+        cell = max(cell_m / 2 ** octave, NOISE_MIN_CELL_M) * TEXELS_PER_METRE  # lattice spacing in texels
+        lattice = rng.random((int(shape[0] / cell) + 2, int(shape[1] / cell) + 2)).astype(np.float32)
+        upsampled = cv2.resize(lattice, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)  # (h,w)
+        total += upsampled * NOISE_PERSISTENCE ** octave
+    total -= total.min()
+    return total / max(float(total.max()), 1e-6)
+
+
+def mix(c1, c2, weight):
+    """Per-texel blend (1 - w) c1 + w c2: colours (3,), weight (h,w) -> (h,w,3)."""
+    return (c1 * (1 - weight[..., None]) + c2 * weight[..., None]).astype(np.float32)
+
+
+def plain_texture(rng, shape):
+    """An almost textureless, light, slightly tinted surface."""
+    colour = rng.uniform(0.55, 0.9) * (1 + rng.uniform(-0.08, 0.08, 3))
+    variation = 1 + PLAIN_VARIATION * (value_noise(rng, shape, 1.0) - 0.5)  # (h,w)
+    return (colour * variation[..., None]).astype(np.float32)
+
+
+def pattern_texture(rng, kind, shape):
+    """Strongly textured surfaces: "noise", "checker", "stripes" or "planks" (a wooden floor)."""
+    u, v = texel_coords(shape)
+    c1, c2 = rng.uniform(*DARK_COLOUR_RANGE, 3), rng.uniform(*LIGHT_COLOUR_RANGE, 3)  # contrast in grey too
+    grain = 1 + GRAIN_AMPLITUDE * (value_noise(rng, shape, GRAIN_CELL_M) - 0.5)  # (h,w)
+    if kind == "noise":
+        weight = np.clip((value_noise(rng, shape, rng.uniform(0.1, 0.4)) - 0.5) * NOISE_CONTRAST + 0.5, 0, 1)
+        return mix(c1, c2, weight) * grain[..., None]
+    if kind == "checker":
+        size = rng.uniform(0.1, 0.4)
+        cells = (np.floor(u / size) + np.floor(v / size)) % 2  # (h,w)
+        return mix(c1, c2, cells) * grain[..., None]
+    if kind == "stripes":
+        period = rng.uniform(0.08, 0.35)
+        stripes = np.floor((u if rng.random() < 0.5 else v) / (period / 2)) % 2  # (h,w)
+        return mix(c1, c2, stripes) * grain[..., None]
+    if kind == "planks":
+        width = rng.uniform(0.1, 0.25)
+        plank = np.floor(v / width).astype(int)  # (h,w) plank index
+        tone = 0.7 + 0.3 * rng.random(plank.max() + 1)
+        gap = np.where(v % width < 0.01, 0.5, 1.0)  # dark joints between planks
+        wood = np.array([0.55, 0.38, 0.22]) * rng.uniform(0.8, 1.2)
+        return (wood * (tone[plank] * gap * grain)[..., None]).astype(np.float32)
+    raise ValueError(f"unknown texture kind {kind!r}")
+
+
+def posters_texture(rng, shape):
+    """A plain wall with 1-3 strongly textured, dark-framed posters at eye height."""
+    texture = plain_texture(rng, shape)  # (h,w,3)
+    h, w = shape
+    for _ in range(rng.integers(POSTERS_RANGE[0], POSTERS_RANGE[1] + 1)):
+        ph = min(int(rng.uniform(0.4, 1.0) * TEXELS_PER_METRE), h // 2)
+        pw = min(int(rng.uniform(0.4, 1.2) * TEXELS_PER_METRE), w - 2)
+        top = min(int(rng.uniform(0.9, 1.5) * TEXELS_PER_METRE), h - ph)  # v grows upwards
+        left = rng.integers(0, w - pw)
+        poster = pattern_texture(rng, rng.choice(TEXTURED_KINDS), (ph, pw))
+        texture[top:top + ph, left:left + pw] = 0.15
+        texture[top + 2:top + ph - 2, left + 2:left + pw - 2] = poster[2:-2, 2:-2]
+    return texture
+
+
+def make_texture(rng, kind, shape):
+    """Albedo (h,w,3) in [0,1] of a surface of `kind` covering `shape` texels."""
+    if kind == "plain":
+        return plain_texture(rng, shape)
+    if kind == "posters":
+        return posters_texture(rng, shape)
+    return pattern_texture(rng, kind, shape)
+
+
+# ---------------------------------------------------------------------------
+# Rooms
+# ---------------------------------------------------------------------------
+
+@dataclass
+class Room:
+    """Object 0 is the room interior [0, size], objects 1.. are boxes; face id = 6 object + 2 axis + side."""
+    lo: np.ndarray  # (M,3) min corners of the room and the boxes (m)
+    hi: np.ndarray  # (M,3) max corners
+    textures: list  # per face id: mip pyramid of (h,w,3) float32 albedo, texel (0,0) at the face's min corner
+    light: np.ndarray  # (3,) point light position (m)
+
+    @property
+    def size(self):
+        return self.hi[0]
+
+
+def sample_boxes(rng, size):
+    """2-5 boxes: low free-standing ones anywhere, tall cabinets against a wall -> lo, hi (N,3)."""
+    lo, hi = [], []
+    for _ in range(rng.integers(NUM_BOXES_RANGE[0], NUM_BOXES_RANGE[1] + 1)):
+        if rng.random() < CABINET_PROBABILITY:
+            axis = rng.integers(2)  # normal axis of the wall it stands against
+            along = 1 - axis
+            extent = np.zeros(3)
+            extent[axis] = rng.uniform(*CABINET_DEPTH_RANGE)
+            extent[along] = min(rng.uniform(*CABINET_WIDTH_RANGE), size[along])
+            extent[2] = min(rng.uniform(*CABINET_HEIGHT_RANGE), size[2])
+            corner = np.zeros(3)
+            corner[along] = rng.uniform(0, size[along] - extent[along])
+            corner[axis] = 0.0 if rng.random() < 0.5 else size[axis] - extent[axis]
+        else:
+            extent = np.array([rng.uniform(*LOW_BOX_SIZE_RANGE), rng.uniform(*LOW_BOX_SIZE_RANGE),
+                               rng.uniform(*LOW_BOX_HEIGHT_RANGE)])
+            corner = np.array([rng.uniform(0, size[0] - extent[0]), rng.uniform(0, size[1] - extent[1]), 0.0])
+        lo.append(corner)
+        hi.append(corner + extent)
+    return np.array(lo), np.array(hi)
+
+
+def surface_kinds(rng, num_boxes):
+    """Texture kind per face id: walls from plain to textured (at least one of each), plain ceiling."""
+    walls = ["plain", rng.choice(("posters",) + TEXTURED_KINDS)] + list(rng.choice(WALL_KINDS, 2))
+    walls = [walls[i] for i in rng.permutation(4)]
+    room = walls + [rng.choice(FLOOR_KINDS), "plain"]  # faces x-, x+, y-, y+, floor, ceiling
+    boxes = [kind for kind in rng.choice(BOX_KINDS, num_boxes) for _ in range(6)]  # one kind per box
+    return room + boxes
+
+
+def sample_room_size(rng):
+    """Room length, width and height (3,) in metres."""
+    length, width = rng.uniform(*ROOM_SIZE_RANGE, 2)
+    return np.array([length, width, rng.uniform(*ROOM_HEIGHT_RANGE)])
+
+
+def sample_room(rng):
+    """A random room: size, boxes, per-face textures and a light below the ceiling."""
+    size = sample_room_size(rng)
+    box_lo, box_hi = sample_boxes(rng, size)
+    lo = np.vstack([np.zeros(3), box_lo])  # (M,3)
+    hi = np.vstack([size, box_hi])  # (M,3)
+    textures = []
+    for face, kind in enumerate(surface_kinds(rng, len(box_lo))):
+        u_axis, v_axis = PLANE_AXES[face % 6 // 2]
+        extent = hi[face // 6] - lo[face // 6]  # (3,)
+        shape = (max(math.ceil(extent[v_axis] * TEXELS_PER_METRE), 2),
+                 max(math.ceil(extent[u_axis] * TEXELS_PER_METRE), 2))
+        textures.append(mip_pyramid(make_texture(rng, kind, shape)))
+    light = np.array([size[0] * rng.uniform(0.3, 0.7), size[1] * rng.uniform(0.3, 0.7),
+                      size[2] - LIGHT_BELOW_CEILING_M])
+    return Room(lo, hi, textures, light)
+
+
+# ---------------------------------------------------------------------------
+# Ray casting and shading
+# ---------------------------------------------------------------------------
+
+def cast_rays(origin, dirs, lo, hi):
+    """Nearest hit of rays o + t d inside the room (object 0) among boxes (objects 1..).
+
+    origin (3,), dirs (N,3), lo/hi (M,3) -> t (N,), face id (N,). Exit of the room interior:
+    t = min_a max((lo_a - o_a)/d_a, (hi_a - o_a)/d_a); box entry (slab test): t = max_a min(...) < min_a max(...).
+    Arrays are axis-first (3,N,M) so that reductions over the 3 axes are elementwise (fast in NumPy).
+    """
+    d = np.where(np.abs(dirs) < RAY_EPS, RAY_EPS, dirs).T[:, :, None]  # (3,N,1)
+    t_lo = (lo.T[:, None, :] - origin[:, None, None]) / d  # (3,N,M)
+    t_hi = (hi.T[:, None, :] - origin[:, None, None]) / d  # (3,N,M)
+    t_min, t_max = np.minimum(t_lo, t_hi), np.maximum(t_lo, t_hi)  # (3,N,M)
+    rows = np.arange(d.shape[1])
+    axis = t_max[:, :, 0].argmin(0)  # (N,) room wall the ray leaves through
+    t = t_max[axis, rows, 0]  # (N,)
+    face = 2 * axis + (d[axis, rows, 0] > 0)  # leaving through the max side when moving up the axis
+    if lo.shape[0] > 1:
+        t_near = np.maximum(np.maximum(t_min[0, :, 1:], t_min[1, :, 1:]), t_min[2, :, 1:])  # (N,M-1)
+        t_far = np.minimum(np.minimum(t_max[0, :, 1:], t_max[1, :, 1:]), t_max[2, :, 1:])  # (N,M-1)
+        t_box = np.where((t_near < t_far) & (t_near > 0), t_near, np.inf)  # (N,M-1)
+        box = t_box.argmin(1)  # (N,)
+        closer = t_box[rows, box] < t  # (N,)
+        box_axis = t_min[:, rows, box + 1].argmax(0)  # (N,) entry face axis
+        box_face = 6 * (box + 1) + 2 * box_axis + (d[box_axis, rows, 0] < 0)  # max side when moving down
+        t = np.where(closer, t_box[rows, box], t)
+        face = np.where(closer, box_face, face)
+    return t, face
+
+
+def bilinear(texture, x, y):
+    """Bilinear lookup of texture (h,w,3) at texel coordinates x, y (N,), clamped to the edge -> (N,3)."""
+    h, w = texture.shape[:2]
+    x, y = np.clip(x, 0, w - 1), np.clip(y, 0, h - 1)
+    x0, y0 = np.minimum(x.astype(int), w - 2), np.minimum(y.astype(int), h - 2)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]  # (N,1)
+    top = texture[y0, x0] * (1 - fx) + texture[y0, x0 + 1] * fx  # (N,3)
+    bottom = texture[y0 + 1, x0] * (1 - fx) + texture[y0 + 1, x0 + 1] * fx  # (N,3)
+    return top * (1 - fy) + bottom * fy
+
+
+def mip_pyramid(texture):
+    """Gaussian pyramid [level 0 = texture, level l = 2^l texels per texel] for anti-aliased lookups."""
+    pyramid = [texture]
+    while len(pyramid) < MIP_LEVELS and min(pyramid[-1].shape[:2]) >= 4:
+        pyramid.append(cv2.pyrDown(pyramid[-1]))
+    return pyramid
+
+
+def sample_mipmap(pyramid, x, y, footprint):
+    """Trilinear lookup: level log2(footprint), bilinear in the two nearest levels, blended.
+    x, y (N,) level-0 texel coordinates, footprint (N,) texels per pixel -> (N,3).
+    (cv2.pyrDown centres texel i of level l on texel 2^l i of level 0.)"""
+    if len(pyramid) == 1:
+        return bilinear(pyramid[0], x, y)
+    level = np.clip(np.log2(np.maximum(footprint, 1.0)), 0, len(pyramid) - 1)  # (N,)
+    lower = np.minimum(level.astype(int), len(pyramid) - 2)  # (N,)
+    out = np.empty((len(x), 3), np.float32)  # (N,3)
+    for l in np.unique(lower):
+        sel = lower == l
+        a = bilinear(pyramid[l], x[sel] / 2 ** l, y[sel] / 2 ** l)  # (n,3)
+        b = bilinear(pyramid[l + 1], x[sel] / 2 ** (l + 1), y[sel] / 2 ** (l + 1))  # (n,3)
+        frac = (level[sel] - l)[:, None]  # (n,1)
+        out[sel] = a * (1 - frac) + b * frac
+    return out
+
+
+def face_normals(face):
+    """Unit normals (N,3) of face ids (N,): room faces point inwards, box faces outwards."""
+    axis, side = face % 6 // 2, face % 2  # (N,)
+    normals = np.zeros((len(face), 3), np.float32)  # (N,3)
+    normals[np.arange(len(face)), axis] = np.where(face < 6, 1.0 - 2 * side, 2 * side - 1.0)
+    return normals
+
+
+def albedo_at(room, points, face, footprint):
+    """Texture colour (N,3) of hit points (N,3) on faces (N,), footprint (N,) in metres per pixel."""
+    albedo = np.empty(points.shape, np.float32)  # (N,3)
+    for f in np.unique(face):
+        sel = face == f
+        obj = f // 6
+        u_axis, v_axis = PLANE_AXES[f % 6 // 2]
+        x = (points[sel, u_axis] - room.lo[obj, u_axis]) * TEXELS_PER_METRE - 0.5  # texel centres at integers
+        y = (points[sel, v_axis] - room.lo[obj, v_axis]) * TEXELS_PER_METRE - 0.5
+        albedo[sel] = sample_mipmap(room.textures[f], x, y, footprint[sel] * TEXELS_PER_METRE)
+    return albedo
+
+
+def shade(room, points, normals, albedo):
+    """Lambertian c = albedo (AMBIENT + DIFFUSE max(0, n.l) / (1 + (r/range)^2)), view-independent -> (N,3)."""
+    to_light = room.light - points  # (N,3)
+    r = np.linalg.norm(to_light, axis=1)  # (N,)
+    cos = np.maximum((normals * to_light).sum(1) / np.maximum(r, 1e-6), 0)  # (N,)
+    light = AMBIENT + DIFFUSE * cos / (1 + (r / LIGHT_RANGE_M) ** 2)  # (N,)
+    return albedo * light[:, None]
+
+
+def render_frame(room, cam_from_world, K, height, width):
+    """Render one view -> RGB (H,W,3) uint8 and z-depth (H,W) float32 metres, rays through pixel centres.
+    Texture anti-aliasing: a pixel covers depth / (f sqrt(cos(incidence))) metres of the surface."""
+    v, u = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")  # (H,W)
+    rays = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1) @ np.linalg.inv(K).T  # (N,3), camera z = 1
+    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
+    origin = (-R.T @ t).astype(np.float32)  # (3,) camera centre
+    dirs = (rays @ R).astype(np.float32)  # (N,3) = (R^T rays^T)^T in world coordinates; float32 for speed
+    depth, face = cast_rays(origin, dirs, room.lo.astype(np.float32), room.hi.astype(np.float32))  # (N,)
+    points = origin + depth[:, None] * dirs  # (N,3); z = 1 rays: the ray parameter is the z-depth
+    normals = face_normals(face)  # (N,3)
+    cos = np.abs((normals * dirs).sum(1)) / np.linalg.norm(dirs, axis=1)  # (N,)
+    footprint = depth / K[0, 0] / np.sqrt(np.maximum(cos, MIN_INCIDENCE_COS))  # (N,) metres per pixel
+    colour = shade(room, points, normals, albedo_at(room, points, face, footprint))  # (N,3)
+    rgb = np.clip(np.round(colour * 255), 0, 255).astype(np.uint8).reshape(height, width, 3)
+    return rgb, depth.astype(np.float32).reshape(height, width)
+
+
+# ---------------------------------------------------------------------------
+# Handheld trajectories
+# ---------------------------------------------------------------------------
+
+def smooth_signal(rng, frames):
+    """Zero-mean, unit-std sum of sinusoids with random periods in SIGNAL_PERIODS and phases -> (F,)."""
+    i = np.arange(frames)[:, None]  # (F,1)
+    periods = rng.uniform(*SIGNAL_PERIODS, SIGNAL_COMPONENTS)
+    phases = rng.uniform(0, 2 * np.pi, SIGNAL_COMPONENTS)
+    signal = np.sin(2 * np.pi * i / periods + phases).sum(1)  # (F,)
+    return signal / np.sqrt(SIGNAL_COMPONENTS / 2)  # unit std in expectation
+
+
+def sample_positions(rng, size, frames):
+    """Camera centres (F,3) along a wobbly ellipse on the floor plan, WALL_MARGIN from every wall."""
+    half = size[:2] / 2 - WALL_MARGIN  # (2,)
+    amp = half / (1 + PATH_WOBBLE) * rng.uniform(0.5, 1.0, 2)  # (2,)
+    theta = np.linspace(0, 2 * np.pi, PATH_SAMPLES)
+    radius = 1 + PATH_WOBBLE * np.sin(2 * theta + rng.uniform(0, 2 * np.pi))  # (S,)
+    curve = size[:2] / 2 + amp * radius[:, None] * np.stack([np.cos(theta), np.sin(theta)], 1)  # (S,2)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))])  # (S,)
+    modulation = 1 + SPEED_VARIATION * np.tanh(smooth_signal(rng, frames))  # (F,)
+    speed = rng.uniform(*TRANSLATION_PER_FRAME_RANGE) * modulation  # (F,) metres per frame
+    direction = 1.0 if rng.random() < 0.5 else -1.0
+    s = (rng.uniform(0, arc[-1]) + direction * np.concatenate([[0.0], np.cumsum(speed[1:])])) % arc[-1]  # (F,)
+    z = rng.uniform(*CAMERA_HEIGHT_RANGE) + BOB_M * np.tanh(smooth_signal(rng, frames))  # (F,)
+    return np.stack([np.interp(s, arc, curve[:, 0]), np.interp(s, arc, curve[:, 1]), z], 1)
+
+
+def world_from_camera(yaw, pitch, roll):
+    """R_wc = Rz(yaw) B Rx(pitch) Rz(roll), angles (F,) radians -> (F,3,3); B: camera z -> world x, y -> -z."""
+    base = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # columns: camera x, y, z in world
+    c, s = np.cos(yaw), np.sin(yaw)
+    zeros, ones = np.zeros_like(yaw), np.ones_like(yaw)
+    rz = np.stack([c, -s, zeros, s, c, zeros, zeros, zeros, ones], 1).reshape(-1, 3, 3)  # (F,3,3)
+    c, s = np.cos(pitch), np.sin(pitch)
+    rx = np.stack([ones, zeros, zeros, zeros, c, -s, zeros, s, c], 1).reshape(-1, 3, 3)  # positive: look up
+    c, s = np.cos(roll), np.sin(roll)
+    rr = np.stack([c, -s, zeros, s, c, zeros, zeros, zeros, ones], 1).reshape(-1, 3, 3)
+    return rz @ base @ rx @ rr
+
+
+def rotation_per_frame_deg(R):
+    """Geodesic angle between consecutive rotations, R (F,3,3) -> (F-1,) degrees."""
+    R = torch.from_numpy(np.asarray(R, dtype=np.float64))
+    return poses.rotation_error_deg(R[:-1], R[1:]).numpy()
+
+
+def sample_orientations(rng, frames, start_yaw):
+    """World-from-camera rotations (F,3,3): smooth yaw panning, pitch and roll jitter, scaled so that
+    the mean rotation per frame is a target drawn from ROTATION_PER_FRAME_RANGE."""
+    target = rng.uniform(*ROTATION_PER_FRAME_RANGE)
+    yaw_rate = rng.uniform(-1, 1) + smooth_signal(rng, frames)  # (F,) arbitrary units; sign changes pan back
+    pitch = np.deg2rad(PITCH_MEAN_DEG + PITCH_AMPLITUDE_DEG * smooth_signal(rng, frames))  # (F,)
+    roll = np.deg2rad(ROLL_AMPLITUDE_DEG * smooth_signal(rng, frames))  # (F,)
+    turned = np.concatenate([[0.0], np.cumsum(yaw_rate[1:])])  # (F,) yaw before scaling
+    rate_scale = np.deg2rad(target) / max(np.abs(yaw_rate[1:]).mean(), 1e-6)
+    for _ in range(RATE_CALIBRATION_STEPS if frames > 1 else 0):
+        R = world_from_camera(start_yaw + rate_scale * turned, pitch, roll)  # (F,3,3)
+        rate_scale *= target / max(rotation_per_frame_deg(R).mean(), 1e-6)
+    return world_from_camera(start_yaw + rate_scale * turned, pitch, roll)
+
+
+def sample_trajectory(rng, size, frames):
+    """Handheld camera path in a room of `size` (3,) -> cam_from_world poses (F,4,4)."""
+    centres = sample_positions(rng, size, frames)  # (F,3)
+    to_centre = size[:2] / 2 - centres[0, :2]
+    start_yaw = math.atan2(to_centre[1], to_centre[0]) + np.deg2rad(rng.uniform(-1, 1) * START_YAW_SPREAD_DEG)
+    R_wc = sample_orientations(rng, frames, start_yaw)  # (F,3,3)
+    E = np.tile(np.eye(4), (frames, 1, 1))  # (F,4,4)
+    E[:, :3, :3] = R_wc.transpose(0, 2, 1)  # R = R_wc^T
+    E[:, :3, 3] = -np.einsum("fij,fj->fi", E[:, :3, :3], centres)  # t = -R c
+    return E
+
+
+# ---------------------------------------------------------------------------
+# Sequences and the on-disk dataset
+# ---------------------------------------------------------------------------
+
+@dataclass
+class SyntheticSequence:
+    images: np.ndarray  # (F,H,W,3) uint8 RGB
+    depths: np.ndarray  # (F,H,W) float32 z-depth in metres
+    poses: np.ndarray  # (F,4,4) float64 GT cam_from_world
+    K: np.ndarray  # (3,3) pinhole intrinsics in pixels
+    room_size: np.ndarray  # (3,) metres
+
+
+def synthetic_intrinsics(height, width):
+    """Pinhole K (3,3): fx = fy = FOCAL_FRACTION W, principal point at the image centre ((W-1)/2, (H-1)/2)."""
+    f = FOCAL_FRACTION * width
+    return np.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+def render_sequence(seed, frames, height, width):
+    """Render a random room along a handheld path. `seed`: int or ints for np.random.default_rng.
+    The room and the path do not depend on the resolution (only on seed and frames)."""
+    rng = np.random.default_rng(seed)
+    room = sample_room(rng)
+    E = sample_trajectory(rng, room.size, frames)  # (F,4,4)
+    K = synthetic_intrinsics(height, width)
+    views = [render_frame(room, E[i], K, height, width) for i in range(frames)]
+    images = np.stack([rgb for rgb, _ in views])  # (F,H,W,3)
+    depths = np.stack([depth for _, depth in views])  # (F,H,W)
+    return SyntheticSequence(images, depths, E, K, room.size.copy())
+
+
+def image_name(frame):
+    """File name of a frame in a scene folder and in pose files."""
+    return f"{frame:06d}.jpg"
+
+
+def write_sequence(scene_dir, sequence):
+    """Write one sequence in the on-disk layout (jpgs, depth/ PNGs in mm, intrinsics.txt, poses_gt.txt)."""
+    (scene_dir / "depth").mkdir(parents=True)
+    for i, (rgb, depth) in enumerate(zip(sequence.images, sequence.depths)):
+        path = scene_dir / image_name(i)
+        if not cv2.imwrite(str(path), rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
+            raise OSError(f"could not write {path}")
+        depth_mm = np.clip(np.round(depth * DEPTH_PNG_SCALE), 0, UINT16_MAX).astype(np.uint16)
+        cv2.imwrite(str(scene_dir / "depth" / f"{i:06d}.png"), depth_mm)
+    fx, fy, cx, cy = sequence.K[0, 0], sequence.K[1, 1], sequence.K[0, 2], sequence.K[1, 2]
+    (scene_dir / "intrinsics.txt").write_text(f"{fx:.6f} {fy:.6f} {cx:.6f} {cy:.6f}\n")
+    gt = {image_name(i): E for i, E in enumerate(sequence.poses)}
+    poses.write_poses_txt(str(scene_dir / "poses_gt.txt"), gt)
+
+
+def prepare_output(out, overwrite):
+    """Create `out`; an existing non-empty folder is replaced only with overwrite and only if it is a dataset."""
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        if not overwrite:
+            raise FileExistsError(f"output folder {out} exists and is not empty; pass --overwrite "
+                                  f"(overwrite=True) to replace it, or choose another --out")
+        if not (out / "train_files.txt").is_file():
+            raise FileExistsError(f"refusing to overwrite {out}: it holds no train_files.txt, so it does not "
+                                  f"look like a dataset written by `data.py synthetic`; choose another --out")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def make_splits(scene_names, frames, test_scenes):
+    """Split lines {train, val, test: [(scene, frame, side)]}: frames 1..F-2 (both neighbours exist);
+    the last `test_scenes` scenes are test only; val = frames f % VAL_EVERY == VAL_OFFSET of the others."""
+    splits = {name: [] for name in SPLIT_NAMES}
+    for index, scene in enumerate(scene_names):
+        for frame in range(1, frames - 1):
+            if index >= len(scene_names) - test_scenes:
+                splits["test"].append((scene, frame, SIDE))
+            else:
+                splits["val" if frame % VAL_EVERY == VAL_OFFSET else "train"].append((scene, frame, SIDE))
+    return splits
+
+
+def write_synthetic_dataset(out, scenes, frames, height, width, seed, test_scenes=None, overwrite=False):
+    """Render `scenes` sequences of `frames` frames into `out` with split files -> {split: lines}.
+    Scene i is rendered from seed [seed, i]; test_scenes defaults to round(TEST_FRACTION scenes),
+    at least 1 (0 for a single scene)."""
+    if scenes < 1 or frames < 3:
+        raise ValueError(f"need scenes >= 1 and frames >= 3 (every split frame needs neighbours -1 and +1), "
+                         f"got scenes={scenes}, frames={frames}")
+    if test_scenes is None:
+        test_scenes = max(1, round(TEST_FRACTION * scenes)) if scenes > 1 else 0
+    if not 0 <= test_scenes < scenes:
+        raise ValueError(f"test_scenes={test_scenes} must be in [0, scenes-1={scenes - 1}] "
+                         f"so that at least one scene is left for training")
+    out = prepare_output(out, overwrite)
+    names = [f"scene_{i:03d}" for i in range(scenes)]
+    for i, name in enumerate(names):
+        write_sequence(out / name, render_sequence([seed, i], frames, height, width))
+    splits = make_splits(names, frames, test_scenes)
+    for split, lines in splits.items():
+        (out / f"{split}_files.txt").write_text("".join(f"{s} {f} {side}\n" for s, f, side in lines))
+    return splits
+
+
+def read_split(path):
+    """Split file lines `scene frame side` -> list of (scene, frame, side)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"split file {path} does not exist; write a dataset with "
+                                f"`python data.py synthetic --out DIR` or check --data_path")
+    lines = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        fields = line.split()
+        if not fields:
+            continue
+        if len(fields) != 3 or not fields[1].lstrip("-").isdigit():
+            raise ValueError(f"{path}:{number}: expected `scene frame side`, got {line!r}")
+        lines.append((fields[0], int(fields[1]), fields[2]))
+    return lines
+
+
+# ---------------------------------------------------------------------------
+# Reading the dataset
+# ---------------------------------------------------------------------------
+
+def read_intrinsics_txt(scene_dir, image_size):
+    """Synthetic intrinsics: `fx fy cx cy` of <scene>/intrinsics.txt in stored pixels -> K (3,3).
+    (A NYUv2 reader would instead return its fixed normalised intrinsics times image_size.)"""
+    path = Path(scene_dir) / "intrinsics.txt"
+    if not path.is_file():
+        raise FileNotFoundError(f"intrinsics file {path} does not exist; the synthetic layout needs it")
+    values = path.read_text().split()
+    if len(values) != 4:
+        raise ValueError(f"{path}: expected one line `fx fy cx cy`, got {' '.join(values)!r}")
+    fx, fy, cx, cy = (float(x) for x in values)
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def scale_intrinsics(K, sx, sy):
+    """K (3,3) after resizing by sx, sy with pixel centres at integers: f' = s f, c' = s (c + 1/2) - 1/2."""
+    K = K.copy()
+    K[0, 0], K[1, 1] = K[0, 0] * sx, K[1, 1] * sy
+    K[0, 2], K[1, 2] = (K[0, 2] + 0.5) * sx - 0.5, (K[1, 2] + 0.5) * sy - 0.5
+    return K
+
+
+def read_image(path):
+    """RGB uint8 (H,W,3) of an image file; missing, truncated or undecodable files raise naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"image {path} does not exist; check the split file and --data_path")
+    raw = np.fromfile(path, np.uint8)
+    truncated = path.suffix.lower() in (".jpg", ".jpeg") and raw[-2:].tolist() != [0xFF, 0xD9]
+    bgr = None if truncated else cv2.imdecode(raw, cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise OSError(f"image {path} is corrupt or truncated; re-create it (for synthetic data: "
+                      f"`python data.py synthetic ... --overwrite`)")
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def read_depth_png(path):
+    """GT depth (H,W) float32 metres of a uint16 millimetre PNG (0 = invalid)."""
+    depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if depth is None or depth.dtype != np.uint16 or depth.ndim != 2:
+        raise OSError(f"depth map {path} is missing or not a 16-bit single-channel PNG")
+    return depth.astype(np.float32) / DEPTH_PNG_SCALE
+
+
+def color_jitter(images, generator=None):
+    """Monodepth2 colour augmentation, the same for all frames (brightness constancy across frames holds):
+    x <- b x; x <- c (x - mean grey of the target) + mean; x <- s (x - grey) + grey; clamp. (F,3,H,W)."""
+    draws = torch.rand(4, generator=generator)  # always 4 draws: reproducible streams
+    if draws[0] >= AUGMENT_PROBABILITY:
+        return images
+    jitter = torch.tensor([BRIGHTNESS_JITTER, CONTRAST_JITTER, SATURATION_JITTER])
+    b, c, s = (1 + (2 * draws[1:] - 1) * jitter).tolist()
+    luma = torch.tensor(LUMA_WEIGHTS).view(1, 3, 1, 1)
+    x = (images * b).clamp(0, 1)  # (F,3,H,W)
+    mean = (x[:1] * luma).sum(1).mean()  # target frame's mean grey, shared by all frames
+    x = ((x - mean) * c + mean).clamp(0, 1)  # (F,3,H,W)
+    grey = (x * luma).sum(1, keepdim=True)  # (F,1,H,W)
+    return ((x - grey) * s + grey).clamp(0, 1)
+
+
+class MonoDataset(torch.utils.data.Dataset):
+    """Training/evaluation samples of target frame 0 and its neighbours from the on-disk layout.
+
+    No horizontal flips: a flipped image pair no longer matches its coarse COLMAP pose T_cp.
+    `intrinsics_fn(scene_dir, (H0, W0)) -> K (3,3)` in stored pixels is the per-dataset hook.
+    `aug_generator`: torch.Generator for the colour augmentation; None uses torch's global RNG, which
+    DataLoader workers seed per worker and epoch (a shared generator would repeat across workers).
+    """
+
+    def __init__(self, root, split_lines, height, width, frame_ids=(0, -1, 1), coarse_pose_dir=None,
+                 is_train=False, intrinsics_fn=read_intrinsics_txt, aug_generator=None):
+        if frame_ids[0] != 0:
+            raise ValueError(f"frame_ids must start with the target frame 0, got {frame_ids}")
+        self.root, self.lines, self.height, self.width = Path(root), list(split_lines), height, width
+        self.frame_ids, self.is_train, self.intrinsics_fn = tuple(frame_ids), is_train, intrinsics_fn
+        self.coarse_pose_dir = None if coarse_pose_dir is None else Path(coarse_pose_dir)
+        self.aug_generator = aug_generator
+        scenes = sorted({scene for scene, _, _ in self.lines})
+        self.gt_poses = {s: self._optional_poses(self.root / s / "poses_gt.txt") for s in scenes}
+        self.coarse_poses = {} if self.coarse_pose_dir is None else {
+            s: poses.read_poses_txt(str(self.coarse_pose_dir / s / "poses.txt")) for s in scenes}
+        self._check_lines()
+
+    @staticmethod
+    def _optional_poses(path):
+        return poses.read_poses_txt(str(path)) if path.is_file() else None
+
+    def _check_lines(self):
+        """Fail at construction, naming the file, if a needed frame or pose is missing."""
+        pose_files = [(self.gt_poses, "poses_gt.txt", self.root)]
+        if self.coarse_pose_dir is not None:
+            pose_files.append((self.coarse_poses, "poses.txt", self.coarse_pose_dir))
+        for scene, frame, _ in self.lines:
+            for i in self.frame_ids:
+                name = image_name(frame + i)
+                if not (self.root / scene / name).is_file():
+                    raise FileNotFoundError(f"frame {self.root / scene / name} (frame {frame} offset {i}) does "
+                                            f"not exist; drop `{scene} {frame}` from the split file")
+                for table, file_name, folder in pose_files:
+                    if table[scene] is not None and name not in table[scene]:
+                        raise ValueError(f"pose file {folder / scene / file_name} has no pose for {name} (COLMAP "
+                                       f"may not have registered it); drop `{scene} {frame}` from the split file")
+
+    def __len__(self):
+        return len(self.lines)
+
+    def _relative_poses(self, table, frame):
+        """E_{t->s} = E_s E_t^-1 (Sec. 3.1) for every source id -> (F-1,4,4) float32."""
+        E = torch.from_numpy(np.stack([table[image_name(frame + i)] for i in self.frame_ids]))  # (F,4,4)
+        return poses.relative_pose(E[:1].expand(len(E) - 1, 4, 4), E[1:]).float()  # (F-1,4,4)
+
+    def __getitem__(self, index):
+        scene, frame, _ = self.lines[index]
+        frames = [read_image(self.root / scene / image_name(frame + i)) for i in self.frame_ids]  # (H0,W0,3) each
+        h0, w0 = frames[0].shape[:2]
+        resized = np.stack([cv2.resize(f, (self.width, self.height), interpolation=cv2.INTER_AREA)
+                            for f in frames])  # (F,H,W,3)
+        images = torch.from_numpy(resized).permute(0, 3, 1, 2).float() / 255  # (F,3,H,W)
+        if self.is_train:
+            images = color_jitter(images, self.aug_generator)
+        K = np.eye(4)
+        K[:3, :3] = scale_intrinsics(self.intrinsics_fn(self.root / scene, (h0, w0)),
+                                     self.width / w0, self.height / h0)
+        sample = {"images": images, "K": torch.from_numpy(K).float(),
+                  "inv_K": torch.from_numpy(np.linalg.inv(K)).float(), "scene": scene, "frame": frame}
+        if self.gt_poses[scene] is not None:
+            sample["T_gt"] = self._relative_poses(self.gt_poses[scene], frame)
+        if self.coarse_pose_dir is not None:
+            sample["T_cp"] = self._relative_poses(self.coarse_poses[scene], frame)
+        depth_path = self.root / scene / "depth" / f"{frame:06d}.png"
+        if depth_path.parent.is_dir():
+            sample["depth_gt"] = torch.from_numpy(read_depth_png(depth_path))[None]  # (1,H0,W0)
+        return sample
+
+
+# ---------------------------------------------------------------------------
+# Real datasets: NYUv2, 7-Scenes, ScanNet (Sec. 4.1) and their evaluation protocols
+# ---------------------------------------------------------------------------
+
+NYU_FULL_SIZE = (480, 640)  # (H, W) of NYUv2's Kinect frames
+NYU_EVAL_CROP = (45, 471, 41, 601)  # rows 45:471, cols 41:601 of 480x640 GT (Eigen crop, SC-Depth/GasMono)
+NYU_TEST_IMAGES = 654  # officially labelled test images (Silberman et al. 2012)
+SEVEN_SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
+SEVEN_SCENES_K = (585.0, 585.0, 320.0, 240.0)  # fx fy cx cy at 640x480 (the dataset's published values)
+SEVEN_SCENES_INVALID = 65535  # depth value of missing measurements
+SEVEN_SCENES_TEST_EVERY = 10  # test frames: the first of every 10 (SC-Depthv2, followed by the paper)
+MAT_EXTRA = "pip install h5py scipy"  # the optional packages that read NYUv2's official .mat files
+
+
+def nyu_intrinsics(scene_dir, image_size):
+    """NYUv2 raw frames: the authors' normalised K times the stored size (H0, W0) -> K (3,3) in pixels."""
+    fx, fy, cx, cy = poses.nyu_intrinsics(image_size[1], image_size[0])
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def drop_unusable(root, lines, frame_ids, excluded_scenes=()):
+    """Split lines whose frames (target and every neighbour) exist, in scenes COLMAP registered.
+    Returns (kept lines, {reason: count}) so that the caller can log what was dropped."""
+    root, kept, dropped = Path(root), [], {"excluded scene": 0, "missing neighbour": 0}
+    for scene, frame, side in lines:
+        if scene in excluded_scenes:
+            dropped["excluded scene"] += 1
+        elif not all((root / scene / image_name(frame + i)).is_file() for i in frame_ids):
+            dropped["missing neighbour"] += 1
+        else:
+            kept.append((scene, frame, side))
+    return kept, dropped
+
+
+@dataclass(frozen=True)
+class EvalProtocol:
+    """How a test set is scored: GT validity range, crop (top, bottom, left, right) in GT pixels or None,
+    per-image median scaling. Predictions are clamped to [min_depth, max_depth] after scaling."""
+    min_depth: float = 0.1
+    max_depth: float = 10.0
+    crop: tuple = None
+    median_scaling: bool = True
+
+
+EVAL_PROTOCOLS = {
+    "synthetic": EvalProtocol(),
+    "nyu": EvalProtocol(crop=NYU_EVAL_CROP),
+    "7scenes": EvalProtocol(),
+    "scannet": EvalProtocol(),
+}
+
+
+
+@dataclass
+class TestSample:
+    """One evaluation image: RGB uint8 (H,W,3), GT depth float32 (H,W) metres (0 = invalid), a name."""
+    image: np.ndarray
+    depth: np.ndarray
+    name: str
+
+
+def nyu_test_set(root):
+    """NYUv2's 654 labelled test images in the authors' pre-extracted layout:
+    <root>/color/<idx:04d>.png and <root>/gt_depths.npz (key `data`, (N,480,640) metres, test-list order)."""
+    root = Path(root)
+    gt_path = root / "gt_depths.npz"
+    if not gt_path.is_file():
+        raise FileNotFoundError(f"{gt_path} does not exist; extract the labelled test set with "
+                                f"`python data.py nyu_test --mat nyu_depth_v2_labeled.mat --splits splits.mat "
+                                f"--out {root}`")
+    with np.load(gt_path) as npz:
+        if "data" not in npz:
+            raise KeyError(f"{gt_path} has no key `data` (keys: {list(npz.keys())})")
+        depths = npz["data"]
+    images = sorted((root / "color").glob("*.png"))
+    if len(images) != len(depths):
+        raise ValueError(f"{root / 'color'} holds {len(images)} images but {gt_path} {len(depths)} depth maps")
+    for path, depth in zip(images, depths):
+        if depth.shape != NYU_FULL_SIZE:
+            raise ValueError(f"{gt_path}: depth for {path.name} is {depth.shape}, expected {NYU_FULL_SIZE}")
+        yield TestSample(read_image(path), depth.astype(np.float32), path.stem)
+
+
+def import_mat_readers():
+    """h5py (NYUv2's labelled .mat is HDF5) and scipy (splits.mat is MATLAB v5): an optional extra."""
+    try:
+        import h5py
+        import scipy.io
+    except ImportError as error:
+        raise ImportError(f"reading NYUv2's .mat files needs h5py and scipy: {MAT_EXTRA}") from error
+    return h5py, scipy.io
+
+
+def extract_nyu_test(mat_path, splits_path, out):
+    """Write the 654 test images of nyu_depth_v2_labeled.mat (indices `testNdxs` of splits.mat, 1-based)
+    in the pre-extracted layout read by `nyu_test_set`."""
+    h5py, sio = import_mat_readers()
+    for path in (mat_path, splits_path):
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"{path} does not exist")
+    indices = sio.loadmat(str(splits_path))["testNdxs"].ravel() - 1  # (654,) 0-based
+    out = Path(out)
+    (out / "color").mkdir(parents=True, exist_ok=True)
+    with h5py.File(mat_path, "r") as mat:
+        images, depths = mat["images"], mat["depths"]  # (N,3,W,H) uint8, (N,W,H) metres: MATLAB order
+        gt = np.stack([np.asarray(depths[i]).T for i in indices]).astype(np.float32)  # (654,480,640)
+        for k, i in enumerate(indices):
+            rgb = np.asarray(images[i]).transpose(2, 1, 0)  # (480,640,3)
+            cv2.imwrite(str(out / "color" / f"{k:04d}.png"), np.ascontiguousarray(rgb[..., ::-1]))
+    np.savez_compressed(out / "gt_depths.npz", data=gt)
+    return len(indices)
+
+
+def read_split_sequences(path):
+    """7-Scenes TrainSplit.txt / TestSplit.txt lines `sequenceN` -> folder names ['seq-0N', ...]."""
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"7-Scenes split file {path} does not exist; check --data_path")
+    names = [line.strip() for line in Path(path).read_text().splitlines() if line.strip()]
+    bad = [n for n in names if not (n.startswith("sequence") and n[len("sequence"):].isdigit())]
+    if bad:
+        raise ValueError(f"{path}: expected lines `sequenceN`, got {bad[0]!r}")
+    return [f"seq-{int(n[len('sequence'):]):02d}" for n in names]
+
+
+def read_7scenes_depth(path):
+    """7-Scenes depth PNG (uint16 mm, 65535 = invalid) -> float32 metres with 0 where invalid."""
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
+        raise OSError(f"depth map {path} is missing or not a 16-bit single-channel PNG")
+    depth = raw.astype(np.float32) / DEPTH_PNG_SCALE
+    depth[raw == SEVEN_SCENES_INVALID] = 0.0
+    return depth
+
+
+def seven_scenes_test_set(root, scene):
+    """7-Scenes test frames of one scene: the first of every SEVEN_SCENES_TEST_EVERY frames of each
+    sequence in TestSplit.txt, from <root>/<scene>/seq-XX/frame-NNNNNN.{color,depth}.png."""
+    scene_dir = Path(root) / scene
+    for seq in read_split_sequences(scene_dir / "TestSplit.txt"):
+        colors = sorted((scene_dir / seq).glob("frame-*.color.png"))
+        if not colors:
+            raise FileNotFoundError(f"no frame-*.color.png in {scene_dir / seq}; check the 7-Scenes layout")
+        for color in colors[::SEVEN_SCENES_TEST_EVERY]:
+            depth = color.with_name(color.name.replace(".color.png", ".depth.png"))
+            yield TestSample(read_image(color), read_7scenes_depth(depth), f"{scene}/{seq}/{color.stem}")
+
+
+def scannet_test_set(root, list_file):
+    """ScanNet test images from lines `sceneXXXX_XX N` over the exported layout
+    <root>/<scene>/color/N.jpg, depth/N.png (uint16 mm); colour is resized to the depth resolution."""
+    root = Path(root)
+    for number, line in enumerate(Path(list_file).read_text().splitlines(), 1):
+        fields = line.split()
+        if not fields:
+            continue
+        if len(fields) != 2:
+            raise ValueError(f"{list_file}:{number}: expected `scene frame`, got {line!r}")
+        scene, frame = fields
+        depth = read_depth_png(root / scene / "depth" / f"{frame}.png")
+        rgb = read_image(root / scene / "color" / f"{frame}.jpg")
+        rgb = cv2.resize(rgb, (depth.shape[1], depth.shape[0]), interpolation=cv2.INTER_AREA)
+        yield TestSample(rgb, depth, f"{scene}/{frame}")
+
+
+def synthetic_test_set(root, split="test"):
+    """Held-out synthetic frames of <root>/<split>_files.txt with their GT depth."""
+    root = Path(root)
+    for scene, frame, _ in read_split(root / f"{split}_files.txt"):
+        yield TestSample(read_image(root / scene / image_name(frame)),
+                         read_depth_png(root / scene / "depth" / f"{frame:06d}.png"), f"{scene}/{frame}")
+
+
+def export_7scenes_sequences(root, scene, out, stride=1):
+    """Write the training sequences (TrainSplit.txt) of one 7-Scenes scene in the layout of this module
+    (<out>/<scene>_seq-XX/<frame:06d>.jpg, intrinsics.txt, poses_gt.txt, split files), so that COLMAP
+    (`python poses.py`) and training run on it unchanged; every `stride`-th frame is kept."""
+    scene_dir, out = Path(root) / scene, Path(out)
+    names = []
+    for seq in read_split_sequences(scene_dir / "TrainSplit.txt"):
+        colors = sorted((scene_dir / seq).glob("frame-*.color.png"))[::stride]
+        if len(colors) < 3:
+            raise ValueError(f"{scene_dir / seq} has fewer than 3 frames at stride {stride}")
+        dest = out / f"{scene}_{seq}"
+        dest.mkdir(parents=True, exist_ok=True)
+        gt = {}
+        for k, color in enumerate(colors):
+            cv2.imwrite(str(dest / image_name(k)), read_image(color)[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+            world_from_cam = np.loadtxt(color.with_name(color.name.replace(".color.png", ".pose.txt")))  # (4,4)
+            gt[image_name(k)] = np.linalg.inv(world_from_cam)  # cam_from_world
+        (dest / "intrinsics.txt").write_text(" ".join(f"{v:.6f}" for v in SEVEN_SCENES_K) + "\n")
+        poses.write_poses_txt(str(dest / "poses_gt.txt"), gt)
+        names.append((dest.name, len(colors)))
+    splits = {"train": [], "val": [], "test": []}
+    for name, frames in names:
+        for frame in range(1, frames - 1):
+            splits["val" if frame % VAL_EVERY == VAL_OFFSET else "train"].append((name, frame, SIDE))
+    for split, lines in splits.items():
+        (out / f"{split}_files.txt").write_text("".join(f"{s} {f} {side}\n" for s, f, side in lines))
+    return splits
+
+
+# ---------------------------------------------------------------------------
+# Statistics and command line
+# ---------------------------------------------------------------------------
+
+def low_texture_mask(grey):
+    """Low-texture pixels: mean Sobel gradient magnitude (per pixel, intensity in [0,1]) over a
+    LOW_TEXTURE_WINDOW window below LOW_TEXTURE_GRADIENT. grey (H,W) float32 -> bool (H,W)."""
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3) / SOBEL_NORM  # (H,W)
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3) / SOBEL_NORM
+    local = cv2.blur(np.sqrt(gx * gx + gy * gy), (LOW_TEXTURE_WINDOW, LOW_TEXTURE_WINDOW))
+    return local < LOW_TEXTURE_GRADIENT
+
+
+def scene_stats(scene_dir):
+    """Motion, depth range and low-texture fraction of one scene folder with poses_gt.txt and depth/."""
+    gt = poses.read_poses_txt(str(scene_dir / "poses_gt.txt"))
+    E = np.stack([gt[name] for name in sorted(gt)])  # (F,4,4)
+    rotation = rotation_per_frame_deg(E[:, :3, :3])  # (F-1,)
+    centres = -np.einsum("fji,fj->fi", E[:, :3, :3], E[:, :3, 3])  # (F,3) c = -R^T t
+    translation = np.linalg.norm(np.diff(centres, axis=0), axis=1)  # (F-1,)
+    depth_files = sorted((scene_dir / "depth").glob("*.png"))
+    if not depth_files:
+        raise FileNotFoundError(f"no GT depth PNGs in {scene_dir / 'depth'}; stats needs the synthetic layout")
+    valid = np.concatenate([d[d > 0] for d in map(read_depth_png, depth_files)])
+    low = [low_texture_mask(cv2.cvtColor(read_image(scene_dir / name), cv2.COLOR_RGB2GRAY)
+                            .astype(np.float32) / 255).mean() for name in sorted(gt)]
+    return {"frames": len(E), "rot_mean": rotation.mean(), "rot_max": rotation.max(),
+            "trans_mean": translation.mean(), "depth_min": valid.min(), "depth_max": valid.max(),
+            "low_texture": float(np.mean(low))}
+
+
+def stats_row(name, r):
+    """One line of the stats table."""
+    return (f"{name:<12}{r['frames']:>7}{r['rot_mean']:>9.2f} d{r['rot_max']:>7.2f} d"
+            f"{r['trans_mean'] * 100:>10.1f} cm{r['depth_min']:>9.2f} - {r['depth_max']:<5.2f}"
+            f"{r['low_texture']:>12.1%}")
+
+
+def print_stats(data_path):
+    """Print per-scene and overall renderer statistics of a dataset folder."""
+    root = Path(data_path)
+    scene_dirs = sorted(p for p in root.iterdir() if (p / "poses_gt.txt").is_file()) if root.is_dir() else []
+    if not scene_dirs:
+        raise FileNotFoundError(f"no scene folders with poses_gt.txt under {root}; "
+                                f"write one with `python data.py synthetic --out {root}`")
+    print(f"{'scene':<12}{'frames':>7}{'rot/frame':>11}{'rot max':>9}{'trans/frame':>13}"
+          f"{'depth range (m)':>17}{'low-texture':>13}")
+    rows = [scene_stats(d) for d in scene_dirs]
+    for d, r in zip(scene_dirs, rows):
+        print(stats_row(d.name, r))
+    weights = np.array([r["frames"] for r in rows], float)
+    overall = {key: np.average([r[key] for r in rows], weights=weights)
+               for key in ("rot_mean", "trans_mean", "low_texture")}
+    overall.update(frames=int(weights.sum()), rot_max=max(r["rot_max"] for r in rows),
+                   depth_min=min(r["depth_min"] for r in rows), depth_max=max(r["depth_max"] for r in rows))
+    print(stats_row("all", overall))
+    print(f"low-texture: mean |grad I| over {LOW_TEXTURE_WINDOW}x{LOW_TEXTURE_WINDOW} below "
+          f"{LOW_TEXTURE_GRADIENT} per pixel (I in [0,1])")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description="GasMono synthetic indoor sequences")
+    commands = parser.add_subparsers(dest="command", required=True)
+    synth = commands.add_parser("synthetic", help="render a synthetic dataset in the on-disk layout")
+    synth.add_argument("--out", required=True)
+    synth.add_argument("--scenes", type=int, default=8)
+    synth.add_argument("--frames", type=int, default=60)
+    synth.add_argument("--height", type=int, default=256)
+    synth.add_argument("--width", type=int, default=320)
+    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--test_scenes", type=int, default=None, help="held-out scenes (default 20%%)")
+    synth.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
+    stats = commands.add_parser("stats", help="print renderer statistics of a dataset folder")
+    stats.add_argument("--data_path", required=True)
+    nyu = commands.add_parser("nyu_test", help="extract NYUv2's 654 labelled test images from the official "
+                                               f".mat files (needs `{MAT_EXTRA}`)")
+    nyu.add_argument("--mat", required=True, help="nyu_depth_v2_labeled.mat")
+    nyu.add_argument("--splits", required=True, help="splits.mat (holds testNdxs)")
+    nyu.add_argument("--out", required=True)
+    seven = commands.add_parser("7scenes", help="write one 7-Scenes scene's training sequences in this layout")
+    seven.add_argument("--data_path", required=True, help="7-Scenes root holding <scene>/seq-XX/")
+    seven.add_argument("--scene", required=True, choices=SEVEN_SCENES)
+    seven.add_argument("--out", required=True)
+    seven.add_argument("--stride", type=int, default=1, help="keep every stride-th frame")
+    args = parser.parse_args(argv)
+    if args.command == "synthetic":
+        start = time.perf_counter()
+        splits = write_synthetic_dataset(args.out, args.scenes, args.frames, args.height, args.width,
+                                         args.seed, args.test_scenes, args.overwrite)
+        counts = ", ".join(f"{k} {len(v)}" for k, v in splits.items())
+        print(f"wrote {args.scenes} scenes x {args.frames} frames ({args.height}x{args.width}) to {args.out} "
+              f"in {time.perf_counter() - start:.1f} s; split lines: {counts}")
+    elif args.command == "stats":
+        print_stats(args.data_path)
+    elif args.command == "nyu_test":
+        print(f"wrote {extract_nyu_test(args.mat, args.splits, args.out)} test images to {args.out}")
+    else:
+        splits = export_7scenes_sequences(args.data_path, args.scene, args.out, args.stride)
+        print(f"wrote {args.scene} training sequences to {args.out}: {len(splits['train'])} train, "
+              f"{len(splits['val'])} val lines")
+
+
+if __name__ == "__main__":
+    main()
