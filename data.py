@@ -588,15 +588,9 @@ def read_split(path):
 # ---------------------------------------------------------------------------
 
 def read_intrinsics_txt(scene_dir, image_size):
-    """Synthetic intrinsics: `fx fy cx cy` of <scene>/intrinsics.txt in stored pixels -> K (3,3).
-    (A NYUv2 reader would instead return its fixed normalised intrinsics times image_size.)"""
-    path = Path(scene_dir) / "intrinsics.txt"
-    if not path.is_file():
-        raise FileNotFoundError(f"intrinsics file {path} does not exist; the synthetic layout needs it")
-    values = path.read_text().split()
-    if len(values) != 4:
-        raise ValueError(f"{path}: expected one line `fx fy cx cy`, got {' '.join(values)!r}")
-    fx, fy, cx, cy = (float(x) for x in values)
+    """Synthetic (and exported 7-Scenes) intrinsics: <scene>/intrinsics.txt `fx fy cx cy` in stored pixels
+    -> K (3,3). `image_size` is unused: the file is already in stored pixels."""
+    fx, fy, cx, cy = poses.read_intrinsics_txt(str(Path(scene_dir) / "intrinsics.txt"))
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 

@@ -6,16 +6,33 @@ Implements, from the paper (Zhao et al., "GasMono", ICCV 2023):
   * Sec. 3.1 -- relative coarse pose E_{t->s} = E_s E_t^-1 (`relative_pose`);
   * Sec. 3.1.1, Eq. 2 -- translation rescaling t* = s t_cp + dt (`refine_translation`);
   * Sec. 3.1.2 -- the residual pose of Optim_R, T_r (x) T* (`compose_residual`);
-  * pose-error metrics used to judge coarse poses against ground truth.
+  * pose-error metrics used to judge coarse poses against ground truth;
+  * Sec. 3.1 and 4.1 -- COLMAP coarse poses for every training sequence (`run_colmap`, `run_dataset`):
+    pycolmap with the intrinsics held fixed, sequential matching and the global mapper (GLOMAP),
+    sequences COLMAP cannot register excluded and reported, the authors' `cpose/` layout, and the
+    accuracy of coarse poses against ground truth (`evaluate_poses`).
+
+Command line (see `python poses.py --help`):
+  python poses.py --data folder --data_path DIR --intrinsics FX FY CX CY --out OUT_DIR
+  python poses.py --data nyu|synthetic --data_path ROOT [--workers N] [--evaluate]
 
 Conventions: absolute poses are 4x4 cam_from_world matrices (COLMAP's convention,
 x_cam = R x_world + t); intrinsics K, inv_K are (B,4,4) in pixels. All tensor
 functions are pure, batched and device-agnostic.
 """
+import argparse
+import dataclasses
+import json
+import multiprocessing
 import os
+import shutil
+import sys
 import tempfile
+import time
+import warnings
 
 import numpy as np
+import pycolmap
 import torch
 import torch.nn.functional as F
 
@@ -237,3 +254,558 @@ def read_poses_txt(path):
 # ---------------------------------------------------------------------------
 # COLMAP coarse poses (Sec. 3.1)
 # ---------------------------------------------------------------------------
+# Sec. 3.1 runs COLMAP on every training sequence to get absolute poses E_i^CP, from which the coarse relative
+# poses E_{t->s}^CP = E_s^CP (E_t^CP)^-1 follow; Sec. 4.1 leaves out the NYUv2 sequences COLMAP fails on.
+# Files of one sequence (a dataset's sequences go to <root>/colmap/<scene>/):
+#   poses.txt     `write_poses_txt`: a `#` header, then one line `<image name> qw qx qy qz tx ty tz` per registered
+#                 frame (names as `000000.jpg`), cam_from_world (x_cam = R x_world + t), COLMAP's unit quaternion
+#                 order; in COLMAP's arbitrary per-sequence scale. Only registered sequences have one.
+#   summary.json  registered (bool), frames, frames_registered, mapper, seconds, mean_reprojection_error (px),
+#                 intrinsics, colmap version, options, scene; and `reason` when registered is false.
+# summary.json is written last (both atomically): a sequence without it counts as not done and is redone.
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png")  # contract: the frames are the image files directly in a scene folder
+COLMAP_DIR = "colmap"  # contract: <root>/colmap/<scene>/poses.txt + summary.json
+POSES_NAME = "poses.txt"
+SUMMARY_NAME = "summary.json"
+WORKDIR_NAME = "colmap_work"  # COLMAP database + sparse model, removed after the run unless keep_workdir
+MIN_FRAMES = 3  # frame ids -1, 0, +1 need three frames (also GLOMAP's default min_model_size)
+MIN_REGISTERED_FRACTION = 0.7  # issue 3: a sequence with fewer registered frames is excluded (paper Sec. 4.1)
+MIN_FRAME_POINTS = 50  # measured (README): frames seeing fewer triangulated points had rotation errors up to 40 deg
+NYU_INTRINSICS = (0.81, 1.08, 0.51, 0.53)  # authors' release: fx/W, fy/H, cx/W, cy/H of the raw NYUv2 frames
+MAPPERS = ("global", "incremental")  # GLOMAP (pycolmap.global_mapping) or COLMAP's incremental mapper
+COLMAP_SEED = 0  # fixed seed of COLMAP's RANSAC and mappers (multi-threaded reruns can still differ slightly)
+COLMAP_PIXEL_OFFSET = 0.5  # COLMAP puts the top-left pixel's centre at (0.5, 0.5); our K (pixel_grid) at (0, 0)
+GLOG_WARNING = 1  # glog minloglevel: 0 info, 1 warning, 2 error
+AUTHORS_FRAME_IDS = (-1, 1)  # authors' cpose/<scene>/<frame:04d>.npy holds E_{t->t-1}, E_{t->t+1}
+
+
+@dataclasses.dataclass
+class ColmapOptions:
+    """Settings of a COLMAP run on one sequence; the defaults were measured on synthetic rooms (README)."""
+    mapper: str = "global"  # measured (README): max relative rotation error 0.21 deg, incremental 1.9 deg
+    max_features: int = 4096  # SIFT features per frame: caps matching time on 640x480 frames (COLMAP: 8192)
+    peak_threshold: float = 0.001  # SIFT contrast threshold; COLMAP's 0.0067 finds almost nothing on dim indoor walls
+    overlap: int = 10  # sequential matching of frame i with i+1..i+10 (quadratic_overlap off)
+    num_threads: int = 2  # COLMAP threads per sequence; --workers runs sequences in parallel processes
+    min_registered_fraction: float = MIN_REGISTERED_FRACTION
+    min_frame_points: int = MIN_FRAME_POINTS  # a frame counts as registered only if it sees this many 3D points
+    keep_workdir: bool = False  # keep COLMAP's database and sparse model for inspection
+
+
+class ColmapFailure(RuntimeError):
+    """COLMAP could not register a sequence; `summary` is its excluded-sequence record (registered: false)."""
+
+    def __init__(self, summary):
+        super().__init__(f"{summary['image_dir']}: {summary['reason']}")
+        self.summary = summary
+
+
+def list_frames(folder):
+    """Sorted names of a sequence's frames: the jpg/png files directly in `folder` (not in sub-folders)."""
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(f"sequence folder {folder} does not exist; pass the folder that holds the frames")
+    return sorted(name for name in os.listdir(folder)
+                  if name.lower().endswith(IMAGE_EXTENSIONS) and os.path.isfile(os.path.join(folder, name)))
+
+
+def read_intrinsics_txt(path):
+    """Read `fx fy cx cy` in pixels (a synthetic scene's intrinsics.txt) -> tuple of 4 floats."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"intrinsics file {path} does not exist; write one line `fx fy cx cy` in pixels")
+    with open(path) as f:
+        values = f.read().split()
+    if len(values) != 4:
+        raise ValueError(f"{path}: expected one line `fx fy cx cy` in pixels, got {' '.join(values)!r}")
+    return tuple(float(v) for v in values)
+
+
+def nyu_intrinsics(width, height):
+    """NYUv2 intrinsics (fx, fy, cx, cy) in pixels for frames of width x height (authors' normalised K)."""
+    fx, fy, cx, cy = NYU_INTRINSICS
+    return fx * width, fy * height, cx * width, cy * height
+
+
+def image_size(path):
+    """(width, height) of an image file, read with COLMAP's own reader."""
+    bitmap = pycolmap.Bitmap.read(path, False)
+    if bitmap is None:
+        raise ValueError(f"cannot read image {path}; replace or delete the file")
+    return bitmap.width, bitmap.height
+
+
+def extract_and_match(database, image_dir, names, intrinsics, options):
+    """SIFT on every frame with one shared, known PINHOLE camera; sequential matching + geometric verification.
+
+    `intrinsics` (fx, fy, cx, cy) are in pixels with pixel centres at integers, as everywhere in this project.
+    """
+    fx, fy, cx, cy = intrinsics
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    reader.camera_params = ",".join(f"{v:.10g}" for v in (fx, fy, cx + COLMAP_PIXEL_OFFSET, cy + COLMAP_PIXEL_OFFSET))
+    extraction = pycolmap.FeatureExtractionOptions()  # max_image_size -1: frames at their stored resolution
+    extraction.num_threads = options.num_threads
+    extraction.sift.max_num_features = options.max_features
+    extraction.sift.peak_threshold = options.peak_threshold
+    pycolmap.extract_features(database, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=extraction)
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = options.num_threads
+    pairing = pycolmap.SequentialPairingOptions()  # pairs frames in name order
+    pairing.overlap = options.overlap
+    pairing.quadratic_overlap = False  # COLMAP's default True pairs frame i only with i+1,2,3,5,9,17
+    pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing)
+
+
+def global_options(options):
+    """GLOMAP options with the known camera held fixed (no focal, principal-point or distortion refinement)."""
+    pipeline = pycolmap.GlobalPipelineOptions()
+    pipeline.num_threads = options.num_threads
+    pipeline.random_seed = COLMAP_SEED
+    pipeline.mapper.global_positioning.use_gpu = False  # the pip wheel has no CUDA; avoids a warning per scene
+    ba = pipeline.mapper.bundle_adjustment
+    ba.refine_focal_length = False
+    ba.refine_principal_point = False
+    ba.refine_extra_params = False
+    ba.ceres.use_gpu = False
+    return pipeline
+
+
+def incremental_options(options):
+    """Incremental-mapper options with the known camera held fixed."""
+    pipeline = pycolmap.IncrementalPipelineOptions()
+    pipeline.num_threads = options.num_threads
+    pipeline.random_seed = COLMAP_SEED
+    pipeline.ba_refine_focal_length = False
+    pipeline.ba_refine_principal_point = False
+    pipeline.ba_refine_extra_params = False
+    return pipeline
+
+
+def map_sequence(database, image_dir, sparse_dir, options):
+    """Run the chosen mapper on a matched database -> its largest model, or None when COLMAP built none."""
+    os.makedirs(sparse_dir, exist_ok=True)
+    if options.mapper == "global":
+        models = pycolmap.global_mapping(database, image_dir, sparse_dir, global_options(options))
+    elif options.mapper == "incremental":
+        models = pycolmap.incremental_mapping(database, image_dir, sparse_dir, incremental_options(options))
+    else:
+        raise ValueError(f"unknown mapper {options.mapper!r}; choose one of {MAPPERS}")
+    return max(models.values(), key=lambda model: model.num_reg_images(), default=None)
+
+
+def reconstruction_poses(reconstruction, min_points):
+    """{image name: (4,4) cam_from_world} of the images posed with >= min_points triangulated points.
+
+    Image ids are not in name order; poses are keyed by name.
+    """
+    poses = {}
+    for image in reconstruction.images.values():
+        if image.has_pose and image.num_points3D >= min_points:
+            T = np.eye(4)
+            T[:3, :] = image.cam_from_world().matrix()  # (3,4) [R | t], x_cam = R x_world + t
+            poses[image.name] = T
+    return poses
+
+
+def failure_reason(database, model, registered, frames, options):
+    """Why a sequence is excluded, with the counts that explain it."""
+    with pycolmap.Database.open(database) as db:
+        with_features = sum(db.num_keypoints_for_image(image.image_id) > 0 for image in db.read_all_images())
+        pairs = len(db.read_two_view_geometries()[0])
+    counts = f"{with_features}/{frames} frames have SIFT features, {pairs} frame pairs were verified"
+    if model is None:
+        return f"COLMAP built no model ({counts}): blank, textureless or unrelated frames?"
+    return (f"only {registered}/{frames} frames registered with >= {options.min_frame_points} triangulated points "
+            f"({registered / frames:.0%} < {options.min_registered_fraction:.0%}; COLMAP posed "
+            f"{model.num_reg_images()}; {counts}): too little texture?")
+
+
+def sfm(image_dir, names, intrinsics, workdir, options):
+    """Extraction, matching and mapping in `workdir` -> (poses, mean reprojection error px, failure reason)."""
+    database = os.path.join(workdir, "database.db")
+    extract_and_match(database, image_dir, names, intrinsics, options)
+    model = map_sequence(database, image_dir, os.path.join(workdir, "sparse"), options)
+    poses = reconstruction_poses(model, options.min_frame_points) if model is not None else {}
+    error = model.compute_mean_reprojection_error() if model is not None else None
+    reason = None
+    if len(poses) < options.min_registered_fraction * len(names):
+        reason = failure_reason(database, model, len(poses), len(names), options)
+    return poses, error, reason
+
+
+def run_colmap(image_dir, intrinsics, workdir, options=None):
+    """Coarse poses E_i^CP (Sec. 3.1) of one sequence -> ({image name: (4,4) cam_from_world}, summary dict).
+
+    `intrinsics` (fx, fy, cx, cy) in pixels are held fixed. `workdir` (emptied first) receives COLMAP's
+    database and model and is removed afterwards unless options.keep_workdir. Raises ColmapFailure, carrying
+    the excluded-sequence summary, for fewer than MIN_FRAMES frames or too few registered frames.
+    """
+    options = options or ColmapOptions()
+    names = list_frames(image_dir)
+    summary = {"image_dir": os.path.abspath(image_dir), "registered": False, "frames": len(names),
+               "frames_registered": 0, "mapper": options.mapper, "seconds": 0.0,
+               "mean_reprojection_error": None, "intrinsics": [float(v) for v in intrinsics],
+               "colmap": pycolmap.__version__, "options": dataclasses.asdict(options)}
+    if len(names) < MIN_FRAMES:
+        raise ColmapFailure({**summary, "reason": f"{len(names)} frames (jpg/png) in {image_dir}, need {MIN_FRAMES}"})
+    pycolmap.logging.minloglevel = GLOG_WARNING
+    start = time.time()
+    shutil.rmtree(workdir, ignore_errors=True)
+    os.makedirs(workdir)
+    try:
+        poses, error, reason = sfm(image_dir, names, intrinsics, workdir, options)
+    finally:
+        if not options.keep_workdir:
+            shutil.rmtree(workdir, ignore_errors=True)
+    summary.update(registered=reason is None, frames_registered=len(poses), seconds=time.time() - start,
+                   mean_reprojection_error=error)
+    if reason is not None:
+        raise ColmapFailure({**summary, "reason": reason})
+    return poses, summary
+
+
+# --- per-sequence files: poses.txt + summary.json, and the authors' cpose layout ---
+
+def save_sequence(out_dir, poses, summary):
+    """Write poses.txt, then summary.json, each atomically; an excluded sequence keeps no poses.txt at all."""
+    poses_path, summary_path = os.path.join(out_dir, POSES_NAME), os.path.join(out_dir, SUMMARY_NAME)
+    os.makedirs(out_dir, exist_ok=True)
+    if os.path.exists(summary_path):  # until the new summary lands, the sequence counts as not done
+        os.remove(summary_path)
+    if summary["registered"]:
+        write_poses_txt(poses_path, poses)
+    elif os.path.exists(poses_path):
+        os.remove(poses_path)
+    atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
+
+
+def read_summary(out_dir):
+    """A sequence's summary.json as a dict, or None when the sequence was never (completely) processed."""
+    path = os.path.join(out_dir, SUMMARY_NAME)
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def remove_stale_temp_files(out_dir):
+    """Delete the `.tmp_*` files that an atomic write killed half-way left behind."""
+    if os.path.isdir(out_dir):
+        for name in os.listdir(out_dir):
+            if name.startswith(".tmp_"):
+                os.remove(os.path.join(out_dir, name))
+
+
+def frame_index(name):
+    """Frame number of a frame file name: `000123.jpg` -> 123."""
+    stem = os.path.splitext(os.path.basename(name))[0]
+    if not stem.isdigit():
+        raise ValueError(f"frame name {name!r} is not a frame number; the authors' layout needs `<frame:06d>.jpg`")
+    return int(stem)
+
+
+def save_npy_atomic(path, array):
+    """np.save through a temporary file in the same folder and os.replace (no partial files)."""
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=".tmp_", suffix=".npy")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.save(f, array)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def export_authors_cpose(poses, out_dir):
+    """Authors' layout: <out_dir>/<frame:04d>.npy = (2,4,4) [E_{t->t-1}, E_{t->t+1}], E_{t->s} = E_s E_t^-1.
+
+    Written for every frame t whose two neighbours are registered; returns how many files were written.
+    """
+    by_index = {frame_index(name): T for name, T in poses.items()}
+    os.makedirs(out_dir, exist_ok=True)
+    written = 0
+    for t in sorted(by_index):
+        if all(t + k in by_index for k in AUTHORS_FRAME_IDS):
+            E_t = torch.from_numpy(np.stack([by_index[t]] * len(AUTHORS_FRAME_IDS)))  # (2,4,4)
+            E_s = torch.from_numpy(np.stack([by_index[t + k] for k in AUTHORS_FRAME_IDS]))  # (2,4,4)
+            save_npy_atomic(os.path.join(out_dir, f"{t:04d}.npy"), relative_pose(E_t, E_s).numpy())
+            written += 1
+    return written
+
+
+def read_authors_cpose(folder):
+    """Read an authors'-layout folder -> {frame index: (2,4,4) [E_{t->t-1}, E_{t->t+1}]}."""
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(f"cpose folder {folder} does not exist; write it with `python poses.py ... --cpose`")
+    result = {}
+    for name in sorted(os.listdir(folder)):
+        if name.endswith(".npy") and not name.startswith(".tmp_"):
+            array = np.load(os.path.join(folder, name))
+            if array.shape != (len(AUTHORS_FRAME_IDS), 4, 4):
+                raise ValueError(f"{os.path.join(folder, name)}: expected a (2,4,4) array, got {array.shape}")
+            result[frame_index(name)] = array
+    return result
+
+
+# --- datasets: <root>/<scene>/ frames -> <root>/colmap/<scene>/ ---
+
+def scene_output_dir(root, scene):
+    """Where a dataset scene's coarse poses live: <root>/colmap/<scene>."""
+    return os.path.join(root, COLMAP_DIR, scene)
+
+
+def dataset_scenes(root):
+    """Sorted scenes of a dataset root: the sub-folders (other than colmap/) that hold frames."""
+    if not os.path.isdir(root):
+        raise FileNotFoundError(f"dataset root {root} does not exist; pass the folder holding <scene>/<frame>.jpg")
+    return sorted(name for name in os.listdir(root) if name != COLMAP_DIR
+                  and os.path.isdir(os.path.join(root, name)) and list_frames(os.path.join(root, name)))
+
+
+def load_coarse_poses(root, scene):
+    """Coarse cam_from_world poses {image name: (4,4)} of a dataset scene, with clear errors when unusable."""
+    out_dir = scene_output_dir(root, scene)
+    summary = read_summary(out_dir)
+    if summary is None:
+        raise FileNotFoundError(f"no coarse poses for scene {scene!r} ({out_dir}/{SUMMARY_NAME} is missing); "
+                                f"run `python poses.py --data nyu|synthetic --data_path {root}` first")
+    if not summary["registered"]:
+        raise ValueError(f"scene {scene!r} is excluded from training: {summary['reason']} "
+                         f"(use registered_scenes({root!r}) to pick the scenes with poses)")
+    return read_poses_txt(os.path.join(out_dir, POSES_NAME))
+
+
+def registered_scenes(root):
+    """Scenes with coarse poses, warning about the excluded ones; an error if a scene was never processed."""
+    scenes = dataset_scenes(root)
+    summaries = {scene: read_summary(scene_output_dir(root, scene)) for scene in scenes}
+    missing = [scene for scene in scenes if summaries[scene] is None]
+    if missing:
+        raise FileNotFoundError(f"{len(missing)} of {len(scenes)} scenes in {root} have no coarse poses (first: "
+                                f"{missing[0]}); run `python poses.py --data nyu|synthetic --data_path {root}`")
+    excluded = [scene for scene in scenes if not summaries[scene]["registered"]]
+    if excluded:
+        warnings.warn(f"{len(excluded)} of {len(scenes)} scenes in {root} are excluded from training because COLMAP "
+                      f"could not register them: " + "; ".join(f"{s}: {summaries[s]['reason']}" for s in excluded))
+    return [scene for scene in scenes if summaries[scene]["registered"]]
+
+
+def scene_intrinsics(data, scene_dir, names):
+    """Known pinhole intrinsics of a scene: intrinsics.txt (synthetic) or the authors' NYUv2 K."""
+    if data == "synthetic":
+        return read_intrinsics_txt(os.path.join(scene_dir, "intrinsics.txt"))
+    if data == "nyu":
+        return nyu_intrinsics(*image_size(os.path.join(scene_dir, names[0])))
+    raise ValueError(f"unknown dataset {data!r}; choose nyu or synthetic")
+
+
+def process_scene(job):
+    """Worker (module-level, spawn-safe): coarse poses of one scene unless cached -> its summary dict.
+
+    A COLMAP failure is saved (registered: false) like a success; any other error is returned with
+    "error": true and not saved, so that the next run retries the scene.
+    """
+    data, root, scene, options, overwrite = job
+    out_dir = scene_output_dir(root, scene)
+    cached = None if overwrite else read_summary(out_dir)
+    if cached is not None:
+        return {**cached, "cached": True}
+    remove_stale_temp_files(out_dir)
+    scene_dir = os.path.join(root, scene)
+    try:
+        intrinsics = scene_intrinsics(data, scene_dir, list_frames(scene_dir))
+        poses, summary = run_colmap(scene_dir, intrinsics, os.path.join(out_dir, WORKDIR_NAME), options)
+    except ColmapFailure as failure:
+        poses, summary = {}, failure.summary
+    except Exception as error:  # reported in the final report, never cached
+        return {"scene": scene, "registered": False, "error": True, "reason": f"{type(error).__name__}: {error}",
+                "frames": 0, "frames_registered": 0, "seconds": 0.0}
+    summary["scene"] = scene
+    save_sequence(out_dir, poses, summary)
+    return summary
+
+
+def map_jobs(jobs, workers):
+    """Yield process_scene(job) results as they finish, in `workers` spawned processes when workers > 1."""
+    if workers <= 1:
+        yield from map(process_scene, jobs)
+        return
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        yield from pool.imap_unordered(process_scene, jobs)
+        pool.close()  # let the workers exit: the pool's default terminate() makes COLMAP print SIGTERM traces
+        pool.join()
+
+
+def progress_bar(done, total, start, width=30):
+    """One-line text progress bar: `[#####.....] 3/10 scenes, 12 s elapsed, ~28 s left`."""
+    filled = width * done // total
+    elapsed = time.time() - start
+    left = elapsed / done * (total - done) if done else float("nan")
+    bar = "#" * filled + "." * (width - filled)
+    return f"[{bar}] {done}/{total} scenes, {elapsed:.0f} s elapsed, ~{left:.0f} s left"
+
+
+def run_dataset(data, root, options=None, workers=1, overwrite=False):
+    """Coarse poses for every scene of a dataset, cached and resumable -> summaries sorted by scene."""
+    scenes = dataset_scenes(root)
+    if not scenes:
+        raise FileNotFoundError(f"no scene folders with frames in {root}; expected <root>/<scene>/<frame:06d>.jpg")
+    jobs = [(data, root, scene, options or ColmapOptions(), overwrite) for scene in scenes]
+    start, summaries = time.time(), []
+    for summary in map_jobs(jobs, workers):
+        summaries.append(summary)
+        print("\r" + progress_bar(len(summaries), len(jobs), start), end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    return sorted(summaries, key=lambda summary: summary["scene"])
+
+
+def format_report(summaries):
+    """Final report: sequences registered and failed (with reasons), frames registered, seconds per frame."""
+    ok = [s for s in summaries if s["registered"]]
+    failed = [s for s in summaries if not s["registered"]]
+    frames = sum(s["frames"] for s in summaries)
+    seconds = sum(s["seconds"] for s in summaries)
+    lines = [f"sequences registered: {len(ok)}/{len(summaries)} "
+             f"({sum(bool(s.get('cached')) for s in summaries)} taken from the cache; --overwrite redoes them)",
+             f"sequences failed (excluded from training): {len(failed)}"]
+    lines += [f"  {s['scene']}: {s['reason']}" for s in failed]
+    lines += [f"frames registered in registered sequences: {sum(s['frames_registered'] for s in ok)}/{frames}",
+              f"COLMAP time: {seconds / max(frames, 1):.3f} s per frame ({seconds:.1f} s in all)"]
+    return "\n".join(lines)
+
+
+# --- accuracy against ground truth ---
+
+def evaluate_poses(estimated, ground_truth):
+    """Coarse vs GT relative poses E_{t->t+1} = E_{t+1} E_t^-1 of consecutive frames registered in both.
+
+    Returns per-pair arrays: "rotation" error and "direction" (translation direction) error in degrees, and
+    "scale" = |t_colmap| / |t_gt|, whose per-sequence median is COLMAP's arbitrary scale that AlignNet undoes.
+    """
+    names = sorted(ground_truth)
+    pairs = [(a, b) for a, b in zip(names[:-1], names[1:]) if a in estimated and b in estimated]
+    if not pairs:
+        raise ValueError("no two consecutive frames are registered in both pose sets; nothing to evaluate")
+
+    def relative(poses):
+        E_t = torch.from_numpy(np.stack([poses[a] for a, _ in pairs]))  # (P,4,4)
+        E_s = torch.from_numpy(np.stack([poses[b] for _, b in pairs]))  # (P,4,4)
+        return relative_pose(E_t, E_s)  # (P,4,4)
+
+    T_est, T_gt = relative(estimated), relative(ground_truth)  # (P,4,4)
+    return {"rotation": rotation_error_deg(T_est[:, :3, :3], T_gt[:, :3, :3]).numpy(),  # (P,)
+            "direction": translation_direction_error_deg(T_est[:, :3, 3], T_gt[:, :3, 3]).numpy(),  # (P,)
+            "scale": (T_est[:, :3, 3].norm(dim=-1) / T_gt[:, :3, 3].norm(dim=-1)).numpy()}  # (P,)
+
+
+def evaluate_dataset(root, summaries):
+    """Per-scene accuracy of the coarse poses against <root>/<scene>/poses_gt.txt -> list of row dicts."""
+    rows = []
+    for s in summaries:
+        frames = max(s["frames"], 1)
+        row = {"scene": s["scene"], "registered": s["registered"], "fraction": s["frames_registered"] / frames,
+               "seconds_per_frame": s["seconds"] / frames}
+        gt_path = os.path.join(root, s["scene"], "poses_gt.txt")
+        if not os.path.isfile(gt_path):
+            raise FileNotFoundError(f"--evaluate needs ground-truth poses, and {gt_path} is missing "
+                                    f"(synthetic data from `python data.py synthetic` has them)")
+        if s["registered"]:
+            row.update(evaluate_poses(load_coarse_poses(root, s["scene"]), read_poses_txt(gt_path)))
+        rows.append(row)
+    return rows
+
+
+def format_evaluation(rows):
+    """Table of per-scene coarse-pose accuracy, the pooled errors, and the spread of COLMAP's scale."""
+    lines = [f"{'scene':<16}{'reg':>6}{'rot med':>9}{'rot max':>9}{'dir med':>9}{'dir max':>9}"
+             f"{'scale':>9}{'drift':>7}{'s/frame':>9}   (errors in degrees; scale = |t_colmap|/|t_gt|)"]
+    for r in rows:
+        if not r["registered"]:
+            lines.append(f"{r['scene']:<16}{r['fraction']:>6.0%}   excluded")
+            continue
+        rot, dirs, scale = r["rotation"], r["direction"], r["scale"]
+        lines.append(f"{r['scene']:<16}{r['fraction']:>6.0%}{np.median(rot):>9.3f}{rot.max():>9.3f}"
+                     f"{np.median(dirs):>9.2f}{dirs.max():>9.2f}{np.median(scale):>9.3f}"
+                     f"{scale.std() / scale.mean():>7.3f}{r['seconds_per_frame']:>9.3f}")
+    ok = [r for r in rows if r["registered"]]
+    if ok:
+        rot = np.concatenate([r["rotation"] for r in ok])
+        dirs = np.concatenate([r["direction"] for r in ok])
+        ratios = np.array([np.median(r["scale"]) for r in ok])
+        lines += [f"scenes registered: {len(ok)}/{len(rows)}; relative rotation error over {len(rot)} pairs: "
+                  f"median {np.median(rot):.3f}, max {rot.max():.3f} deg; translation direction error: "
+                  f"median {np.median(dirs):.2f}, max {dirs.max():.2f} deg",
+                  f"COLMAP/GT scale ratio across scenes (what AlignNet must absorb): std/mean "
+                  f"{ratios.std() / ratios.mean():.3f}, min {ratios.min():.3f}, max {ratios.max():.3f}"]
+    return "\n".join(lines)
+
+
+# --- command line ---
+
+def parse_args(argv=None):
+    """Command-line options of `python poses.py` (see the module's __main__ section)."""
+    parser = argparse.ArgumentParser(description="COLMAP coarse poses (GasMono Sec. 3.1) for a folder or a dataset.")
+    parser.add_argument("--data", required=True, choices=("folder", "nyu", "synthetic"),
+                        help="folder: one folder of frames; nyu/synthetic: every <data_path>/<scene>/")
+    parser.add_argument("--data_path", required=True, help="the frame folder (folder) or the dataset root")
+    parser.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
+                        help="pixel intrinsics of the frames (--data folder)")
+    parser.add_argument("--out", help="output folder for poses.txt + summary.json (--data folder)")
+    parser.add_argument("--workers", type=int, default=1, help="sequences processed in parallel")
+    parser.add_argument("--overwrite", action="store_true", help="redo sequences that are already done")
+    parser.add_argument("--keep_workdir", action="store_true", help="keep COLMAP's database and model (colmap_work/)")
+    parser.add_argument("--mapper", choices=MAPPERS, default=ColmapOptions.mapper)
+    parser.add_argument("--max_features", type=int, default=ColmapOptions.max_features)
+    parser.add_argument("--peak_threshold", type=float, default=ColmapOptions.peak_threshold,
+                        help="SIFT contrast threshold (lower finds more features on dim, low-texture frames)")
+    parser.add_argument("--overlap", type=int, default=ColmapOptions.overlap)
+    parser.add_argument("--num_threads", type=int, default=ColmapOptions.num_threads,
+                        help="COLMAP threads per sequence")
+    parser.add_argument("--evaluate", action="store_true", help="compare with <scene>/poses_gt.txt (synthetic)")
+    parser.add_argument("--cpose", help="also export the authors' layout to CPOSE/<scene>/<frame:04d>.npy")
+    args = parser.parse_args(argv)
+    if args.data == "folder" and (args.intrinsics is None or args.out is None):
+        parser.error("--data folder needs --intrinsics FX FY CX CY and --out OUT_DIR")
+    if args.data == "folder" and args.evaluate:
+        parser.error("--evaluate compares a dataset with its poses_gt.txt files: use --data synthetic")
+    return args
+
+
+def main_folder(args, options):
+    """`--data folder`: poses of one folder of frames -> OUT_DIR/poses.txt + summary.json; exit status."""
+    try:
+        poses, summary = run_colmap(args.data_path, args.intrinsics, os.path.join(args.out, WORKDIR_NAME), options)
+    except ColmapFailure as failure:
+        save_sequence(args.out, {}, failure.summary)
+        print(f"error: COLMAP could not register {failure}; no poses written", file=sys.stderr)
+        return 1
+    save_sequence(args.out, poses, summary)
+    if args.cpose:
+        export_authors_cpose(poses, args.cpose)
+    print(f"{len(poses)}/{summary['frames']} frames registered in {summary['seconds']:.1f} s, mean reprojection "
+          f"error {summary['mean_reprojection_error']:.3f} px -> {os.path.join(args.out, POSES_NAME)}")
+    return 0
+
+
+def main(argv=None):
+    """Entry point of `python poses.py`; returns the exit status."""
+    args = parse_args(argv)
+    options = ColmapOptions(mapper=args.mapper, max_features=args.max_features, peak_threshold=args.peak_threshold,
+                            overlap=args.overlap, num_threads=args.num_threads, keep_workdir=args.keep_workdir)
+    if args.data == "folder":
+        return main_folder(args, options)
+    summaries = run_dataset(args.data, args.data_path, options, args.workers, args.overwrite)
+    print(format_report(summaries))
+    for s in summaries:
+        if args.cpose and s["registered"]:
+            export_authors_cpose(load_coarse_poses(args.data_path, s["scene"]), os.path.join(args.cpose, s["scene"]))
+    if args.evaluate:
+        print(format_evaluation(evaluate_dataset(args.data_path, summaries)))
+    return 1 if any(s.get("error") for s in summaries) else 0
+
+
+if __name__ == "__main__":
+    # python poses.py --data folder --data_path DIR --intrinsics FX FY CX CY --out OUT_DIR   (one video)
+    # python poses.py --data nyu|synthetic --data_path ROOT [--workers N] [--overwrite] [--evaluate] [--cpose DIR]
+    sys.exit(main())
