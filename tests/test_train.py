@@ -1,0 +1,357 @@
+"""train.py: presets, the training step against geometric references, ISD wiring, learning, resume,
+DDP, evaluation and prediction. Tiny data rendered by data.py; coarse poses faked from GT (scaled per scene)."""
+import json
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import data
+import gasmono
+import losses
+import poses
+import train
+
+SIZE = 64  # the smallest input the encoders accept (1/32 map > reflection padding)
+POSE_SCALES = {"scene_000": 0.5, "scene_001": 2.0}  # COLMAP-like arbitrary scale per scene
+ROOT_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+EXPECTED_NETS = {  # Table 1: which networks each row needs
+    "a": {"depth", "pose"}, "b": {"depth"}, "c": {"depth", "pose"}, "d": {"depth", "pose"},
+    "e": {"depth", "align"}, "f": {"depth", "align"}, "g": {"depth", "align"}, "h": {"depth", "pose"},
+    "i": {"depth", "pose"}, "j": {"depth"}, "k": {"depth", "align"}, "l": {"depth", "align", "pose"},
+    "m": {"depth", "pose"}, "n": {"depth", "align"}, "o": {"depth", "align", "pose"},
+}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tests share 2 cores with others: several OpenMP threads then slow everything down."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    """2 scenes x 7 frames at 64x64: scene 0 train (frames 1-4) and val (frame 5), scene 1 test (frames 1-5)."""
+    out = tmp_path_factory.mktemp("synthetic")
+    data.write_synthetic_dataset(str(out), scenes=2, frames=7, height=SIZE, width=SIZE, seed=0)
+    for scene, factor in POSE_SCALES.items():
+        gt = poses.read_poses_txt(str(out / scene / "poses_gt.txt"))
+        scaled = {}
+        for name, E in gt.items():
+            E = E.copy()
+            E[:3, 3] *= factor  # a global scale of the world: what COLMAP's arbitrary scale looks like
+            scaled[name] = E
+        poses.write_poses_txt(str(out / poses.COLMAP_DIR / scene / poses.POSES_NAME), scaled)
+    return str(out)
+
+
+def tiny_config(root, log_dir, **overrides):
+    values = dict(data_path=root, height=SIZE, width=SIZE, batch_size=2, num_epochs=1, num_workers=0,
+                  log_dir=str(log_dir))
+    values.update(overrides)
+    return train.make_config(values)
+
+
+def first_batch(cfg, preset, size=2):
+    dataset = train.training_set(cfg, preset)
+    return torch.utils.data.default_collate([dataset[i] for i in range(size)])
+
+
+# ---------------------------------------------------------------------------
+# Presets and one step
+# ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize("key", sorted(train.PRESETS))
+def test_preset_builds_only_its_networks_and_all_get_gradients(root, tmp_path, key):
+    cfg = tiny_config(root, tmp_path, preset=key)
+    preset = train.PRESETS[key]
+    run = train.build_run(cfg, preset, torch.device("cpu"), 1)
+    assert set(run.nets) == EXPECTED_NETS[key]
+    assert cfg.depth_net == ("mpvit_tiny" if key >= "i" else "resnet18")
+    before = {k: [p.detach().clone() for p in net.parameters()] for k, net in run.nets.items()}
+    history = train.train_batch(run.called, run.optimizer, preset, first_batch(cfg, preset, size=1), cfg, 0,
+                                torch.device("cpu"))
+    assert len(history) == (2 if preset.isd else 1) and all(h is not None for h in history)
+    for name, net in run.nets.items():
+        params = list(net.parameters())
+        assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in params), name
+        assert any(p.grad.abs().sum() > 0 for p in params), f"{name} got only zero gradients"
+        assert any(not torch.equal(p, q) for p, q in zip(params, before[name])), f"{name} was not updated"
+    if not preset.optim_R:
+        assert all(h["rec_r"] == 0 for h in history)
+
+
+class FakePoseNet(torch.nn.Module):
+    def __init__(self, axisangle, translation):
+        super().__init__()
+        self.axisangle, self.translation = axisangle, translation
+
+    def forward(self, img_a, img_b):
+        n = img_a.shape[0]
+        return self.axisangle.expand(n, 3), self.translation.expand(n, 3)
+
+
+class FakeAlignNet(torch.nn.Module):
+    def forward(self, img_t, img_s):
+        n = img_t.shape[0]
+        return torch.full((n, 1), 2.0), torch.tensor([[0.1, -0.2, 0.3]]).expand(n, 3)
+
+
+def test_pose_composition_of_every_translation_and_rotation_source():
+    gen = torch.Generator().manual_seed(0)
+    T_cp = poses.pose_from_axis_angle(0.1 * torch.randn(4, 3, generator=gen), torch.randn(4, 3, generator=gen))
+    aa, t_nn = torch.tensor([[0.01, -0.02, 0.03]]), torch.tensor([[0.2, 0.1, -0.1]])
+    nets = {"pose": FakePoseNet(aa, t_nn), "align": FakeAlignNet()}
+    image = torch.zeros(4, 3, 8, 8)
+    pairs = train.Pairs(image[:2], image, image, None, None, T_cp, None)
+    R_cp, t_cp, R_nn = T_cp[:, :3, :3], T_cp[:, :3, 3], poses.axis_angle_to_matrix(aa).expand(4, 3, 3)
+    dt = torch.tensor([[0.1, -0.2, 0.3]])
+    expected = {  # (R, t) of Table 1's rows a-g
+        "a": (R_nn, t_nn.expand(4, 3)), "b": (R_cp, t_cp), "c": (R_cp, t_nn.expand(4, 3)), "d": (R_nn, t_cp),
+        "e": (R_cp, 2 * t_cp), "f": (R_cp, t_cp + dt), "g": (R_cp, 2 * t_cp + dt)}
+    for key, (R, t) in expected.items():
+        T, _ = train.estimate_pose(nets, train.PRESETS[key], pairs)
+        torch.testing.assert_close(T[:, :3, :3], R, msg=key)
+        torch.testing.assert_close(T[:, :3, 3], t, msg=key)
+        torch.testing.assert_close(T[:, 3], torch.tensor([0.0, 0, 0, 1]).expand(4, 4), msg=key)
+
+
+def test_gt_depth_and_rescaled_coarse_pose_reconstruct_the_target(root, tmp_path):
+    """Eq. 1 wiring: GT depth with Eq. 2 at s = 1/scene scale turns the scaled coarse pose into GT,
+    and the warped sources then match the target far better than the unwarped ones."""
+    cfg = tiny_config(root, tmp_path, preset="g")
+    batch = first_batch(cfg, train.PRESETS["g"], size=2)
+    pairs = train.make_pairs(batch, torch.device("cpu"))
+    factor = torch.tensor([POSE_SCALES[s] for s in batch["scene"]]).repeat(2)[:, None]  # (S*B,1)
+    T_star = poses.refine_translation(pairs.T_cp, 1 / factor, torch.zeros(4, 3))  # Eq. 2
+    T_gt = batch["T_gt"].transpose(0, 1).reshape(-1, 4, 4)  # (S*B,4,4) source-major
+    torch.testing.assert_close(T_star, T_gt, atol=1e-5, rtol=1e-5)
+    err = train.reprojection_errors(pairs, batch["depth_gt"], T_star)  # (B,S,H,W)
+    assert err.mean() < 0.5 * pairs.identity.mean()
+    wrong = train.reprojection_errors(pairs, batch["depth_gt"], pairs.T_cp)  # unscaled coarse pose
+    assert err.mean() < wrong.mean()
+
+
+def test_coarse_baseline_undoes_each_sequence_scale(root, tmp_path):
+    cfg = tiny_config(root, tmp_path, preset="b", coarse_baseline=0.03)
+    factors = train.coarse_scales(cfg, sorted(POSE_SCALES))
+    for scene, fake in POSE_SCALES.items():
+        gt = poses.read_poses_txt(os.path.join(root, scene, "poses_gt.txt"))
+        centres = np.stack([-E[:3, :3].T @ E[:3, 3] for _, E in sorted(gt.items())])  # (F,3)
+        gt_step = np.median(np.linalg.norm(centres[1:] - centres[:-1], axis=1))
+        assert factors[scene] == pytest.approx(0.03 / (fake * gt_step), rel=1e-6)
+    batch = first_batch(cfg, train.PRESETS["b"])
+    rescaled = train.rescale_coarse(batch, factors)
+    k = factors[batch["scene"][0]]
+    torch.testing.assert_close(rescaled["T_cp"][..., :3, 3], k * batch["T_cp"][..., :3, 3])
+    torch.testing.assert_close(rescaled["T_cp"][..., :3, :3], batch["T_cp"][..., :3, :3])
+    assert train.coarse_scales(tiny_config(root, tmp_path, coarse_baseline=0.0), ["scene_000"]) == {}
+
+
+def test_isd_carries_the_previous_best_across_iterations(root, tmp_path):
+    """Algorithm 1: a previous best with zero error keeps every pixel; L_ISD is Eq. 7 against it."""
+    cfg = tiny_config(root, tmp_path, preset="n")
+    preset = train.PRESETS["n"]
+    run = train.build_run(cfg, preset, torch.device("cpu"), 1)
+    pairs = train.make_pairs(first_batch(cfg, preset), torch.device("cpu"))
+    with torch.no_grad():
+        outputs = train.forward(run.nets, preset, pairs, cfg)
+        previous = (torch.full_like(outputs[1][0], 0.3), torch.zeros_like(outputs[1][0]))
+        _, terms, best = train.compute_losses(outputs, pairs, cfg, preset, best=previous)
+    torch.testing.assert_close(best[0], previous[0])
+    expected = np.mean([torch.log(1 + (0.3 - d).abs()).mean().item() for d in outputs[1]])
+    assert terms["isd"] == pytest.approx(expected, rel=1e-5)
+
+
+def test_isd_schedule_start_and_ramp():
+    cfg = train.make_config(dict(isd_start_epoch=2, isd_ramp_epochs=4))
+    schedule = [train.isd_schedule(cfg, train.PRESETS["o"], epoch) for epoch in range(6)]
+    assert schedule == [(1, 0.0), (1, 0.25), (2, 0.5), (2, 0.75), (2, 1.0), (2, 1.0)]
+    assert train.isd_schedule(cfg, train.PRESETS["l"], 5) == (1, 0.0)
+
+
+def test_full_preset_overfits_one_pair(root, tmp_path):
+    cfg = tiny_config(root, tmp_path, batch_size=1, learning_rate=3e-4)
+    preset = train.PRESETS["o"]
+    dataset = data.MonoDataset(root, [("scene_000", 2, "l")], SIZE, SIZE, coarse_pose_dir=train.coarse_pose_dir(cfg))
+    batch = torch.utils.data.default_collate([dataset[0]])
+    run = train.build_run(cfg, preset, torch.device("cpu"), 1)
+    rec = [train.train_batch(run.called, run.optimizer, preset, batch, cfg, 0, torch.device("cpu"))[0]["rec_t"]
+           for _ in range(12)]
+    assert rec[-1] < 0.75 * rec[0], rec
+
+
+def test_non_finite_losses_skip_steps_then_abort_naming_the_batch(root, tmp_path):
+    cfg = tiny_config(root, tmp_path, preset="b", max_nonfinite=2)
+    preset = train.PRESETS["b"]
+    run = train.build_run(cfg, preset, torch.device("cpu"), 1)
+    batch = first_batch(cfg, preset)
+    batch["images"][:] = float("nan")
+    before = [p.detach().clone() for p in run.nets["depth"].parameters()]
+    with pytest.warns(UserWarning, match="non-finite loss"), pytest.raises(train.NonFiniteLoss, match="scene_000/1"):
+        train.run_epoch(run, [batch, batch, batch], preset, cfg, torch.device("cpu"), None, rank=1)
+    assert all(torch.equal(p, q) for p, q in zip(run.nets["depth"].parameters(), before))
+    assert run.step == 1  # the first batch was skipped, the second aborted
+
+
+# ---------------------------------------------------------------------------
+# Whole runs: checkpoints, resume, evaluation, prediction, DDP
+# ---------------------------------------------------------------------------
+
+RUN_PRESET = "n"  # MPViT + coarse poses + AlignNet + ISD: drop-path RNG, 2 iterations per batch
+
+
+@pytest.fixture(scope="module")
+def trained(root, tmp_path_factory):
+    """Two uninterrupted epochs; returns (config, test metrics)."""
+    cfg = tiny_config(root, tmp_path_factory.mktemp("runs"), preset=RUN_PRESET, num_epochs=2, model_name="full")
+    return cfg, train.train(cfg)
+
+
+def run_dir(cfg):
+    return os.path.join(cfg.log_dir, cfg.model_name)
+
+
+def test_run_folder_layout(trained):
+    cfg, metrics = trained
+    folder = run_dir(cfg)
+    assert sorted(os.listdir(os.path.join(folder, "models"))) == ["weights_0", "weights_1"]
+    assert sorted(os.listdir(os.path.join(folder, "models", "weights_1"))) == sorted(
+        ["encoder.pth", "depth.pth", "trans_encoder.pth", "trans.pth", "adam.pth", "config.json",
+         train.TRAIN_STATE_FILE])
+    for name in ("config.json", "log.jsonl", "metrics.json", "plots/loss.png", "plots/depth_1.png"):
+        assert os.path.isfile(os.path.join(folder, name)), name
+    records = train.read_log(os.path.join(folder, "log.jsonl"))
+    steps = [r for r in records if r["type"] == "step"]
+    assert len(steps) == 2 * 2 * 2  # epochs x batches x ISD iterations
+    assert {"loss", "rec_t", "rec_r", "smooth", "isd", "automask", "align_scale"} <= set(steps[0])
+    assert [r["epoch"] for r in records if r["type"] == "epoch"] == [0, 1]
+    assert set(metrics) == set(train.METRIC_NAMES) | {"num_images", "median", "scale_std"}
+    assert metrics["num_images"] == 5
+    assert records[-1]["val"]["num_images"] == 1
+
+
+def test_resume_reproduces_the_uninterrupted_run(root, trained):
+    cfg_full, _ = trained
+    cfg = tiny_config(root, cfg_full.log_dir, preset=RUN_PRESET, num_epochs=1, model_name="resumed")
+    train.train(cfg)  # "interrupted" after epoch 0
+    train.train(tiny_config(root, cfg_full.log_dir, preset=RUN_PRESET, num_epochs=2, model_name="resumed",
+                            resume=True))
+    full = os.path.join(run_dir(cfg_full), "models", "weights_1")
+    resumed = os.path.join(run_dir(cfg), "models", "weights_1")
+    for name in ("encoder", "depth", "trans_encoder", "trans"):
+        a = torch.load(os.path.join(full, f"{name}.pth"), weights_only=True)
+        b = torch.load(os.path.join(resumed, f"{name}.pth"), weights_only=True)
+        assert a.keys() == b.keys()
+        for key in a:
+            if torch.is_tensor(a[key]):
+                torch.testing.assert_close(a[key], b[key], rtol=0, atol=1e-6, msg=f"{name}.{key}")
+    log = train.read_log(os.path.join(run_dir(cfg), "log.jsonl"))
+    assert len([r for r in log if r["type"] == "step"]) == 2 * 2 * 2
+
+
+def test_eval_only_reproduces_the_final_metrics(trained, tmp_path, capsys):
+    cfg, metrics = trained
+    weights = os.path.join(run_dir(cfg), "models", "weights_1")
+    assert train.main(["--eval_only", "--load_weights_folder", weights, "--data_path", cfg.data_path,
+                       "--out", str(tmp_path), "--num_workers", "0"]) == 0
+    with open(tmp_path / "metrics.json") as f:
+        again = json.load(f)
+    assert again == pytest.approx(metrics, rel=1e-6)  # same weights; float32 kernels may differ in the last bits
+    assert "abs_rel" in capsys.readouterr().out
+
+
+def trained_depth_net(cfg):
+    """Reference loading path: gasmono's own model-folder loader on the last checkpoint."""
+    net = gasmono.build_depth_net(cfg.depth_net).eval()
+    gasmono.load_model_folder(os.path.join(run_dir(cfg), "models", "weights_1"),
+                              {"encoder": net.encoder, "depth": net.decoder})
+    return net
+
+
+def test_final_metrics_match_losses_evaluate_predictions(trained):
+    cfg, metrics = trained
+    net = trained_depth_net(cfg)
+    samples = list(data.synthetic_test_set(cfg.data_path))
+    with torch.no_grad():
+        disps = [gasmono.disp_to_depth(net(train.network_input(s.image, cfg))[0], cfg.min_depth, cfg.max_depth)[0]
+                 [0, 0] for s in samples]  # scaled disparity (h,w) at the network size
+    reference = losses.evaluate_predictions([s.depth for s in samples], disps, 0.1, 10.0)
+    for key in train.METRIC_NAMES + ("num_images", "scale_std"):
+        assert metrics[key] == pytest.approx(reference[key], rel=1e-6), key
+    assert metrics["median"] == pytest.approx(reference["ratio_median"], rel=1e-6)
+
+
+def test_predict_writes_millimetre_png_matching_the_network(trained, tmp_path):
+    cfg, _ = trained
+    weights = os.path.join(run_dir(cfg), "models", "weights_1")
+    image = os.path.join(cfg.data_path, "scene_001", "000003.jpg")
+    assert train.main(["--predict", image, "--load_weights_folder", weights, "--out", str(tmp_path)]) == 0
+    png = cv2.imread(str(tmp_path / "000003_depth.png"), cv2.IMREAD_UNCHANGED)
+    assert png.dtype == np.uint16 and png.shape == (SIZE, SIZE)
+    assert os.path.isfile(tmp_path / "000003_disp.jpeg")
+    net = trained_depth_net(cfg)
+    rgb = torch.from_numpy(data.read_image(image)).permute(2, 0, 1)[None].float() / 255  # (1,3,64,64)
+    with torch.no_grad():
+        depth = gasmono.disp_to_depth(net(rgb)[0], cfg.min_depth, cfg.max_depth)[1][0, 0].numpy()
+    np.testing.assert_allclose(png / 1000.0, depth, atol=1e-3)
+
+
+def test_ddp_two_processes_write_one_checkpoint(root, tmp_path):
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+               os.path.join(ROOT_DIR, "train.py"), "--data_path", root, "--height", str(SIZE), "--width", str(SIZE),
+               "--batch_size", "2", "--num_epochs", "1", "--preset", "k", "--num_workers", "0",
+               "--log_dir", str(tmp_path), "--model_name", "ddp", "--device", "cpu"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    done = subprocess.run(command, cwd=ROOT_DIR, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    folder = tmp_path / "ddp"
+    assert os.listdir(folder / "models") == ["weights_0"]
+    steps = [r for r in train.read_log(str(folder / "log.jsonl")) if r["type"] == "step"]
+    assert len(steps) == 2  # 4 items, 1 per process and step: 2 steps, logged by rank 0 only
+    assert done.stdout.count("held-out evaluation") == 1
+
+
+# ---------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------
+
+def test_cli_has_a_flag_per_config_field_and_lists_the_presets(capsys):
+    with pytest.raises(SystemExit):
+        train.build_parser().parse_args(["--help"])
+    text = capsys.readouterr().out
+    for field in train.dataclasses.fields(train.Config):
+        assert f"--{field.name}" in text
+    for key, preset in train.PRESETS.items():
+        assert f"  {key}  {preset.meaning}" in text
+
+
+def test_dataset_overrides_apply_only_to_flags_not_given():
+    cfg = train.parse_config(["--width", "160", "--scales", "0", "1"])
+    synthetic = train.DATASET_OVERRIDES["synthetic"]
+    assert (cfg.height, cfg.width, cfg.scales, cfg.depth_net) == (synthetic["height"], 160, (0, 1), "mpvit_tiny")
+    nyu = train.parse_config(["--data", "nyu", "--data_path", "somewhere"])
+    assert (nyu.height, nyu.width, nyu.batch_size, nyu.num_epochs, nyu.depth_net) == (256, 320, 12, 40, "mpvit_small")
+    assert (nyu.isd_iters, nyu.beta, nyu.disparity_smoothness, nyu.isd_weight) == (2, 0.2, 0.001, 0.1)
+    assert nyu.model_name == "nyu_o"
+    assert train.parse_config(["--preset", "a"]).depth_net == "resnet18"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--height", "50"], "multiple of 32"),
+    (["--data", "nyu"], "--data nyu needs --data_path"),
+    (["--data", "nyu", "--data_path", "/nonexistent/nyu"], "train_files.txt not found"),
+    (["--eval_only"], "need --load_weights_folder"),
+])
+def test_bad_flags_and_missing_data_give_one_line_errors(argv, message, capsys, tmp_path):
+    assert train.main(argv + ["--log_dir", str(tmp_path)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1

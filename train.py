@@ -1,0 +1,1135 @@
+"""Training, evaluation and prediction of GasMono (Zhao et al., "GasMono", ICCV 2023).
+
+Implements, from the paper:
+  * Sec. 3.1, Eq. 1 -- view synthesis of the target from each source frame with the predicted depth and
+    the relative pose T_{t->s} (`reprojection_errors`, through poses.warp);
+  * Sec. 3.1.1, Eq. 2 -- Optim_t: T* = [R_cp | s t_cp + dt], s and dt from AlignNet (`estimate_pose`);
+  * Sec. 3.1.2 -- Optim_R: a residual pose T_r = PoseNet(I~_t, I_t) applied after T* (`residual_pose`);
+  * Sec. 3.2.2, Algorithm 1 -- iterative self-distillation: n forward/backward/step iterations per batch,
+    the per-pixel best disparity carried across them (`train_batch`);
+  * Sec. 3.3, Eqs. 4-8 -- photometric error, minimum reprojection with auto-mask, smoothness, ISD and the
+    total loss, averaged over scales (`compute_losses`, `scale_terms`);
+  * Sec. 4.1 -- the training settings (`Config` defaults) and Table 1 -- every ablation row as a preset
+    of switches over one code path (`PRESETS`);
+with the Monodepth2 conventions around them: checkpoint folders, evaluation with per-image median scaling,
+prediction to 16-bit PNG, and DistributedDataParallel under `torchrun`.
+
+Pose convention: every network sees the pair (target, source) in that order and its output is read as
+T_{t->s} directly, for both source frames. Monodepth2 instead feeds frames in temporal order and inverts
+the pose of frame -1; both are learnable, ours keeps a single code path shared with the coarse poses.
+
+Usage:  python train.py                                  # synthetic rooms: render, COLMAP, train, evaluate
+        python train.py --data nyu --data_path DIR      # the paper's NYUv2 setting
+        python train.py --eval_only --load_weights_folder W --data synthetic
+        python train.py --predict IMAGE_OR_DIR --load_weights_folder W --out DIR
+        torchrun --nproc_per_node N train.py ...        # DistributedDataParallel
+"""
+import argparse
+import dataclasses
+import json
+import math
+import os
+import random
+import shutil
+import sys
+import time
+import warnings
+from typing import NamedTuple
+
+import cv2
+import matplotlib
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, DistributedSampler
+
+import data
+import gasmono
+import losses
+import poses
+
+matplotlib.use("Agg")  # plots are files; no display on training machines
+import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
+
+SIZE_MULTIPLE = 32  # Monodepth2: the encoders downsample by 2^5
+NUM_SCALES = 4  # decoder outputs, scales 0-3 (Sec. 3.2.1)
+MIN_SIZE = 64  # the 1/32 feature map must exceed the decoders' reflection padding of 1
+DATASET_INTRINSICS = {"synthetic": data.read_intrinsics_txt, "nyu": data.nyu_intrinsics}  # MonoDataset intrinsics_fn
+NYU_TEST_DIR = "nyu_test"  # default --test_path under --data_path: `python data.py nyu_test --out` writes it
+CHECKPOINT_PREFIX = "weights_"  # Monodepth2: <log_dir>/<model_name>/models/weights_<epoch>/
+OPTIMIZER_FILE = "adam.pth"  # Monodepth2 name of the optimiser state
+TRAIN_STATE_FILE = "train_state.pth"  # ours: scheduler, epoch, step and RNG states for --resume
+PREVIEW_PERCENTILE = 95  # Monodepth2: colour map of disparity clipped at its 95th percentile
+MM_PER_M = 1000.0  # 16-bit PNG depth in millimetres (the dataset layout's depth/*.png)
+UINT16_MAX = 65535
+NUM_PLOTTED_DEPTHS = 4  # depth maps drawn per epoch in plots/depth_<epoch>.png
+
+
+# ---------------------------------------------------------------------------
+# Table 1 as presets
+# ---------------------------------------------------------------------------
+
+ROTATION_SOURCES = ("posenet", "coarse")
+TRANSLATION_SOURCES = ("posenet", "coarse", "coarse+scale", "coarse+shift", "coarse+scale+shift")
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """One row of Table 1: switches over the same training step."""
+    meaning: str
+    mpvit: bool  # depth encoder: MPViT with convex upsampling (Sec. 3.2.1), else Monodepth2's ResNet-18
+    rotation: str  # R_{t->s} from PoseNet or from the COLMAP coarse pose
+    translation: str  # t_{t->s}: PoseNet, coarse, or coarse refined by AlignNet's scale and/or shift (Eq. 2)
+    optim_R: bool = False  # residual PoseNet after T* and the beta-weighted second reconstruction (Sec. 3.1.2)
+    isd: bool = False  # iterative self-distillation (Algorithm 1, Eq. 7)
+
+    def __post_init__(self):
+        if self.rotation not in ROTATION_SOURCES or self.translation not in TRANSLATION_SOURCES:
+            raise ValueError(f"preset {self.meaning!r}: unknown pose source {self.rotation}/{self.translation}")
+        if self.optim_R and not self.uses_coarse:
+            raise ValueError(f"preset {self.meaning!r}: Optim_R refines a coarse pose; it needs one")
+
+    @property
+    def uses_align(self):
+        """AlignNet is built when the translation is rescaled or shifted (Optim_t)."""
+        return "scale" in self.translation or "shift" in self.translation
+
+    @property
+    def uses_pose(self):
+        return "posenet" in (self.rotation, self.translation) or self.optim_R
+
+    @property
+    def uses_coarse(self):
+        return self.rotation == "coarse" or self.translation != "posenet"
+
+
+MONODEPTH2 = Preset("Monodepth2: PoseNet R,t", mpvit=False, rotation="posenet", translation="posenet")
+FULL = Preset("full GasMono: MPViT + CP + Optim_t + Optim_R + ISD", mpvit=True, rotation="coarse",
+              translation="coarse+scale+shift", optim_R=True, isd=True)
+PRESETS = {
+    "a": MONODEPTH2,
+    "b": Preset("raw COLMAP R_cp, t_cp", mpvit=False, rotation="coarse", translation="coarse"),
+    "c": Preset("R_cp + t from PoseNet", mpvit=False, rotation="coarse", translation="posenet"),
+    "d": Preset("R from PoseNet + t_cp", mpvit=False, rotation="posenet", translation="coarse"),
+    "e": Preset("R_cp, s*t_cp (AlignNet scale)", mpvit=False, rotation="coarse", translation="coarse+scale"),
+    "f": Preset("R_cp, t_cp+dt (AlignNet shift)", mpvit=False, rotation="coarse", translation="coarse+shift"),
+    "g": Preset("R_cp, s*t_cp+dt (Eq. 2)", mpvit=False, rotation="coarse", translation="coarse+scale+shift"),
+    "h": dataclasses.replace(MONODEPTH2, meaning="Monodepth2 (= a)"),
+    "i": Preset("+ MPViT", mpvit=True, rotation="posenet", translation="posenet"),
+    "j": Preset("+ MPViT + CP (raw coarse poses)", mpvit=True, rotation="coarse", translation="coarse"),
+    "k": Preset("+ MPViT + CP + Optim_t", mpvit=True, rotation="coarse", translation="coarse+scale+shift"),
+    "l": Preset("+ MPViT + CP + Optim_t + Optim_R", mpvit=True, rotation="coarse",
+                translation="coarse+scale+shift", optim_R=True),
+    "m": Preset("+ MPViT + ISD", mpvit=True, rotation="posenet", translation="posenet", isd=True),
+    "n": Preset("+ MPViT + CP + Optim_t + ISD", mpvit=True, rotation="coarse",
+                translation="coarse+scale+shift", isd=True),
+    "o": FULL,
+}
+
+
+def presets_help():
+    """The presets table shown by --help."""
+    rows = [f"  {k}  {p.meaning:<52} R:{p.rotation:<7} t:{p.translation:<18}"
+            f" {'MPViT' if p.mpvit else 'ResNet18'}{' +Optim_R' if p.optim_R else ''}{' +ISD' if p.isd else ''}"
+            for k, p in PRESETS.items()]
+    return "presets (Table 1 rows, --preset):\n" + "\n".join(rows)
+
+
+# ---------------------------------------------------------------------------
+# Configuration and command line
+# ---------------------------------------------------------------------------
+
+def option(default, help, **argparse_kwargs):
+    """A Config field whose metadata generates its command-line flag."""
+    return dataclasses.field(default=default, metadata={"help": help, **argparse_kwargs})
+
+
+@dataclasses.dataclass
+class Config:
+    """Every setting of a run. Defaults are the paper's NYUv2 settings (Sec. 4.1); `--data synthetic`
+    (the default dataset) replaces a few of them by DATASET_OVERRIDES so that it runs on a laptop CPU."""
+    # data
+    data: str = option("synthetic", "dataset", choices=("synthetic", "nyu"))
+    data_path: str = option(None, "dataset root (synthetic: rendered there when missing)", type=str)
+    height: int = option(256, "input height, a multiple of 32 (Sec. 4.1: 320x256)")
+    width: int = option(320, "input width, a multiple of 32")
+    frame_ids: tuple = option((0, -1, 1), "frames: the target 0 first, then the sources", type=int, nargs="+")
+    scales: tuple = option((0, 1, 2, 3), "decoder scales in the loss", type=int, nargs="+")
+    min_depth: float = option(0.1, "minimum depth in metres (indoor)")
+    max_depth: float = option(10.0, "maximum depth in metres (indoor)")
+    # model
+    preset: str = option("o", "Table 1 row (see below); o = full GasMono", choices=tuple(PRESETS))
+    depth_net: str = option(None, "depth network, overriding the preset's (a-h: resnet18, i-o: --mpvit)",
+                            type=str, choices=tuple(gasmono.DEPTH_NETS))
+    mpvit: str = option("mpvit_small", "MPViT size of the presets that use MPViT (paper: mpvit_small)",
+                        choices=tuple(n for n in gasmono.DEPTH_NETS if n.startswith("mpvit")))
+    coarse_baseline: float = option(0.0, "rescale each sequence's coarse translations so that the median "
+                                         "baseline between consecutive frames is this many metres (0: COLMAP's "
+                                         "own arbitrary units, as the paper)")
+    # optimisation
+    batch_size: int = option(12, "batch size (Sec. 4.1); under torchrun split over the processes")
+    learning_rate: float = option(1e-4, "AdamW learning rate (Monodepth2's default)")
+    weight_decay: float = option(0.01, "AdamW weight decay (PyTorch's default)")
+    lr_gamma: float = option(0.9, "learning rate multiplied by this after every epoch (authors' ExponentialLR)")
+    num_epochs: int = option(40, "epochs (Sec. 4.1: 40 on NYUv2)")
+    beta: float = option(losses.BETA, "beta of Eq. 8: weight of the Optim_R reconstruction")
+    disparity_smoothness: float = option(losses.LAMBDA_SMOOTH, "lambda of Eq. 8: smoothness weight")
+    isd_weight: float = option(losses.MU_ISD, "mu of Eq. 8: ISD weight")
+    isd_iters: int = option(2, "ISD iterations n per batch (Sec. 4.1)")
+    isd_start_epoch: int = option(0, "ISD presets run 1 iteration per batch before this epoch, the loss still "
+                                     "on (authors' code: 10)")
+    isd_ramp_epochs: int = option(0, "mu ramps linearly from 0 over this many epochs (authors' code: 20)")
+    max_nonfinite: int = option(5, "abort after this many non-finite losses in a row (each skips its step)")
+    # system
+    device: str = option("auto", "device", choices=("auto", "cpu", "cuda"))
+    seed: int = option(0, "random seed (initialisation, data order, augmentation)")
+    num_workers: int = option(4, "data loader worker processes")
+    threads: int = option(0, "torch CPU threads (0: PyTorch's default, one per core; on a shared machine 1 is "
+                             "often faster)")
+    # logging and weights
+    log_dir: str = option("runs", "runs are written to <log_dir>/<model_name>/")
+    model_name: str = option(None, "run folder name (default <data>_<preset>)", type=str)
+    load_weights_folder: str = option(None, "start from these weights (ours or the authors' release)", type=str)
+    depth_encoder_weights: str = option(None, "ImageNet file for the depth encoder (Sec. 4.1; MPViT: the "
+                                              "authors' mpvit_<size>.pth, ResNet-18: torchvision's); default: "
+                                              "from scratch", type=str)
+    pose_encoder_weights: str = option(None, "torchvision's ImageNet resnet18 file for the AlignNet and PoseNet "
+                                             "encoders; default: from scratch", type=str)
+    resume: bool = option(False, "continue the run in <log_dir>/<model_name> from its last checkpoint")
+    # evaluation and prediction
+    eval_only: bool = option(False, "evaluate --load_weights_folder on the test split, write metrics.json")
+    predict: str = option(None, "write depth for this image or folder of images (needs --load_weights_folder)",
+                          type=str)
+    out: str = option(None, "output folder of --predict and --eval_only (eval default: the weights folder)",
+                      type=str)
+    test_path: str = option(None, "--data nyu: the 654 labelled test images written by `python data.py "
+                                  "nyu_test --out DIR` (default <data_path>/nyu_test)", type=str)
+    median_scaling: bool = option(False, "--predict: multiply depth by the median-scaling ratio of the run's "
+                                         "held-out evaluation (metrics.json beside models/)")
+
+
+# COLMAP's units came out ~10x the metric scale on the synthetic rooms (measured): with s = 1 the consistent depth
+# lay beyond max_depth. A nominal 1 cm step puts it at ~0.3x metric (the renderer moves 2-5 cm per frame), near
+# the depth network's initial ~0.2 m; with 2 cm the short default run collapsed to max_depth (measured).
+SYNTHETIC_BASELINE = 0.01  # metres per frame
+DATASET_OVERRIDES = {
+    "nyu": {},  # the paper's settings are Config's own defaults
+    # Synthetic rooms on 2 CPU cores in minutes: small images, the tiny MPViT, three short epochs, no loader
+    # workers (decoding small jpgs is cheap) and one torch thread (on 2 cores shared with other work, two
+    # OpenMP threads made a step up to 10x slower, measured; on an idle machine --threads 2 is faster).
+    "synthetic": dict(data_path=os.path.join("data", "synthetic"), height=64, width=96, mpvit="mpvit_tiny",
+                      batch_size=4, num_epochs=3, num_workers=0, threads=1,
+                      coarse_baseline=SYNTHETIC_BASELINE),
+}
+# data.write_synthetic_dataset arguments of the default dataset: 4 training and 2 held-out test rooms. With 40
+# frames COLMAP registered 3 of the 4 training rooms (scene_000 at 50% is excluded); with 30 frames fewer.
+SYNTHETIC_RENDER = dict(scenes=6, frames=40, height=192, width=256, seed=0, test_scenes=2)
+MODEL_FIELDS = ("preset", "depth_net", "mpvit", "height", "width", "min_depth", "max_depth", "frame_ids",
+                "scales")  # from a weights folder's config.json (evaluation, prediction), checked by --resume
+
+
+class ConfigError(ValueError):
+    """A bad setting or missing input; its message names the fix."""
+
+
+def build_parser():
+    """argparse built from Config's fields: one flag per field, help from its metadata."""
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], epilog=presets_help() + "\n\n" + overrides_help(),
+        formatter_class=argparse.RawDescriptionHelpFormatter, argument_default=argparse.SUPPRESS)
+    for f in dataclasses.fields(Config):
+        meta = dict(f.metadata)
+        help_text = meta.pop("help") + (f" (default: {f.default})" if f.default not in (None, False) else "")
+        if f.type is bool:
+            parser.add_argument(f"--{f.name}", action="store_true", help=help_text)
+        else:
+            meta.setdefault("type", f.type)
+            parser.add_argument(f"--{f.name}", help=help_text, **meta)
+    return parser
+
+
+def overrides_help():
+    lines = [f"  --data {name}: " + (", ".join(f"{k}={v}" for k, v in values.items()) or "the defaults above")
+             for name, values in DATASET_OVERRIDES.items()]
+    return "per-dataset defaults (applied to flags not given):\n" + "\n".join(lines)
+
+
+def make_config(given=None, weights_config=None):
+    """Resolve a Config: explicit values > a weights folder's config.json (model fields) >
+    DATASET_OVERRIDES[data] > Config defaults; then fill derived fields and validate."""
+    given = dict(given or {})
+    values = dict(DATASET_OVERRIDES[given.get("data", Config.data)])
+    values.update({k: v for k, v in (weights_config or {}).items() if k in MODEL_FIELDS})
+    values.update(given)
+    for key in ("frame_ids", "scales"):
+        values[key] = tuple(values.get(key, getattr(Config, key)))
+    cfg = Config(**values)
+    preset = PRESETS[cfg.preset]
+    if cfg.depth_net is None:
+        cfg.depth_net = cfg.mpvit if preset.mpvit else "resnet18"
+    if cfg.model_name is None:
+        cfg.model_name = f"{cfg.data}_{cfg.preset}"
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg):
+    """One-line errors for settings that cannot work."""
+    for name in ("height", "width"):
+        size = getattr(cfg, name)
+        if size % SIZE_MULTIPLE or size < MIN_SIZE:
+            raise ConfigError(f"--{name} {size}: use a multiple of {SIZE_MULTIPLE} of at least {MIN_SIZE}, e.g. "
+                              f"{max(MIN_SIZE, SIZE_MULTIPLE * round(size / SIZE_MULTIPLE))}")
+    if cfg.frame_ids[0] != 0 or len(cfg.frame_ids) < 2 or len(set(cfg.frame_ids)) != len(cfg.frame_ids):
+        raise ConfigError(f"--frame_ids {cfg.frame_ids}: give the target 0 first, then distinct sources, e.g. 0 -1 1")
+    if not cfg.scales or not set(cfg.scales) <= set(range(NUM_SCALES)):
+        raise ConfigError(f"--scales {cfg.scales}: choose among 0 1 2 3")
+    if not 0 < cfg.min_depth < cfg.max_depth:
+        raise ConfigError(f"--min_depth {cfg.min_depth} / --max_depth {cfg.max_depth}: need 0 < min < max")
+    for name in ("batch_size", "num_epochs", "isd_iters", "max_nonfinite"):
+        if getattr(cfg, name) < 1:
+            raise ConfigError(f"--{name} must be at least 1")
+    if cfg.data == "nyu" and not cfg.data_path:
+        raise ConfigError("--data nyu needs --data_path DIR, the NYUv2 root in data.py's layout")
+    if (cfg.eval_only or cfg.predict) and not cfg.load_weights_folder:
+        raise ConfigError("--eval_only and --predict need --load_weights_folder DIR (a models/weights_N folder)")
+    if cfg.predict and not cfg.out:
+        raise ConfigError("--predict needs --out DIR for the depth PNGs")
+    if cfg.resume and cfg.load_weights_folder:
+        raise ConfigError("--resume continues <log_dir>/<model_name>; drop --load_weights_folder or --resume")
+
+
+def parse_config(argv=None):
+    """Config from the command line. For --eval_only and --predict, the weights folder's config.json (ours)
+    supplies the model fields not given; training from weights takes the preset and sizes given."""
+    given = vars(build_parser().parse_args(argv))
+    folder = given.get("load_weights_folder")
+    use_folder = folder and (given.get("eval_only") or given.get("predict"))
+    weights_config = read_json(os.path.join(folder, "config.json")) if use_folder else None
+    return make_config(given, weights_config)
+
+
+def read_json(path):
+    """A JSON file's content, or None when the file does not exist."""
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def write_json(path, obj):
+    """JSON written atomically (temp file + os.replace)."""
+    poses.atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
+
+
+# ---------------------------------------------------------------------------
+# Networks and checkpoints
+# ---------------------------------------------------------------------------
+
+def build_nets(cfg, preset, depth_only=False):
+    """Only the networks the preset uses: depth always, AlignNet for Optim_t, PoseNet for (residual) pose."""
+    nets = {"depth": gasmono.build_depth_net(cfg.depth_net)}
+    if preset.uses_align and not depth_only:
+        nets["align"] = gasmono.AlignNet()
+    if preset.uses_pose and not depth_only:
+        nets["pose"] = gasmono.PoseNet()
+    return nets
+
+
+def checkpoint_modules(nets):
+    """{file name: module}: encoder/depth, trans_encoder/trans, pose_encoder/pose (Monodepth2/GasMono names)."""
+    return gasmono.folder_nets(nets["depth"], nets.get("align"), nets.get("pose"))
+
+
+def load_weights(folder, nets, require_all=True):
+    """Load the built networks from a weights folder (ours or the authors'), every file strictly. Without
+    require_all (training from --load_weights_folder) a network whose files are absent starts fresh."""
+    if not os.path.isdir(folder):
+        raise ConfigError(f"weights folder {folder} does not exist; give a models/weights_N folder")
+    modules = checkpoint_modules(nets)
+    present = {n: m for n, m in modules.items() if os.path.isfile(os.path.join(folder, f"{n}.pth"))}
+    absent = sorted(set(modules) - set(present))
+    if absent and (require_all or {"encoder", "depth"} & set(absent)):
+        raise ConfigError(f"{folder} lacks {', '.join(n + '.pth' for n in absent)}, which this preset needs")
+    gasmono.load_model_folder(folder, present)
+    return absent
+
+
+def save_checkpoint(folder, run, cfg):
+    """Write weights_<epoch>/ atomically: every file into a temporary folder, then one rename."""
+    tmp = os.path.join(os.path.dirname(folder), f".tmp_{os.path.basename(folder)}_{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    gasmono.save_model_folder(tmp, checkpoint_modules(run.nets), cfg.height, cfg.width)
+    torch.save(run.optimizer.state_dict(), os.path.join(tmp, OPTIMIZER_FILE))
+    torch.save({"epoch": run.epoch, "step": run.step, "iteration": run.iteration, "rng": rng_state(),
+                "scheduler": run.scheduler.state_dict()}, os.path.join(tmp, TRAIN_STATE_FILE))
+    write_json(os.path.join(tmp, "config.json"), dataclasses.asdict(cfg))
+    if os.path.isdir(folder):  # re-saving an epoch: move the old one aside first, rename is then atomic
+        old = tmp + "_old"
+        os.rename(folder, old)
+        os.rename(tmp, folder)
+        shutil.rmtree(old)
+    else:
+        os.rename(tmp, folder)
+
+
+def checkpoints(models_dir):
+    """{epoch N: folder} of the weights_<N> folders in models_dir that hold a training state."""
+    names = os.listdir(models_dir) if os.path.isdir(models_dir) else []
+    folders = {n: os.path.join(models_dir, n) for n in names if n.startswith(CHECKPOINT_PREFIX)}
+    return {int(n[len(CHECKPOINT_PREFIX):]): f for n, f in folders.items()
+            if n[len(CHECKPOINT_PREFIX):].isdigit() and os.path.isfile(os.path.join(f, TRAIN_STATE_FILE))}
+
+
+def last_checkpoint(models_dir):
+    """The checkpoint folder of the largest epoch, or None."""
+    found = checkpoints(models_dir)
+    return found[max(found)] if found else None
+
+
+def rng_state():
+    """torch, NumPy, Python (and CUDA) RNG states, in types torch.load(weights_only=True) accepts."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    state = {"torch": torch.get_rng_state(), "python": random.getstate(),
+             "numpy": (kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached)}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state):
+    kind, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+    torch.set_rng_state(state["torch"])
+    random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def seed_everything(seed):
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+# ---------------------------------------------------------------------------
+# One training step (DESIGN.md "One training step")
+# ---------------------------------------------------------------------------
+
+class Pairs(NamedTuple):
+    """A batch as (target, source) pairs, sources stacked source-major: row k*B + b is source k of item b."""
+    target: torch.Tensor  # (B,3,H,W) I_t
+    target_rep: torch.Tensor  # (S*B,3,H,W) I_t repeated for every source
+    source: torch.Tensor  # (S*B,3,H,W) I_s
+    K: torch.Tensor  # (S*B,4,4) pixels at (H,W)
+    inv_K: torch.Tensor  # (S*B,4,4)
+    T_cp: torch.Tensor  # (S*B,4,4) coarse T_{t->s}, or None
+    identity: torch.Tensor  # (B,S,H,W) F(I_s, I_t) of the unwarped sources (auto-mask)
+
+
+def per_source(err, num_sources):
+    """(S*B,1,H,W) source-major errors -> (B,S,H,W), one channel per source as min_reprojection wants."""
+    return err.reshape(num_sources, -1, *err.shape[-2:]).transpose(0, 1)
+
+
+def make_pairs(batch, device):
+    """Move a MonoDataset batch to `device` and arrange it as (target, source) pairs."""
+    images = batch["images"].to(device)  # (B,F,3,H,W)
+    num_sources = images.shape[1] - 1
+    target = images[:, 0]  # (B,3,H,W)
+    source = images[:, 1:].transpose(0, 1).reshape(-1, *images.shape[2:])  # (S*B,3,H,W)
+    target_rep = target.repeat(num_sources, 1, 1, 1)  # (S*B,3,H,W)
+    T_cp = batch["T_cp"].to(device).transpose(0, 1).reshape(-1, 4, 4) if "T_cp" in batch else None  # (S*B,4,4)
+    identity = per_source(losses.photometric_error(source, target_rep), num_sources)  # (B,S,H,W)
+    return Pairs(target, target_rep, source, batch["K"].to(device).repeat(num_sources, 1, 1),
+                 batch["inv_K"].to(device).repeat(num_sources, 1, 1), T_cp, identity)
+
+
+def rigid(R, t):
+    """[R | t] as 4x4: R (N,3,3), t (N,3) -> (N,4,4)."""
+    bottom = torch.zeros_like(R[:, :1, :])  # (N,1,3)
+    top = torch.cat([R, t.unsqueeze(-1)], -1)  # (N,3,4)
+    return torch.cat([top, torch.cat([bottom, torch.ones_like(bottom[..., :1])], -1)], -2)
+
+
+def estimate_pose(nets, preset, pairs):
+    """T_{t->s} (S*B,4,4) as the preset composes it: PoseNet, coarse COLMAP, or Eq. 2 with AlignNet.
+    Also returns AlignNet's mean scale (1 when unused), for the log."""
+    R = pairs.T_cp[:, :3, :3] if preset.rotation == "coarse" else None  # (S*B,3,3)
+    t = pairs.T_cp[:, :3, 3] if preset.translation != "posenet" else None  # (S*B,3)
+    if preset.rotation == "posenet" or preset.translation == "posenet":
+        axisangle, translation = nets["pose"](pairs.target_rep, pairs.source)  # (S*B,3) x2
+        R = poses.axis_angle_to_matrix(axisangle) if R is None else R
+        t = translation if t is None else t
+    T = rigid(R, t)  # (S*B,4,4)
+    if not preset.uses_align:
+        return T, 1.0
+    scale, dt = nets["align"](pairs.target_rep, pairs.source)  # (S*B,1), (S*B,3)
+    scale = scale if "scale" in preset.translation else torch.ones_like(scale)
+    dt = dt if "shift" in preset.translation else torch.zeros_like(dt)
+    # Eq. 2: t* = s * t_cp + dt, R_cp kept
+    return poses.refine_translation(T, scale, dt), scale.detach().mean().item()
+
+
+def residual_pose(pose_net, warped, target_rep, T_star):
+    """Optim_R (Sec. 3.1.2): T_r = PoseNet(I~_t, I_t), T = T_r (x) T*. (S*B,3,H,W) x2, (S*B,4,4) -> (S*B,4,4).
+    The warped image keeps its gradient, as in the authors' code."""
+    axisangle, translation = pose_net(warped, target_rep)  # (S*B,3) x2
+    return poses.compose_residual(poses.pose_from_axis_angle(axisangle, translation), T_star)
+
+
+def to_depth(disp, cfg):
+    """Monodepth2's disp_to_depth: sigmoid disparity -> depth in [min_depth, max_depth] metres."""
+    return gasmono.disp_to_depth(disp, cfg.min_depth, cfg.max_depth)[1]
+
+
+def full_resolution(disp, size):
+    """Coarse Monodepth2 disparities bilinearly upsampled to the input size (v1_multiscale=False);
+    convex-upsampled ones already have it."""
+    return disp if disp.shape[-2:] == size else F.interpolate(disp, size, mode="bilinear", align_corners=False)
+
+
+def reprojection_errors(pairs, depth, T):
+    """Eq. 1 then Eq. 4: F(warp(I_s, D_t, T_{t->s}), I_t) for every source. depth (B,1,H,W) -> (B,S,H,W)."""
+    num_sources = pairs.source.shape[0] // depth.shape[0]
+    warped = poses.warp(pairs.source, depth.repeat(num_sources, 1, 1, 1), T, pairs.K, pairs.inv_K)  # (S*B,3,H,W)
+    return per_source(losses.photometric_error(warped, pairs.target_rep), num_sources)
+
+
+def forward(nets, preset, pairs, cfg):
+    """DepthNet, pose composition and Optim_R: disparities (native and full size), T* and T_r (x) T*."""
+    native = nets["depth"](pairs.target)  # 4 x (B,1,h_s,w_s)
+    full = [full_resolution(d, pairs.target.shape[-2:]) for d in native]  # 4 x (B,1,H,W)
+    T, mean_scale = estimate_pose(nets, preset, pairs)  # (S*B,4,4)
+    T_R = None
+    if preset.optim_R:
+        depth = to_depth(full[0], cfg).repeat(pairs.source.shape[0] // full[0].shape[0], 1, 1, 1)  # (S*B,1,H,W)
+        warped = poses.warp(pairs.source, depth, T, pairs.K, pairs.inv_K)  # (S*B,3,H,W) I~_t with T*
+        T_R = residual_pose(nets["pose"], warped, pairs.target_rep, T)  # (S*B,4,4)
+    return native, full, T, T_R, mean_scale
+
+
+def scale_terms(pairs, disp_native, disp_full, T, T_R, cfg, scale):
+    """Loss terms at one scale: L_rec with T (Eq. 5, auto-masked), L_rec with T_r (x) T*, smoothness of this
+    scale's own disparity against the image at its size weighted 1/2^s (Monodepth2), and the ISD error map
+    (per-pixel minimum over sources of the Optim_t reconstruction error, no identity)."""
+    depth = to_depth(disp_full, cfg)  # (B,1,H,W)
+    err_t = reprojection_errors(pairs, depth, T)  # (B,S,H,W)
+    rec_t, mask = losses.min_reprojection(err_t, pairs.identity)  # (B,1,H,W) x2
+    rec_r = losses.min_reprojection(reprojection_errors(pairs, depth, T_R), pairs.identity)[0].mean() \
+        if T_R is not None else rec_t.new_zeros(())
+    image = F.interpolate(pairs.target, disp_native.shape[-2:], mode="area")  # (B,3,h_s,w_s)
+    smooth = losses.smoothness(disp_native, image) / 2 ** scale
+    return rec_t.mean(), rec_r, smooth, err_t.min(1, keepdim=True)[0], mask.mean()
+
+
+def compute_losses(outputs, pairs, cfg, preset, best=None, isd_weight=1.0):
+    """Eq. 8 on scale-averaged terms. Returns the loss, a dict of logged floats, and the ISD pair
+    (disp_best, error_min) carried to the next iteration (Algorithm 1), or None without ISD."""
+    native, full, T, T_R, mean_scale = outputs
+    per_scale = [scale_terms(pairs, native[s], full[s], T, T_R, cfg, s) for s in cfg.scales]
+    rec_t, rec_r, smooth = (sum(terms[i] for terms in per_scale) / len(cfg.scales) for i in range(3))
+    isd = rec_t.new_zeros(())
+    if preset.isd:
+        disps = [full[s] for s in cfg.scales]
+        best = losses.isd_select(disps, [terms[3] for terms in per_scale], best)  # Algorithm 1, rows 6-14
+        isd = sum(losses.isd_loss(d, best[0]) for d in disps) / len(disps)  # Eq. 7, averaged over scales
+    # Eq. 8: L = L_rec^t + beta L_rec^R + lambda L_smooth + mu L_ISD
+    loss = losses.total_loss(rec_t, rec_r, smooth, isd, cfg.beta, cfg.disparity_smoothness,
+                             cfg.isd_weight * isd_weight)
+    terms = {"loss": loss.item(), "rec_t": rec_t.item(), "rec_r": rec_r.item(), "smooth": smooth.item(),
+             "isd": isd.item(), "automask": per_scale[0][4].item(), "align_scale": mean_scale}
+    return loss, terms, best if preset.isd else None
+
+
+def isd_schedule(cfg, preset, epoch):
+    """(iterations per batch, weight multiplying mu) at this epoch: Algorithm 1's n, and the authors'
+    optional delayed start and linear ramp."""
+    if not preset.isd:
+        return 1, 0.0
+    iterations = cfg.isd_iters if epoch >= cfg.isd_start_epoch else 1
+    ramp = min(1.0, epoch / cfg.isd_ramp_epochs) if cfg.isd_ramp_epochs > 0 else 1.0
+    return iterations, ramp
+
+
+class NonFiniteLoss(RuntimeError):
+    """Too many non-finite losses in a row."""
+
+
+def all_finite(loss):
+    """Whether the loss is finite on every process (all must skip together under DDP)."""
+    flag = torch.isfinite(loss.detach()).to(torch.float32)
+    if dist.is_initialized():
+        dist.all_reduce(flag, op=dist.ReduceOp.MIN)
+    return bool(flag.item())
+
+
+def train_batch(nets, optimizer, preset, batch, cfg, epoch, device):
+    """Algorithm 1: `iterations` times forward, losses (ISD against the best so far), backward, step.
+    Returns the terms of each iteration, or None for an iteration whose loss was not finite (step skipped)."""
+    iterations, isd_weight = isd_schedule(cfg, preset, epoch)
+    pairs = make_pairs(batch, device)
+    best, history = None, []
+    for _ in range(iterations):
+        loss, terms, best = compute_losses(forward(nets, preset, pairs, cfg), pairs, cfg, preset, best, isd_weight)
+        optimizer.zero_grad(set_to_none=True)
+        if not all_finite(loss):
+            history.append(None)
+            break
+        loss.backward()
+        optimizer.step()
+        history.append(terms)
+    return history
+
+
+# ---------------------------------------------------------------------------
+# Data
+# ---------------------------------------------------------------------------
+
+def coarse_pose_dir(cfg):
+    return os.path.join(cfg.data_path, poses.COLMAP_DIR)
+
+
+def render_if_missing(cfg):
+    """--data synthetic: render the default dataset (SYNTHETIC_RENDER) when data_path holds none."""
+    if cfg.data == "synthetic" and not os.path.isfile(os.path.join(cfg.data_path, "train_files.txt")):
+        print(f"rendering synthetic sequences into {cfg.data_path}", flush=True)
+        data.write_synthetic_dataset(cfg.data_path, **SYNTHETIC_RENDER)
+
+
+def prepare_data(cfg, preset):
+    """Synthetic: render when missing. Coarse poses: run COLMAP (poses.py) where missing on synthetic data;
+    on real data say how to produce them."""
+    render_if_missing(cfg)
+    split = os.path.join(cfg.data_path, "train_files.txt")
+    if not os.path.isfile(split):
+        raise ConfigError(f"{split} not found: prepare the dataset with `python data.py {cfg.data} ...` "
+                          f"or pass the right --data_path")
+    if not preset.uses_coarse:
+        return
+    scenes = sorted({scene for scene, _, _ in data.read_split(split)})
+    missing = [s for s in scenes if poses.read_summary(poses.scene_output_dir(cfg.data_path, s)) is None
+               and not os.path.isfile(os.path.join(poses.scene_output_dir(cfg.data_path, s), poses.POSES_NAME))]
+    if missing and cfg.data != "synthetic":
+        raise ConfigError(f"no coarse poses for {len(missing)} of {len(scenes)} training scenes in "
+                          f"{coarse_pose_dir(cfg)}: run `python poses.py --data {cfg.data} --data_path "
+                          f"{cfg.data_path}` first")
+    if missing:  # the training scenes only: test scenes need no poses
+        print(f"running COLMAP on {len(missing)} synthetic training sequences", flush=True)
+        summaries = []
+        for scene in missing:
+            summaries.append(poses.process_scene((cfg.data, cfg.data_path, scene, poses.ColmapOptions(), False)))
+            print(f"  {scene}: {summaries[-1]['frames_registered']}/{summaries[-1]['frames']} frames registered "
+                  f"in {summaries[-1]['seconds']:.1f} s", flush=True)
+        print(poses.format_report(summaries), flush=True)
+
+
+def coarse_scales(cfg, scenes):
+    """Per-scene factors k bringing the median baseline |c_{i+1} - c_i| of consecutive registered coarse
+    camera centres (c = -R^T t) to cfg.coarse_baseline metres; {} (no rescaling) when that is 0."""
+    factors = {}
+    for scene in scenes if cfg.coarse_baseline else ():
+        table = poses.read_poses_txt(os.path.join(coarse_pose_dir(cfg), scene, poses.POSES_NAME))
+        E = np.stack([table[name] for name in sorted(table)])  # (F,4,4) cam_from_world
+        centres = -np.einsum("fji,fj->fi", E[:, :3, :3], E[:, :3, 3])  # (F,3)
+        factors[scene] = cfg.coarse_baseline / float(np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1)))
+    return factors
+
+
+def rescale_coarse(batch, factors):
+    """The batch with T_cp's translations times its items' scene factors (a global rescaling per sequence:
+    the same for every pose of a scene, so COLMAP's geometry is kept)."""
+    if not factors or "T_cp" not in batch:
+        return batch
+    k = torch.tensor([factors[scene] for scene in batch["scene"]], dtype=batch["T_cp"].dtype)  # (B,)
+    T_cp = batch["T_cp"].clone()  # (B,S,4,4)
+    T_cp[:, :, :3, 3] *= k[:, None, None]
+    return {**batch, "T_cp": T_cp}
+
+
+def registered_lines(cfg, lines):
+    """Training lines whose target and source frames all have a coarse pose (Sec. 4.1: the sequences
+    COLMAP fails on are excluded)."""
+    kept, cache = [], {}
+    for scene, frame, side in lines:
+        if scene not in cache:
+            path = os.path.join(coarse_pose_dir(cfg), scene, "poses.txt")
+            cache[scene] = poses.read_poses_txt(path) if os.path.isfile(path) else {}
+        if all(data.image_name(frame + i) in cache[scene] for i in cfg.frame_ids):
+            kept.append((scene, frame, side))
+    return kept
+
+
+def training_set(cfg, preset):
+    """The training MonoDataset: split lines whose neighbours exist (data.drop_unusable) and, when the preset
+    uses coarse poses, whose frames COLMAP all registered."""
+    path = os.path.join(cfg.data_path, "train_files.txt")
+    lines, _ = data.drop_unusable(cfg.data_path, data.read_split(path), cfg.frame_ids)
+    if preset.uses_coarse:
+        kept = registered_lines(cfg, lines)
+        if len(kept) < len(lines):
+            print(f"train: {len(lines) - len(kept)} of {len(lines)} items lack coarse poses and are skipped")
+        lines = kept
+    if not lines:
+        raise ConfigError(f"{path}: no usable items" + (" with coarse poses" if preset.uses_coarse else ""))
+    return data.MonoDataset(cfg.data_path, lines, cfg.height, cfg.width, frame_ids=cfg.frame_ids,
+                            coarse_pose_dir=coarse_pose_dir(cfg) if preset.uses_coarse else None, is_train=True,
+                            intrinsics_fn=DATASET_INTRINSICS[cfg.data])
+
+
+def eval_samples(cfg, split, required=False):
+    """data.TestSample iterable of a split with GT depth: NYUv2's labelled test set for --data nyu's test
+    split, else the split file's frames with their depth/ PNGs. None when there is none, unless required."""
+    if cfg.data == "nyu" and split == "test":
+        root = cfg.test_path or os.path.join(cfg.data_path, NYU_TEST_DIR)
+        return data.nyu_test_set(root) if required or os.path.isdir(root) else None
+    path = os.path.join(cfg.data_path, f"{split}_files.txt")
+    lines = data.read_split(path) if required or os.path.isfile(path) else []
+    if lines and os.path.isdir(os.path.join(cfg.data_path, lines[0][0], "depth")):
+        return data.synthetic_test_set(cfg.data_path, split)
+    if required:
+        raise ConfigError(f"{path}: its frames have no GT depth ({lines[0][0]}/depth/ is missing)" if lines
+                          else f"{path} lists no frames")
+    return None
+
+
+def train_loader(dataset, cfg, epoch, rank, world):
+    """Shuffled loader for one epoch; the order depends only on (seed, epoch), so --resume repeats it."""
+    if len(dataset) < cfg.batch_size:
+        raise ConfigError(f"only {len(dataset)} training items for --batch_size {cfg.batch_size}; lower it")
+    sampler = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed)
+    sampler.set_epoch(epoch)
+    generator = torch.Generator().manual_seed(cfg.seed * 100003 + epoch)  # worker seeds, per epoch
+    return DataLoader(dataset, batch_size=cfg.batch_size // world, sampler=sampler, drop_last=True,
+                      num_workers=cfg.num_workers, generator=generator, pin_memory=False)
+
+
+# ---------------------------------------------------------------------------
+# Evaluation and prediction
+# ---------------------------------------------------------------------------
+
+METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+
+
+def predict_disparity(depth_net, images):
+    """Scale-0 disparity at the input size, (B,3,H,W) -> (B,1,H,W)."""
+    return full_resolution(depth_net(images)[0], images.shape[-2:])
+
+
+def network_input(rgb, cfg):
+    """RGB uint8 (H0,W0,3) -> (1,3,H,W) in [0,1] at the network size (area resize, as data.MonoDataset)."""
+    small = cv2.resize(rgb, (cfg.width, cfg.height), interpolation=cv2.INTER_AREA)  # (H,W,3)
+    return torch.from_numpy(small).permute(2, 0, 1)[None].float() / 255
+
+
+def depth_at(disp, size, cfg):
+    """Sigmoid disparity (1,1,h,w) -> depth (H0,W0) metres at the GT size: Monodepth2's scaled disparity,
+    bilinearly resized in float64, inverted (the order of losses.evaluate_predictions)."""
+    scaled = gasmono.disp_to_depth(disp, cfg.min_depth, cfg.max_depth)[0].double()  # (1,1,h,w)
+    return 1 / F.interpolate(scaled, size, mode="bilinear", align_corners=False)[0, 0]  # (H0,W0)
+
+
+@torch.no_grad()
+def evaluate(depth_net, samples, cfg, device):
+    """Held-out metrics as Monodepth2/GasMono compute them: per image, losses.evaluate_depth under the
+    dataset's protocol (data.EVAL_PROTOCOLS: depth caps, crop, per-image median scaling), averaged; Table 1's
+    scale statistics of the ratios; and a few (image, disparity) pairs for the plots."""
+    protocol = data.EVAL_PROTOCOLS[cfg.data]
+    was_training = depth_net.training
+    depth_net.eval()
+    rows, ratios, previews = [], [], []
+    for sample in samples:
+        image = network_input(sample.image, cfg).to(device)  # (1,3,H,W)
+        disp = predict_disparity(depth_net, image)  # (1,1,H,W)
+        gt = torch.from_numpy(sample.depth).to(device)  # (H0,W0)
+        metrics, ratio = losses.evaluate_depth(gt, depth_at(disp, gt.shape, cfg), protocol.min_depth,
+                                               protocol.max_depth, losses.crop_mask(protocol.crop, gt.shape)
+                                               .to(device), protocol.median_scaling)
+        rows.append(metrics)
+        ratios.append(ratio)
+        if len(previews) < NUM_PLOTTED_DEPTHS:
+            previews.append((image[0].cpu(), disp[0, 0].cpu()))
+    depth_net.train(was_training)
+    if not rows:
+        raise ConfigError("the evaluation split holds no image")
+    summary = {name: float(np.mean([r[name] for r in rows])) for name in METRIC_NAMES}
+    summary["num_images"] = len(rows)
+    summary["median"], summary["scale_std"] = losses.scale_statistics(ratios)
+    return summary, previews
+
+
+def metrics_table(metrics):
+    """Monodepth2's metrics table, plus the count and the scale statistics."""
+    header = " | ".join(f"{n:>8}" for n in METRIC_NAMES)
+    values = " | ".join(f"{metrics[n]:8.4f}" for n in METRIC_NAMES)
+    return (f"{header}\n{values}\n{metrics['num_images']} images, median-scaling ratio median "
+            f"{metrics['median']:.4f}, scale_std {metrics['scale_std']:.4f}")
+
+
+def run_eval_only(cfg, device):
+    """--eval_only: evaluate a weights folder on the test split; print and write metrics.json."""
+    depth_net = load_depth_net(cfg, device)
+    render_if_missing(cfg)
+    metrics, _ = evaluate(depth_net, eval_samples(cfg, "test", required=True), cfg, device)
+    out = cfg.out or cfg.load_weights_folder
+    os.makedirs(out, exist_ok=True)
+    write_json(os.path.join(out, "metrics.json"), metrics)
+    print(metrics_table(metrics))
+    return metrics
+
+
+
+
+def load_depth_net(cfg, device):
+    nets = build_nets(cfg, PRESETS[cfg.preset], depth_only=True)
+    load_weights(cfg.load_weights_folder, nets)
+    return nets["depth"].to(device).eval()
+
+
+def image_paths(path):
+    """One image, or the jpg/png images of a folder (sorted, as poses.list_frames lists a sequence)."""
+    if os.path.isdir(path):
+        return [os.path.join(path, name) for name in poses.list_frames(path)]
+    if os.path.isfile(path):
+        return [path]
+    raise ConfigError(f"--predict {path}: no such image or folder")
+
+
+def prediction_scale(cfg):
+    """1, or with --median_scaling the held-out median ratio of the run the weights come from."""
+    if not cfg.median_scaling:
+        return 1.0
+    path = os.path.join(cfg.load_weights_folder, os.pardir, os.pardir, "metrics.json")
+    metrics = read_json(path) or read_json(os.path.join(cfg.load_weights_folder, "metrics.json"))
+    if metrics is None:
+        raise ConfigError(f"--median_scaling needs {os.path.normpath(path)} (written at the end of training) "
+                          f"or metrics.json in the weights folder (--eval_only)")
+    return metrics["median"]
+
+
+@torch.no_grad()
+def run_predict(cfg, device):
+    """--predict: depth as 16-bit PNG in millimetres and a colour-mapped disparity preview per image."""
+    depth_net = load_depth_net(cfg, device)
+    factor = prediction_scale(cfg)
+    os.makedirs(cfg.out, exist_ok=True)
+    paths = image_paths(cfg.predict)
+    for path in paths:
+        rgb = data.read_image(path)  # (H0,W0,3)
+        disp = predict_disparity(depth_net, network_input(rgb, cfg).to(device))  # (1,1,H,W)
+        depth = depth_at(disp, rgb.shape[:2], cfg).cpu().numpy() * factor  # (H0,W0) metres
+        stem = os.path.splitext(os.path.basename(path))[0]
+        cv2.imwrite(os.path.join(cfg.out, f"{stem}_depth.png"),
+                    np.clip(depth * MM_PER_M, 0, UINT16_MAX).round().astype(np.uint16))
+        plt.imsave(os.path.join(cfg.out, f"{stem}_disp.jpeg"), 1 / depth, cmap="magma",
+                   vmax=np.percentile(1 / depth, PREVIEW_PERCENTILE))
+    print(f"wrote depth of {len(paths)} images to {cfg.out} (16-bit PNG, millimetres, scale {factor:.4f})")
+
+
+# ---------------------------------------------------------------------------
+# Logging
+# ---------------------------------------------------------------------------
+
+class ProgressBar:
+    """One status line per epoch: bar, batches, loss and speed; plain lines every 10% when not a terminal."""
+    WIDTH = 24
+
+    def __init__(self, total, label, enabled=True):
+        self.total, self.label, self.enabled = total, label, enabled
+        self.start, self.last_tenth = time.time(), -1
+        self.tty = sys.stderr.isatty()
+
+    def update(self, done, loss):
+        if not self.enabled:
+            return
+        elapsed = max(time.time() - self.start, 1e-9)
+        fill = self.WIDTH * done // max(self.total, 1)
+        eta = elapsed / done * (self.total - done) if done else 0.0
+        line = (f"{self.label} [{'#' * fill}{'.' * (self.WIDTH - fill)}] {done}/{self.total} "
+                f"loss {loss:.4f} | {elapsed / max(done, 1):.2f} s/batch | eta {eta:4.0f} s")
+        tenth = 10 * done // max(self.total, 1)
+        if self.tty:
+            sys.stderr.write("\r" + line)
+        elif tenth != self.last_tenth:
+            sys.stderr.write(line + "\n")
+        self.last_tenth = tenth
+        sys.stderr.flush()
+
+    def close(self):
+        if self.enabled and self.tty:
+            sys.stderr.write("\n")
+
+
+class JsonLog:
+    """JSON-lines log: one record per optimiser step (every loss term) and per epoch (metrics). Records after
+    `keep_until_epoch` are dropped first: all of a previous run's for a new run (-1), the tail of an
+    interrupted epoch for --resume."""
+
+    def __init__(self, path, keep_until_epoch):
+        self.path = path
+        if os.path.isfile(path):
+            records = [r for r in read_log(path) if r["epoch"] <= keep_until_epoch]
+            poses.atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in records))
+        self.file = open(path, "a")
+
+    def write(self, **record):
+        self.file.write(json.dumps(record) + "\n")
+        self.file.flush()
+
+    def close(self):
+        self.file.close()
+
+
+def read_log(path):
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def plot_losses(log_path, out_path):
+    """Every logged loss term against the optimiser step."""
+    steps = [r for r in read_log(log_path) if r["type"] == "step"]
+    terms = ("loss", "rec_t", "rec_r", "smooth", "isd")
+    fig, axes = plt.subplots(1, len(terms), figsize=(4 * len(terms), 3))
+    for ax, term in zip(axes, terms):
+        ax.plot([r["iteration"] for r in steps], [r[term] for r in steps], lw=0.8)
+        ax.set_title(term)
+        ax.set_xlabel("optimiser step")
+    fig.tight_layout()
+    fig.savefig(out_path, dpi=80)
+    plt.close(fig)
+
+
+def plot_depths(samples, out_path):
+    """A few validation images above their predicted disparity."""
+    fig, axes = plt.subplots(2, len(samples), figsize=(3 * len(samples), 5), squeeze=False)
+    for k, (image, disp) in enumerate(samples):
+        axes[0, k].imshow(image.permute(1, 2, 0).numpy())
+        axes[1, k].imshow(disp.numpy(), cmap="magma", vmax=np.percentile(disp.numpy(), PREVIEW_PERCENTILE))
+        for ax in axes[:, k]:
+            ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(out_path, dpi=80)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class Run:
+    """What a training run holds: networks (raw and as called, maybe DDP-wrapped), optimiser, progress."""
+    nets: dict
+    called: dict
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    epoch: int = 0
+    step: int = 0
+    iteration: int = 0
+    coarse_scale: dict = dataclasses.field(default_factory=dict)  # scene -> factor of rescale_coarse
+
+
+def init_distributed(cfg):
+    """(rank, world size, device); under torchrun joins the process group (gloo on CPU, nccl on CUDA)."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = torch.device("cuda" if cfg.device == "auto" and torch.cuda.is_available() else
+                          "cpu" if cfg.device == "auto" else cfg.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda but no CUDA device is visible; use --device cpu")
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return 0, 1, device
+    if cfg.batch_size % world:
+        raise ConfigError(f"--batch_size {cfg.batch_size} does not split over {world} processes")
+    if device.type == "cuda":
+        device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))
+        torch.cuda.set_device(device)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return dist.get_rank(), world, device
+
+
+def barrier():
+    if dist.is_initialized():
+        dist.barrier()
+
+
+def load_imagenet(nets, cfg):
+    """ImageNet initialisation of the encoders from local files, when given (gasmono checks them strictly)."""
+    if cfg.depth_encoder_weights:
+        gasmono.load_imagenet_weights(nets["depth"].encoder, cfg.depth_encoder_weights)
+    for key in ("align", "pose"):
+        if cfg.pose_encoder_weights and key in nets:
+            gasmono.load_imagenet_weights(nets[key].encoder, cfg.pose_encoder_weights)
+
+
+def build_run(cfg, preset, device, world):
+    """Networks (seeded), AdamW over all of them, the per-epoch exponential learning-rate decay."""
+    seed_everything(cfg.seed)
+    nets = {k: net.to(device) for k, net in build_nets(cfg, preset).items()}
+    load_imagenet(nets, cfg)
+    if cfg.load_weights_folder:
+        absent = load_weights(cfg.load_weights_folder, nets, require_all=False)
+        print(f"loaded {cfg.load_weights_folder}" + (f"; {', '.join(absent)} start fresh" if absent else ""))
+    device_ids = [device] if device.type == "cuda" else None
+    called = {k: DistributedDataParallel(net, device_ids=device_ids) for k, net in nets.items()} if world > 1 \
+        else nets
+    params = [p for net in nets.values() for p in net.parameters()]
+    optimizer = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=cfg.lr_gamma)
+    return Run(nets, called, optimizer, scheduler)
+
+
+def resume_run(run, run_dir, cfg):
+    """Load the last checkpoint of run_dir into `run`: weights, optimiser, scheduler, counters, RNG."""
+    folder = last_checkpoint(os.path.join(run_dir, "models"))
+    if folder is None:
+        raise ConfigError(f"--resume: no checkpoint in {run_dir}/models; start without --resume")
+    saved = read_json(os.path.join(folder, "config.json"))
+    changed = [k for k in MODEL_FIELDS if json.loads(json.dumps(getattr(cfg, k))) != saved.get(k)]
+    if changed:
+        raise ConfigError(f"--resume: {', '.join(changed)} differ from {folder}/config.json; use another "
+                          f"--model_name for a new run")
+    load_weights(folder, run.nets)
+    device = next(run.nets["depth"].parameters()).device
+    optimizer_state = torch.load(os.path.join(folder, OPTIMIZER_FILE), map_location=device, weights_only=True)
+    run.optimizer.load_state_dict(optimizer_state)
+    state = torch.load(os.path.join(folder, TRAIN_STATE_FILE), weights_only=True)
+    run.scheduler.load_state_dict(state["scheduler"])
+    run.epoch, run.step = state["epoch"] + 1, state["step"]
+    run.iteration = state.get("iteration", run.step)
+    set_rng_state(state["rng"])
+    print(f"resuming from {folder} at epoch {run.epoch}", flush=True)
+
+
+def run_epoch(run, loader, preset, cfg, device, log, rank):
+    """One epoch of train_batch over the loader, with the progress bar, the step log and the
+    non-finite guard. Returns the mean loss."""
+    bar = ProgressBar(len(loader), f"epoch {run.epoch + 1}/{cfg.num_epochs}", enabled=rank == 0)
+    for net in run.nets.values():
+        net.train()
+    total, count, bad = 0.0, 0, 0
+    for index, batch in enumerate(loader):
+        start = time.time()
+        history = train_batch(run.called, run.optimizer, preset, rescale_coarse(batch, run.coarse_scale), cfg,
+                              run.epoch, device)
+        for k, terms in enumerate(history):
+            if terms is None:
+                continue
+            run.iteration += 1
+            if log:
+                log.write(type="step", epoch=run.epoch, step=run.step, iteration=run.iteration, isd_iter=k,
+                          lr=run.optimizer.param_groups[0]["lr"], seconds=time.time() - start, **terms)
+        bad = bad + 1 if history[-1] is None else 0
+        if bad:
+            where = ", ".join(f"{s}/{f}" for s, f in zip(batch["scene"], batch["frame"].tolist()))
+            warnings.warn(f"non-finite loss at epoch {run.epoch} batch {index} ({where}); step skipped")
+            if bad >= cfg.max_nonfinite:
+                raise NonFiniteLoss(f"{bad} non-finite losses in a row, the last at batch {index} ({where}); "
+                                    f"lower --learning_rate or check these frames")
+        else:
+            total, count = total + history[-1]["loss"], count + 1
+            bar.update(index + 1, history[-1]["loss"])
+        run.step += 1
+    bar.close()
+    return total / max(count, 1)
+
+
+def end_epoch(run, cfg, run_dir, log, device, train_loss):
+    """Rank 0: validation metrics (when the val split has GT depth), epoch record, checkpoint, plots."""
+    record = {"train_loss": train_loss}
+    samples = eval_samples(cfg, "val")
+    if samples is not None:
+        record["val"], previews = evaluate(run.nets["depth"], samples, cfg, device)
+        plot_depths(previews, os.path.join(run_dir, "plots", f"depth_{run.epoch}.png"))
+        print(f"epoch {run.epoch + 1}: train loss {train_loss:.4f}, val abs_rel {record['val']['abs_rel']:.4f}"
+              f" a1 {record['val']['a1']:.4f}", flush=True)
+    log.write(type="epoch", epoch=run.epoch, step=run.step, **record)
+    save_checkpoint(os.path.join(run_dir, "models", f"{CHECKPOINT_PREFIX}{run.epoch}"), run, cfg)
+    plot_losses(log.path, os.path.join(run_dir, "plots", "loss.png"))
+
+
+def replace_old_run(run_dir):
+    """A new run in an existing run folder replaces the old run's checkpoints (--resume would continue it)."""
+    old = checkpoints(os.path.join(run_dir, "models"))
+    if old:
+        print(f"{run_dir} holds an earlier run: replacing its {len(old)} checkpoints (use --resume to continue)")
+    for folder in old.values():
+        shutil.rmtree(folder)
+
+
+def train(cfg):
+    """The main job: data (rendered / COLMAP where missing), training, per-epoch validation and
+    checkpoints, the held-out evaluation. Returns the test metrics (rank 0) or None."""
+    rank, world, device = init_distributed(cfg)
+    preset = PRESETS[cfg.preset]
+    run_dir = os.path.join(cfg.log_dir, cfg.model_name)
+    if rank == 0:
+        prepare_data(cfg, preset)
+        os.makedirs(os.path.join(run_dir, "plots"), exist_ok=True)
+    barrier()
+    train_set = training_set(cfg, preset)
+    run = build_run(cfg, preset, device, world)
+    if preset.uses_coarse:
+        run.coarse_scale = coarse_scales(cfg, sorted({scene for scene, _, _ in train_set.lines}))
+    if cfg.resume:
+        resume_run(run, run_dir, cfg)
+    elif rank == 0:
+        replace_old_run(run_dir)
+    log = None
+    if rank == 0:
+        write_json(os.path.join(run_dir, "config.json"), dataclasses.asdict(cfg))
+        log = JsonLog(os.path.join(run_dir, "log.jsonl"), keep_until_epoch=run.epoch - 1)
+        print(f"training preset {cfg.preset} ({preset.meaning}), {cfg.depth_net}, {len(train_set)} items, "
+              f"{cfg.width}x{cfg.height}, {world} process(es) on {device}; writing {run_dir}", flush=True)
+        if eval_samples(cfg, "test") is None:
+            warnings.warn(f"no test set with GT depth for --data {cfg.data}: the final evaluation is skipped"
+                          + (" (extract it with `python data.py nyu_test`, see --test_path)" if cfg.data == "nyu"
+                             else ""))
+    for run.epoch in range(run.epoch, cfg.num_epochs):
+        train_loss = run_epoch(run, train_loader(train_set, cfg, run.epoch, rank, world), preset, cfg, device,
+                               log, rank)
+        run.scheduler.step()
+        if rank == 0:
+            end_epoch(run, cfg, run_dir, log, device, train_loss)
+        barrier()
+    return finish(run, cfg, preset, run_dir, log, device, rank)
+
+
+def finish(run, cfg, preset, run_dir, log, device, rank):
+    """Rank 0: the held-out (test split) evaluation, printed and written to <run_dir>/metrics.json."""
+    metrics = None
+    if rank == 0:
+        log.close()
+        samples = eval_samples(cfg, "test")
+        if samples is not None:
+            metrics, _ = evaluate(run.nets["depth"], samples, cfg, device)
+            write_json(os.path.join(run_dir, "metrics.json"), metrics)
+            print("held-out evaluation (test split):\n" + metrics_table(metrics), flush=True)
+    barrier()
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    return metrics
+
+
+def main(argv=None):
+    """Command-line entry: train (default), --eval_only or --predict; one-line errors with the fix."""
+    try:
+        cfg = parse_config(argv)
+        if cfg.predict:
+            run_predict(cfg, init_distributed(cfg)[2])
+        elif cfg.eval_only:
+            run_eval_only(cfg, init_distributed(cfg)[2])
+        else:
+            train(cfg)
+    except (ConfigError, FileNotFoundError, gasmono.CheckpointError, NonFiniteLoss) as error:
+        print(f"train.py: error: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
