@@ -638,15 +638,21 @@ def coarse_scales(cfg, scenes):
     return factors
 
 
-def rescale_coarse(batch, factors):
-    """The batch with T_cp's translations times its items' scene factors (a global rescaling per sequence:
-    the same for every pose of a scene, so COLMAP's geometry is kept)."""
-    if not factors or "T_cp" not in batch:
-        return batch
-    k = torch.tensor([factors[scene] for scene in batch["scene"]], dtype=batch["T_cp"].dtype)  # (B,)
-    T_cp = batch["T_cp"].clone()  # (B,S,4,4)
-    T_cp[:, :, :3, 3] *= k[:, None, None]
-    return {**batch, "T_cp": T_cp}
+class RescaledCoarsePoses(torch.utils.data.Dataset):
+    """A MonoDataset whose T_cp translations are multiplied by their scene's factor (`coarse_scales`): one
+    global rescaling per sequence, so COLMAP's geometry, and its scale drift for AlignNet, are kept."""
+
+    def __init__(self, dataset, factors):
+        self.dataset, self.factors, self.lines = dataset, factors, dataset.lines
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def __getitem__(self, index):
+        sample = self.dataset[index]
+        T_cp = sample["T_cp"].clone()  # (F-1,4,4)
+        T_cp[:, :3, 3] *= self.factors[sample["scene"]]
+        return {**sample, "T_cp": T_cp}
 
 
 def registered_lines(cfg, lines):
@@ -664,7 +670,7 @@ def registered_lines(cfg, lines):
 
 def training_set(cfg, preset):
     """The training MonoDataset: split lines whose neighbours exist (data.drop_unusable) and, when the preset
-    uses coarse poses, whose frames COLMAP all registered."""
+    uses coarse poses, whose frames COLMAP all registered, their translations rescaled by --coarse_baseline."""
     path = os.path.join(cfg.data_path, "train_files.txt")
     lines, _ = data.drop_unusable(cfg.data_path, data.read_split(path), cfg.frame_ids)
     if preset.uses_coarse:
@@ -674,9 +680,11 @@ def training_set(cfg, preset):
         lines = kept
     if not lines:
         raise ConfigError(f"{path}: no usable items" + (" with coarse poses" if preset.uses_coarse else ""))
-    return data.MonoDataset(cfg.data_path, lines, cfg.height, cfg.width, frame_ids=cfg.frame_ids,
-                            coarse_pose_dir=coarse_pose_dir(cfg) if preset.uses_coarse else None, is_train=True,
-                            intrinsics_fn=DATASET_INTRINSICS[cfg.data])
+    dataset = data.MonoDataset(cfg.data_path, lines, cfg.height, cfg.width, frame_ids=cfg.frame_ids,
+                               coarse_pose_dir=coarse_pose_dir(cfg) if preset.uses_coarse else None,
+                               is_train=True, intrinsics_fn=DATASET_INTRINSICS[cfg.data])
+    factors = coarse_scales(cfg, sorted({scene for scene, _, _ in lines})) if preset.uses_coarse else {}
+    return RescaledCoarsePoses(dataset, factors) if factors else dataset
 
 
 def eval_samples(cfg, split, required=False):
@@ -928,7 +936,6 @@ class Run:
     epoch: int = 0
     step: int = 0
     iteration: int = 0
-    coarse_scale: dict = dataclasses.field(default_factory=dict)  # scene -> factor of rescale_coarse
 
 
 def init_distributed(cfg):
@@ -1014,8 +1021,7 @@ def run_epoch(run, loader, preset, cfg, device, log, rank):
     total, count, bad = 0.0, 0, 0
     for index, batch in enumerate(loader):
         start = time.time()
-        history = train_batch(run.called, run.optimizer, preset, rescale_coarse(batch, run.coarse_scale), cfg,
-                              run.epoch, device)
+        history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device)
         for k, terms in enumerate(history):
             if terms is None:
                 continue
@@ -1073,8 +1079,6 @@ def train(cfg):
     barrier()
     train_set = training_set(cfg, preset)
     run = build_run(cfg, preset, device, world)
-    if preset.uses_coarse:
-        run.coarse_scale = coarse_scales(cfg, sorted({scene for scene, _, _ in train_set.lines}))
     if cfg.resume:
         resume_run(run, run_dir, cfg)
     elif rank == 0:

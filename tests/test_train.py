@@ -127,7 +127,7 @@ def test_pose_composition_of_every_translation_and_rotation_source():
 def test_gt_depth_and_rescaled_coarse_pose_reconstruct_the_target(root, tmp_path):
     """Eq. 1 wiring: GT depth with Eq. 2 at s = 1/scene scale turns the scaled coarse pose into GT,
     and the warped sources then match the target far better than the unwarped ones."""
-    cfg = tiny_config(root, tmp_path, preset="g")
+    cfg = tiny_config(root, tmp_path, preset="g", coarse_baseline=0.0)  # the fake COLMAP scale, unnormalised
     batch = first_batch(cfg, train.PRESETS["g"], size=2)
     pairs = train.make_pairs(batch, torch.device("cpu"))
     factor = torch.tensor([POSE_SCALES[s] for s in batch["scene"]]).repeat(2)[:, None]  # (S*B,1)
@@ -148,12 +148,16 @@ def test_coarse_baseline_undoes_each_sequence_scale(root, tmp_path):
         centres = np.stack([-E[:3, :3].T @ E[:3, 3] for _, E in sorted(gt.items())])  # (F,3)
         gt_step = np.median(np.linalg.norm(centres[1:] - centres[:-1], axis=1))
         assert factors[scene] == pytest.approx(0.03 / (fake * gt_step), rel=1e-6)
-    batch = first_batch(cfg, train.PRESETS["b"])
-    rescaled = train.rescale_coarse(batch, factors)
-    k = factors[batch["scene"][0]]
-    torch.testing.assert_close(rescaled["T_cp"][..., :3, 3], k * batch["T_cp"][..., :3, 3])
-    torch.testing.assert_close(rescaled["T_cp"][..., :3, :3], batch["T_cp"][..., :3, :3])
-    assert train.coarse_scales(tiny_config(root, tmp_path, coarse_baseline=0.0), ["scene_000"]) == {}
+    torch.manual_seed(0)  # the same colour augmentation for both reads
+    rescaled = train.training_set(cfg, train.PRESETS["b"])[0]
+    raw_cfg = tiny_config(root, tmp_path, preset="b", coarse_baseline=0.0)
+    assert train.coarse_scales(raw_cfg, ["scene_000"]) == {}
+    torch.manual_seed(0)
+    raw = train.training_set(raw_cfg, train.PRESETS["b"])[0]  # a plain MonoDataset
+    k = factors[raw["scene"]]
+    torch.testing.assert_close(rescaled["T_cp"][..., :3, 3], k * raw["T_cp"][..., :3, 3])
+    torch.testing.assert_close(rescaled["T_cp"][..., :3, :3], raw["T_cp"][..., :3, :3])
+    torch.testing.assert_close(rescaled["images"], raw["images"])
 
 
 def test_isd_carries_the_previous_best_across_iterations(root, tmp_path):
