@@ -592,12 +592,12 @@ def registered_scenes(root):
 
 
 def scene_intrinsics(data, scene_dir, names):
-    """Known pinhole intrinsics of a scene: intrinsics.txt (synthetic) or the authors' NYUv2 K."""
-    if data == "synthetic":
+    """Known pinhole intrinsics of a scene: intrinsics.txt (synthetic, exported 7-Scenes) or the authors' NYUv2 K."""
+    if data in ("synthetic", "7scenes"):
         return read_intrinsics_txt(os.path.join(scene_dir, "intrinsics.txt"))
     if data == "nyu":
         return nyu_intrinsics(*image_size(os.path.join(scene_dir, names[0])))
-    raise ValueError(f"unknown dataset {data!r}; choose nyu or synthetic")
+    raise ValueError(f"unknown dataset {data!r}; choose nyu, synthetic or 7scenes")
 
 
 def process_scene(job):
@@ -746,8 +746,9 @@ def format_evaluation(rows):
 def parse_args(argv=None):
     """Command-line options of `python poses.py` (see the module's __main__ section)."""
     parser = argparse.ArgumentParser(description="COLMAP coarse poses (GasMono Sec. 3.1) for a folder or a dataset.")
-    parser.add_argument("--data", required=True, choices=("folder", "nyu", "synthetic"),
-                        help="folder: one folder of frames; nyu/synthetic: every <data_path>/<scene>/")
+    parser.add_argument("--data", required=True, choices=("folder", "nyu", "synthetic", "7scenes"),
+                        help="folder: one folder of frames; nyu/synthetic/7scenes (sequences exported by "
+                             "`python data.py 7scenes`): every <data_path>/<scene>/")
     parser.add_argument("--data_path", required=True, help="the frame folder (folder) or the dataset root")
     parser.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
                         help="pixel intrinsics of the frames (--data folder)")

@@ -56,7 +56,10 @@ import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
 SIZE_MULTIPLE = 32  # Monodepth2: the encoders downsample by 2^5
 NUM_SCALES = 4  # decoder outputs, scales 0-3 (Sec. 3.2.1)
 MIN_SIZE = 64  # the 1/32 feature map must exceed the decoders' reflection padding of 1
-DATASET_INTRINSICS = {"synthetic": data.read_intrinsics_txt, "nyu": data.nyu_intrinsics}  # MonoDataset intrinsics_fn
+DATASET_INTRINSICS = {"synthetic": data.read_intrinsics_txt, "nyu": data.nyu_intrinsics,  # MonoDataset intrinsics_fn
+                      "7scenes": data.read_intrinsics_txt}  # 7-Scenes: sequences exported by `python data.py 7scenes`
+EVAL_ONLY_DATA = ("scannet",)  # zero-shot test sets (Sec. 4.1): no training split
+SCENE_CHOICES = ("all",) + data.SEVEN_SCENES  # --scene of --data 7scenes
 NYU_TEST_DIR = "nyu_test"  # default --test_path under --data_path: `python data.py nyu_test --out` writes it
 CHECKPOINT_PREFIX = "weights_"  # Monodepth2: <log_dir>/<model_name>/models/weights_<epoch>/
 OPTIMIZER_FILE = "adam.pth"  # Monodepth2 name of the optimiser state
@@ -151,7 +154,7 @@ class Config:
     """Every setting of a run. Defaults are the paper's NYUv2 settings (Sec. 4.1); `--data synthetic`
     (the default dataset) replaces a few of them by DATASET_OVERRIDES so that it runs on a laptop CPU."""
     # data
-    data: str = option("synthetic", "dataset", choices=("synthetic", "nyu"))
+    data: str = option("synthetic", "dataset", choices=("synthetic", "nyu", "7scenes", "scannet"))
     data_path: str = option(None, "dataset root (synthetic: rendered there when missing)", type=str)
     height: int = option(256, "input height, a multiple of 32 (Sec. 4.1: 320x256)")
     width: int = option(320, "input width, a multiple of 32")
@@ -208,6 +211,11 @@ class Config:
                                   "nyu_test --out DIR` (default <data_path>/nyu_test)", type=str)
     median_scaling: bool = option(False, "--predict: multiply depth by the median-scaling ratio of the run's "
                                          "held-out evaluation (metrics.json beside models/)")
+    scene: str = option("all", "--data 7scenes: the scene evaluated (all: per-scene table and average)",
+                        choices=SCENE_CHOICES)
+    test_list: str = option(None, "--data scannet: the test list, lines `sceneXXXX_XX N`", type=str)
+    no_eval_crop: bool = option(False, "score without the dataset's evaluation crop (NYUv2: reproduces the "
+                                       "authors' script, which skips its crop by a bug)")
 
 
 # COLMAP's units came out ~10x the metric scale on the synthetic rooms (measured): with s = 1 the consistent depth
@@ -216,6 +224,8 @@ class Config:
 SYNTHETIC_BASELINE = 0.01  # metres per frame
 DATASET_OVERRIDES = {
     "nyu": {},  # the paper's settings are Config's own defaults
+    "7scenes": {},  # fine-tuning from NYUv2 weights at the paper's settings
+    "scannet": {},  # zero-shot evaluation of NYUv2 weights
     # Synthetic rooms on 2 CPU cores in minutes: small images, the tiny MPViT, three short epochs, no loader
     # workers (decoding small jpgs is cheap) and one torch thread (on 2 cores shared with other work, two
     # OpenMP threads made a step up to 10x slower, measured; on an idle machine --threads 2 is faster).
@@ -293,6 +303,15 @@ def validate(cfg):
             raise ConfigError(f"--{name} must be at least 1")
     if cfg.data == "nyu" and not cfg.data_path:
         raise ConfigError("--data nyu needs --data_path DIR, the NYUv2 root in data.py's layout")
+    if cfg.data in EVAL_ONLY_DATA and not (cfg.eval_only or cfg.predict):
+        raise ConfigError(f"--data {cfg.data} is a zero-shot test set: use it with --eval_only (train on nyu)")
+    if cfg.data == "scannet" and cfg.eval_only and not (cfg.test_path and cfg.test_list):
+        raise ConfigError("--data scannet --eval_only needs --test_path (the exported ScanNet root) and --test_list")
+    if cfg.data == "7scenes" and cfg.eval_only and not cfg.test_path:
+        raise ConfigError("--data 7scenes --eval_only needs --test_path, the 7-Scenes root holding <scene>/seq-XX/")
+    if cfg.data == "7scenes" and not cfg.eval_only and not cfg.predict and not cfg.data_path:
+        raise ConfigError("--data 7scenes trains on sequences exported by `python data.py 7scenes --out DIR`: "
+                          "pass that DIR as --data_path (and --test_path for the test frames)")
     if (cfg.eval_only or cfg.predict) and not cfg.load_weights_folder:
         raise ConfigError("--eval_only and --predict need --load_weights_folder DIR (a models/weights_N folder)")
     if cfg.predict and not cfg.out:
@@ -690,6 +709,12 @@ def training_set(cfg, preset):
 def eval_samples(cfg, split, required=False):
     """data.TestSample iterable of a split with GT depth: NYUv2's labelled test set for --data nyu's test
     split, else the split file's frames with their depth/ PNGs. None when there is none, unless required."""
+    if cfg.data == "7scenes" and split == "test":
+        scenes = data.SEVEN_SCENES if cfg.scene == "all" else (cfg.scene,)
+        return (sample for scene in scenes for sample in data.seven_scenes_test_set(cfg.test_path, scene)) \
+            if required or cfg.test_path else None
+    if cfg.data == "scannet" and split == "test":
+        return data.scannet_test_set(cfg.test_path, cfg.test_list)
     if cfg.data == "nyu" and split == "test":
         root = cfg.test_path or os.path.join(cfg.data_path, NYU_TEST_DIR)
         return data.nyu_test_set(root) if required or os.path.isdir(root) else None
@@ -745,6 +770,8 @@ def evaluate(depth_net, samples, cfg, device):
     dataset's protocol (data.EVAL_PROTOCOLS: depth caps, crop, per-image median scaling), averaged; Table 1's
     scale statistics of the ratios; and a few (image, disparity) pairs for the plots."""
     protocol = data.EVAL_PROTOCOLS[cfg.data]
+    if cfg.no_eval_crop:
+        protocol = dataclasses.replace(protocol, crop=None)
     was_training = depth_net.training
     depth_net.eval()
     rows, ratios, previews = [], [], []
@@ -780,12 +807,27 @@ def run_eval_only(cfg, device):
     """--eval_only: evaluate a weights folder on the test split; print and write metrics.json."""
     depth_net = load_depth_net(cfg, device)
     render_if_missing(cfg)
-    metrics, _ = evaluate(depth_net, eval_samples(cfg, "test", required=True), cfg, device)
+    if cfg.data == "7scenes" and cfg.scene == "all":
+        metrics = evaluate_7scenes(depth_net, cfg, device)
+    else:
+        metrics, _ = evaluate(depth_net, eval_samples(cfg, "test", required=True), cfg, device)
+        print(metrics_table(metrics))
     out = cfg.out or cfg.load_weights_folder
     os.makedirs(out, exist_ok=True)
     write_json(os.path.join(out, "metrics.json"), metrics)
-    print(metrics_table(metrics))
     return metrics
+
+
+def evaluate_7scenes(depth_net, cfg, device):
+    """The paper's Tables 5-6: metrics per 7-Scenes scene, printed, and their average over the scenes."""
+    per_scene = {}
+    for scene in data.SEVEN_SCENES:
+        per_scene[scene], _ = evaluate(depth_net, data.seven_scenes_test_set(cfg.test_path, scene), cfg, device)
+        print(f"{scene}:\n{metrics_table(per_scene[scene])}")
+    average = {name: float(np.mean([m[name] for m in per_scene.values()])) for name in METRIC_NAMES}
+    print("average over scenes:\n" + " | ".join(f"{n:>8}" for n in METRIC_NAMES) + "\n"
+          + " | ".join(f"{average[n]:8.4f}" for n in METRIC_NAMES))
+    return {**average, "num_images": sum(m["num_images"] for m in per_scene.values()), "scenes": per_scene}
 
 
 

@@ -9,8 +9,10 @@ import pytest
 import torch
 
 import data
+import gasmono
 import losses
 import poses
+import train
 
 
 @pytest.fixture(scope="module")
@@ -201,3 +203,53 @@ def test_protocols_are_named_data():
     for protocol in data.EVAL_PROTOCOLS.values():
         assert dataclasses.is_dataclass(protocol) and 0 < protocol.min_depth < protocol.max_depth
     assert data.EVAL_PROTOCOLS["7scenes"].crop is None and data.EVAL_PROTOCOLS["scannet"].crop is None
+
+
+# --- evaluation through train.py ----------------------------------------------
+
+def weights_folder(folder):
+    """An untrained ResNet-18 depth net saved in the released model-folder layout."""
+    torch.manual_seed(0)
+    gasmono.save_model_folder(str(folder), gasmono.folder_nets(gasmono.build_depth_net("resnet18")))
+    return str(folder)
+
+
+def test_eval_only_7scenes_per_scene_table_and_average(tmp_path, render, capsys):
+    for scene in data.SEVEN_SCENES:
+        fake_7scenes(tmp_path / "7s", render, scene=scene, frames_per_seq=11)
+    cfg = train.make_config(dict(data="7scenes", eval_only=True, test_path=str(tmp_path / "7s"), preset="a",
+                                 height=64, width=64, load_weights_folder=weights_folder(tmp_path / "w"),
+                                 out=str(tmp_path / "out")))
+    metrics = train.run_eval_only(cfg, torch.device("cpu"))
+    assert set(metrics["scenes"]) == set(data.SEVEN_SCENES)
+    assert metrics["num_images"] == 2 * len(data.SEVEN_SCENES)  # frames 0 and 10 of each test sequence
+    assert metrics["abs_rel"] == pytest.approx(np.mean([m["abs_rel"] for m in metrics["scenes"].values()]))
+    printed = capsys.readouterr().out
+    assert "chess:" in printed and "average over scenes:" in printed
+    assert (tmp_path / "out" / "metrics.json").is_file()
+
+
+def test_eval_only_scannet_and_the_nyu_crop_switch(tmp_path, render):
+    scene = tmp_path / "scannet" / "scene0707_00"
+    for i in range(2):
+        write_png(scene / "color" / f"{i}.jpg", render.images[i][..., ::-1])
+        write_png(scene / "depth" / f"{i}.png", np.round(render.depths[i] * 1000).astype(np.uint16))
+    (tmp_path / "test.txt").write_text("scene0707_00 0\nscene0707_00 1\n")
+    folder = weights_folder(tmp_path / "w")
+    given = dict(data="scannet", eval_only=True, test_path=str(tmp_path / "scannet"), preset="a", height=64,
+                 width=64, load_weights_folder=folder, out=str(tmp_path / "out"))
+    with pytest.raises(train.ConfigError, match="--test_list"):
+        train.make_config(given)
+    metrics = train.run_eval_only(train.make_config({**given, "test_list": str(tmp_path / "test.txt")}),
+                                  torch.device("cpu"))
+    assert metrics["num_images"] == 2 and 0 < metrics["abs_rel"] < 1
+    with pytest.raises(train.ConfigError, match="zero-shot"):
+        train.make_config(dict(data="scannet"))
+    # NYUv2: the crop changes the score of a non-constant error; --no_eval_crop drops it
+    depths = fake_nyu_test(tmp_path / "nyu_test", render, count=2)
+    given = dict(data="nyu", data_path=str(tmp_path), eval_only=True, preset="a", height=64, width=64,
+                 load_weights_folder=folder, out=str(tmp_path / "out_nyu"))
+    cropped = train.run_eval_only(train.make_config(given), torch.device("cpu"))
+    uncropped = train.run_eval_only(train.make_config({**given, "no_eval_crop": True}), torch.device("cpu"))
+    assert cropped["num_images"] == uncropped["num_images"] == len(depths)
+    assert cropped["abs_rel"] != uncropped["abs_rel"]
