@@ -808,5 +808,8 @@ def main(argv=None):
 
 if __name__ == "__main__":
     # python poses.py --data folder --data_path DIR --intrinsics FX FY CX CY --out OUT_DIR   (one video)
-    # python poses.py --data nyu|synthetic --data_path ROOT [--workers N] [--overwrite] [--evaluate] [--cpose DIR]
-    sys.exit(main())
+    # python poses.py --data nyu|synthetic|7scenes --data_path ROOT [--workers N] [--overwrite] [--evaluate]
+    try:
+        sys.exit(main())
+    except (FileNotFoundError, ValueError) as error:  # bad paths and inputs: one line naming the file and fix
+        sys.exit(f"poses.py: error: {error}")
