@@ -38,6 +38,7 @@ import torch.nn.functional as F
 
 SMALL_ANGLE = 1e-8  # below this |axis-angle| (rad^2) the Taylor series of Rodrigues is used
 DEPTH_EPS = 1e-7  # Monodepth2: guards the perspective division in `project`
+FILE_MODE = 0o644  # written files: readable by all, as open() would make them under the usual umask
 
 
 # ---------------------------------------------------------------------------
@@ -215,6 +216,7 @@ def atomic_write_text(path, text):
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
+        os.chmod(tmp, FILE_MODE)  # mkstemp creates 0600 files
         os.replace(tmp, path)
     except BaseException:
         os.unlink(tmp)
