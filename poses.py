@@ -178,10 +178,13 @@ def warp(img_s, depth_t, T_t_to_s, K, inv_K):
 # ---------------------------------------------------------------------------
 
 def rotation_error_deg(R_a, R_b):
-    """Geodesic angle between rotations, acos((trace(R_a^T R_b) - 1) / 2), (...,3,3) -> (...) degrees."""
+    """Geodesic angle between rotations, atan2(sin, cos) of R_a^T R_b, (...,3,3) -> (...) degrees.
+    (acos((trace - 1) / 2) alone cannot resolve angles below ~0.03 degrees in float32.)"""
     rel = R_a.transpose(-1, -2) @ R_b  # (...,3,3)
-    cos = ((rel.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
-    return torch.rad2deg(torch.acos(cos))
+    cos = (rel.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2  # (...)
+    axis = torch.stack([rel[..., 2, 1] - rel[..., 1, 2], rel[..., 0, 2] - rel[..., 2, 0],
+                        rel[..., 1, 0] - rel[..., 0, 1]], -1)  # (...,3) = 2 sin(theta) * unit axis
+    return torch.rad2deg(torch.atan2(axis.norm(dim=-1) / 2, cos))
 
 
 def translation_direction_error_deg(t_a, t_b):

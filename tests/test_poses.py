@@ -150,6 +150,12 @@ def test_warp_with_pure_translation_shifts_by_the_disparity():
     torch.testing.assert_close(out[..., :-2], img[..., 2:])
 
 
+def test_rotation_error_resolves_small_angles_in_float32():
+    aa = torch.tensor([[0.0, math.radians(0.01), 0.0]])
+    err = poses.rotation_error_deg(poses.axis_angle_to_matrix(aa), torch.eye(3)[None])
+    torch.testing.assert_close(err, torch.tensor([0.01]), rtol=1e-3, atol=0)
+
+
 def test_rotation_and_translation_direction_errors():
     aa = torch.tensor([[0.0, 0.0, math.radians(10)]], dtype=torch.float64)
     R = poses.axis_angle_to_matrix(aa)
