@@ -561,9 +561,14 @@ def write_synthetic_dataset(out, scenes, frames, height, width, seed, test_scene
     for i, name in enumerate(names):
         write_sequence(out / name, render_sequence([seed, i], frames, height, width))
     splits = make_splits(names, frames, test_scenes)
-    for split, lines in splits.items():
-        (out / f"{split}_files.txt").write_text("".join(f"{s} {f} {side}\n" for s, f, side in lines))
+    write_splits(out, splits)
     return splits
+
+
+def write_splits(out, splits):
+    """Write {split: [(scene, frame, side)]} as <out>/<split>_files.txt, one `scene frame side` a line."""
+    for split, lines in splits.items():
+        (Path(out) / f"{split}_files.txt").write_text("".join(f"{s} {f} {side}\n" for s, f, side in lines))
 
 
 def read_split(path):
@@ -911,8 +916,7 @@ def export_7scenes_sequences(root, scene, out, stride=1):
     for name, frames in names:
         for frame in range(1, frames - 1):
             splits["val" if frame % VAL_EVERY == VAL_OFFSET else "train"].append((name, frame, SIDE))
-    for split, lines in splits.items():
-        (out / f"{split}_files.txt").write_text("".join(f"{s} {f} {side}\n" for s, f, side in lines))
+    write_splits(out, splits)
     return splits
 
 
