@@ -508,7 +508,7 @@ def write_sequence(scene_dir, sequence):
         path = scene_dir / image_name(i)
         if not cv2.imwrite(str(path), rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
             raise OSError(f"could not write {path}")
-        depth_mm = np.clip(np.round(depth * DEPTH_PNG_SCALE), 0, UINT16_MAX).astype(np.uint16)
+        depth_mm = depth_to_png16(depth)
         cv2.imwrite(str(scene_dir / "depth" / f"{i:06d}.png"), depth_mm)
     fx, fy, cx, cy = sequence.K[0, 0], sequence.K[1, 1], sequence.K[0, 2], sequence.K[1, 2]
     (scene_dir / "intrinsics.txt").write_text(f"{fx:.6f} {fy:.6f} {cx:.6f} {cy:.6f}\n")
@@ -619,6 +619,11 @@ def read_image(path):
         raise OSError(f"image {path} is corrupt or truncated; re-create it (for synthetic data: "
                       f"`python data.py synthetic ... --overwrite`)")
     return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def depth_to_png16(depth):
+    """Depth (H,W) metres -> uint16 millimetres for a 16-bit PNG (clipped to the uint16 range)."""
+    return np.clip(np.round(depth * DEPTH_PNG_SCALE), 0, UINT16_MAX).astype(np.uint16)
 
 
 def read_depth_png(path):

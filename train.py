@@ -65,8 +65,6 @@ CHECKPOINT_PREFIX = "weights_"  # Monodepth2: <log_dir>/<model_name>/models/weig
 OPTIMIZER_FILE = "adam.pth"  # Monodepth2 name of the optimiser state
 TRAIN_STATE_FILE = "train_state.pth"  # ours: scheduler, epoch, step and RNG states for --resume
 PREVIEW_PERCENTILE = 95  # Monodepth2: colour map of disparity clipped at its 95th percentile
-MM_PER_M = 1000.0  # 16-bit PNG depth in millimetres (the dataset layout's depth/*.png)
-UINT16_MAX = 65535
 NUM_PLOTTED_DEPTHS = 4  # depth maps drawn per epoch in plots/depth_<epoch>.png
 
 
@@ -872,7 +870,7 @@ def run_predict(cfg, device):
         depth = depth_at(disp, rgb.shape[:2], cfg).cpu().numpy() * factor  # (H0,W0) metres
         stem = os.path.splitext(os.path.basename(path))[0]
         cv2.imwrite(os.path.join(cfg.out, f"{stem}_depth.png"),
-                    np.clip(depth * MM_PER_M, 0, UINT16_MAX).round().astype(np.uint16))
+                    data.depth_to_png16(depth))
         plt.imsave(os.path.join(cfg.out, f"{stem}_disp.jpeg"), 1 / depth, cmap="magma",
                    vmax=np.percentile(1 / depth, PREVIEW_PERCENTILE))
     print(f"wrote depth of {len(paths)} images to {cfg.out} (16-bit PNG, millimetres, scale {factor:.4f})")
