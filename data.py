@@ -1,7 +1,7 @@
 """Synthetic indoor sequences and the training-data reader of GasMono.
 
 Implements, for the paper (Zhao et al., "GasMono", ICCV 2023):
-  * DESIGN.md "Synthetic sequences" -- rendered rooms of different sizes (so the arbitrary
+  * synthetic sequences (README "Datasets") -- rendered rooms of different sizes (so the arbitrary
     per-sequence scale of COLMAP, Sec. 3.1, really differs), walls from strongly textured to almost
     textureless (the low-texture challenge, Sec. 1), boxes inside, and handheld trajectories of
     2-3 degrees rotation per frame (NYUv2 averages 2.28, Sec. 1), with GT depth, poses and intrinsics;
@@ -41,7 +41,7 @@ import torch
 
 import poses
 
-# --- rooms and boxes (DESIGN.md "Synthetic sequences"; ranges are this project's choice) ---
+# --- rooms and boxes (ranges are this project's choice) ---
 ROOM_SIZE_RANGE = (2.5, 8.0)  # room length and width (m): the per-sequence scale really differs
 ROOM_HEIGHT_RANGE = (2.5, 4.0)  # ceiling height (m)
 NUM_BOXES_RANGE = (2, 5)  # boxes per room, inclusive
@@ -55,7 +55,6 @@ CABINET_HEIGHT_RANGE = (1.2, 2.2)
 TEXELS_PER_METRE = 100  # 1 cm texels
 PLANE_AXES = ((1, 2), (0, 2), (0, 1))  # world axes (u, v) of a face whose normal is x, y, z; walls: v = up
 TEXTURED_KINDS = ("noise", "checker", "stripes")
-WALL_KINDS = ("plain", "posters") + TEXTURED_KINDS
 FLOOR_KINDS = ("planks", "checker", "noise")
 BOX_KINDS = ("plain",) + TEXTURED_KINDS
 DARK_COLOUR_RANGE = (0.05, 0.45)  # textured surfaces blend a dark and a light colour ...
@@ -79,7 +78,10 @@ CAMERA_HEIGHT_RANGE = (1.2, 1.6)  # handheld camera height (m)
 BOB_M = 0.02  # vertical hand bob amplitude (m)
 PATH_WOBBLE = 0.2  # relative radius modulation of the elliptic floor path
 PATH_SAMPLES = 2048  # samples of the floor path for arc-length parametrisation
-TRANSLATION_PER_FRAME_RANGE = (0.02, 0.05)  # mean camera speed (m per frame)
+# mean camera speed (m per frame), as in video kept at keyframes: at 2-5 cm per frame a 64x96 network saw under
+# 1 px of depth parallax between neighbours and learned nothing; 10-16 cm gives 2-7 px and learned faster than
+# 6-10 cm (measured on validation rooms)
+TRANSLATION_PER_FRAME_RANGE = (0.10, 0.16)
 SPEED_VARIATION = 0.3  # relative speed modulation along the path
 ROTATION_PER_FRAME_RANGE = (2.0, 3.0)  # mean degrees per frame; NYUv2 averages 2.28 (GasMono Sec. 1)
 PITCH_MEAN_DEG = -5.0  # looking roughly horizontally, slightly down
@@ -89,7 +91,7 @@ START_YAW_SPREAD_DEG = 30.0  # the first view looks towards the room centre, wit
 SIGNAL_PERIODS = (20.0, 80.0)  # periods (frames) of the smooth random signals driving the hand
 SIGNAL_COMPONENTS = 3
 RATE_CALIBRATION_STEPS = 3  # fixed-point steps scaling the yaw rate to the target mean rotation
-FOCAL_FRACTION = 0.8  # fx = fy = 0.8 W (NYUv2: fx = 0.81 W, DESIGN.md)
+FOCAL_FRACTION = 0.8  # fx = fy = 0.8 W (NYUv2: fx = 0.81 W, the authors' normalised K)
 MIP_LEVELS = 7  # texture pyramid levels for anti-aliasing (footprints up to 64 texels per pixel)
 MIN_INCIDENCE_COS = 0.05  # caps the footprint growth at grazing angles
 RAY_EPS = 1e-9  # replaces zero ray components in the slab test
@@ -240,8 +242,10 @@ def sample_boxes(rng, size):
 
 
 def surface_kinds(rng, num_boxes):
-    """Texture kind per face id: walls from plain to textured (at least one of each), plain ceiling."""
-    walls = ["plain", rng.choice(("posters",) + TEXTURED_KINDS)] + list(rng.choice(WALL_KINDS, 2))
+    """Texture kind per face id: one plain wall (the low-texture challenge), one textured or with posters, two
+    textured; plain ceiling. (With two random walls of any kind, half of the pixels were low-texture and a
+    network trained from scratch learned little from them, measured.)"""
+    walls = ["plain", rng.choice(("posters",) + TEXTURED_KINDS)] + list(rng.choice(TEXTURED_KINDS, 2))
     walls = [walls[i] for i in rng.permutation(4)]
     room = walls + [rng.choice(FLOOR_KINDS), "plain"]  # faces x-, x+, y-, y+, floor, ceiling
     boxes = [kind for kind in rng.choice(BOX_KINDS, num_boxes) for _ in range(6)]  # one kind per box
@@ -531,36 +535,43 @@ def prepare_output(out, overwrite):
     return out
 
 
-def make_splits(scene_names, frames, test_scenes):
-    """Split lines {train, val, test: [(scene, frame, side)]}: frames 1..F-2 (both neighbours exist);
-    the last `test_scenes` scenes are test only; val = frames f % VAL_EVERY == VAL_OFFSET of the others."""
+def make_splits(scene_names, frames, test_scenes, val_scenes=0):
+    """Split lines {train, val, test: [(scene, frame, side)]}: frames 1..F-2 (both neighbours exist).
+    The last `test_scenes` scenes are test only, the `val_scenes` before them validation only (rooms the
+    network never trains on, so that validation measures depth, not memorisation); with val_scenes = 0 the
+    val split is the frames f % VAL_EVERY == VAL_OFFSET of the training scenes (Monodepth2's style)."""
     splits = {name: [] for name in SPLIT_NAMES}
+    first_test, first_val = len(scene_names) - test_scenes, len(scene_names) - test_scenes - val_scenes
     for index, scene in enumerate(scene_names):
         for frame in range(1, frames - 1):
-            if index >= len(scene_names) - test_scenes:
-                splits["test"].append((scene, frame, SIDE))
+            if index >= first_test:
+                split = "test"
+            elif index >= first_val or (val_scenes == 0 and frame % VAL_EVERY == VAL_OFFSET):
+                split = "val"
             else:
-                splits["val" if frame % VAL_EVERY == VAL_OFFSET else "train"].append((scene, frame, SIDE))
+                split = "train"
+            splits[split].append((scene, frame, SIDE))
     return splits
 
 
-def write_synthetic_dataset(out, scenes, frames, height, width, seed, test_scenes=None, overwrite=False):
+def write_synthetic_dataset(out, scenes, frames, height, width, seed, test_scenes=None, overwrite=False,
+                            val_scenes=0):
     """Render `scenes` sequences of `frames` frames into `out` with split files -> {split: lines}.
     Scene i is rendered from seed [seed, i]; test_scenes defaults to round(TEST_FRACTION scenes),
-    at least 1 (0 for a single scene)."""
+    at least 1 (0 for a single scene); `val_scenes` rooms before them are validation only (make_splits)."""
     if scenes < 1 or frames < 3:
         raise ValueError(f"need scenes >= 1 and frames >= 3 (every split frame needs neighbours -1 and +1), "
                          f"got scenes={scenes}, frames={frames}")
     if test_scenes is None:
         test_scenes = max(1, round(TEST_FRACTION * scenes)) if scenes > 1 else 0
-    if not 0 <= test_scenes < scenes:
-        raise ValueError(f"test_scenes={test_scenes} must be in [0, scenes-1={scenes - 1}] "
-                         f"so that at least one scene is left for training")
+    if not 0 <= test_scenes < scenes or not 0 <= val_scenes < scenes - test_scenes:
+        raise ValueError(f"test_scenes={test_scenes} and val_scenes={val_scenes} must leave at least one scene "
+                         f"of the {scenes} for training")
     out = prepare_output(out, overwrite)
     names = [f"scene_{i:03d}" for i in range(scenes)]
     for i, name in enumerate(names):
         write_sequence(out / name, render_sequence([seed, i], frames, height, width))
-    splits = make_splits(names, frames, test_scenes)
+    splits = make_splits(names, frames, test_scenes, val_scenes)
     write_splits(out, splits)
     return splits
 
@@ -592,7 +603,7 @@ def read_split(path):
 # Reading the dataset
 # ---------------------------------------------------------------------------
 
-def read_intrinsics_txt(scene_dir, image_size):
+def scene_K_from_txt(scene_dir, image_size):
     """Synthetic (and exported 7-Scenes) intrinsics: <scene>/intrinsics.txt `fx fy cx cy` in stored pixels
     -> K (3,3). `image_size` is unused: the file is already in stored pixels."""
     fx, fy, cx, cy = poses.read_intrinsics_txt(str(Path(scene_dir) / "intrinsics.txt"))
@@ -660,7 +671,7 @@ class MonoDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, root, split_lines, height, width, frame_ids=(0, -1, 1), coarse_pose_dir=None,
-                 is_train=False, intrinsics_fn=read_intrinsics_txt, aug_generator=None):
+                 is_train=False, intrinsics_fn=scene_K_from_txt, aug_generator=None):
         if frame_ids[0] != 0:
             raise ValueError(f"frame_ids must start with the target frame 0, got {frame_ids}")
         self.root, self.lines, self.height, self.width = Path(root), list(split_lines), height, width
@@ -701,6 +712,13 @@ class MonoDataset(torch.utils.data.Dataset):
         E = torch.from_numpy(np.stack([table[image_name(frame + i)] for i in self.frame_ids]))  # (F,4,4)
         return poses.relative_pose(E[:1].expand(len(E) - 1, 4, 4), E[1:]).float()  # (F-1,4,4)
 
+    def intrinsics(self, scene, stored_size):
+        """K (4,4) in pixels at the network size of a scene whose frames are stored at (H0, W0)."""
+        K = np.eye(4)
+        K[:3, :3] = scale_intrinsics(self.intrinsics_fn(self.root / scene, stored_size),
+                                     self.width / stored_size[1], self.height / stored_size[0])
+        return K
+
     def __getitem__(self, index):
         scene, frame, _ = self.lines[index]
         frames = [read_image(self.root / scene / image_name(frame + i)) for i in self.frame_ids]  # (H0,W0,3) each
@@ -710,9 +728,7 @@ class MonoDataset(torch.utils.data.Dataset):
         images = torch.from_numpy(resized).permute(0, 3, 1, 2).float() / 255  # (F,3,H,W)
         if self.is_train:
             images = color_jitter(images, self.aug_generator)
-        K = np.eye(4)
-        K[:3, :3] = scale_intrinsics(self.intrinsics_fn(self.root / scene, (h0, w0)),
-                                     self.width / w0, self.height / h0)
+        K = self.intrinsics(scene, (h0, w0))
         sample = {"images": images, "K": torch.from_numpy(K).float(),
                   "inv_K": torch.from_numpy(np.linalg.inv(K)).float(), "scene": scene, "frame": frame}
         if self.gt_poses[scene] is not None:
@@ -739,7 +755,7 @@ SEVEN_SCENES_TEST_EVERY = 10  # test frames: the first of every 10 (SC-Depthv2, 
 MAT_EXTRA = "pip install h5py scipy"  # the optional packages that read NYUv2's official .mat files
 
 
-def nyu_intrinsics(scene_dir, image_size):
+def scene_K_nyu(scene_dir, image_size):
     """NYUv2 raw frames: the authors' normalised K times the stored size (H0, W0) -> K (3,3) in pixels."""
     fx, fy, cx, cy = poses.nyu_intrinsics(image_size[1], image_size[0])
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
@@ -996,6 +1012,8 @@ def main(argv=None):
     synth.add_argument("--width", type=int, default=320)
     synth.add_argument("--seed", type=int, default=0)
     synth.add_argument("--test_scenes", type=int, default=None, help="held-out scenes (default 20%%)")
+    synth.add_argument("--val_scenes", type=int, default=0, help="validation-only scenes before the test ones "
+                                                                 "(0: val frames of the training scenes)")
     synth.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
     stats = commands.add_parser("stats", help="print renderer statistics of a dataset folder")
     stats.add_argument("--data_path", required=True)
@@ -1013,7 +1031,7 @@ def main(argv=None):
     if args.command == "synthetic":
         start = time.perf_counter()
         splits = write_synthetic_dataset(args.out, args.scenes, args.frames, args.height, args.width,
-                                         args.seed, args.test_scenes, args.overwrite)
+                                         args.seed, args.test_scenes, args.overwrite, args.val_scenes)
         counts = ", ".join(f"{k} {len(v)}" for k, v in splits.items())
         print(f"wrote {args.scenes} scenes x {args.frames} frames ({args.height}x{args.width}) to {args.out} "
               f"in {time.perf_counter() - start:.1f} s; split lines: {counts}")

@@ -69,7 +69,7 @@ TORCHVISION_CLASSIFIER_PREFIX = "fc."  # torchvision resnet18's ImageNet classif
 METADATA_KEYS = ("height", "width", "use_stereo")  # Monodepth2 stores these in encoder.pth
 FOLDER_NAMES = ("encoder", "depth", "trans_encoder", "trans", "pose_encoder", "pose")  # GasMono model folder
 
-MPVIT_SIZES = {  # MPViT (Lee et al. 2022) model variants, as DESIGN.md lists them
+MPVIT_SIZES = {  # MPViT (Lee et al. 2022) model variants: the published sizes
     "tiny": {"layers": (1, 2, 4, 1), "dims": (64, 96, 176, 216), "mlp_ratio": 2},
     "xsmall": {"layers": (1, 2, 4, 1), "dims": (64, 128, 192, 256), "mlp_ratio": 4},
     "small": {"layers": (1, 3, 6, 3), "dims": (64, 128, 216, 288), "mlp_ratio": 4},

@@ -32,12 +32,12 @@ import time
 import warnings
 
 import numpy as np
-import pycolmap
 import torch
 import torch.nn.functional as F
 
 SMALL_ANGLE = 1e-8  # below this |axis-angle| (rad^2) the Taylor series of Rodrigues is used
 DEPTH_EPS = 1e-7  # Monodepth2: guards the perspective division in `project`
+QUATERNION_NORM_RANGE = (0.5, 2.0)  # ours: a stored unit quaternion far outside this is corrupt, not rounding
 FILE_MODE = 0o644  # written files: readable by all, as open() would make them under the usual umask
 
 
@@ -118,6 +118,12 @@ def invert_pose(T):
 def compose(A, B):
     """A (x) B: apply B first, then A. (...,4,4) x (...,4,4) -> (...,4,4)."""
     return A @ B
+
+
+def camera_centres(E):
+    """Camera centres c = -R^T t of cam_from_world poses, (N,4,4) NumPy -> (N,3) in world units."""
+    E = np.asarray(E)
+    return -np.einsum("nji,nj->ni", E[:, :3, :3], E[:, :3, 3])
 
 
 def relative_pose(E_t, E_s):
@@ -238,7 +244,8 @@ def write_poses_txt(path, poses):
 
 
 def read_poses_txt(path):
-    """Load a poses.txt written by `write_poses_txt` -> {image name: (4,4) float64 cam_from_world}."""
+    """Load a poses.txt written by `write_poses_txt` -> {image name: (4,4) float64 cam_from_world}.
+    Every line is checked: 8 fields, finite numbers, a quaternion of non-zero norm (then normalised)."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"pose file {path} does not exist; run `python poses.py` to create it")
     poses = {}
@@ -249,9 +256,17 @@ def read_poses_txt(path):
             fields = line.split()
             if len(fields) != 8:
                 raise ValueError(f"{path}:{number}: expected `name qw qx qy qz tx ty tz`, got {line.strip()!r}")
+            try:
+                values = np.array([float(v) for v in fields[1:]])  # (7,) qw qx qy qz tx ty tz
+            except ValueError:
+                values = np.array([np.nan])
+            q_norm = np.linalg.norm(values[:4])
+            if not np.isfinite(values).all() or not QUATERNION_NORM_RANGE[0] < q_norm < QUATERNION_NORM_RANGE[1]:
+                raise ValueError(f"{path}:{number}: not a pose (finite numbers and a unit quaternion needed), got "
+                                 f"{line.strip()!r}; delete the file's summary.json to recompute it with poses.py")
             T = np.eye(4)
-            T[:3, :3] = quaternion_to_matrix([float(v) for v in fields[1:5]])
-            T[:3, 3] = [float(v) for v in fields[5:8]]
+            T[:3, :3] = quaternion_to_matrix(values[:4] / q_norm)
+            T[:3, 3] = values[4:]
             poses[fields[0]] = T
     return poses
 
@@ -275,7 +290,7 @@ POSES_NAME = "poses.txt"
 SUMMARY_NAME = "summary.json"
 WORKDIR_NAME = "colmap_work"  # COLMAP database + sparse model, removed after the run unless keep_workdir
 MIN_FRAMES = 3  # frame ids -1, 0, +1 need three frames (also GLOMAP's default min_model_size)
-MIN_REGISTERED_FRACTION = 0.7  # issue 3: a sequence with fewer registered frames is excluded (paper Sec. 4.1)
+MIN_REGISTERED_FRACTION = 0.7  # ours: a sequence with fewer registered frames is excluded (paper Sec. 4.1)
 MIN_FRAME_POINTS = 50  # measured (README): frames seeing fewer triangulated points had rotation errors up to 40 deg
 NYU_INTRINSICS = (0.81, 1.08, 0.51, 0.53)  # authors' release: fx/W, fy/H, cx/W, cy/H of the raw NYUv2 frames
 MAPPERS = ("global", "incremental")  # GLOMAP (pycolmap.global_mapping) or COLMAP's incremental mapper
@@ -306,6 +321,15 @@ class ColmapFailure(RuntimeError):
         self.summary = summary
 
 
+def import_pycolmap():
+    """pycolmap, imported on first use: the geometry above needs torch alone, so it copies out without COLMAP."""
+    try:
+        import pycolmap
+    except ImportError as error:
+        raise ImportError("the COLMAP functions of poses.py need pycolmap: pip install pycolmap==4.2.1") from error
+    return pycolmap
+
+
 def list_frames(folder):
     """Sorted names of a sequence's frames: the jpg/png files directly in `folder` (not in sub-folders)."""
     if not os.path.isdir(folder):
@@ -333,6 +357,7 @@ def nyu_intrinsics(width, height):
 
 def image_size(path):
     """(width, height) of an image file, read with COLMAP's own reader."""
+    pycolmap = import_pycolmap()
     bitmap = pycolmap.Bitmap.read(path, False)
     if bitmap is None:
         raise ValueError(f"cannot read image {path}; replace or delete the file")
@@ -344,6 +369,7 @@ def extract_and_match(database, image_dir, names, intrinsics, options):
 
     `intrinsics` (fx, fy, cx, cy) are in pixels with pixel centres at integers, as everywhere in this project.
     """
+    pycolmap = import_pycolmap()
     fx, fy, cx, cy = intrinsics
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "PINHOLE"
@@ -364,6 +390,7 @@ def extract_and_match(database, image_dir, names, intrinsics, options):
 
 def global_options(options):
     """GLOMAP options with the known camera held fixed (no focal, principal-point or distortion refinement)."""
+    pycolmap = import_pycolmap()
     pipeline = pycolmap.GlobalPipelineOptions()
     pipeline.num_threads = options.num_threads
     pipeline.random_seed = COLMAP_SEED
@@ -378,6 +405,7 @@ def global_options(options):
 
 def incremental_options(options):
     """Incremental-mapper options with the known camera held fixed."""
+    pycolmap = import_pycolmap()
     pipeline = pycolmap.IncrementalPipelineOptions()
     pipeline.num_threads = options.num_threads
     pipeline.random_seed = COLMAP_SEED
@@ -389,6 +417,7 @@ def incremental_options(options):
 
 def map_sequence(database, image_dir, sparse_dir, options):
     """Run the chosen mapper on a matched database -> its largest model, or None when COLMAP built none."""
+    pycolmap = import_pycolmap()
     os.makedirs(sparse_dir, exist_ok=True)
     if options.mapper == "global":
         models = pycolmap.global_mapping(database, image_dir, sparse_dir, global_options(options))
@@ -415,6 +444,7 @@ def reconstruction_poses(reconstruction, min_points):
 
 def failure_reason(database, model, registered, frames, options):
     """Why a sequence is excluded, with the counts that explain it."""
+    pycolmap = import_pycolmap()
     with pycolmap.Database.open(database) as db:
         with_features = sum(db.num_keypoints_for_image(image.image_id) > 0 for image in db.read_all_images())
         pairs = len(db.read_two_view_geometries()[0])
@@ -426,17 +456,34 @@ def failure_reason(database, model, registered, frames, options):
             f"{model.num_reg_images()}; {counts}): too little texture?")
 
 
+def point_depths(reconstruction, names):
+    """Depths z (COLMAP units) of every triangulated point seen by the images `names`, in each image's
+    camera: x_cam = R X + t -> (N,). Their median fixes the sequence's scale for training (`scale_to_depth`)."""
+    depths = []
+    for image in reconstruction.images.values():
+        if image.name not in names:
+            continue
+        ids = [p.point3D_id for p in image.points2D if p.has_point3D()]
+        xyz = np.array([reconstruction.points3D[i].xyz for i in ids]).reshape(-1, 3)  # (P,3) world
+        E = image.cam_from_world().matrix()  # (3,4)
+        depths.append(xyz @ E[2, :3] + E[2, 3])  # (P,)
+    return np.concatenate(depths) if depths else np.zeros(0)
+
+
 def sfm(image_dir, names, intrinsics, workdir, options):
-    """Extraction, matching and mapping in `workdir` -> (poses, mean reprojection error px, failure reason)."""
+    """Extraction, matching and mapping in `workdir` -> (poses, mean reprojection error px, median depth of the
+    triangulated points in the posed frames (COLMAP units), failure reason)."""
     database = os.path.join(workdir, "database.db")
     extract_and_match(database, image_dir, names, intrinsics, options)
     model = map_sequence(database, image_dir, os.path.join(workdir, "sparse"), options)
     poses = reconstruction_poses(model, options.min_frame_points) if model is not None else {}
     error = model.compute_mean_reprojection_error() if model is not None else None
+    depths = point_depths(model, poses) if poses else np.zeros(0)
+    median_depth = float(np.median(depths)) if len(depths) else None
     reason = None
     if len(poses) < options.min_registered_fraction * len(names):
         reason = failure_reason(database, model, len(poses), len(names), options)
-    return poses, error, reason
+    return poses, error, median_depth, reason
 
 
 def run_colmap(image_dir, intrinsics, workdir, options=None):
@@ -446,11 +493,12 @@ def run_colmap(image_dir, intrinsics, workdir, options=None):
     database and model and is removed afterwards unless options.keep_workdir. Raises ColmapFailure, carrying
     the excluded-sequence summary, for fewer than MIN_FRAMES frames or too few registered frames.
     """
+    pycolmap = import_pycolmap()
     options = options or ColmapOptions()
     names = list_frames(image_dir)
     summary = {"image_dir": os.path.abspath(image_dir), "registered": False, "frames": len(names),
                "frames_registered": 0, "mapper": options.mapper, "seconds": 0.0,
-               "mean_reprojection_error": None, "intrinsics": [float(v) for v in intrinsics],
+               "mean_reprojection_error": None, "median_point_depth": None, "intrinsics": [float(v) for v in intrinsics],
                "colmap": pycolmap.__version__, "options": dataclasses.asdict(options)}
     if len(names) < MIN_FRAMES:
         raise ColmapFailure({**summary, "reason": f"{len(names)} frames (jpg/png) in {image_dir}, need {MIN_FRAMES}"})
@@ -459,12 +507,12 @@ def run_colmap(image_dir, intrinsics, workdir, options=None):
     shutil.rmtree(workdir, ignore_errors=True)
     os.makedirs(workdir)
     try:
-        poses, error, reason = sfm(image_dir, names, intrinsics, workdir, options)
+        poses, error, median_depth, reason = sfm(image_dir, names, intrinsics, workdir, options)
     finally:
         if not options.keep_workdir:
             shutil.rmtree(workdir, ignore_errors=True)
     summary.update(registered=reason is None, frames_registered=len(poses), seconds=time.time() - start,
-                   mean_reprojection_error=error)
+                   mean_reprojection_error=error, median_point_depth=median_depth)
     if reason is not None:
         raise ColmapFailure({**summary, "reason": reason})
     return poses, summary

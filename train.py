@@ -37,11 +37,12 @@ import warnings
 from typing import NamedTuple
 
 import cv2
-import matplotlib
+import matplotlib.image
 import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
+from matplotlib.figure import Figure  # drawn and saved without pyplot: no global backend is chosen
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 
@@ -50,14 +51,12 @@ import gasmono
 import losses
 import poses
 
-matplotlib.use("Agg")  # plots are files; no display on training machines
-import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
 
 SIZE_MULTIPLE = 32  # Monodepth2: the encoders downsample by 2^5
 NUM_SCALES = 4  # decoder outputs, scales 0-3 (Sec. 3.2.1)
 MIN_SIZE = 64  # the 1/32 feature map must exceed the decoders' reflection padding of 1
-DATASET_INTRINSICS = {"synthetic": data.read_intrinsics_txt, "nyu": data.nyu_intrinsics,  # MonoDataset intrinsics_fn
-                      "7scenes": data.read_intrinsics_txt}  # 7-Scenes: sequences exported by `python data.py 7scenes`
+DATASET_INTRINSICS = {"synthetic": data.scene_K_from_txt, "nyu": data.scene_K_nyu,  # MonoDataset intrinsics_fn
+                      "7scenes": data.scene_K_from_txt}  # 7-Scenes: sequences exported by `python data.py 7scenes`
 EVAL_ONLY_DATA = ("scannet",)  # zero-shot test sets (Sec. 4.1): no training split
 SCENE_CHOICES = ("all",) + data.SEVEN_SCENES  # --scene of --data 7scenes
 NYU_TEST_DIR = "nyu_test"  # default --test_path under --data_path: `python data.py nyu_test --out` writes it
@@ -66,6 +65,7 @@ OPTIMIZER_FILE = "adam.pth"  # Monodepth2 name of the optimiser state
 TRAIN_STATE_FILE = "train_state.pth"  # ours: scheduler, epoch, step and RNG states for --resume
 PREVIEW_PERCENTILE = 95  # Monodepth2: colour map of disparity clipped at its 95th percentile
 NUM_PLOTTED_DEPTHS = 4  # depth maps drawn per epoch in plots/depth_<epoch>.png
+MIN_PARALLAX_PX = 1.0  # measured: below ~1 px of parallax between target and sources nothing was learned
 
 
 # ---------------------------------------------------------------------------
@@ -166,15 +166,17 @@ class Config:
                             type=str, choices=tuple(gasmono.DEPTH_NETS))
     mpvit: str = option("mpvit_small", "MPViT size of the presets that use MPViT (paper: mpvit_small)",
                         choices=tuple(n for n in gasmono.DEPTH_NETS if n.startswith("mpvit")))
-    coarse_baseline: float = option(0.0, "rescale each sequence's coarse translations so that the median "
-                                         "baseline between consecutive frames is this many metres (0: COLMAP's "
-                                         "own arbitrary units, as the paper)")
+    coarse_depth: float = option(None, "rescale each sequence's coarse translations so that the median depth "
+                                       "of its COLMAP points is this many metres: every sequence's arbitrary "
+                                       "COLMAP scale lands inside the depth range (default: sqrt(min_depth "
+                                       "max_depth); 0: COLMAP's own units, as the paper)", type=float)
     # optimisation
     batch_size: int = option(12, "batch size (Sec. 4.1); under torchrun split over the processes")
     learning_rate: float = option(1e-4, "AdamW learning rate (Monodepth2's default)")
     weight_decay: float = option(0.01, "AdamW weight decay (PyTorch's default)")
     lr_gamma: float = option(0.9, "learning rate multiplied by this after every epoch (authors' ExponentialLR)")
     num_epochs: int = option(40, "epochs (Sec. 4.1: 40 on NYUv2)")
+    max_steps: int = option(0, "stop after this many batches, ending that epoch early (0: no limit)")
     beta: float = option(losses.BETA, "beta of Eq. 8: weight of the Optim_R reconstruction")
     disparity_smoothness: float = option(losses.LAMBDA_SMOOTH, "lambda of Eq. 8: smoothness weight")
     isd_weight: float = option(losses.MU_ISD, "mu of Eq. 8: ISD weight")
@@ -187,6 +189,7 @@ class Config:
     device: str = option("auto", "device", choices=("auto", "cpu", "cuda"))
     seed: int = option(0, "random seed (initialisation, data order, augmentation)")
     num_workers: int = option(4, "data loader worker processes")
+    colmap_workers: int = option(2, "--data synthetic: sequences COLMAP registers in parallel processes")
     threads: int = option(0, "torch CPU threads (0: PyTorch's default, one per core; on a shared machine 1 is "
                              "often faster)")
     # logging and weights
@@ -216,10 +219,6 @@ class Config:
                                        "authors' script, which skips its crop by a bug)")
 
 
-# COLMAP's units came out ~10x the metric scale on the synthetic rooms (measured): with s = 1 the consistent depth
-# lay beyond max_depth. A nominal 1 cm step puts it at ~0.3x metric (the renderer moves 2-5 cm per frame), near
-# the depth network's initial ~0.2 m; with 2 cm the short default run collapsed to max_depth (measured).
-SYNTHETIC_BASELINE = 0.01  # metres per frame
 DATASET_OVERRIDES = {
     "nyu": {},  # the paper's settings are Config's own defaults
     "7scenes": {},  # fine-tuning from NYUv2 weights at the paper's settings
@@ -228,12 +227,12 @@ DATASET_OVERRIDES = {
     # workers (decoding small jpgs is cheap) and one torch thread (on 2 cores shared with other work, two
     # OpenMP threads made a step up to 10x slower, measured; on an idle machine --threads 2 is faster).
     "synthetic": dict(data_path=os.path.join("data", "synthetic"), height=64, width=96, mpvit="mpvit_tiny",
-                      batch_size=4, num_epochs=3, num_workers=0, threads=1,
-                      coarse_baseline=SYNTHETIC_BASELINE),
+                      batch_size=4, num_epochs=3, num_workers=0, threads=1),
 }
-# data.write_synthetic_dataset arguments of the default dataset: 4 training and 2 held-out test rooms. With 40
-# frames COLMAP registered 3 of the 4 training rooms (scene_000 at 50% is excluded); with 30 frames fewer.
-SYNTHETIC_RENDER = dict(scenes=6, frames=40, height=192, width=256, seed=0, test_scenes=2)
+# data.write_synthetic_dataset arguments of the default dataset: 32 training rooms (COLMAP excludes the ones it
+# cannot register), 8 validation rooms and 16 held-out test rooms (rooms differ a lot: 8 gave noisy scores,
+# measured), stored at twice the network size (COLMAP is more accurate there and costs ~0.12 CPU-s per frame).
+SYNTHETIC_RENDER = dict(scenes=56, frames=24, height=128, width=192, seed=0, test_scenes=16, val_scenes=8)
 MODEL_FIELDS = ("preset", "depth_net", "mpvit", "height", "width", "min_depth", "max_depth", "frame_ids",
                 "scales")  # from a weights folder's config.json (evaluation, prediction), checked by --resume
 
@@ -279,6 +278,8 @@ def make_config(given=None, weights_config=None):
         cfg.depth_net = cfg.mpvit if preset.mpvit else "resnet18"
     if cfg.model_name is None:
         cfg.model_name = f"{cfg.data}_{cfg.preset}"
+    if cfg.coarse_depth is None:
+        cfg.coarse_depth = math.sqrt(cfg.min_depth * cfg.max_depth)
     validate(cfg)
     return cfg
 
@@ -294,9 +295,15 @@ def validate(cfg):
         raise ConfigError(f"--frame_ids {cfg.frame_ids}: give the target 0 first, then distinct sources, e.g. 0 -1 1")
     if not cfg.scales or not set(cfg.scales) <= set(range(NUM_SCALES)):
         raise ConfigError(f"--scales {cfg.scales}: choose among 0 1 2 3")
+    if not (math.isfinite(cfg.learning_rate) and cfg.learning_rate > 0):
+        raise ConfigError(f"--learning_rate {cfg.learning_rate}: give a positive finite number, e.g. 1e-4")
+    if not 0 < cfg.lr_gamma <= 1:
+        raise ConfigError(f"--lr_gamma {cfg.lr_gamma}: give a factor in (0, 1], e.g. 0.9 (1: constant)")
     if not 0 < cfg.min_depth < cfg.max_depth:
         raise ConfigError(f"--min_depth {cfg.min_depth} / --max_depth {cfg.max_depth}: need 0 < min < max")
-    for name in ("batch_size", "num_epochs", "isd_iters", "max_nonfinite"):
+    if cfg.max_steps < 0:
+        raise ConfigError(f"--max_steps {cfg.max_steps}: give 0 (no limit) or a number of batches")
+    for name in ("batch_size", "num_epochs", "isd_iters", "max_nonfinite", "colmap_workers"):
         if getattr(cfg, name) < 1:
             raise ConfigError(f"--{name} must be at least 1")
     if cfg.data == "nyu" and not cfg.data_path:
@@ -432,7 +439,7 @@ def seed_everything(seed):
 
 
 # ---------------------------------------------------------------------------
-# One training step (DESIGN.md "One training step")
+# One training step (README "The method, and where each part lives")
 # ---------------------------------------------------------------------------
 
 class Pairs(NamedTuple):
@@ -610,10 +617,28 @@ def coarse_pose_dir(cfg):
 
 
 def render_if_missing(cfg):
-    """--data synthetic: render the default dataset (SYNTHETIC_RENDER) when data_path holds none."""
-    if cfg.data == "synthetic" and not os.path.isfile(os.path.join(cfg.data_path, "train_files.txt")):
-        print(f"rendering synthetic sequences into {cfg.data_path}", flush=True)
-        data.write_synthetic_dataset(cfg.data_path, **SYNTHETIC_RENDER)
+    """--data synthetic at the default data_path: render the default dataset (SYNTHETIC_RENDER) when it is not
+    there, into a temporary folder renamed when complete (a killed render leaves no half dataset). Any other
+    data_path must already hold a dataset: a mistyped path is an error, never a new render."""
+    if cfg.data != "synthetic" or os.path.isfile(os.path.join(cfg.data_path, "train_files.txt")):
+        return
+    default = DATASET_OVERRIDES["synthetic"]["data_path"]
+    if os.path.normpath(cfg.data_path) != os.path.normpath(default):
+        raise ConfigError(f"--data_path {cfg.data_path} holds no dataset (no train_files.txt): render one with "
+                          f"`python data.py synthetic --out {cfg.data_path}`, or leave --data_path out for the "
+                          f"default {default}")
+    if os.path.exists(cfg.data_path) and os.listdir(cfg.data_path):
+        raise ConfigError(f"{cfg.data_path} exists but holds no train_files.txt: move it aside (or delete it) and "
+                          f"rerun to render the default dataset there")
+    tmp = f"{os.path.normpath(cfg.data_path)}.tmp_{os.getpid()}"
+    print(f"rendering synthetic sequences into {cfg.data_path}", flush=True)
+    start = time.time()
+    shutil.rmtree(tmp, ignore_errors=True)
+    data.write_synthetic_dataset(tmp, **SYNTHETIC_RENDER)
+    if os.path.isdir(cfg.data_path):
+        os.rmdir(cfg.data_path)  # empty, checked above
+    os.rename(tmp, cfg.data_path)
+    print(f"rendered {SYNTHETIC_RENDER['scenes']} rooms in {time.time() - start:.0f} s", flush=True)
 
 
 def prepare_data(cfg, preset):
@@ -633,26 +658,56 @@ def prepare_data(cfg, preset):
         raise ConfigError(f"no coarse poses for {len(missing)} of {len(scenes)} training scenes in "
                           f"{coarse_pose_dir(cfg)}: run `python poses.py --data {cfg.data} --data_path "
                           f"{cfg.data_path}` first")
-    if missing:  # the training scenes only: test scenes need no poses
-        print(f"running COLMAP on {len(missing)} synthetic training sequences", flush=True)
-        summaries = []
-        for scene in missing:
-            summaries.append(poses.process_scene((cfg.data, cfg.data_path, scene, poses.ColmapOptions(), False)))
-            print(f"  {scene}: {summaries[-1]['frames_registered']}/{summaries[-1]['frames']} frames registered "
-                  f"in {summaries[-1]['seconds']:.1f} s", flush=True)
-        print(poses.format_report(summaries), flush=True)
+    if missing:  # the training scenes only: validation and test scenes need no poses
+        print(f"running COLMAP on {len(missing)} synthetic training sequences ({cfg.colmap_workers} in parallel; "
+              f"cached in {coarse_pose_dir(cfg)})", flush=True)
+        options = poses.ColmapOptions(num_threads=max(1, (os.cpu_count() or 1) // cfg.colmap_workers))
+        jobs = [(cfg.data, cfg.data_path, scene, options, False) for scene in missing]
+        summaries = list(poses.map_jobs(jobs, cfg.colmap_workers))
+        print(poses.format_report(sorted(summaries, key=lambda summary: summary["scene"])), flush=True)
 
 
 def coarse_scales(cfg, scenes):
-    """Per-scene factors k bringing the median baseline |c_{i+1} - c_i| of consecutive registered coarse
-    camera centres (c = -R^T t) to cfg.coarse_baseline metres; {} (no rescaling) when that is 0."""
+    """Per-scene factors k = coarse_depth / (median depth of the scene's COLMAP points), so that the depth
+    consistent with k t_cp has the same median, cfg.coarse_depth metres, inside (min_depth, max_depth) on every
+    sequence whatever COLMAP's units; {} (no rescaling) when coarse_depth is 0."""
     factors = {}
-    for scene in scenes if cfg.coarse_baseline else ():
-        table = poses.read_poses_txt(os.path.join(coarse_pose_dir(cfg), scene, poses.POSES_NAME))
-        E = np.stack([table[name] for name in sorted(table)])  # (F,4,4) cam_from_world
-        centres = -np.einsum("fji,fj->fi", E[:, :3, :3], E[:, :3, 3])  # (F,3)
-        factors[scene] = cfg.coarse_baseline / float(np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1)))
+    for scene in scenes if cfg.coarse_depth else ():
+        folder = os.path.join(coarse_pose_dir(cfg), scene)
+        depth = (poses.read_summary(folder) or {}).get("median_point_depth")
+        if not depth or not math.isfinite(depth) or depth <= 0:
+            raise ConfigError(f"{os.path.join(folder, poses.SUMMARY_NAME)} has no median_point_depth (an older "
+                              f"poses.py wrote it): rerun `python poses.py --data {cfg.data} --data_path "
+                              f"{cfg.data_path} --overwrite`, or pass --coarse_depth 0 for COLMAP's raw units")
+        factors[scene] = cfg.coarse_depth / depth
     return factors
+
+
+def parallax_px(cfg, scene, factor, fx):
+    """Median image motion that depth explains between the target and its farthest source, in pixels at the
+    network size: fx * (baseline between frames max|frame id| apart) / (median point depth), coarse poses."""
+    table = poses.read_poses_txt(os.path.join(coarse_pose_dir(cfg), scene, poses.POSES_NAME))
+    centres = poses.camera_centres(np.stack([table[name] for name in sorted(table)]))  # (F,3)
+    stride = max(abs(i) for i in cfg.frame_ids)
+    if len(centres) <= stride:
+        return 0.0
+    baseline = np.median(np.linalg.norm(centres[stride:] - centres[:-stride], axis=1))  # COLMAP units
+    return float(fx * baseline * factor / cfg.coarse_depth)
+
+
+def warn_low_parallax(cfg, dataset, factors):
+    """A warning per sequence whose frames move too little for the photometric loss to tell depths apart."""
+    first = {}
+    for scene, frame, _ in dataset.lines:
+        first.setdefault(scene, frame)
+    for scene, frame in first.items():
+        stored = data.read_image(os.path.join(cfg.data_path, scene, data.image_name(frame))).shape[:2]  # (H0,W0)
+        fx = dataset.intrinsics(scene, stored)[0, 0]  # pixels at the network size
+        motion = parallax_px(cfg, scene, factors[scene], fx)
+        if motion < MIN_PARALLAX_PX:
+            warnings.warn(f"{scene}: the camera moves {motion:.2f} px of depth parallax between frames "
+                          f"{cfg.frame_ids} at {cfg.width}x{cfg.height} (under {MIN_PARALLAX_PX} px a static or "
+                          f"slow camera teaches no depth): use a larger --frame_ids stride or larger images")
 
 
 class RescaledCoarsePoses(torch.utils.data.Dataset):
@@ -687,7 +742,7 @@ def registered_lines(cfg, lines):
 
 def training_set(cfg, preset):
     """The training MonoDataset: split lines whose neighbours exist (data.drop_unusable) and, when the preset
-    uses coarse poses, whose frames COLMAP all registered, their translations rescaled by --coarse_baseline."""
+    uses coarse poses, whose frames COLMAP all registered, their translations rescaled by --coarse_depth."""
     path = os.path.join(cfg.data_path, "train_files.txt")
     lines, _ = data.drop_unusable(cfg.data_path, data.read_split(path), cfg.frame_ids)
     if preset.uses_coarse:
@@ -701,6 +756,8 @@ def training_set(cfg, preset):
                                coarse_pose_dir=coarse_pose_dir(cfg) if preset.uses_coarse else None,
                                is_train=True, intrinsics_fn=DATASET_INTRINSICS[cfg.data])
     factors = coarse_scales(cfg, sorted({scene for scene, _, _ in lines})) if preset.uses_coarse else {}
+    if factors:
+        warn_low_parallax(cfg, dataset, factors)
     return RescaledCoarsePoses(dataset, factors) if factors else dataset
 
 
@@ -793,12 +850,40 @@ def evaluate(depth_net, samples, cfg, device):
     return summary, previews
 
 
-def metrics_table(metrics):
-    """Monodepth2's metrics table, plus the count and the scale statistics."""
-    header = " | ".join(f"{n:>8}" for n in METRIC_NAMES)
-    values = " | ".join(f"{metrics[n]:8.4f}" for n in METRIC_NAMES)
-    return (f"{header}\n{values}\n{metrics['num_images']} images, median-scaling ratio median "
-            f"{metrics['median']:.4f}, scale_std {metrics['scale_std']:.4f}")
+class ConstantDisparity(torch.nn.Module):
+    """The floor every result must beat: the same disparity everywhere (under median scaling, any constant
+    depth map scores the same), at every scale of a depth net's output."""
+
+    def forward(self, images):
+        flat = images.new_full((images.shape[0], 1, *images.shape[-2:]), 0.5)  # (B,1,H,W)
+        return [flat] * NUM_SCALES
+
+
+def untrained_depth_net(cfg, device):
+    """The run's depth network as it was before its first step (the same seed, built first as in build_run)."""
+    seed_everything(cfg.seed)
+    net = build_nets(cfg, PRESETS[cfg.preset], depth_only=True)["depth"].to(device)
+    load_imagenet({"depth": net}, cfg)
+    return net
+
+
+def baselines(cfg, split, device):
+    """{name: metrics} of the constant depth map and of the untrained network on a split, by `evaluate`."""
+    return {name: evaluate(net, eval_samples(cfg, split, required=True), cfg, device)[0]
+            for name, net in (("constant", ConstantDisparity()), ("untrained", untrained_depth_net(cfg, device)))}
+
+
+def metrics_table(metrics, baseline_rows=None):
+    """Monodepth2's metrics table, plus the count and the scale statistics; with baseline_rows ({name:
+    metrics}) one row each beside the result and the AbsRel ratio to the constant depth map."""
+    rows = {"trained": metrics, **(baseline_rows or {})}
+    lines = [f"{'':>10} " + " | ".join(f"{n:>8}" for n in METRIC_NAMES)]
+    lines += [f"{name:>10} " + " | ".join(f"{m[n]:8.4f}" for n in METRIC_NAMES) for name, m in rows.items()]
+    lines.append(f"{metrics['num_images']} images, median-scaling ratio median {metrics['median']:.4f}, "
+                 f"scale_std {metrics['scale_std']:.4f}")
+    if baseline_rows and "constant" in baseline_rows:
+        lines.append(f"abs_rel / constant depth map's: {metrics['abs_rel'] / baseline_rows['constant']['abs_rel']:.3f}")
+    return "\n".join(lines)
 
 
 def run_eval_only(cfg, device):
@@ -809,11 +894,19 @@ def run_eval_only(cfg, device):
         metrics = evaluate_7scenes(depth_net, cfg, device)
     else:
         metrics, _ = evaluate(depth_net, eval_samples(cfg, "test", required=True), cfg, device)
-        print(metrics_table(metrics))
+        metrics["baselines"] = baselines(cfg, "test", device)
+        print(metrics_table(metrics, metrics["baselines"]))
     out = cfg.out or cfg.load_weights_folder
     os.makedirs(out, exist_ok=True)
-    write_json(os.path.join(out, "metrics.json"), metrics)
+    path = os.path.join(out, eval_metrics_name(cfg))  # one file per dataset: evaluations never overwrite another's
+    write_json(path, {**metrics, "dataset": cfg.data, "weights": cfg.load_weights_folder})
+    print(f"wrote {path}")
     return metrics
+
+
+def eval_metrics_name(cfg):
+    """File name of an --eval_only result: metrics_<data>[_<scene>].json."""
+    return f"metrics_{cfg.data}" + (f"_{cfg.scene}" if cfg.data == "7scenes" and cfg.scene != "all" else "") + ".json"
 
 
 def evaluate_7scenes(depth_net, cfg, device):
@@ -850,10 +943,11 @@ def prediction_scale(cfg):
     if not cfg.median_scaling:
         return 1.0
     path = os.path.join(cfg.load_weights_folder, os.pardir, os.pardir, "metrics.json")
-    metrics = read_json(path) or read_json(os.path.join(cfg.load_weights_folder, "metrics.json"))
+    evaluated = os.path.join(cfg.load_weights_folder, eval_metrics_name(cfg))
+    metrics = read_json(path) or read_json(evaluated)
     if metrics is None:
         raise ConfigError(f"--median_scaling needs {os.path.normpath(path)} (written at the end of training) "
-                          f"or metrics.json in the weights folder (--eval_only)")
+                          f"or {evaluated} (written by --eval_only --data {cfg.data})")
     return metrics["median"]
 
 
@@ -871,7 +965,7 @@ def run_predict(cfg, device):
         stem = os.path.splitext(os.path.basename(path))[0]
         cv2.imwrite(os.path.join(cfg.out, f"{stem}_depth.png"),
                     data.depth_to_png16(depth))
-        plt.imsave(os.path.join(cfg.out, f"{stem}_disp.jpeg"), 1 / depth, cmap="magma",
+        matplotlib.image.imsave(os.path.join(cfg.out, f"{stem}_disp.jpeg"), 1 / depth, cmap="magma",
                    vmax=np.percentile(1 / depth, PREVIEW_PERCENTILE))
     print(f"wrote depth of {len(paths)} images to {cfg.out} (16-bit PNG, millimetres, scale {factor:.4f})")
 
@@ -939,19 +1033,20 @@ def plot_losses(log_path, out_path):
     """Every logged loss term against the optimiser step."""
     steps = [r for r in read_log(log_path) if r["type"] == "step"]
     terms = ("loss", "rec_t", "rec_r", "smooth", "isd")
-    fig, axes = plt.subplots(1, len(terms), figsize=(4 * len(terms), 3))
+    fig = Figure(figsize=(4 * len(terms), 3))
+    axes = fig.subplots(1, len(terms))
     for ax, term in zip(axes, terms):
         ax.plot([r["iteration"] for r in steps], [r[term] for r in steps], lw=0.8)
         ax.set_title(term)
         ax.set_xlabel("optimiser step")
     fig.tight_layout()
     fig.savefig(out_path, dpi=80)
-    plt.close(fig)
 
 
 def plot_depths(samples, out_path):
     """A few validation images above their predicted disparity."""
-    fig, axes = plt.subplots(2, len(samples), figsize=(3 * len(samples), 5), squeeze=False)
+    fig = Figure(figsize=(3 * len(samples), 5))
+    axes = fig.subplots(2, len(samples), squeeze=False)
     for k, (image, disp) in enumerate(samples):
         axes[0, k].imshow(image.permute(1, 2, 0).numpy())
         axes[1, k].imshow(disp.numpy(), cmap="magma", vmax=np.percentile(disp.numpy(), PREVIEW_PERCENTILE))
@@ -959,7 +1054,6 @@ def plot_depths(samples, out_path):
             ax.axis("off")
     fig.tight_layout()
     fig.savefig(out_path, dpi=80)
-    plt.close(fig)
 
 
 # ---------------------------------------------------------------------------
@@ -976,6 +1070,7 @@ class Run:
     epoch: int = 0
     step: int = 0
     iteration: int = 0
+    nonfinite: int = 0  # non-finite losses in a row
 
 
 def init_distributed(cfg):
@@ -1025,7 +1120,8 @@ def build_run(cfg, preset, device, world):
     called = {k: DistributedDataParallel(net, device_ids=device_ids) for k, net in nets.items()} if world > 1 \
         else nets
     params = [p for net in nets.values() for p in net.parameters()]
-    optimizer = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+    # fused: one kernel over all parameters; unfused, AdamW took 20% of a CPU training step of preset o (profiled)
+    optimizer = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, fused=True)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=cfg.lr_gamma)
     return Run(nets, called, optimizer, scheduler)
 
@@ -1058,7 +1154,7 @@ def run_epoch(run, loader, preset, cfg, device, log, rank):
     bar = ProgressBar(len(loader), f"epoch {run.epoch + 1}/{cfg.num_epochs}", enabled=rank == 0)
     for net in run.nets.values():
         net.train()
-    total, count, bad = 0.0, 0, 0
+    total, count = 0.0, 0
     for index, batch in enumerate(loader):
         start = time.time()
         history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device)
@@ -1069,19 +1165,27 @@ def run_epoch(run, loader, preset, cfg, device, log, rank):
             if log:
                 log.write(type="step", epoch=run.epoch, step=run.step, iteration=run.iteration, isd_iter=k,
                           lr=run.optimizer.param_groups[0]["lr"], seconds=time.time() - start, **terms)
-        bad = bad + 1 if history[-1] is None else 0
-        if bad:
+        run.nonfinite = run.nonfinite + 1 if history[-1] is None else 0  # in a row, across epochs
+        if run.nonfinite:
             where = ", ".join(f"{s}/{f}" for s, f in zip(batch["scene"], batch["frame"].tolist()))
             warnings.warn(f"non-finite loss at epoch {run.epoch} batch {index} ({where}); step skipped")
-            if bad >= cfg.max_nonfinite:
-                raise NonFiniteLoss(f"{bad} non-finite losses in a row, the last at batch {index} ({where}); "
-                                    f"lower --learning_rate or check these frames")
+            if run.nonfinite >= cfg.max_nonfinite:
+                raise NonFiniteLoss(f"{run.nonfinite} non-finite losses in a row, the last at batch {index} "
+                                    f"({where}); lower --learning_rate or check these frames")
         else:
             total, count = total + history[-1]["loss"], count + 1
             bar.update(index + 1, history[-1]["loss"])
         run.step += 1
+        if budget_spent(run, cfg):
+            break
     bar.close()
-    return total / max(count, 1)
+    if not count:
+        raise NonFiniteLoss(f"every step of epoch {run.epoch} had a non-finite loss; lower --learning_rate")
+    return total / count
+
+
+def budget_spent(run, cfg):
+    return 0 < cfg.max_steps <= run.step
 
 
 def end_epoch(run, cfg, run_dir, log, device, train_loss):
@@ -1094,17 +1198,22 @@ def end_epoch(run, cfg, run_dir, log, device, train_loss):
         print(f"epoch {run.epoch + 1}: train loss {train_loss:.4f}, val abs_rel {record['val']['abs_rel']:.4f}"
               f" a1 {record['val']['a1']:.4f}", flush=True)
     log.write(type="epoch", epoch=run.epoch, step=run.step, **record)
+    bad = [name for name, net in run.nets.items() if not all(torch.isfinite(p).all() for p in net.parameters())]
+    if bad:  # never overwrite a good checkpoint with a broken one
+        raise NonFiniteLoss(f"the {', '.join(bad)} weights became non-finite in epoch {run.epoch}; not saved: "
+                            f"resume from the last checkpoint with a lower --learning_rate")
     save_checkpoint(os.path.join(run_dir, "models", f"{CHECKPOINT_PREFIX}{run.epoch}"), run, cfg)
     plot_losses(log.path, os.path.join(run_dir, "plots", "loss.png"))
 
 
-def replace_old_run(run_dir):
-    """A new run in an existing run folder replaces the old run's checkpoints (--resume would continue it)."""
-    old = checkpoints(os.path.join(run_dir, "models"))
-    if old:
-        print(f"{run_dir} holds an earlier run: replacing its {len(old)} checkpoints (use --resume to continue)")
-    for folder in old.values():
-        shutil.rmtree(folder)
+def move_old_run(run_dir):
+    """A new run never deletes an earlier one: a run folder that already holds files is renamed to
+    <run_dir>_<time> first (--resume would have continued it)."""
+    if not os.path.isdir(run_dir) or not os.listdir(run_dir):
+        return
+    aside = f"{os.path.normpath(run_dir)}_{time.strftime('%Y%m%d-%H%M%S')}"
+    os.rename(run_dir, aside)
+    print(f"{run_dir} held an earlier run: moved it to {aside} (use --resume to continue a run)", flush=True)
 
 
 def train(cfg):
@@ -1113,16 +1222,17 @@ def train(cfg):
     rank, world, device = init_distributed(cfg)
     preset = PRESETS[cfg.preset]
     run_dir = os.path.join(cfg.log_dir, cfg.model_name)
+    start = time.time()
     if rank == 0:
         prepare_data(cfg, preset)
+        if not cfg.resume:
+            move_old_run(run_dir)
         os.makedirs(os.path.join(run_dir, "plots"), exist_ok=True)
     barrier()
     train_set = training_set(cfg, preset)
     run = build_run(cfg, preset, device, world)
     if cfg.resume:
         resume_run(run, run_dir, cfg)
-    elif rank == 0:
-        replace_old_run(run_dir)
     log = None
     if rank == 0:
         write_json(os.path.join(run_dir, "config.json"), dataclasses.asdict(cfg))
@@ -1133,14 +1243,23 @@ def train(cfg):
             warnings.warn(f"no test set with GT depth for --data {cfg.data}: the final evaluation is skipped"
                           + (" (extract it with `python data.py nyu_test`, see --test_path)" if cfg.data == "nyu"
                              else ""))
+    data_seconds = time.time() - start
     for run.epoch in range(run.epoch, cfg.num_epochs):
+        if budget_spent(run, cfg):
+            break
         train_loss = run_epoch(run, train_loader(train_set, cfg, run.epoch, rank, world), preset, cfg, device,
                                log, rank)
         run.scheduler.step()
         if rank == 0:
             end_epoch(run, cfg, run_dir, log, device, train_loss)
         barrier()
-    return finish(run, cfg, preset, run_dir, log, device, rank)
+    train_seconds = time.time() - start - data_seconds
+    metrics = finish(run, cfg, preset, run_dir, log, device, rank)
+    if rank == 0:
+        test_seconds = time.time() - start - data_seconds - train_seconds
+        print(f"wall time {time.time() - start:.0f} s: data (render, COLMAP) {data_seconds:.0f} s, training with "
+              f"validation {train_seconds:.0f} s, test-split evaluation and baselines {test_seconds:.0f} s", flush=True)
+    return metrics
 
 
 def finish(run, cfg, preset, run_dir, log, device, rank):
@@ -1151,8 +1270,9 @@ def finish(run, cfg, preset, run_dir, log, device, rank):
         samples = eval_samples(cfg, "test")
         if samples is not None:
             metrics, _ = evaluate(run.nets["depth"], samples, cfg, device)
+            metrics["baselines"] = baselines(cfg, "test", device)
             write_json(os.path.join(run_dir, "metrics.json"), metrics)
-            print("held-out evaluation (test split):\n" + metrics_table(metrics), flush=True)
+            print("held-out evaluation (test split):\n" + metrics_table(metrics, metrics["baselines"]), flush=True)
     barrier()
     if dist.is_initialized():
         dist.destroy_process_group()

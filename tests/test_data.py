@@ -65,9 +65,11 @@ def test_trajectories_are_handheld_and_inside_the_room():
         E = data.sample_trajectory(rng, size, 200)  # (200,4,4)
         rotation = data.rotation_per_frame_deg(E[:, :3, :3])
         assert 1.5 < rotation.mean() < 4.0
-        centres = -np.einsum("fji,fj->fi", E[:, :3, :3], E[:, :3, 3])  # (F,3)
+        centres = poses.camera_centres(E)  # (F,3)
         step = np.linalg.norm(np.diff(centres, axis=0), axis=1)
-        assert 0.01 < step.mean() < 0.06 and step.max() < 0.1
+        lo, hi = data.TRANSLATION_PER_FRAME_RANGE
+        assert lo * (1 - data.SPEED_VARIATION) < step.mean() < hi * (1 + data.SPEED_VARIATION)
+        assert step.max() < hi * (1 + data.SPEED_VARIATION) + 1e-9
         assert (centres[:, :2] >= data.WALL_MARGIN - 1e-9).all()
         assert (centres[:, :2] <= size[:2] - data.WALL_MARGIN + 1e-9).all()
         forward = E[:, 2, :3]  # camera z axis in world coordinates
@@ -132,6 +134,15 @@ def test_splits_hold_out_test_scenes_and_keep_neighbours(dataset):
     assert lines["val"] == [("scene_000", 5, "l"), ("scene_001", 5, "l")]
     assert not set(lines["train"]) & set(lines["val"])
     assert all(1 <= f <= FRAMES - 2 and side == "l" for _, f, side in sum(lines.values(), []))
+
+
+def test_validation_rooms_are_rooms_of_their_own():
+    splits = data.make_splits([f"scene_{i:03d}" for i in range(6)], frames=5, test_scenes=2, val_scenes=1)
+    rooms = {name: sorted({s for s, _, _ in lines}) for name, lines in splits.items()}
+    assert rooms == {"train": ["scene_000", "scene_001", "scene_002"], "val": ["scene_003"],
+                     "test": ["scene_004", "scene_005"]}
+    assert [f for s, f, _ in splits["val"]] == [1, 2, 3]  # every frame with both neighbours
+    assert len(splits["train"]) == 3 * 3
 
 
 def test_dataset_round_trip_with_resize(dataset):

@@ -105,10 +105,10 @@ def test_nyu_raw_training_reader_uses_normalised_intrinsics(tmp_path, render):
     scene = tmp_path / "bedroom_0001"
     for i in range(4):
         write_png(scene / data.image_name(i), cv2.resize(render.images[i], (640, 480))[..., ::-1])
-    dataset = data.MonoDataset(tmp_path, [("bedroom_0001", 1, "l")], 256, 320, intrinsics_fn=data.nyu_intrinsics)
+    dataset = data.MonoDataset(tmp_path, [("bedroom_0001", 1, "l")], 256, 320, intrinsics_fn=data.scene_K_nyu)
     sample = dataset[0]
     assert sample["images"].shape == (3, 3, 256, 320) and "T_gt" not in sample and "depth_gt" not in sample
-    K_full = data.nyu_intrinsics(scene, (480, 640))
+    K_full = data.scene_K_nyu(scene, (480, 640))
     np.testing.assert_allclose(K_full[:2], [[0.81 * 640, 0, 0.51 * 640], [0, 1.08 * 480, 0.53 * 480]])
     np.testing.assert_allclose(sample["K"][:3, :3].numpy(), data.scale_intrinsics(K_full, 0.5, 256 / 480),
                                rtol=1e-6)

@@ -43,14 +43,21 @@ def root(tmp_path_factory):
     out = tmp_path_factory.mktemp("synthetic")
     data.write_synthetic_dataset(str(out), scenes=2, frames=7, height=SIZE, width=SIZE, seed=0)
     for scene, factor in POSE_SCALES.items():
-        gt = poses.read_poses_txt(str(out / scene / "poses_gt.txt"))
-        scaled = {}
-        for name, E in gt.items():
-            E = E.copy()
-            E[:3, 3] *= factor  # a global scale of the world: what COLMAP's arbitrary scale looks like
-            scaled[name] = E
-        poses.write_poses_txt(str(out / poses.COLMAP_DIR / scene / poses.POSES_NAME), scaled)
+        write_fake_colmap(out, scene, factor)
     return str(out)
+
+
+def write_fake_colmap(root, scene, factor):
+    """GT poses and the GT median depth, both times `factor`: what COLMAP's arbitrary scale looks like."""
+    gt = poses.read_poses_txt(str(root / scene / "poses_gt.txt"))
+    scaled = {}
+    for name, E in gt.items():
+        E = E.copy()
+        E[:3, 3] *= factor  # a global scale of the world
+        scaled[name] = E
+    depths = np.concatenate([data.read_depth_png(p).ravel() for p in sorted((root / scene / "depth").glob("*.png"))])
+    summary = {"registered": True, "scene": scene, "median_point_depth": factor * float(np.median(depths[depths > 0]))}
+    poses.save_sequence(str(root / poses.COLMAP_DIR / scene), scaled, summary)
 
 
 def tiny_config(root, log_dir, **overrides):
@@ -127,7 +134,7 @@ def test_pose_composition_of_every_translation_and_rotation_source():
 def test_gt_depth_and_rescaled_coarse_pose_reconstruct_the_target(root, tmp_path):
     """Eq. 1 wiring: GT depth with Eq. 2 at s = 1/scene scale turns the scaled coarse pose into GT,
     and the warped sources then match the target far better than the unwarped ones."""
-    cfg = tiny_config(root, tmp_path, preset="g", coarse_baseline=0.0)  # the fake COLMAP scale, unnormalised
+    cfg = tiny_config(root, tmp_path, preset="g", coarse_depth=0.0)  # the fake COLMAP scale, unnormalised
     batch = first_batch(cfg, train.PRESETS["g"], size=2)
     pairs = train.make_pairs(batch, torch.device("cpu"))
     factor = torch.tensor([POSE_SCALES[s] for s in batch["scene"]]).repeat(2)[:, None]  # (S*B,1)
@@ -140,24 +147,61 @@ def test_gt_depth_and_rescaled_coarse_pose_reconstruct_the_target(root, tmp_path
     assert err.mean() < wrong.mean()
 
 
-def test_coarse_baseline_undoes_each_sequence_scale(root, tmp_path):
-    cfg = tiny_config(root, tmp_path, preset="b", coarse_baseline=0.03)
-    factors = train.coarse_scales(cfg, sorted(POSE_SCALES))
-    for scene, fake in POSE_SCALES.items():
-        gt = poses.read_poses_txt(os.path.join(root, scene, "poses_gt.txt"))
-        centres = np.stack([-E[:3, :3].T @ E[:3, 3] for _, E in sorted(gt.items())])  # (F,3)
-        gt_step = np.median(np.linalg.norm(centres[1:] - centres[:-1], axis=1))
-        assert factors[scene] == pytest.approx(0.03 / (fake * gt_step), rel=1e-6)
+def gt_median_depth(root, scene):
+    depths = np.concatenate([data.read_depth_png(os.path.join(root, scene, "depth", n)).ravel()
+                             for n in sorted(os.listdir(os.path.join(root, scene, "depth")))])
+    return float(np.median(depths[depths > 0]))
+
+
+@pytest.mark.parametrize("units", [0.1, 20.0])
+def test_coarse_depth_puts_any_colmap_scale_inside_the_depth_range(tmp_path, units):
+    """A sequence whose COLMAP units are 0.1x or 20x metric: after rescaling, the depth consistent with the
+    coarse translations has median coarse_depth metres (sqrt(0.1 * 10) = 1 m by default) and the rotations
+    are untouched, so the training scale sits inside (min_depth, max_depth) whatever COLMAP chose."""
+    root = tmp_path / "data"
+    data.write_synthetic_dataset(str(root), scenes=2, frames=5, height=SIZE, width=SIZE, seed=3)
+    write_fake_colmap(root, "scene_000", units)
+    cfg = tiny_config(str(root), tmp_path)
+    assert cfg.coarse_depth == pytest.approx(1.0)
+    factor = train.coarse_scales(cfg, ["scene_000"])["scene_000"]
+    consistent_median = factor * units * gt_median_depth(str(root), "scene_000")  # metric depth x (k * units)
+    assert consistent_median == pytest.approx(1.0, rel=1e-6)
+    assert cfg.min_depth < consistent_median < cfg.max_depth
     torch.manual_seed(0)  # the same colour augmentation for both reads
     rescaled = train.training_set(cfg, train.PRESETS["b"])[0]
-    raw_cfg = tiny_config(root, tmp_path, preset="b", coarse_baseline=0.0)
+    raw_cfg = tiny_config(str(root), tmp_path, coarse_depth=0.0)
     assert train.coarse_scales(raw_cfg, ["scene_000"]) == {}
     torch.manual_seed(0)
     raw = train.training_set(raw_cfg, train.PRESETS["b"])[0]  # a plain MonoDataset
-    k = factors[raw["scene"]]
-    torch.testing.assert_close(rescaled["T_cp"][..., :3, 3], k * raw["T_cp"][..., :3, 3])
+    torch.testing.assert_close(rescaled["T_cp"][..., :3, 3], factor * raw["T_cp"][..., :3, 3])
     torch.testing.assert_close(rescaled["T_cp"][..., :3, :3], raw["T_cp"][..., :3, :3])
     torch.testing.assert_close(rescaled["images"], raw["images"])
+    torch.testing.assert_close(rescaled["T_cp"][..., :3, 3], raw["T_gt"][..., :3, 3] / gt_median_depth(str(root), "scene_000"),
+                               atol=1e-5, rtol=1e-4)  # = metric translation / metric median depth
+
+
+def test_summary_without_point_depth_names_the_file_and_the_fix(tmp_path):
+    root = tmp_path / "data"
+    data.write_synthetic_dataset(str(root), scenes=2, frames=5, height=SIZE, width=SIZE, seed=3)
+    write_fake_colmap(root, "scene_000", 1.0)
+    folder = root / poses.COLMAP_DIR / "scene_000"
+    summary = json.loads((folder / poses.SUMMARY_NAME).read_text())
+    del summary["median_point_depth"]
+    (folder / poses.SUMMARY_NAME).write_text(json.dumps(summary))
+    with pytest.raises(train.ConfigError, match="summary.json has no median_point_depth.*--overwrite"):
+        train.coarse_scales(tiny_config(str(root), tmp_path), ["scene_000"])
+
+
+def test_static_camera_warns_naming_the_sequence(tmp_path):
+    root = tmp_path / "data"
+    data.write_synthetic_dataset(str(root), scenes=2, frames=5, height=SIZE, width=SIZE, seed=3)
+    write_fake_colmap(root, "scene_000", 1.0)
+    table = poses.read_poses_txt(str(root / poses.COLMAP_DIR / "scene_000" / poses.POSES_NAME))
+    first = table["000000.jpg"]
+    still = {name: first for name in table}  # a camera on a tripod
+    poses.write_poses_txt(str(root / poses.COLMAP_DIR / "scene_000" / poses.POSES_NAME), still)
+    with pytest.warns(UserWarning, match="scene_000: the camera moves 0.00 px"):
+        train.training_set(tiny_config(str(root), tmp_path), train.PRESETS["b"])
 
 
 def test_isd_carries_the_previous_best_across_iterations(root, tmp_path):
@@ -238,9 +282,45 @@ def test_run_folder_layout(trained):
     assert len(steps) == 2 * 2 * 2  # epochs x batches x ISD iterations
     assert {"loss", "rec_t", "rec_r", "smooth", "isd", "automask", "align_scale"} <= set(steps[0])
     assert [r["epoch"] for r in records if r["type"] == "epoch"] == [0, 1]
-    assert set(metrics) == set(train.METRIC_NAMES) | {"num_images", "median", "scale_std"}
+    assert set(metrics) == set(train.METRIC_NAMES) | {"num_images", "median", "scale_std", "baselines"}
+    assert set(metrics["baselines"]) == {"constant", "untrained"}
     assert metrics["num_images"] == 5
     assert records[-1]["val"]["num_images"] == 1
+
+
+def test_constant_baseline_is_the_median_of_the_ground_truth(trained):
+    """Reference: under per-image median scaling a constant depth map becomes median(gt) everywhere, so its
+    AbsRel is mean |gt - median(gt)| / gt over the valid pixels, image by image."""
+    cfg, metrics = trained
+    expected = []
+    for sample in data.synthetic_test_set(cfg.data_path):
+        gt = np.sort(sample.depth[(sample.depth > 0.1) & (sample.depth < 10.0)].astype(np.float64))
+        median = gt[(len(gt) - 1) // 2]  # torch.median's lower median
+        expected.append(np.mean(np.abs(gt - median) / gt))
+    assert metrics["baselines"]["constant"]["abs_rel"] == pytest.approx(np.mean(expected), rel=1e-6)
+    untrained = train.evaluate(train.untrained_depth_net(cfg, torch.device("cpu")),
+                               data.synthetic_test_set(cfg.data_path), cfg, torch.device("cpu"))[0]
+    assert metrics["baselines"]["untrained"]["abs_rel"] == pytest.approx(untrained["abs_rel"], rel=1e-6)
+
+
+def test_a_new_run_moves_the_earlier_one_aside(root, tmp_path):
+    cfg = tiny_config(root, tmp_path, preset="b", model_name="again")
+    train.train(cfg)
+    first = train.read_json(os.path.join(run_dir(cfg), "metrics.json"))
+    train.train(cfg)  # the same command again, without --resume
+    aside = [name for name in os.listdir(tmp_path) if name.startswith("again_")]
+    assert len(aside) == 1
+    assert train.read_json(os.path.join(tmp_path, aside[0], "metrics.json")) == first
+    assert os.listdir(os.path.join(tmp_path, aside[0], "models")) == ["weights_0"]
+    assert os.path.isfile(os.path.join(run_dir(cfg), "models", "weights_0", "depth.pth"))
+
+
+def test_a_mistyped_data_path_is_an_error_not_a_new_render(tmp_path, capsys):
+    missing = tmp_path / "typo"
+    assert train.main(["--data_path", str(missing), "--log_dir", str(tmp_path / "runs")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert f"--data_path {missing} holds no dataset" in err and "python data.py synthetic --out" in err
+    assert len(err.splitlines()) == 1 and not missing.exists()
 
 
 def test_resume_reproduces_the_uninterrupted_run(root, trained):
@@ -267,9 +347,13 @@ def test_eval_only_reproduces_the_final_metrics(trained, tmp_path, capsys):
     weights = os.path.join(run_dir(cfg), "models", "weights_1")
     assert train.main(["--eval_only", "--load_weights_folder", weights, "--data_path", cfg.data_path,
                        "--out", str(tmp_path), "--num_workers", "0"]) == 0
-    with open(tmp_path / "metrics.json") as f:
+    with open(tmp_path / "metrics_synthetic.json") as f:
         again = json.load(f)
-    assert again == pytest.approx(metrics, rel=1e-6)  # same weights; float32 kernels may differ in the last bits
+    assert (again.pop("dataset"), again.pop("weights")) == ("synthetic", weights)
+    for name, baseline in again.pop("baselines").items():
+        assert baseline == pytest.approx(metrics["baselines"][name], rel=1e-6), name
+    assert again == pytest.approx({k: v for k, v in metrics.items() if k != "baselines"},
+                                  rel=1e-6)  # same weights; float32 kernels may differ in the last bits
     assert "abs_rel" in capsys.readouterr().out
 
 
