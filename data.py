@@ -747,7 +747,6 @@ class MonoDataset(torch.utils.data.Dataset):
 
 NYU_FULL_SIZE = (480, 640)  # (H, W) of NYUv2's Kinect frames
 NYU_EVAL_CROP = (45, 471, 41, 601)  # rows 45:471, cols 41:601 of 480x640 GT (Eigen crop, SC-Depth/GasMono)
-NYU_TEST_IMAGES = 654  # officially labelled test images (Silberman et al. 2012)
 SEVEN_SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
 SEVEN_SCENES_K = (585.0, 585.0, 320.0, 240.0)  # fx fy cx cy at 640x480 (the dataset's published values)
 SEVEN_SCENES_INVALID = 65535  # depth value of missing measurements
@@ -761,17 +760,15 @@ def scene_K_nyu(scene_dir, image_size):
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-def drop_unusable(root, lines, frame_ids, excluded_scenes=()):
-    """Split lines whose frames (target and every neighbour) exist, in scenes COLMAP registered.
-    Returns (kept lines, {reason: count}) so that the caller can log what was dropped."""
-    root, kept, dropped = Path(root), [], {"excluded scene": 0, "missing neighbour": 0}
+def drop_unusable(root, lines, frame_ids):
+    """Split lines whose frames (target and every neighbour) all exist -> (kept lines, {scene: lines dropped}),
+    so that the caller can say what it left out."""
+    root, kept, dropped = Path(root), [], {}
     for scene, frame, side in lines:
-        if scene in excluded_scenes:
-            dropped["excluded scene"] += 1
-        elif not all((root / scene / image_name(frame + i)).is_file() for i in frame_ids):
-            dropped["missing neighbour"] += 1
-        else:
+        if all((root / scene / image_name(frame + i)).is_file() for i in frame_ids):
             kept.append((scene, frame, side))
+        else:
+            dropped[scene] = dropped.get(scene, 0) + 1
     return kept, dropped
 
 

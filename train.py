@@ -65,6 +65,12 @@ OPTIMIZER_FILE = "adam.pth"  # Monodepth2 name of the optimiser state
 TRAIN_STATE_FILE = "train_state.pth"  # ours: scheduler, epoch, step and RNG states for --resume
 PREVIEW_PERCENTILE = 95  # Monodepth2: colour map of disparity clipped at its 95th percentile
 NUM_PLOTTED_DEPTHS = 4  # depth maps drawn per epoch in plots/depth_<epoch>.png
+# --coarse_depth default: a sequence's median COLMAP point depth goes to 3 x min_depth (0.3 m indoors), so that
+# points at a third of the median still lie above min_depth, near the untrained depth net's output (sigmoid 0.5:
+# 0.2 m) where the photometric loss starts inside its basin. Chosen on validation rooms: at 1 m the loss stayed
+# at its initial level for epochs and one run collapsed to a constant; COLMAP's raw units (3-13x metric here)
+# put the consistent depth beyond max_depth.
+COARSE_DEPTH_FACTOR = 3.0
 MIN_PARALLAX_PX = 1.0  # measured: below ~1 px of parallax between target and sources nothing was learned
 
 
@@ -168,8 +174,8 @@ class Config:
                         choices=tuple(n for n in gasmono.DEPTH_NETS if n.startswith("mpvit")))
     coarse_depth: float = option(None, "rescale each sequence's coarse translations so that the median depth "
                                        "of its COLMAP points is this many metres: every sequence's arbitrary "
-                                       "COLMAP scale lands inside the depth range (default: sqrt(min_depth "
-                                       "max_depth); 0: COLMAP's own units, as the paper)", type=float)
+                                       "COLMAP scale lands inside the depth range (default: COARSE_DEPTH_FACTOR "
+                                       "x min_depth; 0: COLMAP's own units, as the paper)", type=float)
     # optimisation
     batch_size: int = option(12, "batch size (Sec. 4.1); under torchrun split over the processes")
     learning_rate: float = option(1e-4, "AdamW learning rate (Monodepth2's default)")
@@ -223,16 +229,19 @@ DATASET_OVERRIDES = {
     "nyu": {},  # the paper's settings are Config's own defaults
     "7scenes": {},  # fine-tuning from NYUv2 weights at the paper's settings
     "scannet": {},  # zero-shot evaluation of NYUv2 weights
-    # Synthetic rooms on 2 CPU cores in minutes: small images, the tiny MPViT, three short epochs, no loader
-    # workers (decoding small jpgs is cheap) and one torch thread (on 2 cores shared with other work, two
-    # OpenMP threads made a step up to 10x slower, measured; on an idle machine --threads 2 is faster).
+    # Synthetic rooms on 2 CPU cores in 15 minutes: small images, the tiny MPViT, 5 epochs with ISD's second
+    # iteration in the last one (the authors' code also starts ISD late, at epoch 10 of 40), no loader workers
+    # (decoding small jpgs is cheap). On a machine shared with other jobs, --threads 1 is often faster.
     "synthetic": dict(data_path=os.path.join("data", "synthetic"), height=64, width=96, mpvit="mpvit_tiny",
-                      batch_size=4, num_epochs=3, num_workers=0, threads=1),
+                      batch_size=4, num_epochs=5, isd_start_epoch=4, num_workers=0),
 }
-# data.write_synthetic_dataset arguments of the default dataset: 32 training rooms (COLMAP excludes the ones it
-# cannot register), 8 validation rooms and 16 held-out test rooms (rooms differ a lot: 8 gave noisy scores,
-# measured), stored at twice the network size (COLMAP is more accurate there and costs ~0.12 CPU-s per frame).
-SYNTHETIC_RENDER = dict(scenes=56, frames=24, height=128, width=192, seed=0, test_scenes=16, val_scenes=8)
+# data.write_synthetic_dataset arguments of the default dataset: 96 training rooms of 12 frames (COLMAP excludes
+# the ones it cannot register), 8 validation rooms and 16 held-out test rooms. Many short rooms, not a few long
+# ones: with 26 registered rooms of 24 frames the network learnt which wall colour is far and failed on new rooms
+# (test AbsRel above the constant's); with 96 rooms of 12 frames, for the same COLMAP time, validation AbsRel fell
+# to 0.78x the constant's in 2 epochs (measured). Stored at twice the network size: COLMAP is more accurate there
+# and costs ~0.12 CPU-s per frame.
+SYNTHETIC_RENDER = dict(scenes=120, frames=12, height=128, width=192, seed=0, test_scenes=16, val_scenes=8)
 MODEL_FIELDS = ("preset", "depth_net", "mpvit", "height", "width", "min_depth", "max_depth", "frame_ids",
                 "scales")  # from a weights folder's config.json (evaluation, prediction), checked by --resume
 
@@ -279,7 +288,7 @@ def make_config(given=None, weights_config=None):
     if cfg.model_name is None:
         cfg.model_name = f"{cfg.data}_{cfg.preset}"
     if cfg.coarse_depth is None:
-        cfg.coarse_depth = math.sqrt(cfg.min_depth * cfg.max_depth)
+        cfg.coarse_depth = COARSE_DEPTH_FACTOR * cfg.min_depth
     validate(cfg)
     return cfg
 
@@ -744,11 +753,16 @@ def training_set(cfg, preset):
     """The training MonoDataset: split lines whose neighbours exist (data.drop_unusable) and, when the preset
     uses coarse poses, whose frames COLMAP all registered, their translations rescaled by --coarse_depth."""
     path = os.path.join(cfg.data_path, "train_files.txt")
-    lines, _ = data.drop_unusable(cfg.data_path, data.read_split(path), cfg.frame_ids)
+    lines, dropped = data.drop_unusable(cfg.data_path, data.read_split(path), cfg.frame_ids)
+    if dropped:
+        print(f"train: {sum(dropped.values())} items skipped, a frame or neighbour {cfg.frame_ids} missing: "
+              + ", ".join(f"{scene} ({count})" for scene, count in sorted(dropped.items())), flush=True)
     if preset.uses_coarse:
         kept = registered_lines(cfg, lines)
         if len(kept) < len(lines):
-            print(f"train: {len(lines) - len(kept)} of {len(lines)} items lack coarse poses and are skipped")
+            missing = sorted({scene for scene, _, _ in set(lines) - set(kept)})
+            print(f"train: {len(lines) - len(kept)} of {len(lines)} items lack coarse poses and are skipped (in "
+                  f"{len(missing)} scenes: {', '.join(missing)}; COLMAP's report says why)", flush=True)
         lines = kept
     if not lines:
         raise ConfigError(f"{path}: no usable items" + (" with coarse poses" if preset.uses_coarse else ""))

@@ -40,21 +40,24 @@ PLOT_FILE = os.path.join(REPO, "benchmarks", "learning_curves.png")
 PRESETS = ("a", "b", "g", "o")  # Monodepth2, raw COLMAP, Eq. 2, full GasMono
 SEEDS = (0, 1)
 SCALE_PAIRS_PER_ROOM = 8  # training pairs per room whose AlignNet scale is measured
+RAW_B = "b-raw"  # row b with --coarse_depth 0
+RAW_NOTE = ", COLMAP's raw units (--coarse_depth 0)"
 
 
 def run_job(job):
     """Worker (module-level, spawn-safe): train.train one (preset, seed) with one torch thread, its output in
     <log_dir>/<name>.out -> result dict with the final metrics, the held-out curve and AlignNet's scales."""
-    preset, seed, log_dir, fields = job
-    cfg = train.make_config(dict(preset=preset, seed=seed, log_dir=log_dir, model_name=f"{preset}_seed{seed}",
+    name, preset, seed, log_dir, fields = job
+    cfg = train.make_config(dict(preset=preset, seed=seed, log_dir=log_dir, model_name=f"{name}_seed{seed}",
                                  threads=1, **fields))
     os.makedirs(log_dir, exist_ok=True)
     start = time.time()
     with open(os.path.join(log_dir, f"{cfg.model_name}.out"), "w") as out, \
             contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
         metrics = train.train(cfg)
-    result = dict(preset=preset, seed=seed, metrics=metrics, seconds=time.time() - start, curve=held_out_curve(cfg),
-                  depth_net=cfg.depth_net)
+    curve = [(0, metrics["baselines"]["untrained"]["abs_rel"])] + held_out_curve(cfg)  # step 0: untrained
+    result = dict(preset=name, seed=seed, metrics=metrics, seconds=time.time() - start, curve=curve,
+                  depth_net=cfg.depth_net, meaning=train.PRESETS[preset].meaning + RAW_NOTE * (name == RAW_B))
     if train.PRESETS[preset].uses_align:
         result["scales"] = learned_scales(cfg)
     return result
@@ -113,21 +116,20 @@ def summary_rows(results):
         rows[preset] = dict(abs_rel=float(np.mean(abs_rel)), spread=float(np.ptp(abs_rel)),
                             a1=float(np.mean([r["metrics"]["a1"] for r in runs])),
                             seconds=float(np.mean([r["seconds"] for r in runs])), seeds=len(runs),
-                            meaning=train.PRESETS[preset].meaning)
+                            meaning=runs[0]["meaning"])
     return rows
 
 
 def plot_curves(results, baselines, path):
     fig = Figure(figsize=(7, 4))
     ax = fig.subplots()
-    colours = dict(zip(PRESETS, ("tab:red", "tab:orange", "tab:blue", "tab:green")))
+    colours = dict(zip(PRESETS + (RAW_B,), ("tab:red", "tab:orange", "tab:blue", "tab:green", "tab:grey")))
     for r in results:
         steps, values = zip(*r["curve"])
         ax.plot(steps, values, marker="o", color=colours.get(r["preset"]), alpha=0.8,
                 label=f"{r['preset']} seed {r['seed']}")
     ax.axhline(baselines["constant"]["abs_rel"], color="k", ls="--", label="constant depth map")
-    ax.axhline(baselines["untrained"]["abs_rel"], color="grey", ls=":", label="untrained (preset's net)")
-    ax.set_xlabel("batches")
+    ax.set_xlabel("batches (0: the untrained network)")
     ax.set_ylabel("held-out AbsRel (lower is better)")
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
@@ -136,7 +138,7 @@ def plot_curves(results, baselines, path):
 
 def write_results(path, results, rows, scales, command, wall):
     base = results[0]["metrics"]["baselines"]
-    lines = [f"# Learning benchmark: held-out AbsRel of Table 1 rows a, b, g, o", "",
+    lines = ["# Learning benchmark: held-out AbsRel of Table 1 rows a, b, g, o", "",
              f"Command: `{command}` ({wall / 60:.1f} min wall on this machine, 2 CPU cores, no GPU). Held-out "
              f"test rooms ({results[0]['metrics']['num_images']} images) never seen in training or validation; "
              f"per-image median scaling. Curves: `{os.path.basename(PLOT_FILE)}`.", "",
@@ -155,13 +157,15 @@ def write_results(path, results, rows, scales, command, wall):
               for r in results]
     for key, table in scales.items():
         s_r = [s * r for s, r in table.values()]
+        corr = (f"{np.corrcoef([s for s, _ in table.values()], [1 / r for _, r in table.values()])[0, 1]:.3f}"
+                if len(table) > 2 else "n/a")
         lines += ["", f"AlignNet scale of {key} per training room (s: learned, r = |k t_cp| / |t_gt|: the true ratio "
                       f"left after --coarse_depth normalisation; consistency needs s r = D_net / D_gt):", "",
                   "| room | s | r | s r |", "|---|---|---|---|"]
         lines += [f"| {room} | {s:.4f} | {r:.4f} | {s * r:.4f} |" for room, (s, r) in table.items()]
         lines += ["", f"Spread (std/mean) across rooms: r {spread([r for _, r in table.values()]):.3f}, "
                       f"s {spread([s for s, _ in table.values()]):.3f}, s r {spread(s_r):.3f}; correlation of s "
-                      f"with 1/r {np.corrcoef([s for s, _ in table.values()], [1 / r for _, r in table.values()])[0, 1]:.3f}."]
+                      f"with 1/r {corr}."]
     with open(path, "w") as f:
         f.write("\n".join(lines) + "\n")
 
@@ -172,6 +176,8 @@ def parse_args(argv=None):
     parser.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
     parser.add_argument("--num_epochs", type=int, default=None, help="default: the main job's")
     parser.add_argument("--workers", type=int, default=2, help="runs trained at once, one torch thread each")
+    parser.add_argument("--raw_b", action=argparse.BooleanOptionalAction, default=True,
+                        help="also train row b in COLMAP's raw units (--coarse_depth 0)")
     parser.add_argument("--log_dir", default=os.path.join(REPO, "runs", "learning"))
     parser.add_argument("--results", default=RESULTS_FILE)
     parser.add_argument("--plot", default=PLOT_FILE)
@@ -183,15 +189,18 @@ def main(argv=None):
     fields = {} if args.num_epochs is None else {"num_epochs": args.num_epochs}
     start = time.time()
     train.prepare_data(train.make_config(dict(log_dir=args.log_dir, **fields)), train.FULL)  # render, COLMAP: once
-    jobs = [(preset, seed, args.log_dir, fields) for seed in args.seeds for preset in args.presets]
-    jobs.sort(key=lambda job: not train.PRESETS[job[0]].isd)  # the longest (ISD) runs first
+    jobs = [(preset, preset, seed, args.log_dir, fields) for seed in args.seeds for preset in args.presets]
+    if args.raw_b:  # row b in COLMAP's own units: what the per-sequence normalisation (--coarse_depth) prevents
+        jobs += [(RAW_B, "b", seed, args.log_dir, {**fields, "coarse_depth": 0.0}) for seed in args.seeds]
+    jobs.sort(key=lambda job: not train.PRESETS[job[1]].isd)  # the longest (ISD) runs first
     results = []
     with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
         for result in pool.imap_unordered(run_job, jobs):
             results.append(result)
             print(f"{result['preset']} seed {result['seed']}: held-out AbsRel {result['metrics']['abs_rel']:.4f} "
                   f"in {result['seconds']:.0f} s", flush=True)
-    results.sort(key=lambda r: (PRESETS.index(r["preset"]) if r["preset"] in PRESETS else 99, r["seed"]))
+    order = list(PRESETS) + [RAW_B]
+    results.sort(key=lambda r: (order.index(r["preset"]) if r["preset"] in order else len(order), r["seed"]))
     scales = {f"{r['preset']} seed {r['seed']}": r["scales"] for r in results if "scales" in r and r["seed"] == args.seeds[0]}
     command = "python -m benchmarks.learning " + " ".join(sys.argv[1:] if argv is None else argv)
     write_results(args.results, results, summary_rows(results), scales, command.strip(), time.time() - start)

@@ -114,14 +114,14 @@ def test_nyu_raw_training_reader_uses_normalised_intrinsics(tmp_path, render):
                                rtol=1e-6)
 
 
-def test_drop_unusable_counts_missing_neighbours_and_excluded_scenes(tmp_path, render):
+def test_drop_unusable_counts_missing_neighbours_per_scene(tmp_path, render):
     for scene in ("a", "b"):
         for i in range(4):
             write_png(tmp_path / scene / data.image_name(i), render.images[i][..., ::-1])
-    lines = [("a", 1, "l"), ("a", 3, "l"), ("b", 1, "l"), ("b", 2, "l")]
-    kept, dropped = data.drop_unusable(tmp_path, lines, (0, -1, 1), excluded_scenes={"b"})
-    assert kept == [("a", 1, "l")]
-    assert dropped == {"excluded scene": 2, "missing neighbour": 1}
+    lines = [("a", 1, "l"), ("a", 3, "l"), ("b", 1, "l"), ("b", 2, "l"), ("c", 1, "l")]
+    kept, dropped = data.drop_unusable(tmp_path, lines, (0, -1, 1))
+    assert kept == [("a", 1, "l"), ("b", 1, "l"), ("b", 2, "l")]
+    assert dropped == {"a": 1, "c": 1}  # frame 4 (a 3's neighbour) and all of scene c are missing
 
 
 # --- 7-Scenes ----------------------------------------------------------------
@@ -226,7 +226,7 @@ def test_eval_only_7scenes_per_scene_table_and_average(tmp_path, render, capsys)
     assert metrics["abs_rel"] == pytest.approx(np.mean([m["abs_rel"] for m in metrics["scenes"].values()]))
     printed = capsys.readouterr().out
     assert "chess:" in printed and "average over scenes:" in printed
-    assert (tmp_path / "out" / "metrics.json").is_file()
+    assert (tmp_path / "out" / "metrics_7scenes.json").is_file()
 
 
 def test_eval_only_scannet_and_the_nyu_crop_switch(tmp_path, render):

@@ -1,11 +1,16 @@
 """Geometry of poses.py against independent references (NumPy, closed forms, known poses)."""
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
 
 import poses
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def numpy_rodrigues(aa):
@@ -190,3 +195,15 @@ def test_poses_txt_round_trip_and_errors(tmp_path):
     (tmp_path / "bad.txt").write_text("000000.jpg 1 0 0\n")
     with pytest.raises(ValueError, match="bad.txt:1"):
         poses.read_poses_txt(tmp_path / "bad.txt")
+
+
+def test_geometry_imports_without_pycolmap():
+    """Copying poses.py for its geometry needs torch alone: pycolmap is imported by the COLMAP functions only."""
+    code = ("import sys; sys.modules['pycolmap'] = None\n"  # import pycolmap now raises ImportError
+            "import poses, torch\n"
+            "T = poses.pose_from_axis_angle(torch.zeros(1, 3), torch.ones(1, 3))\n"
+            "assert torch.allclose(poses.invert_pose(T)[0, :3, 3], -torch.ones(3))\n"
+            "try:\n    poses.image_size('x.jpg')\nexcept ImportError as e:\n    print(e)\n")
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "pip install pycolmap" in done.stdout

@@ -62,7 +62,7 @@ def write_fake_colmap(root, scene, factor):
 
 def tiny_config(root, log_dir, **overrides):
     values = dict(data_path=root, height=SIZE, width=SIZE, batch_size=2, num_epochs=1, num_workers=0,
-                  log_dir=str(log_dir))
+                  log_dir=str(log_dir), isd_start_epoch=0)
     values.update(overrides)
     return train.make_config(values)
 
@@ -156,16 +156,16 @@ def gt_median_depth(root, scene):
 @pytest.mark.parametrize("units", [0.1, 20.0])
 def test_coarse_depth_puts_any_colmap_scale_inside_the_depth_range(tmp_path, units):
     """A sequence whose COLMAP units are 0.1x or 20x metric: after rescaling, the depth consistent with the
-    coarse translations has median coarse_depth metres (sqrt(0.1 * 10) = 1 m by default) and the rotations
+    coarse translations has median coarse_depth metres (3 x min_depth = 0.3 m by default) and the rotations
     are untouched, so the training scale sits inside (min_depth, max_depth) whatever COLMAP chose."""
     root = tmp_path / "data"
     data.write_synthetic_dataset(str(root), scenes=2, frames=5, height=SIZE, width=SIZE, seed=3)
     write_fake_colmap(root, "scene_000", units)
     cfg = tiny_config(str(root), tmp_path)
-    assert cfg.coarse_depth == pytest.approx(1.0)
+    assert cfg.coarse_depth == pytest.approx(0.3)
     factor = train.coarse_scales(cfg, ["scene_000"])["scene_000"]
     consistent_median = factor * units * gt_median_depth(str(root), "scene_000")  # metric depth x (k * units)
-    assert consistent_median == pytest.approx(1.0, rel=1e-6)
+    assert consistent_median == pytest.approx(0.3, rel=1e-6)
     assert cfg.min_depth < consistent_median < cfg.max_depth
     torch.manual_seed(0)  # the same colour augmentation for both reads
     rescaled = train.training_set(cfg, train.PRESETS["b"])[0]
@@ -176,8 +176,8 @@ def test_coarse_depth_puts_any_colmap_scale_inside_the_depth_range(tmp_path, uni
     torch.testing.assert_close(rescaled["T_cp"][..., :3, 3], factor * raw["T_cp"][..., :3, 3])
     torch.testing.assert_close(rescaled["T_cp"][..., :3, :3], raw["T_cp"][..., :3, :3])
     torch.testing.assert_close(rescaled["images"], raw["images"])
-    torch.testing.assert_close(rescaled["T_cp"][..., :3, 3], raw["T_gt"][..., :3, 3] / gt_median_depth(str(root), "scene_000"),
-                               atol=1e-5, rtol=1e-4)  # = metric translation / metric median depth
+    metric_over_median = raw["T_gt"][..., :3, 3] / gt_median_depth(str(root), "scene_000")
+    torch.testing.assert_close(rescaled["T_cp"][..., :3, 3], 0.3 * metric_over_median, atol=1e-5, rtol=1e-4)
 
 
 def test_summary_without_point_depth_names_the_file_and_the_fix(tmp_path):
