@@ -498,7 +498,8 @@ def run_colmap(image_dir, intrinsics, workdir, options=None):
     names = list_frames(image_dir)
     summary = {"image_dir": os.path.abspath(image_dir), "registered": False, "frames": len(names),
                "frames_registered": 0, "mapper": options.mapper, "seconds": 0.0,
-               "mean_reprojection_error": None, "median_point_depth": None, "intrinsics": [float(v) for v in intrinsics],
+               "mean_reprojection_error": None, "median_point_depth": None,
+               "intrinsics": [float(v) for v in intrinsics],
                "colmap": pycolmap.__version__, "options": dataclasses.asdict(options)}
     if len(names) < MIN_FRAMES:
         raise ColmapFailure({**summary, "reason": f"{len(names)} frames (jpg/png) in {image_dir}, need {MIN_FRAMES}"})

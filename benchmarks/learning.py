@@ -201,7 +201,8 @@ def main(argv=None):
                   f"in {result['seconds']:.0f} s", flush=True)
     order = list(PRESETS) + [RAW_B]
     results.sort(key=lambda r: (order.index(r["preset"]) if r["preset"] in order else len(order), r["seed"]))
-    scales = {f"{r['preset']} seed {r['seed']}": r["scales"] for r in results if "scales" in r and r["seed"] == args.seeds[0]}
+    scales = {f"{r['preset']} seed {r['seed']}": r["scales"] for r in results
+              if "scales" in r and r["seed"] == args.seeds[0]}
     command = "python -m benchmarks.learning " + " ".join(sys.argv[1:] if argv is None else argv)
     write_results(args.results, results, summary_rows(results), scales, command.strip(), time.time() - start)
     plot_curves(results, results[0]["metrics"]["baselines"], args.plot)

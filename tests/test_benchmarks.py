@@ -26,7 +26,8 @@ def tiny_root(tmp_path_factory):
     for E in scaled.values():
         E[:3, 3] *= 2.0
     depths = np.concatenate([data.read_depth_png(p).ravel() for p in sorted((root / "scene_000" / "depth").glob("*"))])
-    summary = {"registered": True, "scene": "scene_000", "median_point_depth": 2.0 * float(np.median(depths[depths > 0]))}
+    summary = {"registered": True, "scene": "scene_000",
+               "median_point_depth": 2.0 * float(np.median(depths[depths > 0]))}
     poses.save_sequence(str(root / poses.COLMAP_DIR / "scene_000"), scaled, summary)
     return str(root)
 

@@ -229,8 +229,8 @@ def test_isd_schedule_start_and_ramp():
 def test_full_preset_overfits_one_pair(root, tmp_path):
     cfg = tiny_config(root, tmp_path, batch_size=1, learning_rate=3e-4)
     preset = train.PRESETS["o"]
-    dataset = data.MonoDataset(root, [("scene_000", 2, "l")], SIZE, SIZE, coarse_pose_dir=train.coarse_pose_dir(cfg))
-    batch = torch.utils.data.default_collate([dataset[0]])
+    dataset = train.training_set(cfg, preset)  # coarse translations rescaled as training rescales them
+    batch = torch.utils.data.default_collate([dataset[dataset.lines.index(("scene_000", 2, "l"))]])
     run = train.build_run(cfg, preset, torch.device("cpu"), 1)
     rec = [train.train_batch(run.called, run.optimizer, preset, batch, cfg, 0, torch.device("cpu"))[0]["rec_t"]
            for _ in range(12)]
