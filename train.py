@@ -692,10 +692,10 @@ def coarse_scales(cfg, scenes):
     return factors
 
 
-def parallax_px(cfg, scene, factor, fx):
+def parallax_px(cfg, table, factor, fx):
     """Median image motion that depth explains between the target and its farthest source, in pixels at the
-    network size: fx * (baseline between frames max|frame id| apart) / (median point depth), coarse poses."""
-    table = poses.read_poses_txt(os.path.join(coarse_pose_dir(cfg), scene, poses.POSES_NAME))
+    network size: fx * (baseline between frames max|frame id| apart) / (median point depth), from a scene's
+    coarse poses {name: (4,4) cam_from_world} and its rescaling factor."""
     centres = poses.camera_centres(np.stack([table[name] for name in sorted(table)]))  # (F,3)
     stride = max(abs(i) for i in cfg.frame_ids)
     if len(centres) <= stride:
@@ -712,7 +712,7 @@ def warn_low_parallax(cfg, dataset, factors):
     for scene, frame in first.items():
         stored = data.read_image(os.path.join(cfg.data_path, scene, data.image_name(frame))).shape[:2]  # (H0,W0)
         fx = dataset.intrinsics(scene, stored)[0, 0]  # pixels at the network size
-        motion = parallax_px(cfg, scene, factors[scene], fx)
+        motion = parallax_px(cfg, dataset.coarse_poses[scene], factors[scene], fx)
         if motion < MIN_PARALLAX_PX:
             warnings.warn(f"{scene}: the camera moves {motion:.2f} px of depth parallax between frames "
                           f"{cfg.frame_ids} at {cfg.width}x{cfg.height} (under {MIN_PARALLAX_PX} px a static or "

@@ -55,8 +55,7 @@ def write_fake_colmap(root, scene, factor):
         E = E.copy()
         E[:3, 3] *= factor  # a global scale of the world
         scaled[name] = E
-    depths = np.concatenate([data.read_depth_png(p).ravel() for p in sorted((root / scene / "depth").glob("*.png"))])
-    summary = {"registered": True, "scene": scene, "median_point_depth": factor * float(np.median(depths[depths > 0]))}
+    summary = {"registered": True, "scene": scene, "median_point_depth": factor * gt_median_depth(str(root), scene)}
     poses.save_sequence(str(root / poses.COLMAP_DIR / scene), scaled, summary)
 
 
