@@ -956,7 +956,7 @@ def scene_stats(scene_dir):
     gt = poses.read_poses_txt(str(scene_dir / "poses_gt.txt"))
     E = np.stack([gt[name] for name in sorted(gt)])  # (F,4,4)
     rotation = rotation_per_frame_deg(E[:, :3, :3])  # (F-1,)
-    centres = -np.einsum("fji,fj->fi", E[:, :3, :3], E[:, :3, 3])  # (F,3) c = -R^T t
+    centres = poses.camera_centres(E)  # (F,3) c = -R^T t
     translation = np.linalg.norm(np.diff(centres, axis=0), axis=1)  # (F-1,)
     depth_files = sorted((scene_dir / "depth").glob("*.png"))
     if not depth_files:

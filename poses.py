@@ -265,7 +265,7 @@ def read_poses_txt(path):
                 raise ValueError(f"{path}:{number}: not a pose (finite numbers and a unit quaternion needed), got "
                                  f"{line.strip()!r}; delete the file's summary.json to recompute it with poses.py")
             T = np.eye(4)
-            T[:3, :3] = quaternion_to_matrix(values[:4] / q_norm)
+            T[:3, :3] = quaternion_to_matrix(values[:4])  # normalises
             T[:3, 3] = values[4:]
             poses[fields[0]] = T
     return poses

@@ -19,6 +19,7 @@ Settings are chosen on the validation rooms (train.py's per-epoch `val`), never 
 """
 import argparse
 import contextlib
+import dataclasses
 import multiprocessing
 import os
 import sys
@@ -69,10 +70,9 @@ def held_out_curve(cfg):
     models = os.path.join(cfg.log_dir, cfg.model_name, "models")
     curve = []
     for epoch, folder in sorted(train.checkpoints(models).items()):
-        net = train.build_nets(cfg, train.PRESETS[cfg.preset], depth_only=True)
-        train.load_weights(folder, net)
+        net = train.load_depth_net(dataclasses.replace(cfg, load_weights_folder=folder), device)
         state = torch.load(os.path.join(folder, train.TRAIN_STATE_FILE), weights_only=True)
-        metrics, _ = train.evaluate(net["depth"], train.eval_samples(cfg, "test", required=True), cfg, device)
+        metrics, _ = train.evaluate(net, train.eval_samples(cfg, "test", required=True), cfg, device)
         curve.append((state["step"], metrics["abs_rel"]))
     return curve
 
