@@ -29,8 +29,12 @@ World frame of the renderer: metres, z up; a room spans [0, size] on every axis.
 Camera frame (OpenCV/COLMAP): x right, y down, z forward; pixel centres at integer coordinates.
 """
 import argparse
+import contextlib
 import math
+import os
 import shutil
+import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -594,7 +598,7 @@ def read_split(path):
         if not fields:
             continue
         if len(fields) != 3 or not fields[1].lstrip("-").isdigit():
-            raise ValueError(f"{path}:{number}: expected `scene frame side`, got {line!r}")
+            raise poses.InputError(f"{path}:{number}: expected `scene frame side`, got {line!r}; fix or delete the line")
         lines.append((fields[0], int(fields[1]), fields[2]))
     return lines
 
@@ -619,17 +623,38 @@ def scale_intrinsics(K, sx, sy):
 
 
 def read_image(path):
-    """RGB uint8 (H,W,3) of an image file; missing, truncated or undecodable files raise naming the file."""
+    """RGB uint8 (H,W,3) of an image file. Missing, truncated or undecodable files, and files the decoder
+    warns about (libjpeg's "Corrupt JPEG data", which still returns damaged pixels), raise naming the file."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"image {path} does not exist; check the split file and --data_path")
     raw = np.fromfile(path, np.uint8)
     truncated = path.suffix.lower() in (".jpg", ".jpeg") and raw[-2:].tolist() != [0xFF, 0xD9]
-    bgr = None if truncated else cv2.imdecode(raw, cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise OSError(f"image {path} is corrupt or truncated; re-create it (for synthetic data: "
-                      f"`python data.py synthetic ... --overwrite`)")
+    with decoder_messages() as messages:
+        bgr = None if truncated else cv2.imdecode(raw, cv2.IMREAD_COLOR)
+    if bgr is None or messages:
+        why = f" (decoder: {messages[0]})" if messages else ""
+        raise poses.InputError(f"image {path} is corrupt or truncated{why}; replace it from its source, or remove "
+                               f"the split-file lines that use it")
     return np.ascontiguousarray(bgr[..., ::-1])
+
+
+@contextlib.contextmanager
+def decoder_messages():
+    """The lines C libraries (libjpeg) write to file descriptor 2 while the block runs, as a list filled on
+    exit; Python cannot catch those warnings otherwise."""
+    messages = []
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as capture:
+        os.dup2(capture.fileno(), 2)
+        try:
+            yield messages
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            capture.seek(0)
+            messages.extend(line for line in capture.read().decode(errors="replace").splitlines() if line.strip())
 
 
 def depth_to_png16(depth):
@@ -641,7 +666,7 @@ def read_depth_png(path):
     """GT depth (H,W) float32 metres of a uint16 millimetre PNG (0 = invalid)."""
     depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if depth is None or depth.dtype != np.uint16 or depth.ndim != 2:
-        raise OSError(f"depth map {path} is missing or not a 16-bit single-channel PNG")
+        raise poses.InputError(f"depth map {path} is missing or not a 16-bit single-channel PNG")
     return depth.astype(np.float32) / DEPTH_PNG_SCALE
 
 
@@ -701,7 +726,7 @@ class MonoDataset(torch.utils.data.Dataset):
                                             f"not exist; drop `{scene} {frame}` from the split file")
                 for table, file_name, folder in pose_files:
                     if table[scene] is not None and name not in table[scene]:
-                        raise ValueError(f"pose file {folder / scene / file_name} has no pose for {name} (COLMAP "
+                        raise poses.InputError(f"pose file {folder / scene / file_name} has no pose for {name} (COLMAP "
                                        f"may not have registered it); drop `{scene} {frame}` from the split file")
 
     def __len__(self):
@@ -810,14 +835,14 @@ def nyu_test_set(root):
                                 f"--out {root}`")
     with np.load(gt_path) as npz:
         if "data" not in npz:
-            raise KeyError(f"{gt_path} has no key `data` (keys: {list(npz.keys())})")
+            raise poses.InputError(f"{gt_path} has no key `data` (keys: {list(npz.keys())})")
         depths = npz["data"]
     images = sorted((root / "color").glob("*.png"))
     if len(images) != len(depths):
-        raise ValueError(f"{root / 'color'} holds {len(images)} images but {gt_path} {len(depths)} depth maps")
+        raise poses.InputError(f"{root / 'color'} holds {len(images)} images but {gt_path} {len(depths)} depth maps")
     for path, depth in zip(images, depths):
         if depth.shape != NYU_FULL_SIZE:
-            raise ValueError(f"{gt_path}: depth for {path.name} is {depth.shape}, expected {NYU_FULL_SIZE}")
+            raise poses.InputError(f"{gt_path}: depth for {path.name} is {depth.shape}, expected {NYU_FULL_SIZE}")
         yield TestSample(read_image(path), depth.astype(np.float32), path.stem)
 
 
@@ -858,7 +883,7 @@ def read_split_sequences(path):
     names = [line.strip() for line in Path(path).read_text().splitlines() if line.strip()]
     bad = [n for n in names if not (n.startswith("sequence") and n[len("sequence"):].isdigit())]
     if bad:
-        raise ValueError(f"{path}: expected lines `sequenceN`, got {bad[0]!r}")
+        raise poses.InputError(f"{path}: expected lines `sequenceN`, got {bad[0]!r}")
     return [f"seq-{int(n[len('sequence'):]):02d}" for n in names]
 
 
@@ -866,7 +891,7 @@ def read_7scenes_depth(path):
     """7-Scenes depth PNG (uint16 mm, 65535 = invalid) -> float32 metres with 0 where invalid."""
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
-        raise OSError(f"depth map {path} is missing or not a 16-bit single-channel PNG")
+        raise poses.InputError(f"depth map {path} is missing or not a 16-bit single-channel PNG")
     depth = raw.astype(np.float32) / DEPTH_PNG_SCALE
     depth[raw == SEVEN_SCENES_INVALID] = 0.0
     return depth
@@ -894,7 +919,7 @@ def scannet_test_set(root, list_file):
         if not fields:
             continue
         if len(fields) != 2:
-            raise ValueError(f"{list_file}:{number}: expected `scene frame`, got {line!r}")
+            raise poses.InputError(f"{list_file}:{number}: expected `scene frame`, got {line!r}")
         scene, frame = fields
         depth = read_depth_png(root / scene / "depth" / f"{frame}.png")
         rgb = read_image(root / scene / "color" / f"{frame}.jpg")

@@ -39,6 +39,12 @@ SMALL_ANGLE = 1e-8  # below this |axis-angle| (rad^2) the Taylor series of Rodri
 DEPTH_EPS = 1e-7  # Monodepth2: guards the perspective division in `project`
 QUATERNION_NORM_RANGE = (0.5, 2.0)  # ours: a stored unit quaternion far outside this is corrupt, not rounding
 FILE_MODE = 0o644  # written files: readable by all, as open() would make them under the usual umask
+GRID_LIMIT = 2.0  # ours: |grid_sample coordinate| cap; with border padding any |x| > 1 samples the border alike
+
+
+class InputError(ValueError):
+    """An input file (image, split, pose, depth) is missing, unreadable or malformed; the message names the
+    file and a fix that is safe to follow."""
 
 
 # ---------------------------------------------------------------------------
@@ -173,10 +179,15 @@ def project(points, K, T, height, width):
 
 
 def warp(img_s, depth_t, T_t_to_s, K, inv_K):
-    """Eq. 1: sample the source image at p_s ~ K [R D_t(p_t) K^-1 p_t + t] -> target view (B,C,H,W)."""
+    """Eq. 1: sample the source image at p_s ~ K [R D_t(p_t) K^-1 p_t + t] -> target view (B,C,H,W).
+    Pixels whose coordinates are not finite (a NaN depth or pose) come out NaN, so the loss shows them;
+    grid_sample itself only sees finite coordinates capped at GRID_LIMIT (NaN there can crash its backward)."""
     _, _, H, W = depth_t.shape
     grid = project(backproject(depth_t, inv_K), K, T_t_to_s, H, W)  # (B,H,W,2)
-    return F.grid_sample(img_s, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    finite = torch.isfinite(grid).all(-1, keepdim=True)  # (B,H,W,1)
+    safe = torch.where(finite, grid, 0.0).clamp(-GRID_LIMIT, GRID_LIMIT)  # (B,H,W,2)
+    sampled = F.grid_sample(img_s, safe, mode="bilinear", padding_mode="border", align_corners=True)  # (B,C,H,W)
+    return torch.where(finite.permute(0, 3, 1, 2), sampled, float("nan"))  # (B,C,H,W)
 
 
 # ---------------------------------------------------------------------------
@@ -255,14 +266,14 @@ def read_poses_txt(path):
                 continue
             fields = line.split()
             if len(fields) != 8:
-                raise ValueError(f"{path}:{number}: expected `name qw qx qy qz tx ty tz`, got {line.strip()!r}")
+                raise InputError(f"{path}:{number}: expected `name qw qx qy qz tx ty tz`, got {line.strip()!r}")
             try:
                 values = np.array([float(v) for v in fields[1:]])  # (7,) qw qx qy qz tx ty tz
             except ValueError:
                 values = np.array([np.nan])
             q_norm = np.linalg.norm(values[:4])
             if not np.isfinite(values).all() or not QUATERNION_NORM_RANGE[0] < q_norm < QUATERNION_NORM_RANGE[1]:
-                raise ValueError(f"{path}:{number}: not a pose (finite numbers and a unit quaternion needed), got "
+                raise InputError(f"{path}:{number}: not a pose (finite numbers and a unit quaternion needed), got "
                                  f"{line.strip()!r}; delete the file's summary.json to recompute it with poses.py")
             T = np.eye(4)
             T[:3, :3] = quaternion_to_matrix(values[:4])  # normalises
@@ -281,7 +292,8 @@ def read_poses_txt(path):
 #                 frame (names as `000000.jpg`), cam_from_world (x_cam = R x_world + t), COLMAP's unit quaternion
 #                 order; in COLMAP's arbitrary per-sequence scale. Only registered sequences have one.
 #   summary.json  registered (bool), frames, frames_registered, mapper, seconds, mean_reprojection_error (px),
-#                 intrinsics, colmap version, options, scene; and `reason` when registered is false.
+#                 intrinsics, colmap version, options, scene, attempts (seed and outcome of each try; a failed
+#                 sequence is retried once with the next seed); and `reason` when registered is false.
 # summary.json is written last (both atomically): a sequence without it counts as not done and is redone.
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png")  # contract: the frames are the image files directly in a scene folder
@@ -295,6 +307,7 @@ MIN_FRAME_POINTS = 50  # measured (README): frames seeing fewer triangulated poi
 NYU_INTRINSICS = (0.81, 1.08, 0.51, 0.53)  # authors' release: fx/W, fy/H, cx/W, cy/H of the raw NYUv2 frames
 MAPPERS = ("global", "incremental")  # GLOMAP (pycolmap.global_mapping) or COLMAP's incremental mapper
 COLMAP_SEED = 0  # fixed seed of COLMAP's RANSAC and mappers (multi-threaded reruns can still differ slightly)
+COLMAP_ATTEMPTS = 2  # ours: a failed sequence is retried once with the next seed (one scene failed 2 of 6 reruns)
 COLMAP_PIXEL_OFFSET = 0.5  # COLMAP puts the top-left pixel's centre at (0.5, 0.5); our K (pixel_grid) at (0, 0)
 GLOG_WARNING = 1  # glog minloglevel: 0 info, 1 warning, 2 error
 AUTHORS_FRAME_IDS = (-1, 1)  # authors' cpose/<scene>/<frame:04d>.npy holds E_{t->t-1}, E_{t->t+1}
@@ -310,6 +323,7 @@ class ColmapOptions:
     num_threads: int = 2  # COLMAP threads per sequence; --workers runs sequences in parallel processes
     min_registered_fraction: float = MIN_REGISTERED_FRACTION
     min_frame_points: int = MIN_FRAME_POINTS  # a frame counts as registered only if it sees this many 3D points
+    seed: int = COLMAP_SEED  # RANSAC and mapper seed; a retry of a failed sequence uses seed + 1
     keep_workdir: bool = False  # keep COLMAP's database and sparse model for inspection
 
 
@@ -345,7 +359,7 @@ def read_intrinsics_txt(path):
     with open(path) as f:
         values = f.read().split()
     if len(values) != 4:
-        raise ValueError(f"{path}: expected one line `fx fy cx cy` in pixels, got {' '.join(values)!r}")
+        raise InputError(f"{path}: expected one line `fx fy cx cy` in pixels, got {' '.join(values)!r}")
     return tuple(float(v) for v in values)
 
 
@@ -360,7 +374,7 @@ def image_size(path):
     pycolmap = import_pycolmap()
     bitmap = pycolmap.Bitmap.read(path, False)
     if bitmap is None:
-        raise ValueError(f"cannot read image {path}; replace or delete the file")
+        raise InputError(f"cannot read image {path}; replace or delete the file")
     return bitmap.width, bitmap.height
 
 
@@ -393,7 +407,7 @@ def global_options(options):
     pycolmap = import_pycolmap()
     pipeline = pycolmap.GlobalPipelineOptions()
     pipeline.num_threads = options.num_threads
-    pipeline.random_seed = COLMAP_SEED
+    pipeline.random_seed = options.seed
     pipeline.mapper.global_positioning.use_gpu = False  # the pip wheel has no CUDA; avoids a warning per scene
     ba = pipeline.mapper.bundle_adjustment
     ba.refine_focal_length = False
@@ -408,7 +422,7 @@ def incremental_options(options):
     pycolmap = import_pycolmap()
     pipeline = pycolmap.IncrementalPipelineOptions()
     pipeline.num_threads = options.num_threads
-    pipeline.random_seed = COLMAP_SEED
+    pipeline.random_seed = options.seed
     pipeline.ba_refine_focal_length = False
     pipeline.ba_refine_principal_point = False
     pipeline.ba_refine_extra_params = False
@@ -669,15 +683,30 @@ def process_scene(job):
     scene_dir = os.path.join(root, scene)
     try:
         intrinsics = scene_intrinsics(data, scene_dir, list_frames(scene_dir))
-        poses, summary = run_colmap(scene_dir, intrinsics, os.path.join(out_dir, WORKDIR_NAME), options)
-    except ColmapFailure as failure:
-        poses, summary = {}, failure.summary
+        poses, summary = colmap_with_retry(scene_dir, intrinsics, os.path.join(out_dir, WORKDIR_NAME), options)
     except Exception as error:  # reported in the final report, never cached
         return {"scene": scene, "registered": False, "error": True, "reason": f"{type(error).__name__}: {error}",
                 "frames": 0, "frames_registered": 0, "seconds": 0.0}
     summary["scene"] = scene
     save_sequence(out_dir, poses, summary)
     return summary
+
+
+def colmap_with_retry(image_dir, intrinsics, workdir, options):
+    """run_colmap, and once more with the next seed if it fails (COLMAP is not deterministic across threads)
+    -> (poses, summary of the last attempt with every attempt's seed and outcome under "attempts")."""
+    attempts = []
+    for attempt in range(COLMAP_ATTEMPTS):
+        tried = dataclasses.replace(options, seed=options.seed + attempt)
+        try:
+            poses, summary = run_colmap(image_dir, intrinsics, workdir, tried)
+        except ColmapFailure as failure:
+            poses, summary = {}, failure.summary
+        attempts.append({"seed": tried.seed, "registered": summary["registered"], "reason": summary.get("reason"),
+                         "frames_registered": summary["frames_registered"], "seconds": summary["seconds"]})
+        if summary["registered"] or summary["frames"] < MIN_FRAMES:
+            break
+    return poses, {**summary, "attempts": attempts}
 
 
 def map_jobs(jobs, workers):

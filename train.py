@@ -59,11 +59,19 @@ DATASET_INTRINSICS = {"synthetic": data.scene_K_from_txt, "nyu": data.scene_K_ny
                       "7scenes": data.scene_K_from_txt}  # 7-Scenes: sequences exported by `python data.py 7scenes`
 EVAL_ONLY_DATA = ("scannet",)  # zero-shot test sets (Sec. 4.1): no training split
 SCENE_CHOICES = ("all",) + data.SEVEN_SCENES  # --scene of --data 7scenes
+DATASET_SETUP = {  # how to put a training set at --data_path, in the error that finds none there
+    "synthetic": "render one with `python data.py synthetic --out DIR`",
+    "nyu": "put the raw NYUv2 sequences there as <scene>/<frame:06d>.jpg with the authors' train_files.txt and "
+           "val_files.txt (README, Datasets: NYUv2)",
+    "7scenes": "export a scene with `python data.py 7scenes --data_path 7SCENES_ROOT --scene SCENE --out DIR`",
+    "scannet": "ScanNet is a test set only: evaluate with --eval_only",
+}
 NYU_TEST_DIR = "nyu_test"  # default --test_path under --data_path: `python data.py nyu_test --out` writes it
 CHECKPOINT_PREFIX = "weights_"  # Monodepth2: <log_dir>/<model_name>/models/weights_<epoch>/
 OPTIMIZER_FILE = "adam.pth"  # Monodepth2 name of the optimiser state
 TRAIN_STATE_FILE = "train_state.pth"  # ours: scheduler, epoch, step and RNG states for --resume
 PREVIEW_PERCENTILE = 95  # Monodepth2: colour map of disparity clipped at its 95th percentile
+MAX_ASPECT_CHANGE = 1.25  # ours: --predict warns when resizing to the network size stretches an image more
 NUM_PLOTTED_DEPTHS = 4  # depth maps drawn per epoch in plots/depth_<epoch>.png
 # --coarse_depth default: a sequence's median COLMAP point depth goes to 3 x min_depth (0.3 m indoors), so that
 # points at a third of the median still lie above min_depth, near the untrained depth net's output (sigmoid 0.5:
@@ -276,6 +284,7 @@ def make_config(given=None, weights_config=None):
     """Resolve a Config: explicit values > a weights folder's config.json (model fields) >
     DATASET_OVERRIDES[data] > Config defaults; then fill derived fields and validate."""
     given = dict(given or {})
+    check_weights_network(given, weights_config or {})
     values = dict(DATASET_OVERRIDES[given.get("data", Config.data)])
     values.update({k: v for k, v in (weights_config or {}).items() if k in MODEL_FIELDS})
     values.update(given)
@@ -291,6 +300,16 @@ def make_config(given=None, weights_config=None):
         cfg.coarse_depth = COARSE_DEPTH_FACTOR * cfg.min_depth
     validate(cfg)
     return cfg
+
+
+def check_weights_network(given, weights_config):
+    """Evaluation and prediction run the network a weights folder holds: a --preset, --depth_net or --mpvit
+    that names another one is an error, not a silent switch to the folder's network."""
+    folder = given.get("load_weights_folder")
+    for key in ("preset", "depth_net", "mpvit"):
+        if key in given and key in weights_config and given[key] != weights_config[key]:
+            raise ConfigError(f"--{key} {given[key]}, but {folder} holds weights of {key} {weights_config[key]} "
+                              f"(its config.json): drop --{key}, or give a weights folder trained with it")
 
 
 def validate(cfg):
@@ -349,7 +368,11 @@ def read_json(path):
     if not os.path.isfile(path):
         return None
     with open(path) as f:
-        return json.load(f)
+        try:
+            return json.load(f)
+        except json.JSONDecodeError as error:
+            raise poses.InputError(f"{path} is not valid JSON ({error}); it was damaged: restore or delete it") \
+                from None
 
 
 def write_json(path, obj):
@@ -406,6 +429,15 @@ def save_checkpoint(folder, run, cfg):
         shutil.rmtree(old)
     else:
         os.rename(tmp, folder)
+
+
+def remove_unfinished_checkpoints(models_dir):
+    """Delete the temporary folders of checkpoint writes that were killed half-way (save_checkpoint renames a
+    folder into place only when complete, so these never held a usable checkpoint)."""
+    names = os.listdir(models_dir) if os.path.isdir(models_dir) else []
+    for name in sorted(n for n in names if n.startswith(".tmp_")):
+        shutil.rmtree(os.path.join(models_dir, name))
+        print(f"removed {os.path.join(models_dir, name)}, an unfinished checkpoint write", flush=True)
 
 
 def checkpoints(models_dir):
@@ -656,8 +688,7 @@ def prepare_data(cfg, preset):
     render_if_missing(cfg)
     split = os.path.join(cfg.data_path, "train_files.txt")
     if not os.path.isfile(split):
-        raise ConfigError(f"{split} not found: prepare the dataset with `python data.py {cfg.data} ...` "
-                          f"or pass the right --data_path")
+        raise ConfigError(f"{split} not found: {DATASET_SETUP[cfg.data]}, or pass the right --data_path")
     if not preset.uses_coarse:
         return
     scenes = sorted({scene for scene, _, _ in data.read_split(split)})
@@ -795,6 +826,22 @@ def eval_samples(cfg, split, required=False):
         raise ConfigError(f"{path}: its frames have no GT depth ({lines[0][0]}/depth/ is missing)" if lines
                           else f"{path} lists no frames")
     return None
+
+
+def check_eval_splits(cfg):
+    """Read every validation and test image and depth map once before the first step, so that a missing,
+    corrupt or unparsable one stops the run now rather than after training -> {split: images or None}."""
+    counts = {}
+    for split in ("val", "test"):
+        samples = eval_samples(cfg, split)
+        counts[split] = None if samples is None else sum(1 for _ in samples)
+    if counts["test"] is None:
+        warnings.warn(f"no test set with GT depth for --data {cfg.data}: the final evaluation is skipped"
+                      + (" (extract it with `python data.py nyu_test`, see --test_path)" if cfg.data == "nyu" else ""))
+    checked = [f"{split} ({n} images)" for split, n in counts.items() if n is not None]
+    if checked:
+        print("checked " + ", ".join(checked), flush=True)
+    return counts
 
 
 def train_loader(dataset, cfg, epoch, rank, world):
@@ -946,10 +993,30 @@ def load_depth_net(cfg, device):
 def image_paths(path):
     """One image, or the jpg/png images of a folder (sorted, as poses.list_frames lists a sequence)."""
     if os.path.isdir(path):
-        return [os.path.join(path, name) for name in poses.list_frames(path)]
+        paths = [os.path.join(path, name) for name in poses.list_frames(path)]
+        if not paths:
+            raise ConfigError(f"--predict {path}: the folder holds no {'/'.join(poses.IMAGE_EXTENSIONS)} images")
+        return paths
     if os.path.isfile(path):
         return [path]
     raise ConfigError(f"--predict {path}: no such image or folder")
+
+
+def output_stems(paths):
+    """{path: output name stem}: the file's stem, with its extension added where two inputs share a stem
+    (same.jpg, same.png -> same_jpg, same_png), so that no prediction overwrites another."""
+    stems = [os.path.splitext(os.path.basename(p)) for p in paths]
+    shared = {stem for stem, _ in stems if sum(s == stem for s, _ in stems) > 1}
+    return {p: f"{stem}_{ext.lstrip('.')}" if stem in shared else stem for p, (stem, ext) in zip(paths, stems)}
+
+
+def warn_if_stretched(path, size, cfg):
+    """--predict resizes every image to --width x --height: warn when that changes its aspect ratio much."""
+    change = (size[1] / size[0]) / (cfg.width / cfg.height)
+    if max(change, 1 / change) > MAX_ASPECT_CHANGE:
+        warnings.warn(f"{path} is {size[1]}x{size[0]}: resizing it to the network's {cfg.width}x{cfg.height} "
+                      f"stretches it {max(change, 1 / change):.1f}x; crop it to a {cfg.width}:{cfg.height} aspect "
+                      f"ratio first for depth that is not distorted")
 
 
 def prediction_scale(cfg):
@@ -967,21 +1034,30 @@ def prediction_scale(cfg):
 
 @torch.no_grad()
 def run_predict(cfg, device):
-    """--predict: depth as 16-bit PNG in millimetres and a colour-mapped disparity preview per image."""
+    """--predict: depth as 16-bit PNG in millimetres and a colour-mapped disparity preview per image. An
+    unreadable image is skipped and reported; any skipped image makes the command fail at the end."""
     depth_net = load_depth_net(cfg, device)
     factor = prediction_scale(cfg)
-    os.makedirs(cfg.out, exist_ok=True)
     paths = image_paths(cfg.predict)
+    os.makedirs(cfg.out, exist_ok=True)
+    stems, skipped = output_stems(paths), []
     for path in paths:
-        rgb = data.read_image(path)  # (H0,W0,3)
+        try:
+            rgb = data.read_image(path)  # (H0,W0,3)
+        except (FileNotFoundError, poses.InputError) as error:
+            skipped.append(f"{os.path.basename(path)} ({error})")
+            continue
+        warn_if_stretched(path, rgb.shape[:2], cfg)
         disp = predict_disparity(depth_net, network_input(rgb, cfg).to(device))  # (1,1,H,W)
         depth = depth_at(disp, rgb.shape[:2], cfg).cpu().numpy() * factor  # (H0,W0) metres
-        stem = os.path.splitext(os.path.basename(path))[0]
-        cv2.imwrite(os.path.join(cfg.out, f"{stem}_depth.png"),
-                    data.depth_to_png16(depth))
-        matplotlib.image.imsave(os.path.join(cfg.out, f"{stem}_disp.jpeg"), 1 / depth, cmap="magma",
-                   vmax=np.percentile(1 / depth, PREVIEW_PERCENTILE))
-    print(f"wrote depth of {len(paths)} images to {cfg.out} (16-bit PNG, millimetres, scale {factor:.4f})")
+        cv2.imwrite(os.path.join(cfg.out, f"{stems[path]}_depth.png"), data.depth_to_png16(depth))
+        matplotlib.image.imsave(os.path.join(cfg.out, f"{stems[path]}_disp.jpeg"), 1 / depth, cmap="magma",
+                                vmax=np.percentile(1 / depth, PREVIEW_PERCENTILE))
+    print(f"wrote depth of {len(paths) - len(skipped)} of {len(paths)} images to {cfg.out} (16-bit PNG, "
+          f"millimetres, scale {factor:.4f})")
+    if skipped:
+        raise poses.InputError(f"{len(skipped)} of {len(paths)} images could not be read and were skipped: "
+                               + "; ".join(skipped))
 
 
 # ---------------------------------------------------------------------------
@@ -1039,8 +1115,19 @@ class JsonLog:
 
 
 def read_log(path):
+    """The records of a JSON-lines log. A torn last line (the process was killed while writing it) is dropped
+    with a warning; a bad line before the last is an error naming the file and line."""
     with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+        lines = [(number, line) for number, line in enumerate(f, 1) if line.strip()]
+    records = []
+    for k, (number, line) in enumerate(lines):
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            if k < len(lines) - 1:
+                raise poses.InputError(f"{path}:{number}: not a JSON record; delete the line to go on") from None
+            warnings.warn(f"{path}:{number}: dropped a torn last record (the run was killed while writing it)")
+    return records
 
 
 def plot_losses(log_path, out_path):
@@ -1141,25 +1228,38 @@ def build_run(cfg, preset, device, world):
 
 
 def resume_run(run, run_dir, cfg):
-    """Load the last checkpoint of run_dir into `run`: weights, optimiser, scheduler, counters, RNG."""
-    folder = last_checkpoint(os.path.join(run_dir, "models"))
-    if folder is None:
+    """Load the newest readable checkpoint of run_dir into `run`: weights, optimiser, scheduler, counters, RNG.
+    A damaged checkpoint (a truncated file) is skipped with a warning for the one before it."""
+    found = checkpoints(os.path.join(run_dir, "models"))
+    if not found:
         raise ConfigError(f"--resume: no checkpoint in {run_dir}/models; start without --resume")
-    saved = read_json(os.path.join(folder, "config.json"))
+    saved = read_json(os.path.join(found[max(found)], "config.json"))
     changed = [k for k in MODEL_FIELDS if json.loads(json.dumps(getattr(cfg, k))) != saved.get(k)]
     if changed:
-        raise ConfigError(f"--resume: {', '.join(changed)} differ from {folder}/config.json; use another "
-                          f"--model_name for a new run")
-    load_weights(folder, run.nets)
-    device = next(run.nets["depth"].parameters()).device
-    optimizer_state = torch.load(os.path.join(folder, OPTIMIZER_FILE), map_location=device, weights_only=True)
-    run.optimizer.load_state_dict(optimizer_state)
-    state = torch.load(os.path.join(folder, TRAIN_STATE_FILE), weights_only=True)
+        raise ConfigError(f"--resume: {', '.join(changed)} differ from {found[max(found)]}/config.json; use "
+                          f"another --model_name for a new run")
+    for epoch in sorted(found, reverse=True):
+        try:
+            load_checkpoint(run, found[epoch])
+        except gasmono.CheckpointError as error:
+            warnings.warn(f"--resume: skipping a damaged checkpoint: {error}")
+            continue
+        print(f"resuming from {found[epoch]} at epoch {run.epoch}", flush=True)
+        return
+    raise ConfigError(f"--resume: every checkpoint in {run_dir}/models is damaged; start without --resume")
+
+
+def load_checkpoint(run, folder):
+    """Weights, optimiser, scheduler, counters and RNG of one checkpoint folder into `run`; every file is read
+    (gasmono.read_checkpoint names a damaged one) before anything is loaded."""
+    load_weights(folder, run.nets)  # validates every network file before loading any
+    optimizer_state = gasmono.read_checkpoint(os.path.join(folder, OPTIMIZER_FILE))
+    state = gasmono.read_checkpoint(os.path.join(folder, TRAIN_STATE_FILE))
+    run.optimizer.load_state_dict(optimizer_state)  # moves the state to the parameters' device
     run.scheduler.load_state_dict(state["scheduler"])
     run.epoch, run.step = state["epoch"] + 1, state["step"]
     run.iteration = state.get("iteration", run.step)
     set_rng_state(state["rng"])
-    print(f"resuming from {folder} at epoch {run.epoch}", flush=True)
 
 
 def run_epoch(run, loader, preset, cfg, device, log, rank):
@@ -1225,7 +1325,11 @@ def move_old_run(run_dir):
     <run_dir>_<time> first (--resume would have continued it)."""
     if not os.path.isdir(run_dir) or not os.listdir(run_dir):
         return
-    aside = f"{os.path.normpath(run_dir)}_{time.strftime('%Y%m%d-%H%M%S')}"
+    stamp = f"{os.path.normpath(run_dir)}_{time.strftime('%Y%m%d-%H%M%S')}"
+    aside, k = stamp, 1
+    while os.path.exists(aside):  # two reruns within one second
+        k += 1
+        aside = f"{stamp}_{k}"
     os.rename(run_dir, aside)
     print(f"{run_dir} held an earlier run: moved it to {aside} (use --resume to continue a run)", flush=True)
 
@@ -1241,7 +1345,9 @@ def train(cfg):
         prepare_data(cfg, preset)
         if not cfg.resume:
             move_old_run(run_dir)
+        remove_unfinished_checkpoints(os.path.join(run_dir, "models"))
         os.makedirs(os.path.join(run_dir, "plots"), exist_ok=True)
+        check_eval_splits(cfg)
     barrier()
     train_set = training_set(cfg, preset)
     run = build_run(cfg, preset, device, world)
@@ -1253,10 +1359,6 @@ def train(cfg):
         log = JsonLog(os.path.join(run_dir, "log.jsonl"), keep_until_epoch=run.epoch - 1)
         print(f"training preset {cfg.preset} ({preset.meaning}), {cfg.depth_net}, {len(train_set)} items, "
               f"{cfg.width}x{cfg.height}, {world} process(es) on {device}; writing {run_dir}", flush=True)
-        if eval_samples(cfg, "test") is None:
-            warnings.warn(f"no test set with GT depth for --data {cfg.data}: the final evaluation is skipped"
-                          + (" (extract it with `python data.py nyu_test`, see --test_path)" if cfg.data == "nyu"
-                             else ""))
     data_seconds = time.time() - start
     for run.epoch in range(run.epoch, cfg.num_epochs):
         if budget_spent(run, cfg):
@@ -1303,10 +1405,19 @@ def main(argv=None):
             run_eval_only(cfg, init_distributed(cfg)[2])
         else:
             train(cfg)
-    except (ConfigError, FileNotFoundError, gasmono.CheckpointError, NonFiniteLoss) as error:
-        print(f"train.py: error: {error}", file=sys.stderr)
+    except (ConfigError, FileNotFoundError, poses.InputError, gasmono.CheckpointError, NonFiniteLoss) as error:
+        print(f"train.py: error: {one_line(error)}", file=sys.stderr)
         return 1
     return 0
+
+
+def one_line(error):
+    """An error's message. Re-raised from a DataLoader worker, it embeds the worker's traceback: then only its
+    last line, without the `module.ErrorType: ` in front."""
+    lines = str(error).strip().splitlines()
+    if len(lines) > 1 and ": " in lines[-1]:
+        return lines[-1].split(": ", 1)[1]
+    return str(error)
 
 
 if __name__ == "__main__":

@@ -243,10 +243,10 @@ def test_clear_errors(tmp_path):
         data.read_split(root / "missing_files.txt")
     jpg = root / "scene_000" / "000002.jpg"
     jpg.write_bytes(jpg.read_bytes()[:200])  # truncated
-    with pytest.raises(OSError, match="000002.jpg"):
+    with pytest.raises(poses.InputError, match="000002.jpg"):
         data.MonoDataset(root, [("scene_000", 1, "l")], 16, 20)[0]
     jpg.write_bytes(b"not a jpeg at all")
-    with pytest.raises(OSError, match="000002.jpg is corrupt"):
+    with pytest.raises(poses.InputError, match="000002.jpg is corrupt"):
         data.read_image(jpg)
     with pytest.raises(FileNotFoundError, match="000004.jpg"):
         data.MonoDataset(root, [("scene_000", 3, "l")], 16, 20)

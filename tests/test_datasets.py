@@ -194,7 +194,7 @@ def test_scannet_test_set_resizes_colour_to_depth(tmp_path, render):
     with pytest.raises(ValueError, match="bad.txt:1"):
         list(data.scannet_test_set(tmp_path, tmp_path / "bad.txt"))
     (tmp_path / "missing.txt").write_text("scene0707_00 5\n")
-    with pytest.raises(OSError, match="5.png"):
+    with pytest.raises(poses.InputError, match="5.png"):
         list(data.scannet_test_set(tmp_path, tmp_path / "missing.txt"))
 
 
