@@ -1068,4 +1068,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (FileNotFoundError, FileExistsError, ValueError) as error:  # bad paths and inputs: one line, the fix
+        sys.exit(f"data.py: error: {error}")

@@ -432,12 +432,19 @@ def save_checkpoint(folder, run, cfg):
 
 
 def remove_unfinished_checkpoints(models_dir):
-    """Delete the temporary folders of checkpoint writes that were killed half-way (save_checkpoint renames a
-    folder into place only when complete, so these never held a usable checkpoint)."""
-    names = os.listdir(models_dir) if os.path.isdir(models_dir) else []
-    for name in sorted(n for n in names if n.startswith(".tmp_")):
-        shutil.rmtree(os.path.join(models_dir, name))
-        print(f"removed {os.path.join(models_dir, name)}, an unfinished checkpoint write", flush=True)
+    """Clean up after checkpoint writes killed half-way: save_checkpoint renames a folder into place only when
+    complete, so its .tmp_weights_N_<pid> folders never held a usable checkpoint and are deleted; a complete
+    weights_N moved aside to ..._old for a re-save whose new copy never landed is moved back."""
+    names = sorted(os.listdir(models_dir)) if os.path.isdir(models_dir) else []
+    for name in (n for n in names if n.startswith(".tmp_")):
+        path = os.path.join(models_dir, name)
+        target = os.path.join(models_dir, name[len(".tmp_"):].rsplit("_", 2)[0])  # .tmp_weights_3_<pid>_old
+        if name.endswith("_old") and not os.path.exists(target):
+            os.rename(path, target)
+            print(f"restored {target} from {path} (a re-save of it was killed)", flush=True)
+        else:
+            shutil.rmtree(path)
+            print(f"removed {path}, an unfinished checkpoint write", flush=True)
 
 
 def checkpoints(models_dir):
@@ -1304,6 +1311,10 @@ def budget_spent(run, cfg):
 
 def end_epoch(run, cfg, run_dir, log, device, train_loss):
     """Rank 0: validation metrics (when the val split has GT depth), epoch record, checkpoint, plots."""
+    bad = [name for name, net in run.nets.items() if not all(torch.isfinite(p).all() for p in net.parameters())]
+    if bad:  # never evaluate, log or save broken weights over a good checkpoint
+        raise NonFiniteLoss(f"the {', '.join(bad)} weights became non-finite in epoch {run.epoch}; not saved: "
+                            f"resume from the last checkpoint with a lower --learning_rate")
     record = {"train_loss": train_loss}
     samples = eval_samples(cfg, "val")
     if samples is not None:
@@ -1312,10 +1323,6 @@ def end_epoch(run, cfg, run_dir, log, device, train_loss):
         print(f"epoch {run.epoch + 1}: train loss {train_loss:.4f}, val abs_rel {record['val']['abs_rel']:.4f}"
               f" a1 {record['val']['a1']:.4f}", flush=True)
     log.write(type="epoch", epoch=run.epoch, step=run.step, **record)
-    bad = [name for name, net in run.nets.items() if not all(torch.isfinite(p).all() for p in net.parameters())]
-    if bad:  # never overwrite a good checkpoint with a broken one
-        raise NonFiniteLoss(f"the {', '.join(bad)} weights became non-finite in epoch {run.epoch}; not saved: "
-                            f"resume from the last checkpoint with a lower --learning_rate")
     save_checkpoint(os.path.join(run_dir, "models", f"{CHECKPOINT_PREFIX}{run.epoch}"), run, cfg)
     plot_losses(log.path, os.path.join(run_dir, "plots", "loss.png"))
 

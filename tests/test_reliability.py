@@ -1,0 +1,402 @@
+"""Reliability: nothing a run wrote is lost, no input crashes the process, and every error is one line that
+names the file and the fix. One test (or more) per case of the reliability issue, each checking the exit code,
+the message and the files on disk; the killed-at-random-points check is benchmarks/fault_injection.py."""
+import os
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import data
+import gasmono
+import poses
+import train
+from test_train import SIZE, tiny_config, write_fake_colmap
+
+ROOT_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def make_root(folder):
+    """2 scenes x 7 frames at 64x64 with fake COLMAP poses (test_train's layout)."""
+    data.write_synthetic_dataset(str(folder), scenes=2, frames=7, height=SIZE, width=SIZE, seed=0)
+    for scene, factor in {"scene_000": 0.5, "scene_001": 2.0}.items():
+        write_fake_colmap(folder, scene, factor)
+    return str(folder)
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    return make_root(tmp_path_factory.mktemp("synthetic"))
+
+
+@pytest.fixture
+def own_root(tmp_path):
+    """A dataset this test may damage."""
+    return make_root(tmp_path / "synthetic")
+
+
+@pytest.fixture(scope="module")
+def weights(root, tmp_path_factory):
+    """A 2-epoch preset-b run; returns its last weights folder."""
+    cfg = tiny_config(root, tmp_path_factory.mktemp("runs"), preset="b", num_epochs=2, model_name="b")
+    train.train(cfg)
+    return os.path.join(cfg.log_dir, "b", "models", "weights_1")
+
+
+def run_main(argv, capsys):
+    """train.main's exit code, its stderr lines that are errors (warnings are separate lines), its stdout."""
+    code = train.main(argv)
+    out, err = capsys.readouterr()
+    return code, [line for line in err.splitlines() if line.startswith("train.py: error:")], out
+
+
+def train_argv(root, log_dir, *extra):
+    return ["--data_path", root, "--height", str(SIZE), "--width", str(SIZE), "--batch_size", "2",
+            "--num_workers", "0", "--preset", "b", "--log_dir", str(log_dir), "--model_name", "r",
+            "--isd_start_epoch", "0", *extra]
+
+
+def files_under(folder):
+    return sorted(os.path.relpath(os.path.join(d, f), folder) for d, _, fs in os.walk(folder) for f in fs)
+
+
+def state_of(folder):
+    """{file: tensor dict} of a checkpoint's network files, for bit-identity checks."""
+    return {name: torch.load(os.path.join(folder, name), weights_only=True)
+            for name in ("encoder.pth", "depth.pth")}
+
+
+def assert_same_weights(a, b):
+    for name in a:
+        for key, value in a[name].items():
+            if torch.is_tensor(value):
+                assert torch.equal(value, b[name][key]), f"{name}:{key}"
+
+
+# 1. A rerun without --resume never deletes the earlier run --------------------------------------------------
+
+def test_1_reruns_within_one_second_keep_every_earlier_run(root, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(train.time, "strftime", lambda fmt: "20261215-000000")  # all in the same second
+    argv = train_argv(root, tmp_path, "--num_epochs", "1", "--max_steps", "1")
+    for _ in range(3):
+        assert run_main(argv, capsys)[0] == 0
+    runs = sorted(os.listdir(tmp_path))
+    assert runs == ["r", "r_20261215-000000", "r_20261215-000000_2"]
+    for run in runs:
+        assert os.path.isfile(tmp_path / run / "models" / "weights_0" / "depth.pth"), run
+
+
+# 2. --predict never writes two inputs to one output name ----------------------------------------------------
+
+def test_2_predict_same_stem_jpg_and_png_writes_both(weights, root, tmp_path, capsys):
+    images = tmp_path / "in"
+    images.mkdir()
+    frame = data.read_image(os.path.join(root, "scene_001", "000003.jpg"))
+    cv2.imwrite(str(images / "same.jpg"), frame[..., ::-1])
+    cv2.imwrite(str(images / "same.png"), frame[:, ::-1, ::-1])  # another picture
+    code, errors, _ = run_main(["--predict", str(images), "--load_weights_folder", weights,
+                                "--out", str(tmp_path / "out")], capsys)
+    assert code == 0 and not errors
+    assert files_under(tmp_path / "out") == ["same_jpg_depth.png", "same_jpg_disp.jpeg",
+                                             "same_png_depth.png", "same_png_disp.jpeg"]
+    a, b = (cv2.imread(str(tmp_path / "out" / f"same_{e}_depth.png"), cv2.IMREAD_UNCHANGED) for e in ("jpg", "png"))
+    assert not np.array_equal(a, b)
+
+
+# 3. Evaluations of different datasets never overwrite each other: test_train's
+#    test_eval_only_reproduces_the_final_metrics checks metrics_<data>.json and its dataset/weights fields.
+
+# 4. Killed checkpoint writes, damaged checkpoints and torn logs ---------------------------------------------
+
+def test_4_unfinished_checkpoint_folder_is_removed_on_resume(root, tmp_path, capsys):
+    assert run_main(train_argv(root, tmp_path, "--num_epochs", "1"), capsys)[0] == 0
+    models = tmp_path / "r" / "models"
+    unfinished = models / f".tmp_weights_1_{os.getpid() + 1}"
+    unfinished.mkdir()
+    (unfinished / "encoder.pth").write_bytes(b"half a file")
+    code, errors, _ = run_main(train_argv(root, tmp_path, "--num_epochs", "2", "--resume"), capsys)
+    assert code == 0 and not errors
+    assert sorted(os.listdir(models)) == ["weights_0", "weights_1"]
+
+
+def test_4_a_killed_re_save_restores_the_checkpoint_it_moved_aside(tmp_path, capsys):
+    models = tmp_path / "models"
+    (models / "weights_1").mkdir(parents=True)
+    (models / "weights_1" / "depth.pth").write_bytes(b"complete")
+    os.rename(models / "weights_1", models / ".tmp_weights_1_4242_old")  # save_checkpoint's first rename ...
+    (models / ".tmp_weights_1_4242").mkdir()  # ... and the new copy, killed before its rename
+    train.remove_unfinished_checkpoints(str(models))
+    assert files_under(models) == ["weights_1/depth.pth"]
+    assert (models / "weights_1" / "depth.pth").read_bytes() == b"complete"
+    assert "restored" in capsys.readouterr().out
+
+
+def test_4_truncated_optimizer_state_resumes_from_the_previous_checkpoint(root, tmp_path, capsys):
+    assert run_main(train_argv(root, tmp_path, "--num_epochs", "2"), capsys)[0] == 0
+    last = tmp_path / "r" / "models" / "weights_1"
+    uninterrupted = state_of(last)
+    adam = last / train.OPTIMIZER_FILE
+    adam.write_bytes(adam.read_bytes()[:100])  # truncated
+    with pytest.warns(UserWarning, match=f"damaged checkpoint: {adam}"):
+        code, errors, _ = run_main(train_argv(root, tmp_path, "--num_epochs", "2", "--resume"), capsys)
+    assert code == 0 and not errors
+    assert_same_weights(uninterrupted, state_of(last))  # epoch 1 redone from weights_0: bit-identical
+    assert os.path.getsize(adam) > 100
+
+
+def test_4_torn_last_log_line_is_dropped_with_a_warning(root, tmp_path, capsys):
+    assert run_main(train_argv(root, tmp_path, "--num_epochs", "1"), capsys)[0] == 0
+    log = tmp_path / "r" / "log.jsonl"
+    whole = log.read_text()
+    log.write_text(whole + '{"type": "step", "epoch": 1, "lo')  # killed mid-write
+    with pytest.warns(UserWarning, match="torn last record"):
+        code, errors, _ = run_main(train_argv(root, tmp_path, "--num_epochs", "2", "--resume"), capsys)
+    assert code == 0 and not errors
+    records = train.read_log(str(log))
+    assert [r["epoch"] for r in records if r["type"] == "epoch"] == [0, 1]
+    log.write_text('{"broken\n' + whole)
+    with pytest.raises(poses.InputError, match=f"{log}:1: not a JSON record"):
+        train.read_log(str(log))
+
+
+# 5. Bad poses and non-finite coordinates --------------------------------------------------------------------
+
+@pytest.mark.parametrize("values", ["nan 0 0 0 0 0 0", "0 0 0 0 0 0 0", "1 0 0 0 x 0 0"])
+def test_5_bad_pose_line_is_a_one_line_error_naming_file_and_line(own_root, tmp_path, capsys, values):
+    path = os.path.join(own_root, poses.COLMAP_DIR, "scene_000", poses.POSES_NAME)
+    lines = open(path).read().splitlines()
+    lines[2] = f"{lines[2].split()[0]} {values}"
+    open(path, "w").write("\n".join(lines) + "\n")
+    code, errors, _ = run_main(train_argv(own_root, tmp_path, "--num_epochs", "1", "--preset", "g"), capsys)
+    assert code == 1 and len(errors) == 1 and f"{path}:3: not a pose" in errors[0]
+    assert not os.path.isdir(tmp_path / "r" / "models")
+
+
+def test_5_warp_with_nan_pose_gives_nan_pixels_and_a_safe_backward():
+    img = torch.rand(1, 3, 8, 8, requires_grad=True)
+    depth = torch.full((1, 1, 8, 8), 2.0, requires_grad=True)
+    K = torch.tensor([[[8.0, 0, 4, 0], [0, 8, 4, 0], [0, 0, 1, 0], [0, 0, 0, 1]]])
+    T = torch.eye(4)[None].clone()
+    T[0, 0, 3] = float("nan")
+    out = poses.warp(img, depth, T, K, torch.linalg.inv(K))  # (1,3,8,8)
+    assert torch.isnan(out).all()
+    out.nan_to_num().sum().backward()  # the CPU backward of grid_sample with NaN coordinates used to segfault
+    assert torch.isfinite(img.grad).all()
+    T[0, 0, 3] = 1e30  # finite but absurd: capped, samples the border
+    far = poses.warp(img.detach(), depth.detach(), T, K, torch.linalg.inv(K))
+    border = img.detach()[..., :, -1:].expand(1, 3, 8, 8)  # x -> +inf samples the right column
+    torch.testing.assert_close(far, border)
+
+
+def test_5_warp_with_finite_inputs_equals_grid_sample():
+    torch.manual_seed(0)
+    img, depth = torch.rand(2, 3, 8, 10), torch.rand(2, 1, 8, 10) + 1
+    K = torch.tensor([[10.0, 0, 5, 0], [0, 10, 4, 0], [0, 0, 1, 0], [0, 0, 0, 1]]).expand(2, 4, 4)
+    T = poses.pose_from_axis_angle(torch.randn(2, 3) * 0.05, torch.randn(2, 3) * 0.1)
+    grid = poses.project(poses.backproject(depth, torch.linalg.inv(K)), K, T, 8, 10)
+    reference = torch.nn.functional.grid_sample(img, grid, padding_mode="border", align_corners=True)
+    torch.testing.assert_close(poses.warp(img, depth, T, K, torch.linalg.inv(K)), reference)
+
+
+# 6. Holes in the non-finite guard: test_train's test_non_finite_losses_skip_steps_then_abort_naming_the_batch
+#    covers the counter across batches; here the flags, an all-skipped epoch and non-finite weights.
+
+@pytest.mark.parametrize("flags, message", [
+    (["--learning_rate", "inf"], "--learning_rate inf"), (["--learning_rate", "-1"], "--learning_rate -1"),
+    (["--lr_gamma", "-1"], "--lr_gamma -1"), (["--lr_gamma", "1.5"], "--lr_gamma 1.5"),
+])
+def test_6_bad_learning_rate_flags_are_refused(root, tmp_path, capsys, flags, message):
+    code, errors, _ = run_main(train_argv(root, tmp_path, *flags), capsys)
+    assert code == 1 and len(errors) == 1 and message in errors[0]
+    assert not os.path.exists(tmp_path / "r")
+
+
+def test_6_non_finite_weights_stop_the_run_and_keep_the_good_checkpoint(root, tmp_path, capsys, monkeypatch):
+    assert run_main(train_argv(root, tmp_path, "--num_epochs", "1"), capsys)[0] == 0
+    good = state_of(tmp_path / "r" / "models" / "weights_0")
+    step = train.train_batch
+
+    def poisoned(nets, *args, **kwargs):
+        history = step(nets, *args, **kwargs)
+        with torch.no_grad():
+            next(nets["depth"].parameters()).fill_(float("nan"))
+        return history
+    monkeypatch.setattr(train, "train_batch", poisoned)
+    code, errors, _ = run_main(train_argv(root, tmp_path, "--num_epochs", "2", "--resume"), capsys)
+    assert code == 1 and len(errors) == 1 and "became non-finite" in errors[0]
+    assert sorted(os.listdir(tmp_path / "r" / "models")) == ["weights_0"]
+    assert_same_weights(good, state_of(tmp_path / "r" / "models" / "weights_0"))
+
+
+# 7. Every split and frame is checked before the first step --------------------------------------------------
+
+@pytest.mark.parametrize("split, damage", [("val", "garbage"), ("val", "missing"), ("test", "garbage"),
+                                           ("test", "missing")])
+def test_7_bad_val_or_test_split_stops_before_training(own_root, tmp_path, capsys, split, damage):
+    path = os.path.join(own_root, f"{split}_files.txt")
+    scene, frame, _ = data.read_split(path)[0]
+    if damage == "garbage":
+        with open(path, "a") as f:
+            f.write("scene_001 three l\n")
+        expected = f"{path}:"
+    else:
+        os.remove(os.path.join(own_root, scene, "depth", f"{frame:06d}.png"))
+        expected = os.path.join(own_root, scene, "depth", f"{frame:06d}.png")
+    code, errors, _ = run_main(train_argv(own_root, tmp_path, "--num_epochs", "1"), capsys)
+    assert code == 1 and len(errors) == 1 and expected in errors[0]
+    assert not os.path.exists(tmp_path / "r" / "log.jsonl")  # no step was trained
+
+
+def test_7_training_lines_without_frames_are_counted_per_scene(own_root, tmp_path, capsys):
+    os.remove(os.path.join(own_root, "scene_000", "000000.jpg"))  # the neighbour -1 of training frame 1
+    code, _, out = run_main(train_argv(own_root, tmp_path, "--num_epochs", "1", "--max_steps", "1"), capsys)
+    assert code == 0 and "train: 1 items skipped, a frame or neighbour (0, -1, 1) missing: scene_000 (1)" in out
+
+
+# 8. A mistyped --data_path: test_train's test_a_mistyped_data_path_is_an_error_not_a_new_render.
+
+# 9. Hints are safe to follow and work -----------------------------------------------------------------------
+
+def test_9_corrupt_image_hint_never_suggests_overwriting_the_dataset(tmp_path):
+    path = tmp_path / "000000.jpg"
+    path.write_bytes(b"not a jpeg")
+    with pytest.raises(poses.InputError) as error:
+        data.read_image(path)
+    assert str(path) in str(error.value) and "--overwrite" not in str(error.value)
+
+
+@pytest.mark.parametrize("dataset", sorted(train.DATASET_SETUP))
+def test_9_dataset_setup_hints_name_commands_that_exist(dataset):
+    hint = train.DATASET_SETUP[dataset]
+    if "`python data.py" not in hint:
+        return
+    command = hint.split("`")[1].split()  # python data.py SUB --flag VALUE ...
+    result = subprocess.run([sys.executable, os.path.join(ROOT_DIR, "data.py"), command[2], "--help"],
+                            capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    for flag in (word for word in command[3:] if word.startswith("--")):
+        assert flag in result.stdout, f"{flag} is not an option of `data.py {command[2]}`"
+
+
+def test_9_nyu_without_a_dataset_names_no_missing_command(tmp_path, capsys):
+    code, errors, _ = run_main(["--data", "nyu", "--data_path", str(tmp_path), "--log_dir", str(tmp_path)], capsys)
+    assert code == 1 and len(errors) == 1 and "train_files.txt" in errors[0]
+    assert "python data.py nyu " not in errors[0]
+
+
+# 10. One-line errors instead of tracebacks ------------------------------------------------------------------
+
+def damage_jpeg(path):
+    """Flip bytes in the middle of the entropy-coded data: libjpeg decodes it with a warning only."""
+    raw = bytearray(open(path, "rb").read())
+    for i in range(len(raw) // 2, len(raw) // 2 + 40):
+        raw[i] ^= 0x5A
+    open(path, "wb").write(bytes(raw))
+
+
+@pytest.mark.parametrize("num_workers", ["0", "1"])
+def test_10_corrupt_training_image_is_a_one_line_error(own_root, tmp_path, capsys, num_workers):
+    path = os.path.join(own_root, "scene_000", "000002.jpg")
+    open(path, "wb").write(b"garbage")
+    argv = train_argv(own_root, tmp_path, "--num_epochs", "1") + ["--num_workers", num_workers]
+    code, errors, _ = run_main(argv, capsys)
+    assert code == 1 and len(errors) == 1 and f"image {path} is corrupt" in errors[0]
+
+
+def test_10_unparsable_training_split_line_is_a_one_line_error(own_root, tmp_path, capsys):
+    path = os.path.join(own_root, "train_files.txt")
+    with open(path, "a") as f:
+        f.write("scene_000\n")
+    code, errors, _ = run_main(train_argv(own_root, tmp_path, "--num_epochs", "1"), capsys)
+    assert code == 1 and len(errors) == 1 and f"{path}:" in errors[0] and "expected `scene frame side`" in errors[0]
+
+
+def test_10_truncated_checkpoint_is_a_one_line_error(weights, root, tmp_path, capsys):
+    damaged = tmp_path / "weights"
+    shutil.copytree(weights, damaged)
+    depth = damaged / "depth.pth"
+    depth.write_bytes(depth.read_bytes()[:1000])
+    code, errors, _ = run_main(["--eval_only", "--load_weights_folder", str(damaged), "--data_path", root,
+                                "--out", str(tmp_path)], capsys)
+    assert code == 1 and len(errors) == 1 and str(depth) in errors[0] and "truncated" in errors[0]
+
+
+# 11. --predict corner cases ---------------------------------------------------------------------------------
+
+def test_11_predict_on_an_empty_folder_is_an_error(weights, tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    code, errors, _ = run_main(["--predict", str(tmp_path / "empty"), "--load_weights_folder", weights,
+                                "--out", str(tmp_path / "out")], capsys)
+    assert code == 1 and len(errors) == 1 and "holds no" in errors[0]
+    assert not os.path.exists(tmp_path / "out")
+
+
+def test_11_predict_skips_an_unreadable_image_and_fails_at_the_end(weights, root, tmp_path, capsys):
+    images = tmp_path / "in"
+    images.mkdir()
+    for name in ("a.jpg", "c.jpg"):
+        shutil.copy(os.path.join(root, "scene_001", "000003.jpg"), images / name)
+    (images / "b.jpg").write_bytes(b"not an image")
+    code, errors, _ = run_main(["--predict", str(images), "--load_weights_folder", weights,
+                                "--out", str(tmp_path / "out")], capsys)
+    assert code == 1 and len(errors) == 1 and "1 of 3 images" in errors[0] and "b.jpg" in errors[0]
+    assert files_under(tmp_path / "out") == ["a_depth.png", "a_disp.jpeg", "c_depth.png", "c_disp.jpeg"]
+
+
+def test_11_predict_warns_when_it_stretches_an_image(weights, tmp_path, capsys):
+    path = tmp_path / "wide.png"
+    cv2.imwrite(str(path), np.full((64, 2000, 3), 128, np.uint8))
+    with pytest.warns(UserWarning, match="stretches it 31.2x"):
+        code, _, _ = run_main(["--predict", str(path), "--load_weights_folder", weights,
+                               "--out", str(tmp_path / "out")], capsys)
+    assert code == 0
+
+
+# 12. Silently wrong -----------------------------------------------------------------------------------------
+
+def test_12_jpeg_damaged_in_the_middle_is_corrupt(root, tmp_path):
+    path = tmp_path / "frame.jpg"
+    shutil.copy(os.path.join(root, "scene_000", "000003.jpg"), path)
+    data.read_image(path)  # intact: decodes silently
+    damage_jpeg(path)
+    assert cv2.imdecode(np.fromfile(path, np.uint8), cv2.IMREAD_COLOR) is not None  # OpenCV alone accepts it
+    with pytest.raises(poses.InputError, match="frame.jpg is corrupt.*Corrupt JPEG data"):
+        data.read_image(path)
+
+
+def test_12_evaluating_a_folder_as_another_preset_is_an_error(weights, root, tmp_path, capsys):
+    code, errors, _ = run_main(["--eval_only", "--preset", "o", "--load_weights_folder", weights,
+                                "--data_path", root, "--out", str(tmp_path)], capsys)
+    assert code == 1 and len(errors) == 1 and f"--preset o, but {weights} holds weights of preset b" in errors[0]
+    assert os.listdir(tmp_path) == []
+
+
+def test_12_colmap_failure_is_retried_with_the_next_seed_and_recorded(tmp_path, monkeypatch):
+    data.write_synthetic_dataset(str(tmp_path), scenes=1, frames=4, height=SIZE, width=SIZE, seed=0)
+    seeds = []
+
+    def flaky(image_dir, intrinsics, workdir, options):
+        seeds.append(options.seed)
+        summary = {"registered": False, "frames": 4, "frames_registered": 1, "seconds": 0.5, "reason": "flaky"}
+        if options.seed == poses.COLMAP_SEED:
+            raise poses.ColmapFailure({**summary, "image_dir": image_dir})
+        fake = poses.read_poses_txt(os.path.join(image_dir, "poses_gt.txt"))
+        return fake, {**summary, "registered": True, "frames_registered": 4, "reason": None}
+    monkeypatch.setattr(poses, "run_colmap", flaky)
+    summary = poses.process_scene(("synthetic", str(tmp_path), "scene_000", poses.ColmapOptions(), False))
+    assert seeds == [poses.COLMAP_SEED, poses.COLMAP_SEED + 1] and summary["registered"]
+    saved = poses.read_summary(poses.scene_output_dir(str(tmp_path), "scene_000"))
+    assert [(a["seed"], a["registered"], a["reason"]) for a in saved["attempts"]] == [
+        (poses.COLMAP_SEED, False, "flaky"), (poses.COLMAP_SEED + 1, True, None)]
