@@ -25,6 +25,7 @@ Usage:  python train.py                                  # synthetic rooms: rend
         torchrun --nproc_per_node N train.py ...        # DistributedDataParallel
 """
 import argparse
+import collections
 import dataclasses
 import json
 import math
@@ -1013,7 +1014,8 @@ def output_stems(paths):
     """{path: output name stem}: the file's stem, with its extension added where two inputs share a stem
     (same.jpg, same.png -> same_jpg, same_png), so that no prediction overwrites another."""
     stems = [os.path.splitext(os.path.basename(p)) for p in paths]
-    shared = {stem for stem, _ in stems if sum(s == stem for s, _ in stems) > 1}
+    counts = collections.Counter(stem for stem, _ in stems)
+    shared = {stem for stem, n in counts.items() if n > 1}
     return {p: f"{stem}_{ext.lstrip('.')}" if stem in shared else stem for p, (stem, ext) in zip(paths, stems)}
 
 

@@ -213,7 +213,8 @@ def trial(root, work, reference, counts, rng, kills_left, rows):
                          "after_kill": "; ".join(problems) or "ok"})
             continue
         if code != 0:
-            rows.append({"kill": fault, "resume": has_checkpoint, "after_kill": f"exit {code}: {output[-300:]}"})
+            last = (output.strip().splitlines() or [""])[-1]
+            rows.append({"kill": fault, "resume": has_checkpoint, "after_kill": f"exit {code}: {last[:200]}"})
             return kills
         if fault is not None:  # the fault point was never reached: the run finished
             rows.append({"kill": {**fault, "missed": True}, "resume": has_checkpoint, "after_kill": "not reached"})
