@@ -679,15 +679,35 @@ def render_if_missing(cfg):
     if os.path.exists(cfg.data_path) and os.listdir(cfg.data_path):
         raise ConfigError(f"{cfg.data_path} exists but holds no train_files.txt: move it aside (or delete it) and "
                           f"rerun to render the default dataset there")
+    remove_killed_renders(cfg.data_path)
     tmp = f"{os.path.normpath(cfg.data_path)}.tmp_{os.getpid()}"
     print(f"rendering synthetic sequences into {cfg.data_path}", flush=True)
     start = time.time()
-    shutil.rmtree(tmp, ignore_errors=True)
     data.write_synthetic_dataset(tmp, **SYNTHETIC_RENDER)
     if os.path.isdir(cfg.data_path):
         os.rmdir(cfg.data_path)  # empty, checked above
     os.rename(tmp, cfg.data_path)
     print(f"rendered {SYNTHETIC_RENDER['scenes']} rooms in {time.time() - start:.0f} s", flush=True)
+
+
+def remove_killed_renders(data_path):
+    """Delete the <data_path>.tmp_<pid> folders of renders whose process no longer runs (killed half-way)."""
+    parent, base = os.path.split(os.path.normpath(data_path))
+    for name in os.listdir(parent or ".") if os.path.isdir(parent or ".") else []:
+        pid = name[len(base) + len(".tmp_"):]
+        if name.startswith(base + ".tmp_") and pid.isdigit() and not process_running(int(pid)):
+            shutil.rmtree(os.path.join(parent, name))
+            print(f"removed {os.path.join(parent, name)}, a render that was killed half-way", flush=True)
+
+
+def process_running(pid):
+    try:
+        os.kill(pid, 0)  # signal 0: only checks that the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by another user
+        return True
+    return True
 
 
 def prepare_data(cfg, preset):

@@ -265,7 +265,30 @@ def test_7_training_lines_without_frames_are_counted_per_scene(own_root, tmp_pat
     assert code == 0 and "train: 1 items skipped, a frame or neighbour (0, -1, 1) missing: scene_000 (1)" in out
 
 
-# 8. A mistyped --data_path: test_train's test_a_mistyped_data_path_is_an_error_not_a_new_render.
+# 8. A mistyped --data_path: test_train's test_a_mistyped_data_path_is_an_error_not_a_new_render. Here: a render
+#    killed half-way leaves no dataset folder, and the next run cleans it up and renders.
+
+def test_8_a_killed_render_leaves_nothing_half_written(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(train, "SYNTHETIC_RENDER", dict(scenes=2, frames=7, height=SIZE, width=SIZE, seed=0))
+    render = data.write_synthetic_dataset
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()  # the pid of a process that has exited
+
+    def killed(out, **kwargs):
+        render(out, **kwargs)
+        os.rename(out, os.path.join("data", f"synthetic.tmp_{dead}"))  # as if the dead process had written it
+        raise KeyboardInterrupt  # killed before the rename
+    monkeypatch.setattr(data, "write_synthetic_dataset", killed)
+    argv = ["--height", str(SIZE), "--width", str(SIZE), "--batch_size", "2", "--num_epochs", "1", "--preset", "a",
+            "--max_steps", "1", "--num_workers", "0", "--log_dir", "runs"]
+    with pytest.raises(KeyboardInterrupt):
+        train.main(argv)
+    assert os.listdir("data") == [f"synthetic.tmp_{dead}"]  # no data/synthetic that looks like a dataset
+    monkeypatch.setattr(data, "write_synthetic_dataset", render)
+    code, errors, out = run_main(argv, capsys)
+    assert code == 0 and not errors and f"removed {os.path.join('data', f'synthetic.tmp_{dead}')}" in out
+    assert os.listdir("data") == ["synthetic"] and os.path.isfile(os.path.join("data", "synthetic", "train_files.txt"))
 
 # 9. Hints are safe to follow and work -----------------------------------------------------------------------
 
