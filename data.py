@@ -714,10 +714,8 @@ class MonoDataset(torch.utils.data.Dataset):
 
     def intrinsics(self, scene, stored_size):
         """K (4,4) in pixels at the network size of a scene whose frames are stored at (H0, W0)."""
-        K = np.eye(4)
-        K[:3, :3] = scale_intrinsics(self.intrinsics_fn(self.root / scene, stored_size),
-                                     self.width / stored_size[1], self.height / stored_size[0])
-        return K
+        return poses.homogeneous_K(scale_intrinsics(self.intrinsics_fn(self.root / scene, stored_size),
+                                                    self.width / stored_size[1], self.height / stored_size[0]))
 
     def __getitem__(self, index):
         scene, frame, _ = self.lines[index]

@@ -99,12 +99,16 @@ def matrix_to_quaternion_torch(R):
     return torch.where(q[..., :1] < 0, -q, q)
 
 
+def rigid(R, t):
+    """[R | t] as 4x4: R (N,3,3), t (N,3) -> (N,4,4)."""
+    bottom = torch.zeros_like(R[:, :1, :])  # (N,1,3)
+    top = torch.cat([R, t.unsqueeze(-1)], -1)  # (N,3,4)
+    return torch.cat([top, torch.cat([bottom, torch.ones_like(bottom[..., :1])], -1)], -2)
+
+
 def pose_from_axis_angle(axisangle, translation):
     """T = [R(axisangle) | translation], (B,3), (B,3) -> (B,4,4)."""
-    T = torch.eye(4, dtype=axisangle.dtype, device=axisangle.device).repeat(axisangle.shape[0], 1, 1)  # (B,4,4)
-    T[:, :3, :3] = axis_angle_to_matrix(axisangle)
-    T[:, :3, 3] = translation
-    return T
+    return rigid(axis_angle_to_matrix(axisangle), translation)
 
 
 def invert_pose(T):
@@ -146,6 +150,14 @@ def compose_residual(T_r, T_star):
 # ---------------------------------------------------------------------------
 # Reprojection (Eq. 1)
 # ---------------------------------------------------------------------------
+
+def homogeneous_K(K):
+    """Pinhole intrinsics (3,3) -> the (4,4) [[K, 0], [0, 1]] that `backproject`, `project` and `warp` take
+    (float64 NumPy)."""
+    K4 = np.eye(4)
+    K4[:3, :3] = K
+    return K4
+
 
 def pixel_grid(height, width, dtype, device):
     """Homogeneous pixel coordinates (3,H*W): rows u, v, 1 (pixel centres at integers)."""

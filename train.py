@@ -480,13 +480,6 @@ def make_pairs(batch, device):
                  batch["inv_K"].to(device).repeat(num_sources, 1, 1), T_cp, identity)
 
 
-def rigid(R, t):
-    """[R | t] as 4x4: R (N,3,3), t (N,3) -> (N,4,4)."""
-    bottom = torch.zeros_like(R[:, :1, :])  # (N,1,3)
-    top = torch.cat([R, t.unsqueeze(-1)], -1)  # (N,3,4)
-    return torch.cat([top, torch.cat([bottom, torch.ones_like(bottom[..., :1])], -1)], -2)
-
-
 def estimate_pose(nets, preset, pairs):
     """T_{t->s} (S*B,4,4) as the preset composes it: PoseNet, coarse COLMAP, or Eq. 2 with AlignNet.
     Also returns AlignNet's mean scale (1 when unused), for the log."""
@@ -496,7 +489,7 @@ def estimate_pose(nets, preset, pairs):
         axisangle, translation = nets["pose"](pairs.target_rep, pairs.source)  # (S*B,3) x2
         R = poses.axis_angle_to_matrix(axisangle) if R is None else R
         t = translation if t is None else t
-    T = rigid(R, t)  # (S*B,4,4)
+    T = poses.rigid(R, t)  # (S*B,4,4)
     if not preset.uses_align:
         return T, 1.0
     scale, dt = nets["align"](pairs.target_rep, pairs.source)  # (S*B,1), (S*B,3)

@@ -10,7 +10,6 @@ import argparse
 import statistics
 import time
 
-import numpy as np
 import torch
 
 import data
@@ -22,9 +21,8 @@ POSE_NOISE = 0.05  # axis-angle (rad) and translation (m) spread of the random c
 
 def random_batch(batch_size, height, width, num_sources, gen):
     """A MonoDataset-like batch: images (B,F,3,H,W), K and inv_K (B,4,4), T_cp (B,F-1,4,4)."""
-    K = np.eye(4)
-    K[:3, :3] = data.synthetic_intrinsics(height, width)
-    K = torch.from_numpy(K).float().expand(batch_size, 4, 4)  # (B,4,4)
+    K = torch.from_numpy(poses.homogeneous_K(data.synthetic_intrinsics(height, width))).float()  # (4,4)
+    K = K.expand(batch_size, 4, 4)  # (B,4,4)
     n = batch_size * num_sources
     T_cp = poses.pose_from_axis_angle(POSE_NOISE * torch.randn(n, 3, generator=gen),
                                       POSE_NOISE * torch.randn(n, 3, generator=gen))  # (B*S,4,4)
