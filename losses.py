@@ -9,8 +9,8 @@ Implements, from the paper (Zhao et al., "GasMono", ICCV 2023), Sec. 3.3:
     scales and iterations, distilled with log(|d_best - d| + 1) (`isd_select`, `isd_loss`);
   * Eq. 8 -- the total loss (`total_loss`);
 and the standard depth metrics (Eigen et al. 2014, as Monodepth2 computes them) with
-per-image median scaling (`depth_metrics`, `evaluate_depth`, `scale_statistics`,
-`evaluate_predictions`).
+per-image median scaling (`depth_metrics`, `evaluate_depth`, `scale_statistics`), and the one scorer of a
+test set built on them (`evaluate_depths`, which train.evaluate feeds with the network's predictions).
 
 Every function is a pure function of tensors and explicit scalars.
 """
@@ -25,7 +25,6 @@ LAMBDA_SMOOTH = 0.001  # weight of L_smooth, Eq. 8 (Monodepth2's disparity_smoot
 MU_ISD = 0.1  # weight of L_ISD, Eq. 8
 NORM_EPS = 1e-7  # Monodepth2: guards the mean-normalisation of disparity
 DELTA_BASE = 1.25  # threshold of the delta < 1.25^k accuracies
-DISP_EPS = 1e-8  # guards 1 / disparity in evaluation
 
 
 def ssim(x, y):
@@ -147,22 +146,20 @@ def crop_mask(crop, shape):
     return mask
 
 
-def evaluate_predictions(gt_depths, pred_disps, min_depth, max_depth, crop=None, median_scaling=True):
-    """Score a test set as Monodepth2/GasMono do: each disparity (h,w) is resized bilinearly to its GT (H,W),
-    inverted to depth and scored by `evaluate_depth` inside `crop`. Returns the mean of every metric over
-    images, num_images, ratio_median and the paper's scale_std."""
+def evaluate_depths(pairs, min_depth, max_depth, crop=None, median_scaling=True):
+    """Score a test set as Monodepth2/GasMono do: each (gt, pred) pair, (H,W) metres at the GT size, by
+    `evaluate_depth` inside `crop`. `pairs` may be a generator (one image in memory at a time). Returns the
+    mean of every metric over images, num_images, the median of the per-image median-scaling ratios
+    ("median") and the paper's scale_std (Table 1)."""
     per_image, ratios = [], []
-    for gt, disp in zip(gt_depths, pred_disps):
-        gt = torch.as_tensor(gt, dtype=torch.float64)  # (H,W)
-        disp = torch.as_tensor(disp, dtype=torch.float64)[None, None]  # (1,1,h,w)
-        disp = F.interpolate(disp, size=gt.shape, mode="bilinear", align_corners=False)[0, 0]  # (H,W)
-        pred = 1.0 / disp.clamp_min(DISP_EPS)  # (H,W)
-        metrics, ratio = evaluate_depth(gt, pred, min_depth, max_depth, crop_mask(crop, gt.shape), median_scaling)
+    for gt, pred in pairs:
+        mask = crop_mask(crop, gt.shape).to(gt.device)  # (H,W)
+        metrics, ratio = evaluate_depth(gt, pred, min_depth, max_depth, mask, median_scaling)
         per_image.append(metrics)
         ratios.append(ratio)
     if not per_image:
         raise ValueError("no test image to evaluate")
     result = {key: sum(m[key] for m in per_image) / len(per_image) for key in per_image[0]}
     result["num_images"] = len(per_image)
-    result["ratio_median"], result["scale_std"] = scale_statistics(ratios)
+    result["median"], result["scale_std"] = scale_statistics(ratios)
     return result

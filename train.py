@@ -26,6 +26,7 @@ Usage:  python train.py                                  # synthetic rooms: rend
 """
 import argparse
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -821,40 +822,62 @@ def network_input(rgb, cfg):
 
 def depth_at(disp, size, cfg):
     """Sigmoid disparity (1,1,h,w) -> depth (H0,W0) metres at the GT size: Monodepth2's scaled disparity,
-    bilinearly resized in float64, inverted (the order of losses.evaluate_predictions)."""
+    bilinearly resized in float64, inverted (Monodepth2's evaluate_depth.py order)."""
     scaled = gasmono.disp_to_depth(disp, cfg.min_depth, cfg.max_depth)[0].double()  # (1,1,h,w)
     return 1 / F.interpolate(scaled, size, mode="bilinear", align_corners=False)[0, 0]  # (H0,W0)
 
 
-@torch.no_grad()
-def evaluate(depth_net, samples, cfg, device):
-    """Held-out metrics as Monodepth2/GasMono compute them: per image, losses.evaluate_depth under the
-    dataset's protocol (data.EVAL_PROTOCOLS: depth caps, crop, per-image median scaling), averaged; Table 1's
-    scale statistics of the ratios; and a few (image, disparity) pairs for the plots."""
+def eval_protocol(cfg):
+    """The dataset's evaluation protocol (data.EVAL_PROTOCOLS: depth caps, crop, median scaling); without
+    its crop under --no_eval_crop."""
     protocol = data.EVAL_PROTOCOLS[cfg.data]
-    if cfg.no_eval_crop:
-        protocol = dataclasses.replace(protocol, crop=None)
+    return dataclasses.replace(protocol, crop=None) if cfg.no_eval_crop else protocol
+
+
+class Prediction(NamedTuple):
+    """A data.TestSample through the depth network, as the evaluation scores it."""
+    image: torch.Tensor  # (1,3,H,W) network input
+    disp: torch.Tensor  # (1,1,H,W) scale-0 sigmoid disparity
+    gt: torch.Tensor  # (H0,W0) GT depth, metres
+    depth: torch.Tensor  # (H0,W0) predicted depth, metres, before median scaling
+
+
+@torch.no_grad()
+def predict_sample(depth_net, sample, cfg, device):
+    """One test image through the network in eval mode (its mode restored after) -> Prediction."""
     was_training = depth_net.training
     depth_net.eval()
-    rows, ratios, previews = [], [], []
-    for sample in samples:
-        image = network_input(sample.image, cfg).to(device)  # (1,3,H,W)
-        disp = predict_disparity(depth_net, image)  # (1,1,H,W)
-        gt = torch.from_numpy(sample.depth).to(device)  # (H0,W0)
-        metrics, ratio = losses.evaluate_depth(gt, depth_at(disp, gt.shape, cfg), protocol.min_depth,
-                                               protocol.max_depth, losses.crop_mask(protocol.crop, gt.shape)
-                                               .to(device), protocol.median_scaling)
-        rows.append(metrics)
-        ratios.append(ratio)
-        if len(previews) < NUM_PLOTTED_DEPTHS:
-            previews.append((image[0].cpu(), disp[0, 0].cpu()))
+    image = network_input(sample.image, cfg).to(device)  # (1,3,H,W)
+    disp = predict_disparity(depth_net, image)  # (1,1,H,W)
     depth_net.train(was_training)
-    if not rows:
+    gt = torch.from_numpy(sample.depth).to(device)  # (H0,W0)
+    return Prediction(image, disp, gt, depth_at(disp, gt.shape, cfg))
+
+
+def score(pairs, cfg):
+    """losses.evaluate_depths of (gt, depth) pairs under the dataset's protocol: the one scorer."""
+    protocol = eval_protocol(cfg)
+    return losses.evaluate_depths(pairs, protocol.min_depth, protocol.max_depth, protocol.crop,
+                                  protocol.median_scaling)
+
+
+def evaluate(depth_net, samples, cfg, device):
+    """Held-out metrics as Monodepth2/GasMono compute them (`score`: per image under the dataset's
+    protocol, averaged; Table 1's scale statistics of the median-scaling ratios) and the first few
+    (image, disparity) pairs for the plots."""
+    samples, previews = iter(samples), []
+    first = next(samples, None)
+    if first is None:
         raise ConfigError("the evaluation split holds no image")
-    summary = {name: float(np.mean([r[name] for r in rows])) for name in METRIC_NAMES}
-    summary["num_images"] = len(rows)
-    summary["median"], summary["scale_std"] = losses.scale_statistics(ratios)
-    return summary, previews
+
+    def pairs():
+        for sample in itertools.chain([first], samples):
+            prediction = predict_sample(depth_net, sample, cfg, device)
+            if len(previews) < NUM_PLOTTED_DEPTHS:
+                previews.append((prediction.image[0].cpu(), prediction.disp[0, 0].cpu()))
+            yield prediction.gt, prediction.depth
+
+    return score(pairs(), cfg), previews
 
 
 class ConstantDisparity(torch.nn.Module):

@@ -3,7 +3,7 @@
 Implements, from the paper:
   * Table 1 -- every row a..o (train.PRESETS) trained from scratch under one budget (the same number of
     batches, seed, data and image size), evaluated on held-out synthetic scenes with per-image median
-    scaling (train.evaluate -> losses.evaluate_depth), reported in the paper's columns: scale_std (the
+    scaling (train.evaluate -> losses.evaluate_depths), reported in the paper's columns: scale_std (the
     std of the median-scaling ratio over the test images, losses.scale_statistics), AbsRel, SqRel, RMSE,
     RMSE log, delta < 1.25^k; beside it the paper's NYUv2 numbers (`PAPER_TABLE1`) and a check of the
     paper's claims of Sec. 4.2 against ours (`PAPER_CLAIMS`);
@@ -31,7 +31,6 @@ import torch
 
 try:
     import data
-    import losses
     import poses
     import train
 except ModuleNotFoundError as error:  # `python benchmarks/ablation.py` puts benchmarks/, not the repo, on the path
@@ -159,19 +158,13 @@ def evaluate_run(run, cfg, split="test"):
     return train.evaluate(run.nets["depth"], train.eval_samples(cfg, split, required=True), cfg, device)[0]
 
 
-@torch.no_grad()
 def predict_depth(depth_net, sample, cfg):
-    """Depth of a data.TestSample as the evaluation sees it: (H0,W0) metres median-scaled to the GT and capped,
-    as a NumPy array, and the sample's metrics (losses.evaluate_depth)."""
-    device = next(depth_net.parameters()).device
-    was_training = depth_net.training
-    depth_net.eval()
-    disp = train.predict_disparity(depth_net, train.network_input(sample.image, cfg).to(device))  # (1,1,H,W)
-    depth_net.train(was_training)
-    gt = torch.from_numpy(sample.depth).to(device)  # (H0,W0)
-    depth = train.depth_at(disp, gt.shape, cfg)  # (H0,W0)
-    metrics, ratio = losses.evaluate_depth(gt, depth, cfg.min_depth, cfg.max_depth)
-    return (depth * ratio).clamp(cfg.min_depth, cfg.max_depth).cpu().numpy(), metrics
+    """Depth of a data.TestSample as the evaluation scores it (train.predict_sample, train.score): (H0,W0)
+    metres median-scaled to the GT and capped, as a NumPy array, and the sample's metrics."""
+    prediction = train.predict_sample(depth_net, sample, cfg, next(depth_net.parameters()).device)
+    metrics = train.score([(prediction.gt, prediction.depth)], cfg)
+    protocol = train.eval_protocol(cfg)
+    return (prediction.depth * metrics["median"]).clamp(protocol.min_depth, protocol.max_depth).cpu().numpy(), metrics
 
 
 def untrained_run(cfg):

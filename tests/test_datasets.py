@@ -27,9 +27,11 @@ def write_png(path, array):
 
 
 def evaluate_with(protocol, gts, disps, use_crop=True):
-    p = data.EVAL_PROTOCOLS[protocol]
-    return losses.evaluate_predictions(gts, disps, p.min_depth, p.max_depth, p.crop if use_crop else None,
-                                       p.median_scaling)
+    """train.score under a dataset's protocol (with or without its crop) of predicted disparities at the GT size."""
+    cfg = train.make_config(dict(data=protocol, data_path="unused", eval_only=True, load_weights_folder="unused",
+                                 test_path="unused", test_list="unused", no_eval_crop=not use_crop))
+    return train.score([(torch.as_tensor(g, dtype=torch.float64), 1 / torch.as_tensor(d, dtype=torch.float64))
+                        for g, d in zip(gts, disps)], cfg)
 
 
 # --- NYUv2 -------------------------------------------------------------------
@@ -87,18 +89,16 @@ def test_nyu_crop_mask_and_protocol():
 def test_nyu_evaluation_perfect_scaled_and_uncropped(tmp_path, render):
     depths = fake_nyu_test(tmp_path, render)
     gts = [s.depth for s in data.nyu_test_set(tmp_path)]
-    disps = [cv2.resize(1 / d, (320, 256), interpolation=cv2.INTER_NEAREST) for d in depths]
     exact = evaluate_with("nyu", gts, [1 / d for d in depths])
     assert exact["abs_rel"] == pytest.approx(0, abs=1e-6) and exact["num_images"] == 3
     scaled = evaluate_with("nyu", gts, [3.0 / d for d in depths])  # predicted depth = gt / 3
-    assert scaled["abs_rel"] == pytest.approx(0, abs=1e-6) and scaled["ratio_median"] == pytest.approx(3.0)
+    assert scaled["abs_rel"] == pytest.approx(0, abs=1e-6) and scaled["median"] == pytest.approx(3.0)
     # an error confined to the border outside the crop counts only without the crop
     bad = [1 / d for d in depths]
     bad[0] = bad[0].copy()
     bad[0][:40] = 5.0
     assert evaluate_with("nyu", gts, bad)["abs_rel"] == pytest.approx(0, abs=1e-6)
     assert evaluate_with("nyu", gts, bad, use_crop=False)["abs_rel"] > 0.01
-    assert evaluate_with("nyu", gts, disps)["num_images"] == 3  # low-resolution predictions are resized
 
 
 def test_nyu_raw_training_reader_uses_normalised_intrinsics(tmp_path, render):
@@ -196,13 +196,6 @@ def test_scannet_test_set_resizes_colour_to_depth(tmp_path, render):
     (tmp_path / "missing.txt").write_text("scene0707_00 5\n")
     with pytest.raises(OSError, match="5.png"):
         list(data.scannet_test_set(tmp_path, tmp_path / "missing.txt"))
-
-
-def test_protocols_are_named_data():
-    assert set(data.EVAL_PROTOCOLS) >= {"synthetic", "nyu", "7scenes", "scannet"}
-    for protocol in data.EVAL_PROTOCOLS.values():
-        assert dataclasses.is_dataclass(protocol) and 0 < protocol.min_depth < protocol.max_depth
-    assert data.EVAL_PROTOCOLS["7scenes"].crop is None and data.EVAL_PROTOCOLS["scannet"].crop is None
 
 
 # --- evaluation through train.py ----------------------------------------------

@@ -185,30 +185,23 @@ def test_crop_mask_has_exactly_the_crop_pixels():
     assert losses.crop_mask(None, (3, 4)).all()
 
 
-def test_evaluate_predictions_perfect_scaled_and_cropped():
+def test_evaluate_depths_perfect_scaled_and_cropped():
     gen = torch.Generator().manual_seed(5)
     gts = [torch.rand(12, 16, generator=gen, dtype=torch.float64) * 5 + 1 for _ in range(3)]
-    exact = losses.evaluate_predictions(gts, [1 / g for g in gts], 0.1, 10.0)
+    exact = losses.evaluate_depths(zip(gts, gts), 0.1, 10.0)
     assert exact["abs_rel"] == pytest.approx(0, abs=1e-12) and exact["a1"] == 1.0
-    assert exact["num_images"] == 3 and exact["ratio_median"] == pytest.approx(1.0)
+    assert exact["num_images"] == 3 and exact["median"] == pytest.approx(1.0)
     # each image off by its own global scale: zero error after median scaling, the ratios are the scales
     scales = [2.0, 0.5, 4.0]
-    scaled = losses.evaluate_predictions(gts, [1 / (g / s) for g, s in zip(gts, scales)], 0.1, 10.0)
+    scaled = losses.evaluate_depths([(g, g / s) for g, s in zip(gts, scales)], 0.1, 10.0)
     assert scaled["abs_rel"] == pytest.approx(0, abs=1e-12)
-    assert scaled["ratio_median"] == pytest.approx(2.0)
+    assert scaled["median"] == pytest.approx(2.0)
     assert scaled["scale_std"] == pytest.approx(np.std([1.0, 0.25, 2.0]))
     # an error outside the crop does not count; inside it does
-    bad = [1 / g for g in gts]
-    bad[0] = bad[0].clone()
-    bad[0][0, 0] = 10.0
-    assert losses.evaluate_predictions(gts, bad, 0.1, 10.0, crop=(1, 12, 1, 16),
-                                       median_scaling=False)["abs_rel"] == pytest.approx(0, abs=1e-12)
-    assert losses.evaluate_predictions(gts, bad, 0.1, 10.0, median_scaling=False)["abs_rel"] > 0
-
-
-def test_evaluate_predictions_resizes_disparity_to_gt():
-    gt = torch.full((8, 8), 2.0, dtype=torch.float64)
-    result = losses.evaluate_predictions([gt], [torch.full((4, 4), 0.5)], 0.1, 10.0, median_scaling=False)
-    assert result["abs_rel"] == pytest.approx(0, abs=1e-12)
+    bad = [g.clone() for g in gts]
+    bad[0][0, 0] = 0.1
+    assert losses.evaluate_depths(zip(gts, bad), 0.1, 10.0, crop=(1, 12, 1, 16),
+                                  median_scaling=False)["abs_rel"] == pytest.approx(0, abs=1e-12)
+    assert losses.evaluate_depths(zip(gts, bad), 0.1, 10.0, median_scaling=False)["abs_rel"] > 0
     with pytest.raises(ValueError, match="no test image"):
-        losses.evaluate_predictions([], [], 0.1, 10.0)
+        losses.evaluate_depths([], 0.1, 10.0)

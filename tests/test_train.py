@@ -364,17 +364,55 @@ def trained_depth_net(cfg):
     return net
 
 
-def test_final_metrics_match_losses_evaluate_predictions(trained):
+def lower_median(values):
+    """torch.median's lower median of a NumPy array."""
+    return np.sort(values, axis=None)[(values.size - 1) // 2]
+
+
+def numpy_scores(gts, depths, min_depth, max_depth):
+    """Reference scorer in NumPy, Monodepth2's evaluate_depth.py: per image the valid GT pixels, median
+    scaling, the clamp and the 7 metrics, averaged over images; the median of the ratios and
+    std(ratio / median)."""
+    rows, ratios = [], []
+    for gt, pred in zip(gts, depths):
+        valid = (gt > min_depth) & (gt < max_depth)
+        gt, pred = gt[valid].astype(np.float64), pred[valid].astype(np.float64)
+        ratios.append(lower_median(gt) / lower_median(pred))
+        pred = np.clip(pred * ratios[-1], min_depth, max_depth)
+        thresh = np.maximum(gt / pred, pred / gt)
+        rows.append({"abs_rel": np.mean(np.abs(gt - pred) / gt), "sq_rel": np.mean((gt - pred) ** 2 / gt),
+                     "rmse": np.sqrt(np.mean((gt - pred) ** 2)),
+                     "rmse_log": np.sqrt(np.mean((np.log(gt) - np.log(pred)) ** 2)),
+                     "a1": np.mean(thresh < 1.25), "a2": np.mean(thresh < 1.25 ** 2), "a3": np.mean(thresh < 1.25 ** 3)})
+    ratios = np.array(ratios)
+    result = {key: np.mean([r[key] for r in rows]) for key in rows[0]}
+    result.update(num_images=len(rows), median=lower_median(ratios), scale_std=np.std(ratios / lower_median(ratios)))
+    return result
+
+
+def test_final_metrics_match_a_numpy_reference(trained):
+    """The metrics train.train wrote, against the reference network (gasmono's loader) scored in NumPy; the
+    test frames are stored at the network size, so no resize enters the reference."""
     cfg, metrics = trained
     net = trained_depth_net(cfg)
     samples = list(data.synthetic_test_set(cfg.data_path))
+    assert all(s.depth.shape == (cfg.height, cfg.width) for s in samples)
     with torch.no_grad():
-        disps = [gasmono.disp_to_depth(net(train.network_input(s.image, cfg))[0], cfg.min_depth, cfg.max_depth)[0]
-                 [0, 0] for s in samples]  # scaled disparity (h,w) at the network size
-    reference = losses.evaluate_predictions([s.depth for s in samples], disps, 0.1, 10.0)
-    for key in train.METRIC_NAMES + ("num_images", "scale_std"):
-        assert metrics[key] == pytest.approx(reference[key], rel=1e-6), key
-    assert metrics["median"] == pytest.approx(reference["ratio_median"], rel=1e-6)
+        images = [torch.from_numpy(s.image).permute(2, 0, 1)[None].float() / 255 for s in samples]  # (1,3,H,W)
+        depths = [gasmono.disp_to_depth(net(image)[0], cfg.min_depth, cfg.max_depth)[1][0, 0].numpy()
+                  for image in images]  # (H,W) metres
+    reference = numpy_scores([s.depth for s in samples], depths, 0.1, 10.0)
+    for key, value in reference.items():
+        assert metrics[key] == pytest.approx(value, rel=1e-5), key
+
+
+def test_depth_at_resizes_disparity_bilinearly_before_inverting():
+    """Reference: OpenCV's bilinear resize (pixel centres at half-integers, as align_corners=False)."""
+    cfg = train.make_config({})
+    disp = torch.rand(1, 1, 4, 6, generator=torch.Generator().manual_seed(0))  # (1,1,4,6) sigmoid output
+    scaled = gasmono.disp_to_depth(disp, cfg.min_depth, cfg.max_depth)[0][0, 0].double().numpy()  # (4,6)
+    expected = 1 / cv2.resize(scaled, (12, 8), interpolation=cv2.INTER_LINEAR)  # (8,12)
+    np.testing.assert_allclose(train.depth_at(disp, (8, 12), cfg).numpy(), expected, rtol=1e-6)
 
 
 def test_predict_writes_millimetre_png_matching_the_network(trained, tmp_path):
