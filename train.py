@@ -525,6 +525,15 @@ def reprojection_errors(pairs, depth, T):
     return per_source(losses.photometric_error(warped, pairs.target_rep), num_sources)
 
 
+class Outputs(NamedTuple):
+    """What `forward` computes for a batch of pairs."""
+    native: list  # 4 x (B,1,h_s,w_s) disparities at each decoder scale's own size
+    full: list  # 4 x (B,1,H,W) the same at the input size
+    T: torch.Tensor  # (S*B,4,4) T_{t->s} as the preset composes it (T* under Optim_t)
+    T_R: torch.Tensor  # (S*B,4,4) T_r (x) T* of Optim_R, or None
+    mean_scale: float  # AlignNet's mean scale s (1 when unused), for the log
+
+
 def forward(nets, preset, pairs, cfg):
     """DepthNet, pose composition and Optim_R: disparities (native and full size), T* and T_r (x) T*."""
     native = nets["depth"](pairs.target)  # 4 x (B,1,h_s,w_s)
@@ -535,7 +544,16 @@ def forward(nets, preset, pairs, cfg):
         depth = to_depth(full[0], cfg).repeat(pairs.source.shape[0] // full[0].shape[0], 1, 1, 1)  # (S*B,1,H,W)
         warped = poses.warp(pairs.source, depth, T, pairs.K, pairs.inv_K)  # (S*B,3,H,W) I~_t with T*
         T_R = residual_pose(nets["pose"], warped, pairs.target_rep, T)  # (S*B,4,4)
-    return native, full, T, T_R, mean_scale
+    return Outputs(native, full, T, T_R, mean_scale)
+
+
+class ScaleTerms(NamedTuple):
+    """The loss terms of one decoder scale (`scale_terms`)."""
+    rec_t: torch.Tensor  # () L_rec with T (Eq. 5), auto-masked
+    rec_r: torch.Tensor  # () L_rec with T_r (x) T* (Optim_R), 0 without it
+    smooth: torch.Tensor  # () L_smooth (Eq. 6) weighted 1/2^s
+    isd_error: torch.Tensor  # (B,1,H,W) per-pixel minimum over sources of the Optim_t error (Algorithm 1)
+    automask: torch.Tensor  # () share of pixels where a warped source beats the identity
 
 
 def scale_terms(pairs, disp_native, disp_full, T, T_R, cfg, scale):
@@ -549,25 +567,26 @@ def scale_terms(pairs, disp_native, disp_full, T, T_R, cfg, scale):
         if T_R is not None else rec_t.new_zeros(())
     image = F.interpolate(pairs.target, disp_native.shape[-2:], mode="area")  # (B,3,h_s,w_s)
     smooth = losses.smoothness(disp_native, image) / 2 ** scale
-    return rec_t.mean(), rec_r, smooth, err_t.min(1, keepdim=True)[0], mask.mean()
+    return ScaleTerms(rec_t.mean(), rec_r, smooth, err_t.min(1, keepdim=True)[0], mask.mean())
 
 
 def compute_losses(outputs, pairs, cfg, preset, best=None, isd_weight=1.0):
     """Eq. 8 on scale-averaged terms. Returns the loss, a dict of logged floats, and the ISD pair
     (disp_best, error_min) carried to the next iteration (Algorithm 1), or None without ISD."""
-    native, full, T, T_R, mean_scale = outputs
-    per_scale = [scale_terms(pairs, native[s], full[s], T, T_R, cfg, s) for s in cfg.scales]
-    rec_t, rec_r, smooth = (sum(terms[i] for terms in per_scale) / len(cfg.scales) for i in range(3))
+    per_scale = [scale_terms(pairs, outputs.native[s], outputs.full[s], outputs.T, outputs.T_R, cfg, s)
+                 for s in cfg.scales]
+    rec_t, rec_r, smooth = (sum(getattr(terms, name) for terms in per_scale) / len(cfg.scales)
+                            for name in ("rec_t", "rec_r", "smooth"))
     isd = rec_t.new_zeros(())
     if preset.isd:
-        disps = [full[s] for s in cfg.scales]
-        best = losses.isd_select(disps, [terms[3] for terms in per_scale], best)  # Algorithm 1, rows 6-14
+        disps = [outputs.full[s] for s in cfg.scales]
+        best = losses.isd_select(disps, [terms.isd_error for terms in per_scale], best)  # Algorithm 1, rows 6-14
         isd = sum(losses.isd_loss(d, best[0]) for d in disps) / len(disps)  # Eq. 7, averaged over scales
     # Eq. 8: L = L_rec^t + beta L_rec^R + lambda L_smooth + mu L_ISD
     loss = losses.total_loss(rec_t, rec_r, smooth, isd, cfg.beta, cfg.disparity_smoothness,
                              cfg.isd_weight * isd_weight)
     terms = {"loss": loss.item(), "rec_t": rec_t.item(), "rec_r": rec_r.item(), "smooth": smooth.item(),
-             "isd": isd.item(), "automask": per_scale[0][4].item(), "align_scale": mean_scale}
+             "isd": isd.item(), "automask": per_scale[0].automask.item(), "align_scale": outputs.mean_scale}
     return loss, terms, best if preset.isd else None
 
 

@@ -211,10 +211,10 @@ def test_isd_carries_the_previous_best_across_iterations(root, tmp_path):
     pairs = train.make_pairs(first_batch(cfg, preset), torch.device("cpu"))
     with torch.no_grad():
         outputs = train.forward(run.nets, preset, pairs, cfg)
-        previous = (torch.full_like(outputs[1][0], 0.3), torch.zeros_like(outputs[1][0]))
+        previous = (torch.full_like(outputs.full[0], 0.3), torch.zeros_like(outputs.full[0]))
         _, terms, best = train.compute_losses(outputs, pairs, cfg, preset, best=previous)
     torch.testing.assert_close(best[0], previous[0])
-    expected = np.mean([torch.log(1 + (0.3 - d).abs()).mean().item() for d in outputs[1]])
+    expected = np.mean([torch.log(1 + (0.3 - d).abs()).mean().item() for d in outputs.full])
     assert terms["isd"] == pytest.approx(expected, rel=1e-5)
 
 
