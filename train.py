@@ -612,14 +612,21 @@ def all_finite(loss):
     return bool(flag.item())
 
 
+class BatchResult(NamedTuple):
+    """What `train_batch` did, one entry per iteration."""
+    history: list  # logged terms of each iteration, None for one whose loss was not finite (step skipped)
+    labels: list  # ISD (disp_best, error_min) after each iteration (Algorithm 1); empty without ISD
+
+
 def train_batch(nets, optimizer, preset, batch, cfg, epoch, device):
     """Algorithm 1: `iterations` times forward, losses (ISD against the best so far), backward, step.
-    Returns the terms of each iteration, or None for an iteration whose loss was not finite (step skipped)."""
+    Returns a BatchResult."""
     iterations, isd_weight = isd_schedule(cfg, preset, epoch)
     pairs = make_pairs(batch, device)
-    best, history = None, []
+    best, history, labels = None, [], []
     for _ in range(iterations):
         loss, terms, best = compute_losses(forward(nets, preset, pairs, cfg), pairs, cfg, preset, best, isd_weight)
+        labels += [best] if best is not None else []
         optimizer.zero_grad(set_to_none=True)
         if not all_finite(loss):
             history.append(None)
@@ -627,7 +634,7 @@ def train_batch(nets, optimizer, preset, batch, cfg, epoch, device):
         loss.backward()
         optimizer.step()
         history.append(terms)
-    return history
+    return BatchResult(history, labels)
 
 
 # ---------------------------------------------------------------------------
@@ -1197,16 +1204,17 @@ def resume_run(run, run_dir, cfg):
     print(f"resuming from {folder} at epoch {run.epoch}", flush=True)
 
 
-def run_epoch(run, loader, preset, cfg, device, log, rank):
-    """One epoch of train_batch over the loader, with the progress bar, the step log and the
-    non-finite guard. Returns the mean loss."""
-    bar = ProgressBar(len(loader), f"epoch {run.epoch + 1}/{cfg.num_epochs}", enabled=rank == 0)
+def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
+    """One epoch of train_batch over the loader, with the progress bar (rank 0, unless not `progress`),
+    the step log (when `log`, anything with JsonLog's write) and the non-finite guard; stops early when
+    cfg.max_steps is spent. Returns the mean loss."""
+    bar = ProgressBar(len(loader), f"epoch {run.epoch + 1}/{cfg.num_epochs}", enabled=rank == 0 and progress)
     for net in run.nets.values():
         net.train()
     total, count = 0.0, 0
     for index, batch in enumerate(loader):
         start = time.time()
-        history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device)
+        history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device).history
         for k, terms in enumerate(history):
             if terms is None:
                 continue

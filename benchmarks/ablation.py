@@ -22,6 +22,7 @@ The tutorial notebooks use `ensure_dataset`, `make_config`, `train_steps`, `eval
 `untrained_run` and the table functions from here.
 """
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -125,31 +126,33 @@ def make_config(preset, data_path, log_dir, **fields):
                                   num_workers=0, **fields))
 
 
+class Records(list):
+    """The step records train.run_epoch writes to its log, kept in memory."""
+
+    def write(self, **record):
+        self.append(record)
+
+
 def train_steps(cfg, steps):
-    """`steps` batches of train.train_batch (Algorithm 1 inside), over as many epochs as the data needs, the
-    learning rate decayed per epoch as train.train does; device and torch threads from cfg. COLMAP runs
-    first where coarse poses are missing. Returns (train.Run, the logged terms of the last iteration of
-    every batch). Raises train.NonFiniteLoss after cfg.max_nonfinite non-finite losses in a row."""
+    """`steps` batches of train.run_epoch (train_batch, Algorithm 1 inside, and its non-finite guard), over
+    as many epochs as the data needs, the learning rate decayed per epoch as train.train does, without
+    progress bar; device and torch threads from cfg. COLMAP runs first where coarse poses are missing.
+    Returns (train.Run, the logged terms of the last iteration of every batch). Raises train.NonFiniteLoss
+    after cfg.max_nonfinite non-finite losses in a row."""
+    cfg = dataclasses.replace(cfg, max_steps=steps)
     preset = train.PRESETS[cfg.preset]
     device = train.init_distributed(cfg)[2]
     train.prepare_data(cfg, preset)
     dataset = train.training_set(cfg, preset)
     run = train.build_run(cfg, preset, device, 1)
-    records, bad = [], 0
-    while run.step < steps:
-        for batch in train.train_loader(dataset, cfg, run.epoch, 0, 1):
-            history = train.train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device)
-            bad = bad + 1 if history[-1] is None else 0
-            if bad >= cfg.max_nonfinite:
-                raise train.NonFiniteLoss(f"preset {cfg.preset}: {bad} non-finite losses in a row at batch "
-                                          f"{run.step}")
-            records += [history[-1]] if history[-1] is not None else []
-            run.step += 1
-            if run.step == steps:
-                break
+    records = Records()
+    while not train.budget_spent(run, cfg):
+        train.run_epoch(run, train.train_loader(dataset, cfg, run.epoch, 0, 1), preset, cfg, device, records, 0,
+                        progress=False)
         run.scheduler.step()
         run.epoch += 1
-    return run, records
+    last = {r["step"]: r for r in records}  # the last iteration of each batch
+    return run, list(last.values())
 
 
 def evaluate_run(run, cfg, split="test"):

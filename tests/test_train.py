@@ -83,9 +83,15 @@ def test_preset_builds_only_its_networks_and_all_get_gradients(root, tmp_path, k
     assert set(run.nets) == EXPECTED_NETS[key]
     assert cfg.depth_net == ("mpvit_tiny" if key >= "i" else "resnet18")
     before = {k: [p.detach().clone() for p in net.parameters()] for k, net in run.nets.items()}
-    history = train.train_batch(run.called, run.optimizer, preset, first_batch(cfg, preset, size=1), cfg, 0,
-                                torch.device("cpu"))
+    result = train.train_batch(run.called, run.optimizer, preset, first_batch(cfg, preset, size=1), cfg, 0,
+                               torch.device("cpu"))
+    history = result.history
     assert len(history) == (2 if preset.isd else 1) and all(h is not None for h in history)
+    assert len(result.labels) == (2 if preset.isd else 0)
+    if preset.isd:  # Algorithm 1: the label carried to iteration 2 changes only where its error is lower
+        (disp_1, error_1), (disp_2, error_2) = result.labels
+        changed = disp_2 != disp_1
+        assert (error_2 <= error_1).all() and (error_2[changed] < error_1[changed]).all()
     for name, net in run.nets.items():
         params = list(net.parameters())
         assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in params), name
@@ -231,7 +237,7 @@ def test_full_preset_overfits_one_pair(root, tmp_path):
     dataset = train.training_set(cfg, preset)  # coarse translations rescaled as training rescales them
     batch = torch.utils.data.default_collate([dataset[dataset.lines.index(("scene_000", 2, "l"))]])
     run = train.build_run(cfg, preset, torch.device("cpu"), 1)
-    rec = [train.train_batch(run.called, run.optimizer, preset, batch, cfg, 0, torch.device("cpu"))[0]["rec_t"]
+    rec = [train.train_batch(run.called, run.optimizer, preset, batch, cfg, 0, torch.device("cpu")).history[0]["rec_t"]
            for _ in range(12)]
     assert rec[-1] < 0.75 * rec[0], rec
 
