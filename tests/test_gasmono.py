@@ -256,21 +256,47 @@ def test_convex_upsample_matches_raft_layout():
 
 
 @pytest.mark.parametrize("name", ["resnet18_convex", "mpvit_tiny"])
-def test_convex_depth_net_gives_four_full_resolution_disparities(name):
+def test_convex_depth_net_upsamples_each_scale_head_with_its_own_mask(name):
+    """Reference: scale s is convex_upsample(sigmoid(dispconv_s), MASK_SCALE * mask_s, 2^s) of that scale's
+    heads (captured by hooks), at the input size."""
+    torch.manual_seed(0)
     net = gasmono.build_depth_net(name).eval()
+    heads = {}
+    for s in range(4):
+        for kind in ("dispconv", "mask"):
+            net.decoder.convs[(kind, s)].register_forward_hook(
+                lambda m, i, out, key=(kind, s): heads.update({key: out}))
     with torch.no_grad():
         disps = net(torch.rand(2, 3, 64, 96))
-    assert len(disps) == 4
-    for d in disps:
-        assert d.shape == (2, 1, 64, 96) and d.min() > 0 and d.max() < 1
+        for s in range(4):
+            expected = gasmono.convex_upsample(torch.sigmoid(heads[("dispconv", s)]),
+                                               gasmono.MASK_SCALE * heads[("mask", s)], 2 ** s)  # (2,1,64,96)
+            assert expected.shape == (2, 1, 64, 96)
+            torch.testing.assert_close(disps[s], expected)
 
 
-def test_monodepth2_depth_net_gives_disparities_at_each_scale():
+def monodepth2_decoder(convs, features):
+    """Monodepth2's DepthDecoder.forward, transcribed: upconv, nearest x2, skip, upconv, sigmoid dispconv."""
+    x, outputs = features[-1], {}
+    for i in range(4, -1, -1):
+        x = [F.interpolate(convs[("upconv", i, 0)](x), scale_factor=2, mode="nearest")]
+        if i > 0:
+            x += [features[i - 1]]
+        x = convs[("upconv", i, 1)](torch.cat(x, 1))
+        if i in range(4):
+            outputs[("disp", i)] = torch.sigmoid(convs[("dispconv", i)](x))
+    return [outputs[("disp", s)] for s in range(4)]
+
+
+def test_monodepth2_depth_net_matches_the_transcribed_decoder():
+    torch.manual_seed(0)
     net = gasmono.build_depth_net("resnet18").eval()
     with torch.no_grad():
-        disps = net(torch.rand(2, 3, 64, 96))
-    assert [tuple(d.shape) for d in disps] == [(2, 1, 64 // 2 ** s, 96 // 2 ** s) for s in range(4)]
-    assert all(0 < d.min() and d.max() < 1 for d in disps)
+        images = torch.rand(2, 3, 64, 96)
+        disps, expected = net(images), monodepth2_decoder(net.decoder.convs, net.encoder(images))
+    for s in range(4):
+        assert expected[s].shape == (2, 1, 64 // 2 ** s, 96 // 2 ** s)
+        torch.testing.assert_close(disps[s], expected[s])
 
 
 def test_authors_mode_decoder_multiplies_by_8_and_skips_the_scale0_mask():
@@ -328,10 +354,26 @@ def test_alignnet_authors_mode_reproduces_their_head():
     assert scale.abs().max() < 0.1  # their scale starts near 0
 
 
-def test_posenet_outputs_small_axis_angle_and_translation():
-    axisangle, translation = gasmono.PoseNet().eval()(torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64))
-    assert axisangle.shape == (2, 3) and translation.shape == (2, 3)
-    assert axisangle.abs().max() < 0.1 and translation.abs().max() < 0.1
+def authors_pose_decoder(head, feat):
+    """GasMono's PoseDecoder.forward, transcribed: 2 slots of (axis-angle 3, translation 3, scale 1), slot 0 used."""
+    out = feat
+    for i in range(4):
+        out = head.net[i](out)
+        if i != 3:
+            out = F.relu(out)
+    out = 0.01 * out.mean(3).mean(2).view(-1, 2, 1, 7)
+    return out[..., :3][:, 0], out[..., 3:6][:, 0]  # axisangle[:, 0], translation[:, 0]
+
+
+def test_posenet_reproduces_the_authors_head():
+    torch.manual_seed(0)
+    net = gasmono.PoseNet().eval()
+    img_t, img_s = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        axisangle, translation = net(img_t, img_s)
+        ref_aa, ref_t = authors_pose_decoder(net.decoder, net.encoder(torch.cat([img_t, img_s], 1))[-1])
+    torch.testing.assert_close(axisangle, ref_aa.reshape(2, 3))
+    torch.testing.assert_close(translation, ref_t.reshape(2, 3))
 
 
 def assert_every_parameter_gets_gradient(module, outputs):
@@ -457,8 +499,14 @@ def test_inspect_accepts_a_folder_in_the_released_gasmono_layout(tmp_path):
     assert "mpvit_small" in result.stdout and "22,603,400" in result.stdout
 
 
+ALIGNNET_PARAMETERS = 11_176_512 + 9_408 + 1_313_544  # torchvision resnet18 without fc, conv1 on 6 channels, head
+
+
 def test_benchmark_rows_have_times_and_ratios_against_monodepth2():
+    """Reference: AlignNet's size from its architecture (a pair ResNet-18 plus Monodepth2's pose head,
+    512->256 1x1, two 256 3x3, 256->8 1x1) and ratios to the Monodepth2 row measured first."""
     rows = gasmono.benchmark(["alignnet"], [(64, 64)], batch_size=1, repeats=1)
     assert [r["net"] for r in rows] == ["resnet18", "alignnet"]
-    assert rows[0]["forward_ratio"] == 1.0 and rows[1]["params"] == gasmono.count_parameters(gasmono.AlignNet())
+    assert rows[1]["params"] == ALIGNNET_PARAMETERS
+    assert rows[1]["forward_ratio"] == pytest.approx(rows[1]["forward_cpu_s"] / rows[0]["forward_cpu_s"])
     assert all(r[k] > 0 for r in rows for k in ("forward_s", "forward_cpu_s", "forward_backward_s"))

@@ -455,14 +455,33 @@ def test_ddp_two_processes_write_one_checkpoint(root, tmp_path):
 # Command line
 # ---------------------------------------------------------------------------
 
-def test_cli_has_a_flag_per_config_field_and_lists_the_presets(capsys):
+def flag_value(field):
+    """A command-line value for a Config field other than its default, and the value it must parse to."""
+    choices = field.metadata.get("choices")
+    if field.type is bool:
+        return [], True
+    if choices:
+        return [str(choices[-1])], choices[-1]
+    if field.metadata.get("nargs") == "+":
+        return ["0", "2"], [0, 2]
+    kind = field.metadata.get("type", field.type)
+    return {int: (["7"], 7), float: (["0.25"], 0.25), str: (["somewhere"], "somewhere")}[kind]
+
+
+def test_every_config_field_round_trips_through_its_flag():
+    """Reference: a value written on the command line comes back as that field's value and type."""
+    parser = train.build_parser()
+    for field in train.dataclasses.fields(train.Config):
+        words, expected = flag_value(field)
+        parsed = vars(parser.parse_args([f"--{field.name}", *words]))
+        assert parsed == {field.name: expected} and type(parsed[field.name]) is type(expected), field.name
+
+
+def test_help_lists_the_presets(capsys):
     with pytest.raises(SystemExit):
         train.build_parser().parse_args(["--help"])
     text = capsys.readouterr().out
-    for field in train.dataclasses.fields(train.Config):
-        assert f"--{field.name}" in text
-    for key, preset in train.PRESETS.items():
-        assert f"  {key}  {preset.meaning}" in text
+    assert "  o  full GasMono: MPViT + CP + Optim_t + Optim_R + ISD" in text and "  a  Monodepth2: PoseNet R,t" in text
 
 
 def test_dataset_overrides_apply_only_to_flags_not_given():
