@@ -703,13 +703,13 @@ def map_jobs(jobs, workers):
         pool.join()
 
 
-def progress_bar(done, total, start, width=30):
-    """One-line text progress bar: `[#####.....] 3/10 scenes, 12 s elapsed, ~28 s left`."""
-    filled = width * done // total
+def progress_bar(done, total, start, unit="scenes", width=30):
+    """One-line text progress bar: `[#####.....] 3/10 scenes, 12 s elapsed, ~28 s left` (train.py's too)."""
+    filled = width * done // max(total, 1)
     elapsed = time.time() - start
     left = elapsed / done * (total - done) if done else float("nan")
     bar = "#" * filled + "." * (width - filled)
-    return f"[{bar}] {done}/{total} scenes, {elapsed:.0f} s elapsed, ~{left:.0f} s left"
+    return f"[{bar}] {done}/{total} {unit}, {elapsed:.0f} s elapsed, ~{left:.0f} s left"
 
 
 def run_dataset(data, root, options=None, workers=1, overwrite=False):

@@ -1031,7 +1031,8 @@ def run_predict(cfg, device):
 # ---------------------------------------------------------------------------
 
 class ProgressBar:
-    """One status line per epoch: bar, batches, loss and speed; plain lines every 10% when not a terminal."""
+    """One status line per epoch: poses.progress_bar over the batches, and the loss; plain lines every 10%
+    when not a terminal."""
     WIDTH = 24
 
     def __init__(self, total, label, enabled=True):
@@ -1042,11 +1043,8 @@ class ProgressBar:
     def update(self, done, loss):
         if not self.enabled:
             return
-        elapsed = max(time.time() - self.start, 1e-9)
-        fill = self.WIDTH * done // max(self.total, 1)
-        eta = elapsed / done * (self.total - done) if done else 0.0
-        line = (f"{self.label} [{'#' * fill}{'.' * (self.WIDTH - fill)}] {done}/{self.total} "
-                f"loss {loss:.4f} | {elapsed / max(done, 1):.2f} s/batch | eta {eta:4.0f} s")
+        bar = poses.progress_bar(done, self.total, self.start, "batches", self.WIDTH)
+        line = f"{self.label} {bar}, loss {loss:.4f}"
         tenth = 10 * done // max(self.total, 1)
         if self.tty:
             sys.stderr.write("\r" + line)
