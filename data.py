@@ -536,14 +536,16 @@ def prepare_output(out, overwrite):
 
 
 def make_splits(scene_names, frames, test_scenes, val_scenes=0):
-    """Split lines {train, val, test: [(scene, frame, side)]}: frames 1..F-2 (both neighbours exist).
+    """Split lines {train, val, test: [(scene, frame, side)]}: frames 1..F-2 (both neighbours exist), F =
+    `frames`, one count for every scene or one per scene.
     The last `test_scenes` scenes are test only, the `val_scenes` before them validation only (rooms the
     network never trains on, so that validation measures depth, not memorisation); with val_scenes = 0 the
     val split is the frames f % VAL_EVERY == VAL_OFFSET of the training scenes (Monodepth2's style)."""
     splits = {name: [] for name in SPLIT_NAMES}
+    counts = [frames] * len(scene_names) if isinstance(frames, int) else list(frames)
     first_test, first_val = len(scene_names) - test_scenes, len(scene_names) - test_scenes - val_scenes
-    for index, scene in enumerate(scene_names):
-        for frame in range(1, frames - 1):
+    for index, (scene, count) in enumerate(zip(scene_names, counts)):
+        for frame in range(1, count - 1):
             if index >= first_test:
                 split = "test"
             elif index >= first_val or (val_scenes == 0 and frame % VAL_EVERY == VAL_OFFSET):
@@ -913,7 +915,7 @@ def export_7scenes_sequences(root, scene, out, stride=1):
     (<out>/<scene>_seq-XX/<frame:06d>.jpg, intrinsics.txt, poses_gt.txt, split files), so that COLMAP
     (`python poses.py`) and training run on it unchanged; every `stride`-th frame is kept."""
     scene_dir, out = Path(root) / scene, Path(out)
-    names = []
+    names, counts = [], []
     for seq in read_split_sequences(scene_dir / "TrainSplit.txt"):
         colors = sorted((scene_dir / seq).glob("frame-*.color.png"))[::stride]
         if len(colors) < 3:
@@ -927,11 +929,9 @@ def export_7scenes_sequences(root, scene, out, stride=1):
             gt[image_name(k)] = np.linalg.inv(world_from_cam)  # cam_from_world
         (dest / "intrinsics.txt").write_text(" ".join(f"{v:.6f}" for v in SEVEN_SCENES_K) + "\n")
         poses.write_poses_txt(str(dest / "poses_gt.txt"), gt)
-        names.append((dest.name, len(colors)))
-    splits = {"train": [], "val": [], "test": []}
-    for name, frames in names:
-        for frame in range(1, frames - 1):
-            splits["val" if frame % VAL_EVERY == VAL_OFFSET else "train"].append((name, frame, SIDE))
+        names.append(dest.name)
+        counts.append(len(colors))
+    splits = make_splits(names, counts, test_scenes=0)  # test frames come from TestSplit.txt
     write_splits(out, splits)
     return splits
 

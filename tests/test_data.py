@@ -22,8 +22,7 @@ def dataset(tmp_path_factory):
 
 def to_K4(K):
     """(3,3) numpy intrinsics -> (1,4,4) torch K and inv_K."""
-    K4 = torch.eye(4, dtype=torch.float64)
-    K4[:3, :3] = torch.from_numpy(K)
+    K4 = torch.from_numpy(poses.homogeneous_K(K))  # (4,4) float64
     return K4[None].float(), torch.linalg.inv(K4)[None].float()
 
 
@@ -143,6 +142,13 @@ def test_validation_rooms_are_rooms_of_their_own():
                      "test": ["scene_004", "scene_005"]}
     assert [f for s, f, _ in splits["val"]] == [1, 2, 3]  # every frame with both neighbours
     assert len(splits["train"]) == 3 * 3
+
+
+def test_splits_of_sequences_of_different_lengths():
+    splits = data.make_splits(["short", "long"], [4, 13], test_scenes=0)
+    assert splits["val"] == [("long", 5, "l")] and not splits["test"]
+    assert [(s, f) for s, f, _ in splits["train"]] == [("short", 1), ("short", 2)] + [
+        ("long", f) for f in (1, 2, 3, 4, 6, 7, 8, 9, 10, 11)]
 
 
 def test_dataset_round_trip_with_resize(dataset):

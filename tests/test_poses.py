@@ -105,10 +105,9 @@ def test_compose_residual_with_identity_and_known_rotation():
 
 
 def make_K(batch, height, width, dtype=torch.float64):
-    K = torch.eye(4, dtype=dtype).repeat(batch, 1, 1)
-    K[:, 0, 0], K[:, 1, 1] = 0.8 * width, 0.8 * width
-    K[:, 0, 2], K[:, 1, 2] = (width - 1) / 2, (height - 1) / 2
-    return K
+    """(batch,4,4) pinhole K, f = 0.8 W, principal point at the image centre."""
+    K = np.array([[0.8 * width, 0, (width - 1) / 2], [0, 0.8 * width, (height - 1) / 2], [0, 0, 1]])
+    return torch.from_numpy(poses.homogeneous_K(K)).to(dtype).repeat(batch, 1, 1)
 
 
 def test_backproject_then_project_returns_pixel_grid():
