@@ -389,7 +389,7 @@ def numpy_scores(gts, depths, min_depth, max_depth):
         rows.append({"abs_rel": np.mean(np.abs(gt - pred) / gt), "sq_rel": np.mean((gt - pred) ** 2 / gt),
                      "rmse": np.sqrt(np.mean((gt - pred) ** 2)),
                      "rmse_log": np.sqrt(np.mean((np.log(gt) - np.log(pred)) ** 2)),
-                     "a1": np.mean(thresh < 1.25), "a2": np.mean(thresh < 1.25 ** 2), "a3": np.mean(thresh < 1.25 ** 3)})
+                     **{f"a{k}": np.mean(thresh < 1.25 ** k) for k in (1, 2, 3)}})
     ratios = np.array(ratios)
     result = {key: np.mean([r[key] for r in rows]) for key in rows[0]}
     result.update(num_images=len(rows), median=lower_median(ratios), scale_std=np.std(ratios / lower_median(ratios)))
