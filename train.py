@@ -1217,7 +1217,7 @@ def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
             if terms is None:
                 continue
             run.iteration += 1
-            if log:
+            if log is not None:
                 log.write(type="step", epoch=run.epoch, step=run.step, iteration=run.iteration, isd_iter=k,
                           lr=run.optimizer.param_groups[0]["lr"], seconds=time.time() - start, **terms)
         run.nonfinite = run.nonfinite + 1 if history[-1] is None else 0  # in a row, across epochs

@@ -10,7 +10,7 @@ import torch
 import data
 import poses
 import train
-from benchmarks import learning
+from benchmarks import ablation, learning
 
 SIZE = 64
 
@@ -56,3 +56,19 @@ def test_one_job_reports_its_run(tiny_root, tmp_path):
     assert "| g |" in text and "constant depth map" in text and f"{result['metrics']['abs_rel']:.4f}" in text
     learning.plot_curves([result], result["metrics"]["baselines"], str(tmp_path / "curves.png"))
     assert os.path.getsize(tmp_path / "curves.png") > 0
+
+
+def test_ablation_trains_through_run_epoch_and_scores_through_train(tiny_root, tmp_path):
+    """train_steps: the step budget across epochs (1 training room of 4 items: 2 batches an epoch) and one
+    record per batch; predict_depth: the same score as train.evaluate on that one image."""
+    cfg = ablation.make_config("g", tiny_root, str(tmp_path), height=SIZE, width=SIZE, batch_size=2)
+    run, records = ablation.train_steps(cfg, 3)
+    assert (run.step, run.epoch) == (3, 2)
+    assert [r["step"] for r in records] == [0, 1, 2] and all(np.isfinite(r["loss"]) for r in records)
+    sample = next(iter(train.eval_samples(cfg, "test", required=True)))
+    depth, metrics = ablation.predict_depth(run.nets["depth"], sample, cfg)
+    expected, _ = train.evaluate(run.nets["depth"], [sample], cfg, torch.device("cpu"))
+    assert metrics == expected
+    gt = torch.from_numpy(sample.depth).double()
+    valid = (gt > 0.1) & (gt < 10.0)
+    assert np.median(depth[valid.numpy()]) == pytest.approx(gt[valid].median().item(), rel=1e-3)
