@@ -380,8 +380,8 @@ def render_frame(room, cam_from_world, K, height, width):
     Texture anti-aliasing: a pixel covers depth / (f sqrt(cos(incidence))) metres of the surface."""
     v, u = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")  # (H,W)
     rays = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1) @ np.linalg.inv(K).T  # (N,3), camera z = 1
-    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
-    origin = (-R.T @ t).astype(np.float32)  # (3,) camera centre
+    R = cam_from_world[:3, :3]
+    origin = poses.camera_centres(cam_from_world[None])[0].astype(np.float32)  # (3,) camera centre -R^T t
     dirs = (rays @ R).astype(np.float32)  # (N,3) = (R^T rays^T)^T in world coordinates; float32 for speed
     depth, face = cast_rays(origin, dirs, room.lo.astype(np.float32), room.hi.astype(np.float32))  # (N,)
     points = origin + depth[:, None] * dirs  # (N,3); z = 1 rays: the ray parameter is the z-depth
