@@ -64,6 +64,17 @@ def test_invert_compose_and_numpy_matrix_product():
     np.testing.assert_allclose(poses.invert_pose(A).numpy(), np.linalg.inv(A.numpy()), atol=1e-12)
 
 
+def test_camera_centres_are_the_world_positions_of_the_camera_origins():
+    """Reference: the camera origin mapped to the world by the inverse pose (NumPy), and rigid's layout."""
+    E = random_pose(torch.Generator().manual_seed(3), 5).numpy()  # (5,4,4) cam_from_world
+    origins = np.linalg.inv(E) @ np.array([0.0, 0.0, 0.0, 1.0])  # (5,4) world_from_cam applied to (0,0,0,1)
+    np.testing.assert_allclose(poses.camera_centres(E), origins[:, :3], atol=1e-12)
+    R, t = E[:, :3, :3], E[:, :3, 3]
+    expected = np.zeros((5, 4, 4))
+    expected[:, :3, :3], expected[:, :3, 3], expected[:, 3, 3] = R, t, 1.0
+    np.testing.assert_array_equal(poses.rigid(torch.from_numpy(R), torch.from_numpy(t)).numpy(), expected)
+
+
 def test_relative_pose_of_known_poses():
     # target camera at the world origin, source camera moved 1 m along +x (world), no rotation:
     # cam_from_world of the source is a translation by -1 on x, so target points appear shifted by -1 on x.
