@@ -12,7 +12,7 @@ import torch.nn.functional as F
 import gasmono
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-REFERENCE_DIR = os.path.join(REPO, "tests", "reference")  # copies of ../shared/reference (key layouts)
+REFERENCE_DIR = os.path.join(REPO, "tests", "reference")  # the reference key layouts (released checkpoints)
 SMALL_ENC_CHANNELS = [64, 128, 216, 288, 288]  # GasMono's MPViT-small encoder outputs
 SHARED = re.compile(r"MHCA_layers\.\d+\.(factoratt_crpe\.)?(cpe|crpe)\.")  # cpe/crpe repeated under each layer
 
