@@ -15,7 +15,7 @@ Implements, for the paper (Zhao et al., "GasMono", ICCV 2023):
   * the real datasets of Sec. 4.1 -- NYUv2 raw training sequences (the authors' normalised intrinsics),
     NYUv2's 654 labelled test images, 7-Scenes (test: the first of every 10 frames of the test sequences)
     and ScanNet (zero-shot test) -- and their evaluation protocols as named data (`EVAL_PROTOCOLS`;
-    the scoring itself is losses.evaluate_predictions).
+    the scoring itself is train.score -> losses.evaluate_depths).
 
 On-disk layout (shared with the NYUv2 reader):
   <root>/<scene>/<frame:06d>.jpg        RGB frames
@@ -384,8 +384,8 @@ def render_frame(room, cam_from_world, K, height, width):
     Texture anti-aliasing: a pixel covers depth / (f sqrt(cos(incidence))) metres of the surface."""
     v, u = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")  # (H,W)
     rays = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1) @ np.linalg.inv(K).T  # (N,3), camera z = 1
-    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
-    origin = (-R.T @ t).astype(np.float32)  # (3,) camera centre
+    R = cam_from_world[:3, :3]
+    origin = poses.camera_centres(cam_from_world[None])[0].astype(np.float32)  # (3,) camera centre -R^T t
     dirs = (rays @ R).astype(np.float32)  # (N,3) = (R^T rays^T)^T in world coordinates; float32 for speed
     depth, face = cast_rays(origin, dirs, room.lo.astype(np.float32), room.hi.astype(np.float32))  # (N,)
     points = origin + depth[:, None] * dirs  # (N,3); z = 1 rays: the ray parameter is the z-depth
@@ -540,14 +540,16 @@ def prepare_output(out, overwrite):
 
 
 def make_splits(scene_names, frames, test_scenes, val_scenes=0):
-    """Split lines {train, val, test: [(scene, frame, side)]}: frames 1..F-2 (both neighbours exist).
+    """Split lines {train, val, test: [(scene, frame, side)]}: frames 1..F-2 (both neighbours exist), F =
+    `frames`, one count for every scene or one per scene.
     The last `test_scenes` scenes are test only, the `val_scenes` before them validation only (rooms the
     network never trains on, so that validation measures depth, not memorisation); with val_scenes = 0 the
     val split is the frames f % VAL_EVERY == VAL_OFFSET of the training scenes (Monodepth2's style)."""
     splits = {name: [] for name in SPLIT_NAMES}
+    counts = [frames] * len(scene_names) if isinstance(frames, int) else list(frames)
     first_test, first_val = len(scene_names) - test_scenes, len(scene_names) - test_scenes - val_scenes
-    for index, scene in enumerate(scene_names):
-        for frame in range(1, frames - 1):
+    for index, (scene, count) in enumerate(zip(scene_names, counts)):
+        for frame in range(1, count - 1):
             if index >= first_test:
                 split = "test"
             elif index >= first_val or (val_scenes == 0 and frame % VAL_EVERY == VAL_OFFSET):
@@ -739,10 +741,8 @@ class MonoDataset(torch.utils.data.Dataset):
 
     def intrinsics(self, scene, stored_size):
         """K (4,4) in pixels at the network size of a scene whose frames are stored at (H0, W0)."""
-        K = np.eye(4)
-        K[:3, :3] = scale_intrinsics(self.intrinsics_fn(self.root / scene, stored_size),
-                                     self.width / stored_size[1], self.height / stored_size[0])
-        return K
+        return poses.homogeneous_K(scale_intrinsics(self.intrinsics_fn(self.root / scene, stored_size),
+                                                    self.width / stored_size[1], self.height / stored_size[0]))
 
     def __getitem__(self, index):
         scene, frame, _ = self.lines[index]
@@ -940,7 +940,7 @@ def export_7scenes_sequences(root, scene, out, stride=1):
     (<out>/<scene>_seq-XX/<frame:06d>.jpg, intrinsics.txt, poses_gt.txt, split files), so that COLMAP
     (`python poses.py`) and training run on it unchanged; every `stride`-th frame is kept."""
     scene_dir, out = Path(root) / scene, Path(out)
-    names = []
+    names, counts = [], []
     for seq in read_split_sequences(scene_dir / "TrainSplit.txt"):
         colors = sorted((scene_dir / seq).glob("frame-*.color.png"))[::stride]
         if len(colors) < 3:
@@ -954,11 +954,9 @@ def export_7scenes_sequences(root, scene, out, stride=1):
             gt[image_name(k)] = np.linalg.inv(world_from_cam)  # cam_from_world
         (dest / "intrinsics.txt").write_text(" ".join(f"{v:.6f}" for v in SEVEN_SCENES_K) + "\n")
         poses.write_poses_txt(str(dest / "poses_gt.txt"), gt)
-        names.append((dest.name, len(colors)))
-    splits = {"train": [], "val": [], "test": []}
-    for name, frames in names:
-        for frame in range(1, frames - 1):
-            splits["val" if frame % VAL_EVERY == VAL_OFFSET else "train"].append((name, frame, SIDE))
+        names.append(dest.name)
+        counts.append(len(colors))
+    splits = make_splits(names, counts, test_scenes=0)  # test frames come from TestSplit.txt
     write_splits(out, splits)
     return splits
 

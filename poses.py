@@ -105,12 +105,16 @@ def matrix_to_quaternion_torch(R):
     return torch.where(q[..., :1] < 0, -q, q)
 
 
+def rigid(R, t):
+    """[R | t] as 4x4: R (N,3,3), t (N,3) -> (N,4,4)."""
+    bottom = torch.zeros_like(R[:, :1, :])  # (N,1,3)
+    top = torch.cat([R, t.unsqueeze(-1)], -1)  # (N,3,4)
+    return torch.cat([top, torch.cat([bottom, torch.ones_like(bottom[..., :1])], -1)], -2)
+
+
 def pose_from_axis_angle(axisangle, translation):
     """T = [R(axisangle) | translation], (B,3), (B,3) -> (B,4,4)."""
-    T = torch.eye(4, dtype=axisangle.dtype, device=axisangle.device).repeat(axisangle.shape[0], 1, 1)  # (B,4,4)
-    T[:, :3, :3] = axis_angle_to_matrix(axisangle)
-    T[:, :3, 3] = translation
-    return T
+    return rigid(axis_angle_to_matrix(axisangle), translation)
 
 
 def invert_pose(T):
@@ -152,6 +156,14 @@ def compose_residual(T_r, T_star):
 # ---------------------------------------------------------------------------
 # Reprojection (Eq. 1)
 # ---------------------------------------------------------------------------
+
+def homogeneous_K(K):
+    """Pinhole intrinsics (3,3) -> the (4,4) [[K, 0], [0, 1]] that `backproject`, `project` and `warp` take
+    (float64 NumPy)."""
+    K4 = np.eye(4)
+    K4[:3, :3] = K
+    return K4
+
 
 def pixel_grid(height, width, dtype, device):
     """Homogeneous pixel coordinates (3,H*W): rows u, v, 1 (pixel centres at integers)."""
@@ -720,13 +732,13 @@ def map_jobs(jobs, workers):
         pool.join()
 
 
-def progress_bar(done, total, start, width=30):
-    """One-line text progress bar: `[#####.....] 3/10 scenes, 12 s elapsed, ~28 s left`."""
-    filled = width * done // total
+def progress_bar(done, total, start, unit="scenes", width=30):
+    """One-line text progress bar: `[#####.....] 3/10 scenes, 12 s elapsed, ~28 s left` (train.py's too)."""
+    filled = width * done // max(total, 1)
     elapsed = time.time() - start
     left = elapsed / done * (total - done) if done else float("nan")
     bar = "#" * filled + "." * (width - filled)
-    return f"[{bar}] {done}/{total} scenes, {elapsed:.0f} s elapsed, ~{left:.0f} s left"
+    return f"[{bar}] {done}/{total} {unit}, {elapsed:.0f} s elapsed, ~{left:.0f} s left"
 
 
 def run_dataset(data, root, options=None, workers=1, overwrite=False):

@@ -27,6 +27,7 @@ Usage:  python train.py                                  # synthetic rooms: rend
 import argparse
 import collections
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -520,13 +521,6 @@ def make_pairs(batch, device):
                  batch["inv_K"].to(device).repeat(num_sources, 1, 1), T_cp, identity)
 
 
-def rigid(R, t):
-    """[R | t] as 4x4: R (N,3,3), t (N,3) -> (N,4,4)."""
-    bottom = torch.zeros_like(R[:, :1, :])  # (N,1,3)
-    top = torch.cat([R, t.unsqueeze(-1)], -1)  # (N,3,4)
-    return torch.cat([top, torch.cat([bottom, torch.ones_like(bottom[..., :1])], -1)], -2)
-
-
 def estimate_pose(nets, preset, pairs):
     """T_{t->s} (S*B,4,4) as the preset composes it: PoseNet, coarse COLMAP, or Eq. 2 with AlignNet.
     Also returns AlignNet's mean scale (1 when unused), for the log."""
@@ -536,7 +530,7 @@ def estimate_pose(nets, preset, pairs):
         axisangle, translation = nets["pose"](pairs.target_rep, pairs.source)  # (S*B,3) x2
         R = poses.axis_angle_to_matrix(axisangle) if R is None else R
         t = translation if t is None else t
-    T = rigid(R, t)  # (S*B,4,4)
+    T = poses.rigid(R, t)  # (S*B,4,4)
     if not preset.uses_align:
         return T, 1.0
     scale, dt = nets["align"](pairs.target_rep, pairs.source)  # (S*B,1), (S*B,3)
@@ -571,6 +565,15 @@ def reprojection_errors(pairs, depth, T):
     return per_source(losses.photometric_error(warped, pairs.target_rep), num_sources)
 
 
+class Outputs(NamedTuple):
+    """What `forward` computes for a batch of pairs."""
+    native: list  # 4 x (B,1,h_s,w_s) disparities at each decoder scale's own size
+    full: list  # 4 x (B,1,H,W) the same at the input size
+    T: torch.Tensor  # (S*B,4,4) T_{t->s} as the preset composes it (T* under Optim_t)
+    T_R: torch.Tensor  # (S*B,4,4) T_r (x) T* of Optim_R, or None
+    mean_scale: float  # AlignNet's mean scale s (1 when unused), for the log
+
+
 def forward(nets, preset, pairs, cfg):
     """DepthNet, pose composition and Optim_R: disparities (native and full size), T* and T_r (x) T*."""
     native = nets["depth"](pairs.target)  # 4 x (B,1,h_s,w_s)
@@ -581,7 +584,16 @@ def forward(nets, preset, pairs, cfg):
         depth = to_depth(full[0], cfg).repeat(pairs.source.shape[0] // full[0].shape[0], 1, 1, 1)  # (S*B,1,H,W)
         warped = poses.warp(pairs.source, depth, T, pairs.K, pairs.inv_K)  # (S*B,3,H,W) I~_t with T*
         T_R = residual_pose(nets["pose"], warped, pairs.target_rep, T)  # (S*B,4,4)
-    return native, full, T, T_R, mean_scale
+    return Outputs(native, full, T, T_R, mean_scale)
+
+
+class ScaleTerms(NamedTuple):
+    """The loss terms of one decoder scale (`scale_terms`)."""
+    rec_t: torch.Tensor  # () L_rec with T (Eq. 5), auto-masked
+    rec_r: torch.Tensor  # () L_rec with T_r (x) T* (Optim_R), 0 without it
+    smooth: torch.Tensor  # () L_smooth (Eq. 6) weighted 1/2^s
+    isd_error: torch.Tensor  # (B,1,H,W) per-pixel minimum over sources of the Optim_t error (Algorithm 1)
+    automask: torch.Tensor  # () share of pixels where a warped source beats the identity
 
 
 def scale_terms(pairs, disp_native, disp_full, T, T_R, cfg, scale):
@@ -595,25 +607,26 @@ def scale_terms(pairs, disp_native, disp_full, T, T_R, cfg, scale):
         if T_R is not None else rec_t.new_zeros(())
     image = F.interpolate(pairs.target, disp_native.shape[-2:], mode="area")  # (B,3,h_s,w_s)
     smooth = losses.smoothness(disp_native, image) / 2 ** scale
-    return rec_t.mean(), rec_r, smooth, err_t.min(1, keepdim=True)[0], mask.mean()
+    return ScaleTerms(rec_t.mean(), rec_r, smooth, err_t.min(1, keepdim=True)[0], mask.mean())
 
 
 def compute_losses(outputs, pairs, cfg, preset, best=None, isd_weight=1.0):
     """Eq. 8 on scale-averaged terms. Returns the loss, a dict of logged floats, and the ISD pair
     (disp_best, error_min) carried to the next iteration (Algorithm 1), or None without ISD."""
-    native, full, T, T_R, mean_scale = outputs
-    per_scale = [scale_terms(pairs, native[s], full[s], T, T_R, cfg, s) for s in cfg.scales]
-    rec_t, rec_r, smooth = (sum(terms[i] for terms in per_scale) / len(cfg.scales) for i in range(3))
+    per_scale = [scale_terms(pairs, outputs.native[s], outputs.full[s], outputs.T, outputs.T_R, cfg, s)
+                 for s in cfg.scales]
+    rec_t, rec_r, smooth = (sum(getattr(terms, name) for terms in per_scale) / len(cfg.scales)
+                            for name in ("rec_t", "rec_r", "smooth"))
     isd = rec_t.new_zeros(())
     if preset.isd:
-        disps = [full[s] for s in cfg.scales]
-        best = losses.isd_select(disps, [terms[3] for terms in per_scale], best)  # Algorithm 1, rows 6-14
+        disps = [outputs.full[s] for s in cfg.scales]
+        best = losses.isd_select(disps, [terms.isd_error for terms in per_scale], best)  # Algorithm 1, rows 6-14
         isd = sum(losses.isd_loss(d, best[0]) for d in disps) / len(disps)  # Eq. 7, averaged over scales
     # Eq. 8: L = L_rec^t + beta L_rec^R + lambda L_smooth + mu L_ISD
     loss = losses.total_loss(rec_t, rec_r, smooth, isd, cfg.beta, cfg.disparity_smoothness,
                              cfg.isd_weight * isd_weight)
     terms = {"loss": loss.item(), "rec_t": rec_t.item(), "rec_r": rec_r.item(), "smooth": smooth.item(),
-             "isd": isd.item(), "automask": per_scale[0][4].item(), "align_scale": mean_scale}
+             "isd": isd.item(), "automask": per_scale[0].automask.item(), "align_scale": outputs.mean_scale}
     return loss, terms, best if preset.isd else None
 
 
@@ -639,14 +652,21 @@ def all_finite(loss):
     return bool(flag.item())
 
 
+class BatchResult(NamedTuple):
+    """What `train_batch` did, one entry per iteration."""
+    history: list  # logged terms of each iteration, None for one whose loss was not finite (step skipped)
+    labels: list  # ISD (disp_best, error_min) after each iteration (Algorithm 1); empty without ISD
+
+
 def train_batch(nets, optimizer, preset, batch, cfg, epoch, device):
     """Algorithm 1: `iterations` times forward, losses (ISD against the best so far), backward, step.
-    Returns the terms of each iteration, or None for an iteration whose loss was not finite (step skipped)."""
+    Returns a BatchResult."""
     iterations, isd_weight = isd_schedule(cfg, preset, epoch)
     pairs = make_pairs(batch, device)
-    best, history = None, []
+    best, history, labels = None, [], []
     for _ in range(iterations):
         loss, terms, best = compute_losses(forward(nets, preset, pairs, cfg), pairs, cfg, preset, best, isd_weight)
+        labels += [best] if best is not None else []
         optimizer.zero_grad(set_to_none=True)
         if not all_finite(loss):
             history.append(None)
@@ -654,7 +674,7 @@ def train_batch(nets, optimizer, preset, batch, cfg, epoch, device):
         loss.backward()
         optimizer.step()
         history.append(terms)
-    return history
+    return BatchResult(history, labels)
 
 
 # ---------------------------------------------------------------------------
@@ -903,40 +923,62 @@ def network_input(rgb, cfg):
 
 def depth_at(disp, size, cfg):
     """Sigmoid disparity (1,1,h,w) -> depth (H0,W0) metres at the GT size: Monodepth2's scaled disparity,
-    bilinearly resized in float64, inverted (the order of losses.evaluate_predictions)."""
+    bilinearly resized in float64, inverted (Monodepth2's evaluate_depth.py order)."""
     scaled = gasmono.disp_to_depth(disp, cfg.min_depth, cfg.max_depth)[0].double()  # (1,1,h,w)
     return 1 / F.interpolate(scaled, size, mode="bilinear", align_corners=False)[0, 0]  # (H0,W0)
 
 
-@torch.no_grad()
-def evaluate(depth_net, samples, cfg, device):
-    """Held-out metrics as Monodepth2/GasMono compute them: per image, losses.evaluate_depth under the
-    dataset's protocol (data.EVAL_PROTOCOLS: depth caps, crop, per-image median scaling), averaged; Table 1's
-    scale statistics of the ratios; and a few (image, disparity) pairs for the plots."""
+def eval_protocol(cfg):
+    """The dataset's evaluation protocol (data.EVAL_PROTOCOLS: depth caps, crop, median scaling); without
+    its crop under --no_eval_crop."""
     protocol = data.EVAL_PROTOCOLS[cfg.data]
-    if cfg.no_eval_crop:
-        protocol = dataclasses.replace(protocol, crop=None)
+    return dataclasses.replace(protocol, crop=None) if cfg.no_eval_crop else protocol
+
+
+class Prediction(NamedTuple):
+    """A data.TestSample through the depth network, as the evaluation scores it."""
+    image: torch.Tensor  # (1,3,H,W) network input
+    disp: torch.Tensor  # (1,1,H,W) scale-0 sigmoid disparity
+    gt: torch.Tensor  # (H0,W0) GT depth, metres
+    depth: torch.Tensor  # (H0,W0) predicted depth, metres, before median scaling
+
+
+@torch.no_grad()
+def predict_sample(depth_net, sample, cfg, device):
+    """One test image through the network in eval mode (its mode restored after) -> Prediction."""
     was_training = depth_net.training
     depth_net.eval()
-    rows, ratios, previews = [], [], []
-    for sample in samples:
-        image = network_input(sample.image, cfg).to(device)  # (1,3,H,W)
-        disp = predict_disparity(depth_net, image)  # (1,1,H,W)
-        gt = torch.from_numpy(sample.depth).to(device)  # (H0,W0)
-        metrics, ratio = losses.evaluate_depth(gt, depth_at(disp, gt.shape, cfg), protocol.min_depth,
-                                               protocol.max_depth, losses.crop_mask(protocol.crop, gt.shape)
-                                               .to(device), protocol.median_scaling)
-        rows.append(metrics)
-        ratios.append(ratio)
-        if len(previews) < NUM_PLOTTED_DEPTHS:
-            previews.append((image[0].cpu(), disp[0, 0].cpu()))
+    image = network_input(sample.image, cfg).to(device)  # (1,3,H,W)
+    disp = predict_disparity(depth_net, image)  # (1,1,H,W)
     depth_net.train(was_training)
-    if not rows:
+    gt = torch.from_numpy(sample.depth).to(device)  # (H0,W0)
+    return Prediction(image, disp, gt, depth_at(disp, gt.shape, cfg))
+
+
+def score(pairs, cfg):
+    """losses.evaluate_depths of (gt, depth) pairs under the dataset's protocol: the one scorer."""
+    protocol = eval_protocol(cfg)
+    return losses.evaluate_depths(pairs, protocol.min_depth, protocol.max_depth, protocol.crop,
+                                  protocol.median_scaling)
+
+
+def evaluate(depth_net, samples, cfg, device):
+    """Held-out metrics as Monodepth2/GasMono compute them (`score`: per image under the dataset's
+    protocol, averaged; Table 1's scale statistics of the median-scaling ratios) and the first few
+    (image, disparity) pairs for the plots."""
+    samples, previews = iter(samples), []
+    first = next(samples, None)
+    if first is None:
         raise ConfigError("the evaluation split holds no image")
-    summary = {name: float(np.mean([r[name] for r in rows])) for name in METRIC_NAMES}
-    summary["num_images"] = len(rows)
-    summary["median"], summary["scale_std"] = losses.scale_statistics(ratios)
-    return summary, previews
+
+    def pairs():
+        for sample in itertools.chain([first], samples):
+            prediction = predict_sample(depth_net, sample, cfg, device)
+            if len(previews) < NUM_PLOTTED_DEPTHS:
+                previews.append((prediction.image[0].cpu(), prediction.disp[0, 0].cpu()))
+            yield prediction.gt, prediction.depth
+
+    return score(pairs(), cfg), previews
 
 
 class ConstantDisparity(torch.nn.Module):
@@ -1094,7 +1136,8 @@ def run_predict(cfg, device):
 # ---------------------------------------------------------------------------
 
 class ProgressBar:
-    """One status line per epoch: bar, batches, loss and speed; plain lines every 10% when not a terminal."""
+    """One status line per epoch: poses.progress_bar over the batches, and the loss; plain lines every 10%
+    when not a terminal."""
     WIDTH = 24
 
     def __init__(self, total, label, enabled=True):
@@ -1105,11 +1148,8 @@ class ProgressBar:
     def update(self, done, loss):
         if not self.enabled:
             return
-        elapsed = max(time.time() - self.start, 1e-9)
-        fill = self.WIDTH * done // max(self.total, 1)
-        eta = elapsed / done * (self.total - done) if done else 0.0
-        line = (f"{self.label} [{'#' * fill}{'.' * (self.WIDTH - fill)}] {done}/{self.total} "
-                f"loss {loss:.4f} | {elapsed / max(done, 1):.2f} s/batch | eta {eta:4.0f} s")
+        bar = poses.progress_bar(done, self.total, self.start, "batches", self.WIDTH)
+        line = f"{self.label} {bar}, loss {loss:.4f}"
         tenth = 10 * done // max(self.total, 1)
         if self.tty:
             sys.stderr.write("\r" + line)
@@ -1291,21 +1331,22 @@ def load_checkpoint(run, folder):
     set_rng_state(state["rng"])
 
 
-def run_epoch(run, loader, preset, cfg, device, log, rank):
-    """One epoch of train_batch over the loader, with the progress bar, the step log and the
-    non-finite guard. Returns the mean loss."""
-    bar = ProgressBar(len(loader), f"epoch {run.epoch + 1}/{cfg.num_epochs}", enabled=rank == 0)
+def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
+    """One epoch of train_batch over the loader, with the progress bar (rank 0, unless not `progress`),
+    the step log (when `log`, anything with JsonLog's write) and the non-finite guard; stops early when
+    cfg.max_steps is spent. Returns the mean loss."""
+    bar = ProgressBar(len(loader), f"epoch {run.epoch + 1}/{cfg.num_epochs}", enabled=rank == 0 and progress)
     for net in run.nets.values():
         net.train()
     total, count = 0.0, 0
     for index, batch in enumerate(loader):
         start = time.time()
-        history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device)
+        history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device).history
         for k, terms in enumerate(history):
             if terms is None:
                 continue
             run.iteration += 1
-            if log:
+            if log is not None:
                 log.write(type="step", epoch=run.epoch, step=run.step, iteration=run.iteration, isd_iter=k,
                           lr=run.optimizer.param_groups[0]["lr"], seconds=time.time() - start, **terms)
         run.nonfinite = run.nonfinite + 1 if history[-1] is None else 0  # in a row, across epochs

@@ -3,7 +3,7 @@
 Implements, from the paper:
   * Table 1 -- every row a..o (train.PRESETS) trained from scratch under one budget (the same number of
     batches, seed, data and image size), evaluated on held-out synthetic scenes with per-image median
-    scaling (train.evaluate -> losses.evaluate_depth), reported in the paper's columns: scale_std (the
+    scaling (train.evaluate -> losses.evaluate_depths), reported in the paper's columns: scale_std (the
     std of the median-scaling ratio over the test images, losses.scale_statistics), AbsRel, SqRel, RMSE,
     RMSE log, delta < 1.25^k; beside it the paper's NYUv2 numbers (`PAPER_TABLE1`) and a check of the
     paper's claims of Sec. 4.2 against ours (`PAPER_CLAIMS`);
@@ -22,6 +22,7 @@ The tutorial notebooks use `ensure_dataset`, `make_config`, `train_steps`, `eval
 `untrained_run` and the table functions from here.
 """
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -31,7 +32,6 @@ import torch
 
 try:
     import data
-    import losses
     import poses
     import train
 except ModuleNotFoundError as error:  # `python benchmarks/ablation.py` puts benchmarks/, not the repo, on the path
@@ -126,31 +126,33 @@ def make_config(preset, data_path, log_dir, **fields):
                                   num_workers=0, **fields))
 
 
+class Records(list):
+    """The step records train.run_epoch writes to its log, kept in memory."""
+
+    def write(self, **record):
+        self.append(record)
+
+
 def train_steps(cfg, steps):
-    """`steps` batches of train.train_batch (Algorithm 1 inside), over as many epochs as the data needs, the
-    learning rate decayed per epoch as train.train does; device and torch threads from cfg. COLMAP runs
-    first where coarse poses are missing. Returns (train.Run, the logged terms of the last iteration of
-    every batch). Raises train.NonFiniteLoss after cfg.max_nonfinite non-finite losses in a row."""
+    """`steps` batches of train.run_epoch (train_batch, Algorithm 1 inside, and its non-finite guard), over
+    as many epochs as the data needs, the learning rate decayed per epoch as train.train does, without
+    progress bar; device and torch threads from cfg. COLMAP runs first where coarse poses are missing.
+    Returns (train.Run, the logged terms of the last iteration of every batch). Raises train.NonFiniteLoss
+    after cfg.max_nonfinite non-finite losses in a row."""
+    cfg = dataclasses.replace(cfg, max_steps=steps)
     preset = train.PRESETS[cfg.preset]
     device = train.init_distributed(cfg)[2]
     train.prepare_data(cfg, preset)
     dataset = train.training_set(cfg, preset)
     run = train.build_run(cfg, preset, device, 1)
-    records, bad = [], 0
-    while run.step < steps:
-        for batch in train.train_loader(dataset, cfg, run.epoch, 0, 1):
-            history = train.train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device)
-            bad = bad + 1 if history[-1] is None else 0
-            if bad >= cfg.max_nonfinite:
-                raise train.NonFiniteLoss(f"preset {cfg.preset}: {bad} non-finite losses in a row at batch "
-                                          f"{run.step}")
-            records += [history[-1]] if history[-1] is not None else []
-            run.step += 1
-            if run.step == steps:
-                break
+    records = Records()
+    while not train.budget_spent(run, cfg):
+        train.run_epoch(run, train.train_loader(dataset, cfg, run.epoch, 0, 1), preset, cfg, device, records, 0,
+                        progress=False)
         run.scheduler.step()
         run.epoch += 1
-    return run, records
+    last = {r["step"]: r for r in records}  # the last iteration of each batch
+    return run, list(last.values())
 
 
 def evaluate_run(run, cfg, split="test"):
@@ -159,19 +161,13 @@ def evaluate_run(run, cfg, split="test"):
     return train.evaluate(run.nets["depth"], train.eval_samples(cfg, split, required=True), cfg, device)[0]
 
 
-@torch.no_grad()
 def predict_depth(depth_net, sample, cfg):
-    """Depth of a data.TestSample as the evaluation sees it: (H0,W0) metres median-scaled to the GT and capped,
-    as a NumPy array, and the sample's metrics (losses.evaluate_depth)."""
-    device = next(depth_net.parameters()).device
-    was_training = depth_net.training
-    depth_net.eval()
-    disp = train.predict_disparity(depth_net, train.network_input(sample.image, cfg).to(device))  # (1,1,H,W)
-    depth_net.train(was_training)
-    gt = torch.from_numpy(sample.depth).to(device)  # (H0,W0)
-    depth = train.depth_at(disp, gt.shape, cfg)  # (H0,W0)
-    metrics, ratio = losses.evaluate_depth(gt, depth, cfg.min_depth, cfg.max_depth)
-    return (depth * ratio).clamp(cfg.min_depth, cfg.max_depth).cpu().numpy(), metrics
+    """Depth of a data.TestSample as the evaluation scores it (train.predict_sample, train.score): (H0,W0)
+    metres median-scaled to the GT and capped, as a NumPy array, and the sample's metrics."""
+    prediction = train.predict_sample(depth_net, sample, cfg, next(depth_net.parameters()).device)
+    metrics = train.score([(prediction.gt, prediction.depth)], cfg)
+    protocol = train.eval_protocol(cfg)
+    return (prediction.depth * metrics["median"]).clamp(protocol.min_depth, protocol.max_depth).cpu().numpy(), metrics
 
 
 def untrained_run(cfg):

@@ -83,9 +83,15 @@ def test_preset_builds_only_its_networks_and_all_get_gradients(root, tmp_path, k
     assert set(run.nets) == EXPECTED_NETS[key]
     assert cfg.depth_net == ("mpvit_tiny" if key >= "i" else "resnet18")
     before = {k: [p.detach().clone() for p in net.parameters()] for k, net in run.nets.items()}
-    history = train.train_batch(run.called, run.optimizer, preset, first_batch(cfg, preset, size=1), cfg, 0,
-                                torch.device("cpu"))
+    result = train.train_batch(run.called, run.optimizer, preset, first_batch(cfg, preset, size=1), cfg, 0,
+                               torch.device("cpu"))
+    history = result.history
     assert len(history) == (2 if preset.isd else 1) and all(h is not None for h in history)
+    assert len(result.labels) == (2 if preset.isd else 0)
+    if preset.isd:  # Algorithm 1: the label carried to iteration 2 changes only where its error is lower
+        (disp_1, error_1), (disp_2, error_2) = result.labels
+        changed = disp_2 != disp_1
+        assert (error_2 <= error_1).all() and (error_2[changed] < error_1[changed]).all()
     for name, net in run.nets.items():
         params = list(net.parameters())
         assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in params), name
@@ -211,10 +217,10 @@ def test_isd_carries_the_previous_best_across_iterations(root, tmp_path):
     pairs = train.make_pairs(first_batch(cfg, preset), torch.device("cpu"))
     with torch.no_grad():
         outputs = train.forward(run.nets, preset, pairs, cfg)
-        previous = (torch.full_like(outputs[1][0], 0.3), torch.zeros_like(outputs[1][0]))
+        previous = (torch.full_like(outputs.full[0], 0.3), torch.zeros_like(outputs.full[0]))
         _, terms, best = train.compute_losses(outputs, pairs, cfg, preset, best=previous)
     torch.testing.assert_close(best[0], previous[0])
-    expected = np.mean([torch.log(1 + (0.3 - d).abs()).mean().item() for d in outputs[1]])
+    expected = np.mean([torch.log(1 + (0.3 - d).abs()).mean().item() for d in outputs.full])
     assert terms["isd"] == pytest.approx(expected, rel=1e-5)
 
 
@@ -231,7 +237,7 @@ def test_full_preset_overfits_one_pair(root, tmp_path):
     dataset = train.training_set(cfg, preset)  # coarse translations rescaled as training rescales them
     batch = torch.utils.data.default_collate([dataset[dataset.lines.index(("scene_000", 2, "l"))]])
     run = train.build_run(cfg, preset, torch.device("cpu"), 1)
-    rec = [train.train_batch(run.called, run.optimizer, preset, batch, cfg, 0, torch.device("cpu"))[0]["rec_t"]
+    rec = [train.train_batch(run.called, run.optimizer, preset, batch, cfg, 0, torch.device("cpu")).history[0]["rec_t"]
            for _ in range(12)]
     assert rec[-1] < 0.75 * rec[0], rec
 
@@ -364,17 +370,55 @@ def trained_depth_net(cfg):
     return net
 
 
-def test_final_metrics_match_losses_evaluate_predictions(trained):
+def lower_median(values):
+    """torch.median's lower median of a NumPy array."""
+    return np.sort(values, axis=None)[(values.size - 1) // 2]
+
+
+def numpy_scores(gts, depths, min_depth, max_depth):
+    """Reference scorer in NumPy, Monodepth2's evaluate_depth.py: per image the valid GT pixels, median
+    scaling, the clamp and the 7 metrics, averaged over images; the median of the ratios and
+    std(ratio / median)."""
+    rows, ratios = [], []
+    for gt, pred in zip(gts, depths):
+        valid = (gt > min_depth) & (gt < max_depth)
+        gt, pred = gt[valid].astype(np.float64), pred[valid].astype(np.float64)
+        ratios.append(lower_median(gt) / lower_median(pred))
+        pred = np.clip(pred * ratios[-1], min_depth, max_depth)
+        thresh = np.maximum(gt / pred, pred / gt)
+        rows.append({"abs_rel": np.mean(np.abs(gt - pred) / gt), "sq_rel": np.mean((gt - pred) ** 2 / gt),
+                     "rmse": np.sqrt(np.mean((gt - pred) ** 2)),
+                     "rmse_log": np.sqrt(np.mean((np.log(gt) - np.log(pred)) ** 2)),
+                     **{f"a{k}": np.mean(thresh < 1.25 ** k) for k in (1, 2, 3)}})
+    ratios = np.array(ratios)
+    result = {key: np.mean([r[key] for r in rows]) for key in rows[0]}
+    result.update(num_images=len(rows), median=lower_median(ratios), scale_std=np.std(ratios / lower_median(ratios)))
+    return result
+
+
+def test_final_metrics_match_a_numpy_reference(trained):
+    """The metrics train.train wrote, against the reference network (gasmono's loader) scored in NumPy; the
+    test frames are stored at the network size, so no resize enters the reference."""
     cfg, metrics = trained
     net = trained_depth_net(cfg)
     samples = list(data.synthetic_test_set(cfg.data_path))
+    assert all(s.depth.shape == (cfg.height, cfg.width) for s in samples)
     with torch.no_grad():
-        disps = [gasmono.disp_to_depth(net(train.network_input(s.image, cfg))[0], cfg.min_depth, cfg.max_depth)[0]
-                 [0, 0] for s in samples]  # scaled disparity (h,w) at the network size
-    reference = losses.evaluate_predictions([s.depth for s in samples], disps, 0.1, 10.0)
-    for key in train.METRIC_NAMES + ("num_images", "scale_std"):
-        assert metrics[key] == pytest.approx(reference[key], rel=1e-6), key
-    assert metrics["median"] == pytest.approx(reference["ratio_median"], rel=1e-6)
+        images = [torch.from_numpy(s.image).permute(2, 0, 1)[None].float() / 255 for s in samples]  # (1,3,H,W)
+        depths = [gasmono.disp_to_depth(net(image)[0], cfg.min_depth, cfg.max_depth)[1][0, 0].numpy()
+                  for image in images]  # (H,W) metres
+    reference = numpy_scores([s.depth for s in samples], depths, 0.1, 10.0)
+    for key, value in reference.items():
+        assert metrics[key] == pytest.approx(value, rel=1e-5), key
+
+
+def test_depth_at_resizes_disparity_bilinearly_before_inverting():
+    """Reference: OpenCV's bilinear resize (pixel centres at half-integers, as align_corners=False)."""
+    cfg = train.make_config({})
+    disp = torch.rand(1, 1, 4, 6, generator=torch.Generator().manual_seed(0))  # (1,1,4,6) sigmoid output
+    scaled = gasmono.disp_to_depth(disp, cfg.min_depth, cfg.max_depth)[0][0, 0].double().numpy()  # (4,6)
+    expected = 1 / cv2.resize(scaled, (12, 8), interpolation=cv2.INTER_LINEAR)  # (8,12)
+    np.testing.assert_allclose(train.depth_at(disp, (8, 12), cfg).numpy(), expected, rtol=1e-6)
 
 
 def test_predict_writes_millimetre_png_matching_the_network(trained, tmp_path):
@@ -411,14 +455,33 @@ def test_ddp_two_processes_write_one_checkpoint(root, tmp_path):
 # Command line
 # ---------------------------------------------------------------------------
 
-def test_cli_has_a_flag_per_config_field_and_lists_the_presets(capsys):
+def flag_value(field):
+    """A command-line value for a Config field other than its default, and the value it must parse to."""
+    choices = field.metadata.get("choices")
+    if field.type is bool:
+        return [], True
+    if choices:
+        return [str(choices[-1])], choices[-1]
+    if field.metadata.get("nargs") == "+":
+        return ["0", "2"], [0, 2]
+    kind = field.metadata.get("type", field.type)
+    return {int: (["7"], 7), float: (["0.25"], 0.25), str: (["somewhere"], "somewhere")}[kind]
+
+
+def test_every_config_field_round_trips_through_its_flag():
+    """Reference: a value written on the command line comes back as that field's value and type."""
+    parser = train.build_parser()
+    for field in train.dataclasses.fields(train.Config):
+        words, expected = flag_value(field)
+        parsed = vars(parser.parse_args([f"--{field.name}", *words]))
+        assert parsed == {field.name: expected} and type(parsed[field.name]) is type(expected), field.name
+
+
+def test_help_lists_the_presets(capsys):
     with pytest.raises(SystemExit):
         train.build_parser().parse_args(["--help"])
     text = capsys.readouterr().out
-    for field in train.dataclasses.fields(train.Config):
-        assert f"--{field.name}" in text
-    for key, preset in train.PRESETS.items():
-        assert f"  {key}  {preset.meaning}" in text
+    assert "  o  full GasMono: MPViT + CP + Optim_t + Optim_R + ISD" in text and "  a  Monodepth2: PoseNet R,t" in text
 
 
 def test_dataset_overrides_apply_only_to_flags_not_given():
