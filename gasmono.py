@@ -68,6 +68,8 @@ LINEAR_INIT_STD = 0.02  # MPViT init_weights: trunc_normal_(std=0.02) for Linear
 TORCHVISION_CLASSIFIER_PREFIX = "fc."  # torchvision resnet18's ImageNet classifier, unused by the encoders
 METADATA_KEYS = ("height", "width", "use_stereo")  # Monodepth2 stores these in encoder.pth
 FOLDER_NAMES = ("encoder", "depth", "trans_encoder", "trans", "pose_encoder", "pose")  # GasMono model folder
+PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}  # --precision: autocast dtype
+AUTHORS_NET = "mpvit_small_authors"  # --benchmark: mpvit_small in authors_mode, the released forward
 
 MPVIT_SIZES = {  # MPViT (Lee et al. 2022) model variants: the published sizes
     "tiny": {"layers": (1, 2, 4, 1), "dims": (64, 96, 176, 216), "mlp_ratio": 2},
@@ -75,6 +77,11 @@ MPVIT_SIZES = {  # MPViT (Lee et al. 2022) model variants: the published sizes
     "small": {"layers": (1, 3, 6, 3), "dims": (64, 128, 216, 288), "mlp_ratio": 4},
     "base": {"layers": (1, 3, 8, 3), "dims": (128, 224, 368, 480), "mlp_ratio": 4},
 }
+
+
+def autocast(device, precision):
+    """torch.autocast of --precision on `device` (fp32: disabled). bf16 runs on CPU and CUDA, fp16 on CUDA."""
+    return torch.autocast(device.type, dtype=PRECISIONS[precision], enabled=precision != "fp32")
 
 
 def normalize_image(x, mean, std):
@@ -545,7 +552,7 @@ class DepthDecoder(nn.Module):
         for i in range(4, -1, -1):
             x = self._up_and_skip("upconv", i, x, features)
             if i < NUM_SCALES:
-                disps[i] = torch.sigmoid(self.convs[("dispconv", i)](x))  # (B,1,H/2^i,W/2^i)
+                disps[i] = torch.sigmoid(self.convs[("dispconv", i)](x).float())  # (B,1,H/2^i,W/2^i) fp32
         return [disps[s] for s in range(NUM_SCALES)]
 
     def _forward_convex(self, features):
@@ -560,7 +567,7 @@ class DepthDecoder(nn.Module):
         return [disps[s] for s in range(NUM_SCALES)]
 
     def _full_resolution_disp(self, x, y, s):
-        disp = torch.sigmoid(self.convs[("dispconv", s)](x))  # (B,1,H/2^s,W/2^s)
+        disp = torch.sigmoid(self.convs[("dispconv", s)](x).float())  # (B,1,H/2^s,W/2^s) fp32 under autocast
         if self.authors_mode and s == 0:
             return disp  # the authors apply no mask at scale 0
         mask = MASK_SCALE * self.convs[("mask", s)](y)  # (B,9*4^s,H/2^s,W/2^s)
@@ -617,7 +624,7 @@ class PairHead(nn.Module):
         x = feat  # (B,512,h,w)
         for conv in self.net[:-1]:
             x = F.relu(conv(x))  # (B,256,h,w)
-        return self.net[-1](x).mean(dim=(2, 3))  # (B,out_channels)
+        return self.net[-1](x).float().mean(dim=(2, 3))  # (B,out_channels) fp32 under autocast: poses are geometry
 
 
 class AlignNet(nn.Module):

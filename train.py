@@ -72,6 +72,7 @@ NUM_PLOTTED_DEPTHS = 4  # depth maps drawn per epoch in plots/depth_<epoch>.png
 # put the consistent depth beyond max_depth.
 COARSE_DEPTH_FACTOR = 3.0
 MIN_PARALLAX_PX = 1.0  # measured: below ~1 px of parallax between target and sources nothing was learned
+PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}  # --precision: autocast dtype
 
 
 # ---------------------------------------------------------------------------
@@ -193,6 +194,8 @@ class Config:
     max_nonfinite: int = option(5, "abort after this many non-finite losses in a row (each skips its step)")
     # system
     device: str = option("auto", "device", choices=("auto", "cpu", "cuda"))
+    precision: str = option("fp32", "autocast of the networks and losses: bf16 (CPU, CUDA) or fp16 (CUDA only, with "
+                                    "a gradient scaler); the warp's geometry stays fp32", choices=tuple(PRECISIONS))
     seed: int = option(0, "random seed (initialisation, data order, augmentation)")
     num_workers: int = option(4, "data loader worker processes")
     colmap_workers: int = option(2, "--data synthetic: sequences COLMAP registers in parallel processes")
@@ -332,6 +335,8 @@ def validate(cfg):
         raise ConfigError("--predict needs --out DIR for the depth PNGs")
     if cfg.resume and cfg.load_weights_folder:
         raise ConfigError("--resume continues <log_dir>/<model_name>; drop --load_weights_folder or --resume")
+    if cfg.precision == "fp16" and (cfg.device == "cpu" or cfg.device == "auto" and not torch.cuda.is_available()):
+        raise ConfigError("--precision fp16 needs CUDA (its gradient scaler is CUDA's); use --precision bf16 on CPU")
 
 
 def parse_config(argv=None):
@@ -599,20 +604,35 @@ def all_finite(loss):
     return bool(flag.item())
 
 
-def train_batch(nets, optimizer, preset, batch, cfg, epoch, device):
-    """Algorithm 1: `iterations` times forward, losses (ISD against the best so far), backward, step.
+def autocast(cfg, device):
+    """--precision as torch.autocast on `device` (fp32: disabled); poses.warp keeps its geometry in fp32."""
+    return torch.autocast(device.type, dtype=PRECISIONS[cfg.precision], enabled=cfg.precision != "fp32")
+
+
+def grad_scaler(cfg, device):
+    """fp16's dynamic loss scaling (torch.amp.GradScaler); for fp32 and bf16 a disabled one, a pass-through."""
+    return torch.amp.GradScaler(device.type, enabled=cfg.precision == "fp16")
+
+
+def train_batch(nets, optimizer, preset, batch, cfg, epoch, device, scaler=None):
+    """Algorithm 1: `iterations` times forward, losses (ISD against the best so far), backward, step, under
+    --precision's autocast; `scaler` keeps fp16's loss scale across batches (default: a fresh grad_scaler).
     Returns the terms of each iteration, or None for an iteration whose loss was not finite (step skipped)."""
     iterations, isd_weight = isd_schedule(cfg, preset, epoch)
+    scaler = scaler or grad_scaler(cfg, device)
     pairs = make_pairs(batch, device)
     best, history = None, []
     for _ in range(iterations):
-        loss, terms, best = compute_losses(forward(nets, preset, pairs, cfg), pairs, cfg, preset, best, isd_weight)
+        with autocast(cfg, device):
+            loss, terms, best = compute_losses(forward(nets, preset, pairs, cfg), pairs, cfg, preset, best,
+                                               isd_weight)
         optimizer.zero_grad(set_to_none=True)
         if not all_finite(loss):
             history.append(None)
             break
-        loss.backward()
-        optimizer.step()
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)  # fp16: skipped when a scaled gradient overflowed
+        scaler.update()
         history.append(terms)
     return history
 
@@ -1085,6 +1105,7 @@ class Run:
     step: int = 0
     iteration: int = 0
     nonfinite: int = 0  # non-finite losses in a row
+    scaler: torch.amp.GradScaler = None  # --precision fp16's loss scale (grad_scaler)
 
 
 def init_distributed(cfg):
@@ -1137,7 +1158,7 @@ def build_run(cfg, preset, device, world):
     # fused: one kernel over all parameters; unfused, AdamW took 20% of a CPU training step of preset o (profiled)
     optimizer = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, fused=True)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=cfg.lr_gamma)
-    return Run(nets, called, optimizer, scheduler)
+    return Run(nets, called, optimizer, scheduler, scaler=grad_scaler(cfg, device))
 
 
 def resume_run(run, run_dir, cfg):
@@ -1171,7 +1192,7 @@ def run_epoch(run, loader, preset, cfg, device, log, rank):
     total, count = 0.0, 0
     for index, batch in enumerate(loader):
         start = time.time()
-        history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device)
+        history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device, run.scaler)
         for k, terms in enumerate(history):
             if terms is None:
                 continue

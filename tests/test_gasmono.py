@@ -273,6 +273,27 @@ def test_monodepth2_depth_net_gives_disparities_at_each_scale():
     assert all(0 < d.min() and d.max() < 1 for d in disps)
 
 
+@pytest.mark.parametrize("name", ["resnet18", "mpvit_tiny"])
+def test_bf16_autocast_gives_fp32_disparities_near_fp32_at_every_scale(name):
+    torch.manual_seed(0)
+    net = gasmono.build_depth_net(name).eval()
+    img = torch.rand(2, 3, 64, 96)
+    with torch.no_grad():
+        reference = net(img)
+        with gasmono.autocast(img.device, "bf16"):
+            disps = net(img)
+    for s, (d, ref) in enumerate(zip(disps, reference)):
+        assert d.dtype == torch.float32 and torch.isfinite(d).all(), s  # the sigmoid runs in fp32 under autocast
+        torch.testing.assert_close(d, ref, atol=0.02, rtol=0)  # bf16 networks: 8-bit mantissa
+
+
+def test_bf16_autocast_gives_fp32_poses():
+    imgs = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
+    with torch.no_grad(), gasmono.autocast(imgs[0].device, "bf16"):
+        outputs = gasmono.AlignNet()(*imgs) + gasmono.PoseNet()(*imgs)
+    assert all(o.dtype == torch.float32 and torch.isfinite(o).all() for o in outputs)
+
+
 def test_authors_mode_decoder_multiplies_by_8_and_skips_the_scale0_mask():
     torch.manual_seed(0)
     ours = gasmono.DepthDecoder(gasmono.RESNET_CHANNELS).eval()

@@ -155,6 +155,22 @@ def test_warp_with_pure_translation_shifts_by_the_disparity():
     torch.testing.assert_close(out[..., :-2], img[..., 2:])
 
 
+def test_warp_under_bf16_autocast_keeps_the_geometry_in_fp32():
+    # exactly the fp32 warp of the same depth: in bf16 (8-bit mantissa) the coordinates would move by up to
+    # 0.4% of their value, a pixel at u = 256
+    B, H, W = 2, 24, 32
+    K = make_K(B, H, W, torch.float32)
+    img = torch.rand(B, 3, H, W, generator=torch.Generator().manual_seed(0))
+    depth = (torch.rand(B, 1, H, W, generator=torch.Generator().manual_seed(1)) * 3 + 1).bfloat16()
+    T = poses.pose_from_axis_angle(torch.tensor([[0.01, -0.02, 0.005]]).expand(B, 3),
+                                   torch.tensor([[0.05, 0.01, -0.02]]).expand(B, 3))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = poses.warp(img, depth, T, K, torch.linalg.inv(K))
+    reference = poses.warp(img, depth.float(), T, K, torch.linalg.inv(K))
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out, reference, atol=0, rtol=0)
+
+
 def test_rotation_error_resolves_small_angles_in_float32():
     aa = torch.tensor([[0.0, math.radians(0.01), 0.0]])
     err = poses.rotation_error_deg(poses.axis_angle_to_matrix(aa), torch.eye(3)[None])

@@ -236,8 +236,9 @@ def test_full_preset_overfits_one_pair(root, tmp_path):
     assert rec[-1] < 0.75 * rec[0], rec
 
 
-def test_non_finite_losses_skip_steps_then_abort_naming_the_batch(root, tmp_path):
-    cfg = tiny_config(root, tmp_path, preset="b", max_nonfinite=2)
+@pytest.mark.parametrize("mode", ["fp32", "bf16"])
+def test_non_finite_losses_skip_steps_then_abort_naming_the_batch(root, tmp_path, mode):
+    cfg = tiny_config(root, tmp_path, preset="b", max_nonfinite=2, precision=mode)
     preset = train.PRESETS["b"]
     run = train.build_run(cfg, preset, torch.device("cpu"), 1)
     batch = first_batch(cfg, preset)
@@ -276,6 +277,7 @@ def test_run_folder_layout(trained):
          train.TRAIN_STATE_FILE])
     for name in ("config.json", "log.jsonl", "metrics.json", "plots/loss.png", "plots/depth_1.png"):
         assert os.path.isfile(os.path.join(folder, name)), name
+    assert train.read_json(os.path.join(folder, "config.json"))["precision"] == "fp32"  # --precision's default
     records = train.read_log(os.path.join(folder, "log.jsonl"))
     steps = [r for r in records if r["type"] == "step"]
     assert len(steps) == 2 * 2 * 2  # epochs x batches x ISD iterations
@@ -437,6 +439,7 @@ def test_dataset_overrides_apply_only_to_flags_not_given():
     (["--data", "nyu"], "--data nyu needs --data_path"),
     (["--data", "nyu", "--data_path", "/nonexistent/nyu"], "train_files.txt not found"),
     (["--eval_only"], "need --load_weights_folder"),
+    (["--precision", "fp16", "--device", "cpu"], "use --precision bf16 on CPU"),
 ])
 def test_bad_flags_and_missing_data_give_one_line_errors(argv, message, capsys, tmp_path):
     assert train.main(argv + ["--log_dir", str(tmp_path)]) == 1
