@@ -72,7 +72,6 @@ NUM_PLOTTED_DEPTHS = 4  # depth maps drawn per epoch in plots/depth_<epoch>.png
 # put the consistent depth beyond max_depth.
 COARSE_DEPTH_FACTOR = 3.0
 MIN_PARALLAX_PX = 1.0  # measured: below ~1 px of parallax between target and sources nothing was learned
-PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}  # --precision: autocast dtype
 
 
 # ---------------------------------------------------------------------------
@@ -195,7 +194,8 @@ class Config:
     # system
     device: str = option("auto", "device", choices=("auto", "cpu", "cuda"))
     precision: str = option("fp32", "autocast of the networks and losses: bf16 (CPU, CUDA) or fp16 (CUDA only, with "
-                                    "a gradient scaler); the warp's geometry stays fp32", choices=tuple(PRECISIONS))
+                                    "a gradient scaler); the warp's geometry stays fp32",
+                            choices=tuple(gasmono.PRECISIONS))
     seed: int = option(0, "random seed (initialisation, data order, augmentation)")
     num_workers: int = option(4, "data loader worker processes")
     colmap_workers: int = option(2, "--data synthetic: sequences COLMAP registers in parallel processes")
@@ -604,11 +604,6 @@ def all_finite(loss):
     return bool(flag.item())
 
 
-def autocast(cfg, device):
-    """--precision as torch.autocast on `device` (fp32: disabled); poses.warp keeps its geometry in fp32."""
-    return torch.autocast(device.type, dtype=PRECISIONS[cfg.precision], enabled=cfg.precision != "fp32")
-
-
 def grad_scaler(cfg, device):
     """fp16's dynamic loss scaling (torch.amp.GradScaler); for fp32 and bf16 a disabled one, a pass-through."""
     return torch.amp.GradScaler(device.type, enabled=cfg.precision == "fp16")
@@ -623,7 +618,7 @@ def train_batch(nets, optimizer, preset, batch, cfg, epoch, device, scaler=None)
     pairs = make_pairs(batch, device)
     best, history = None, []
     for _ in range(iterations):
-        with autocast(cfg, device):
+        with gasmono.autocast(device, cfg.precision):  # poses.warp keeps its geometry in fp32
             loss, terms, best = compute_losses(forward(nets, preset, pairs, cfg), pairs, cfg, preset, best,
                                                isd_weight)
         optimizer.zero_grad(set_to_none=True)
