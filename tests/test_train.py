@@ -1,6 +1,7 @@
 """train.py: presets, the training step against geometric references, ISD wiring, learning, resume,
 DDP, evaluation and prediction. Tiny data rendered by data.py; coarse poses faked from GT (scaled per scene)."""
 import json
+import math
 import os
 import subprocess
 import sys
@@ -15,6 +16,7 @@ import gasmono
 import losses
 import poses
 import train
+from benchmarks import precision
 
 SIZE = 64  # the smallest input the encoders accept (1/32 map > reflection padding)
 POSE_SCALES = {"scene_000": 0.5, "scene_001": 2.0}  # COLMAP-like arbitrary scale per scene
@@ -248,6 +250,16 @@ def test_non_finite_losses_skip_steps_then_abort_naming_the_batch(root, tmp_path
         train.run_epoch(run, [batch, batch, batch], preset, cfg, torch.device("cpu"), None, rank=1)
     assert all(torch.equal(p, q) for p, q in zip(run.nets["depth"].parameters(), before))
     assert run.step == 1  # the first batch was skipped, the second aborted
+
+
+def test_bf16_loss_curve_lies_within_the_seed_noise_of_fp32(root, tmp_path):
+    """Preset o (all three networks, Optim_R, ISD's 2 iterations) on the same 3 batches: bf16 autocast stays
+    closer to fp32 from the same initialisation than fp32 from another seed is (the seed noise)."""
+    cfg = tiny_config(root, tmp_path, preset="o")
+    curves = precision.loss_curves(cfg, [("fp32", 0), ("fp32", 1), ("bf16", 0)], steps=3)
+    assert all(len(c) == 6 and all(math.isfinite(v) for v in c) for c in curves.values())
+    noise = precision.mean_gap(curves[("fp32", 0)], curves[("fp32", 1)])
+    assert precision.mean_gap(curves[("bf16", 0)], curves[("fp32", 0)]) < 0.1 * noise, curves  # measured: 1/80
 
 
 # ---------------------------------------------------------------------------

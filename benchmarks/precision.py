@@ -1,0 +1,74 @@
+"""Accuracy parity of --precision: loss curves of the full method (preset o) in bf16 autocast beside fp32.
+
+The issue's criterion: a short CPU training run in bf16 has a loss curve within the seed noise of fp32. Every
+case trains from its seed's initialisation on the same fixed batches (so the batches add no noise); the seed
+noise is the gap between the fp32 curves of two seeds, and bf16 is compared with fp32 of the same seed. Every
+optimiser step counts, ISD's 2 iterations per batch included (Algorithm 1).
+
+Run from the repository root:  python -m benchmarks.precision [--steps 20] [--seeds 0 1]
+(the default synthetic rooms of `python train.py`, rendered and registered by COLMAP when missing)
+"""
+import argparse
+import dataclasses
+import itertools
+import math
+import statistics
+
+import torch
+
+import train
+
+BATCH_SEED = 0  # the fixed batches (order and augmentation), the same for every case
+
+
+def fixed_batches(cfg, preset, steps):
+    """`steps` training batches of cfg's dataset, drawn once (epoch-0 order, cycled when the data is short)."""
+    train.seed_everything(BATCH_SEED)
+    loader = train.train_loader(train.training_set(cfg, preset), cfg, 0, 0, 1)
+    return list(itertools.islice(itertools.cycle(loader), steps))
+
+
+def loss_curves(cfg, cases, steps, device=torch.device("cpu")):
+    """{(precision, seed): the loss of every optimiser step (nan where non-finite)} of `steps` train_batch calls,
+    every case from its seed's initialisation on the same batches."""
+    preset = train.PRESETS[cfg.preset]
+    batches = fixed_batches(cfg, preset, steps)
+    curves = {}
+    for precision, seed in cases:
+        case_cfg = dataclasses.replace(cfg, precision=precision, seed=seed)
+        run = train.build_run(case_cfg, preset, device, 1)
+        curves[(precision, seed)] = [
+            terms["loss"] if terms else math.nan for batch in batches
+            for terms in train.train_batch(run.called, run.optimizer, preset, batch, case_cfg, 0, device, run.scaler)]
+    return curves
+
+
+def mean_gap(a, b):
+    """Mean absolute difference of two curves, step by step."""
+    return statistics.fmean(abs(x - y) for x, y in zip(a, b))
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--steps", type=int, default=20, help="batches per case")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--preset", default="o", choices=sorted(train.PRESETS))
+    args = parser.parse_args(argv)
+    cfg = train.make_config(dict(preset=args.preset, isd_start_epoch=0))  # ISD's 2 iterations from the start
+    train.prepare_data(cfg, train.PRESETS[cfg.preset])
+    cases = [(p, s) for s in args.seeds for p in ("fp32", "bf16")]
+    curves = loss_curves(cfg, cases, args.steps)
+    print(f"preset {cfg.preset}, {cfg.depth_net} {cfg.width}x{cfg.height}, batch {cfg.batch_size}, {args.steps} "
+          f"batches, {torch.get_num_threads()} CPU threads; loss of every optimiser step")
+    print("step " + "".join(f"{p + ' s' + str(s):>12}" for p, s in cases))
+    for k, losses in enumerate(zip(*curves.values())):
+        print(f"{k:4d} " + "".join(f"{v:12.5f}" for v in losses))
+    for seed in args.seeds:
+        print(f"seed {seed}: mean |bf16 - fp32| = {mean_gap(curves[('bf16', seed)], curves[('fp32', seed)]):.5f}")
+    for a, b in itertools.combinations(args.seeds, 2):
+        print(f"seed noise, fp32 seeds {a} and {b}: mean |difference| = "
+              f"{mean_gap(curves[('fp32', a)], curves[('fp32', b)]):.5f}")
+
+
+if __name__ == "__main__":
+    main()
