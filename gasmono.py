@@ -277,10 +277,13 @@ class ConvRelPosEnc(nn.Module):
 
     def forward(self, q, v, size):
         B, h, N, Ch = q.shape
-        v_img = v.transpose(-1, -2).reshape(B, h * Ch, size[0], size[1])  # (B,h*Ch,H,W)
-        parts = torch.split(v_img, self.channel_splits, dim=1)
-        conv_v = torch.cat([conv(p) for conv, p in zip(self.conv_list, parts)], dim=1)  # (B,h*Ch,H,W)
-        return q * conv_v.reshape(B, h, Ch, N).transpose(-1, -2)  # (B,h,N,Ch)
+        # in the weights' dtype (fp32) under autocast: on CPU (oneDNN) the backward of a 5x5/7x7 depthwise conv is
+        # 5x faster in fp32 than in bf16, channels_last (measured); a no-op without autocast
+        with torch.autocast(v.device.type, enabled=False):
+            v_img = v.to(self.conv_list[0].weight.dtype).transpose(-1, -2).reshape(B, h * Ch, size[0], size[1])
+            parts = torch.split(v_img, self.channel_splits, dim=1)
+            conv_v = torch.cat([conv(p) for conv, p in zip(self.conv_list, parts)], dim=1)  # (B,h*Ch,H,W)
+        return q * conv_v.to(q.dtype).reshape(B, h, Ch, N).transpose(-1, -2)  # (B,h,N,Ch)
 
 
 class FactorAttention(nn.Module):

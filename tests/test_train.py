@@ -142,9 +142,9 @@ def test_gt_depth_and_rescaled_coarse_pose_reconstruct_the_target(root, tmp_path
     T_star = poses.refine_translation(pairs.T_cp, 1 / factor, torch.zeros(4, 3))  # Eq. 2
     T_gt = batch["T_gt"].transpose(0, 1).reshape(-1, 4, 4)  # (S*B,4,4) source-major
     torch.testing.assert_close(T_star, T_gt, atol=1e-5, rtol=1e-5)
-    err = train.reprojection_errors(pairs, batch["depth_gt"], T_star)  # (B,S,H,W)
+    err = train.reprojection_errors(pairs, batch["depth_gt"], T_star, cfg)  # (B,S,H,W)
     assert err.mean() < 0.5 * pairs.identity.mean()
-    wrong = train.reprojection_errors(pairs, batch["depth_gt"], pairs.T_cp)  # unscaled coarse pose
+    wrong = train.reprojection_errors(pairs, batch["depth_gt"], pairs.T_cp, cfg)  # unscaled coarse pose
     assert err.mean() < wrong.mean()
 
 
@@ -250,6 +250,30 @@ def test_non_finite_losses_skip_steps_then_abort_naming_the_batch(root, tmp_path
         train.run_epoch(run, [batch, batch, batch], preset, cfg, torch.device("cpu"), None, rank=1)
     assert all(torch.equal(p, q) for p, q in zip(run.nets["depth"].parameters(), before))
     assert run.step == 1  # the first batch was skipped, the second aborted
+
+
+def test_compiled_photometric_error_is_the_eager_one_with_its_gradient():
+    g = torch.Generator().manual_seed(0)
+    pred, target = torch.rand(4, 3, 64, 64, generator=g).requires_grad_(), torch.rand(4, 3, 64, 64, generator=g)
+    eager = losses.photometric_error(pred, target)
+    (grad,) = torch.autograd.grad(eager.square().sum(), pred)
+    compiled = train.COMPILED_PHOTOMETRIC_ERROR(pred, target)
+    torch.testing.assert_close(compiled, eager, atol=1e-6, rtol=0)
+    torch.testing.assert_close(torch.autograd.grad(compiled.square().sum(), pred)[0], grad, atol=1e-6, rtol=0)
+
+
+def test_channels_last_and_the_compiled_loss_train_as_the_defaults(root, tmp_path):
+    preset = train.PRESETS["o"]
+    history = {}
+    for fast in (False, True):
+        cfg = tiny_config(root, tmp_path, preset="o", channels_last=fast, compile_loss=fast)
+        run = train.build_run(cfg, preset, torch.device("cpu"), 1)
+        assert run.nets["depth"].decoder.convs[("mask", 0)][0].weight.is_contiguous(
+            memory_format=torch.channels_last) == fast
+        history[fast] = train.train_batch(run.called, run.optimizer, preset, first_batch(cfg, preset), cfg, 0,
+                                          torch.device("cpu"), run.scaler)
+    for default, fast in zip(history[False], history[True]):
+        assert fast == pytest.approx(default, rel=1e-4, abs=1e-6)
 
 
 def test_bf16_loss_curve_lies_within_the_seed_noise_of_fp32(root, tmp_path):
