@@ -836,6 +836,8 @@ def inspect_folder(folder, depth_net=None):
 
 
 def _bench_model(name):
+    if name == AUTHORS_NET:
+        return build_depth_net("mpvit_small", authors_mode=True)
     if name == "alignnet":
         return AlignNet()
     if name == "posenet":
@@ -843,74 +845,94 @@ def _bench_model(name):
     return build_depth_net(name)
 
 
-def _run(model, imgs):
-    out = model(*imgs)
-    return sum(o.mean() for o in out)  # scalar touching every output
+def _run(model, imgs, precision):
+    with autocast(imgs[0].device, precision):
+        out = model(*imgs)
+    return sum(o.float().mean() for o in out)  # scalar touching every output
 
 
-def _median_times(fn, repeats):
-    """Median wall-clock and process-CPU seconds of fn() over `repeats` runs, after one warm-up run."""
-    fn()
-    wall, cpu = [], []
-    for _ in range(repeats):
-        wall0, cpu0 = time.perf_counter(), time.process_time()
+def alternated_times(fns, repeats, device):
+    """Median wall-clock and process-CPU seconds of each fn, after one warm-up each, the fns run in turn
+    (A B A B ...) so that a load change on a shared machine hits all alike."""
+    for fn in fns:
         fn()
-        wall.append(time.perf_counter() - wall0)
-        cpu.append(time.process_time() - cpu0)
-    return statistics.median(wall), statistics.median(cpu)
+    wall, cpu = [[] for _ in fns], [[] for _ in fns]
+    for _ in range(repeats):
+        for k, fn in enumerate(fns):
+            wall0, cpu0 = time.perf_counter(), time.process_time()
+            fn()
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            wall[k].append(time.perf_counter() - wall0)
+            cpu[k].append(time.process_time() - cpu0)
+    return [(statistics.median(w), statistics.median(c)) for w, c in zip(wall, cpu)]
 
 
-def _bench_row(name, height, width, batch_size, repeats, gen):
-    model = _bench_model(name)
+def _bench_case(name, precision, height, width, batch_size, gen, device, channels_last=False):
+    """(forward, forward_backward, row) of one net at one precision."""
+    memory_format = torch.channels_last if channels_last else torch.contiguous_format
+    model = _bench_model(name).to(device, memory_format=memory_format)
     n_in = 2 if name in ("alignnet", "posenet") else 1
-    imgs = [torch.rand(batch_size, 3, height, width, generator=gen) for _ in range(n_in)]  # (B,3,H,W) each
+    imgs = [torch.rand(batch_size, 3, height, width, generator=gen).to(device) for _ in range(n_in)]  # (B,3,H,W)
 
     def forward():
         with torch.no_grad():
-            _run(model.eval(), imgs)
+            _run(model.eval(), imgs, precision)
 
     def forward_backward():
         model.train().zero_grad()
-        _run(model, imgs).backward()
+        _run(model, imgs, precision).backward()
 
-    fwd, fwd_cpu = _median_times(forward, repeats)
-    fb, fb_cpu = _median_times(forward_backward, repeats)
-    return {"net": name, "height": height, "width": width, "batch_size": batch_size,
-            "params": count_parameters(model), "forward_s": fwd, "forward_cpu_s": fwd_cpu,
-            "forward_backward_s": fb, "forward_backward_cpu_s": fb_cpu}
+    row = {"net": name, "precision": precision, "channels_last": channels_last, "height": height, "width": width,
+           "batch_size": batch_size, "params": count_parameters(model)}
+    return forward, forward_backward, row
 
 
-def benchmark(names, sizes, batch_size, repeats):
-    """Time forward (eval, no grad) and forward+backward (train) on CPU: wall-clock and process CPU seconds.
+def benchmark(names, sizes, batch_size, repeats, precisions=("fp32",), base="resnet18", device=None,
+              channels_last=False):
+    """Time forward (eval, no grad) and forward+backward (train): wall-clock and process CPU seconds.
 
-    Returns one dict per (size, net); ratios are of CPU seconds (robust on a shared machine)
-    relative to the Monodepth2 depth net "resnet18", always measured first at each size.
+    Returns one dict per (size, net, precision); ratios are to `base` in fp32 (contiguous) at the same size,
+    every case alternated with the others, of CPU seconds on CPU (robust on a shared machine), wall-clock on
+    CUDA. channels_last: the other nets in that memory format.
     """
+    device = device or torch.device("cpu")
     gen = torch.Generator().manual_seed(0)
-    rows = []
+    cases = [(base, "fp32")] + [(n, p) for n in names for p in precisions if (n, p) != (base, "fp32")]
+    rows, col = [], 1 if device.type == "cpu" else 0  # which seconds the ratios use: (wall, cpu)[col]
     for height, width in sizes:
-        base = None
-        for name in ["resnet18"] + [n for n in names if n != "resnet18"]:
-            row = _bench_row(name, height, width, batch_size, repeats, gen)
-            if base is None:
-                base = row
-            row["forward_ratio"] = row["forward_cpu_s"] / base["forward_cpu_s"]
-            row["forward_backward_ratio"] = row["forward_backward_cpu_s"] / base["forward_backward_cpu_s"]
+        built = [_bench_case(n, p, height, width, batch_size, gen, device, channels_last and k > 0)
+                 for k, (n, p) in enumerate(cases)]
+        fwd = alternated_times([b[0] for b in built], repeats, device)
+        fb = alternated_times([b[1] for b in built], repeats, device)
+        for (_, _, row), (f, f_cpu), (b, b_cpu) in zip(built, fwd, fb):
+            row.update(forward_s=f, forward_cpu_s=f_cpu, forward_backward_s=b, forward_backward_cpu_s=b_cpu,
+                       forward_ratio=(f, f_cpu)[col] / fwd[0][col],
+                       forward_backward_ratio=(b, b_cpu)[col] / fb[0][col])
             rows.append(row)
-            print(f"{name:16s} {height:4d}x{width:<4d} {row['params']:>12,d} {row['forward_s']:8.3f} "
-                  f"{row['forward_cpu_s']:8.3f} {row['forward_backward_s']:8.3f} {row['forward_backward_cpu_s']:8.3f} "
+            print(f"{row['net']:20s} {row['precision']:5s} {'cl' if row['channels_last'] else '':2s} "
+                  f"{height:4d}x{width:<4d} {row['params']:>12,d} {f:8.3f} {f_cpu:8.3f} {b:8.3f} {b_cpu:8.3f} "
                   f"{row['forward_ratio']:7.2f} {row['forward_backward_ratio']:7.2f}", flush=True)
     return rows
 
 
 def main(argv=None):
-    bench_nets = list(DEPTH_NETS) + ["alignnet", "posenet"]
-    parser = argparse.ArgumentParser(description="GasMono networks: inspect a model folder or benchmark on CPU.")
+    bench_nets = list(DEPTH_NETS) + [AUTHORS_NET, "alignnet", "posenet"]
+    parser = argparse.ArgumentParser(description="GasMono networks: inspect a model folder or benchmark them.")
     mode = parser.add_mutually_exclusive_group(required=True)
     mode.add_argument("--inspect", metavar="FOLDER", help="load a model folder strictly, print parameter counts")
-    mode.add_argument("--benchmark", action="store_true", help="time forward and forward+backward on CPU")
+    mode.add_argument("--benchmark", action="store_true", help="time forward and forward+backward")
     parser.add_argument("--depth_net", choices=list(DEPTH_NETS), help="depth net of the folder (default: inferred)")
-    parser.add_argument("--nets", default=",".join(bench_nets), help=f"comma-separated, from {bench_nets}")
+    parser.add_argument("--nets", default=",".join(bench_nets), help=f"comma-separated, from {bench_nets} "
+                        f"({AUTHORS_NET}: mpvit_small in authors_mode, the released forward)")
+    parser.add_argument("--base", default="resnet18", choices=bench_nets, help="ratios are to this net in fp32")
+    parser.add_argument("--precision", nargs="+", default=["fp32"], choices=list(PRECISIONS),
+                        help="autocast precisions, each net timed at each (fp16: CUDA only)")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    parser.add_argument("--tuned", action="store_true", help="nets other than --base in channels_last (train.py's "
+                        "--channels_last); with --profile also train.py's --compile_loss")
+    parser.add_argument("--profile", action="store_true", help="instead: torch.profiler's top operators by self "
+                        "time in one training step of preset o (benchmarks/train_speed.py), at the first precision")
     parser.add_argument("--height", type=int, help="benchmark one size (default: 256x320 and 128x160)")
     parser.add_argument("--width", type=int)
     parser.add_argument("--batch_size", type=int, default=2)
@@ -927,12 +949,20 @@ def main(argv=None):
     bad = [n for n in names if n not in bench_nets]
     if bad or (args.height is None) != (args.width is None):
         parser.error(f"unknown nets {bad}" if bad else "give both --height and --width")
+    if "fp16" in args.precision and args.device == "cpu":
+        parser.error("--precision fp16 needs --device cuda; use bf16 on CPU")
+    device = torch.device(args.device)
+    if args.profile:
+        from benchmarks import train_speed  # imported here: it imports train, which imports this module
+        train_speed.profile_step("o", args.height or 256, args.width or 320, args.batch_size, args.precision[0],
+                                 device, tuned=args.tuned)
+        return
     sizes = [(args.height, args.width)] if args.height else [(256, 320), (128, 160)]
-    print(f"CPU, {torch.get_num_threads()} threads, batch {args.batch_size}, median of {args.repeats} runs; seconds "
-          "wall-clock and CPU; ratios of CPU seconds relative to resnet18 (Monodepth2) at the same size")
-    print(f"{'net':16s} {'size':9s} {'params':>12s} {'fwd':>8s} {'fwd cpu':>8s} {'f+b':>8s} {'f+b cpu':>8s} "
-          f"{'fwd x':>7s} {'f+b x':>7s}")
-    rows = benchmark(names, sizes, args.batch_size, args.repeats)
+    print(f"{device}, {torch.get_num_threads()} CPU threads, batch {args.batch_size}, median of {args.repeats} runs, "
+          f"alternated; seconds wall-clock and CPU; ratios of CPU seconds to {args.base} in fp32 at the same size")
+    print(f"{'net':20s} {'prec':5s} {'mf':2s} {'size':9s} {'params':>12s} {'fwd':>8s} {'fwd cpu':>8s} {'f+b':>8s} "
+          f"{'f+b cpu':>8s} {'fwd x':>7s} {'f+b x':>7s}")
+    rows = benchmark(names, sizes, args.batch_size, args.repeats, args.precision, args.base, device, args.tuned)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)

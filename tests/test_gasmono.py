@@ -479,7 +479,13 @@ def test_inspect_accepts_a_folder_in_the_released_gasmono_layout(tmp_path):
 
 
 def test_benchmark_rows_have_times_and_ratios_against_monodepth2():
-    rows = gasmono.benchmark(["alignnet"], [(64, 64)], batch_size=1, repeats=1)
-    assert [r["net"] for r in rows] == ["resnet18", "alignnet"]
+    rows = gasmono.benchmark(["alignnet"], [(64, 64)], batch_size=1, repeats=1, precisions=("fp32", "bf16"))
+    assert [(r["net"], r["precision"]) for r in rows] == [("resnet18", "fp32"), ("alignnet", "fp32"),
+                                                          ("alignnet", "bf16")]
     assert rows[0]["forward_ratio"] == 1.0 and rows[1]["params"] == gasmono.count_parameters(gasmono.AlignNet())
     assert all(r[k] > 0 for r in rows for k in ("forward_s", "forward_cpu_s", "forward_backward_s"))
+
+
+def test_benchmark_refuses_fp16_on_cpu_in_one_line():
+    result = run_cli("--benchmark", "--precision", "fp16")
+    assert result.returncode != 0 and "fp16 needs --device cuda" in result.stderr.strip().splitlines()[-1]
