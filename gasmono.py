@@ -11,7 +11,11 @@ Implements, from the paper (Zhao et al., "GasMono", ICCV 2023):
     both are Monodepth2's pose network (ResNet-18 on a 6-channel image pair, outputs x 0.01);
   * `disp_to_depth` of Monodepth2; loading ImageNet and released GasMono/Monodepth2 checkpoints
     from local files, strictly (`load_imagenet_weights`, `load_model_folder`);
-  * a command line: `python gasmono.py --inspect FOLDER` and `python gasmono.py --benchmark`.
+  * a command line: `python gasmono.py --inspect FOLDER` and `python gasmono.py --benchmark` (timings at each
+    --precision, alternated, beside the authors' net; --profile: one training step of preset o).
+
+Mixed precision (`autocast`): under bf16/fp16 autocast the disparities and pose outputs come out in fp32 (they
+feed the geometry), and CRPE's depthwise convolutions run in fp32 (faster on CPU); without autocast nothing changes.
 
 Input normalisation happens once, here, inside the encoders (`normalize_image`): the ResNet-18
 encoders use Monodepth2's (x - 0.45) / 0.225; MPViT uses the ImageNet mean/std its ImageNet

@@ -197,8 +197,9 @@ class Config:
                                     "a gradient scaler); the warp's geometry stays fp32",
                             choices=tuple(gasmono.PRECISIONS))
     channels_last: bool = option(False, "networks in the channels_last memory format (README: faster on CPU)")
-    compile_loss: bool = option(False, "torch.compile the photometric error of Eq. 4, bit-identical and 3.7x faster "
-                                       "on CPU (measured); compiles for ~25 s at the first step, needs a C++ compiler")
+    compile_loss: bool = option(False, "torch.compile the photometric error of Eq. 4: the same values (to 1e-6), 3.7x "
+                                       "faster on CPU (README); compiles for ~25 s at the first step, needs a C++ "
+                                       "compiler")
     seed: int = option(0, "random seed (initialisation, data order, augmentation)")
     num_workers: int = option(4, "data loader worker processes")
     colmap_workers: int = option(2, "--data synthetic: sequences COLMAP registers in parallel processes")

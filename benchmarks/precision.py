@@ -58,7 +58,7 @@ def main(argv=None):
     train.prepare_data(cfg, train.PRESETS[cfg.preset])
     cases = [(p, s) for s in args.seeds for p in ("fp32", "bf16")]
     curves = loss_curves(cfg, cases, args.steps)
-    print(f"preset {cfg.preset}, {cfg.depth_net} {cfg.width}x{cfg.height}, batch {cfg.batch_size}, {args.steps} "
+    print(f"preset {cfg.preset}, {cfg.depth_net} {cfg.height}x{cfg.width}, batch {cfg.batch_size}, {args.steps} "
           f"batches, {torch.get_num_threads()} CPU threads; loss of every optimiser step")
     print("step " + "".join(f"{p + ' s' + str(s):>12}" for p, s in cases))
     for k, losses in enumerate(zip(*curves.values())):
