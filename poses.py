@@ -175,8 +175,9 @@ def project(points, K, T, height, width):
 def warp(img_s, depth_t, T_t_to_s, K, inv_K):
     """Eq. 1: sample the source image at p_s ~ K [R D_t(p_t) K^-1 p_t + t] -> target view (B,C,H,W)."""
     _, _, H, W = depth_t.shape
-    with torch.autocast(depth_t.device.type, enabled=False):  # geometry in fp32 under --precision bf16/fp16
-        grid = project(backproject(depth_t.float(), inv_K.float()), K.float(), T_t_to_s.float(), H, W)  # (B,H,W,2)
+    dtype = torch.promote_types(depth_t.dtype, torch.float32)  # under --precision bf16/fp16 the geometry is fp32
+    with torch.autocast(depth_t.device.type, enabled=False):
+        grid = project(backproject(depth_t.to(dtype), inv_K.to(dtype)), K.to(dtype), T_t_to_s.to(dtype), H, W)
     return F.grid_sample(img_s, grid, mode="bilinear", padding_mode="border", align_corners=True)
 
 

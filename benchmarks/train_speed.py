@@ -66,7 +66,7 @@ def profile_step(key, height, width, batch_size, precision, device, mpvit="mpvit
     print(f"torch.profiler: one training step of preset {key} ({depth_net}, {height}x{width}, batch {batch_size}, "
           f"{precision}{', tuned' if tuned else ''}, {device}, {torch.get_num_threads()} CPU threads), "
           f"top {PROFILE_ROWS} operators by self time")
-    print(prof.key_averages().table(sort_by="self_cuda_time_total" if cuda else "self_cpu_time_total",
+    print(prof.key_averages().table(sort_by="self_device_time_total" if cuda else "self_cpu_time_total",
                                     row_limit=PROFILE_ROWS), flush=True)
 
 
