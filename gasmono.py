@@ -282,7 +282,7 @@ class ConvRelPosEnc(nn.Module):
     def forward(self, q, v, size):
         B, h, N, Ch = q.shape
         # in the weights' dtype (fp32) under autocast: on CPU (oneDNN) the backward of a 5x5/7x7 depthwise conv is
-        # 5x faster in fp32 than in bf16, channels_last (measured); a no-op without autocast
+        # 4-5x faster in fp32 than in bf16, channels_last (measured); a no-op without autocast
         with torch.autocast(v.device.type, enabled=False):
             v_img = v.to(self.conv_list[0].weight.dtype).transpose(-1, -2).reshape(B, h * Ch, size[0], size[1])
             parts = torch.split(v_img, self.channel_splits, dim=1)
