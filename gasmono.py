@@ -11,7 +11,11 @@ Implements, from the paper (Zhao et al., "GasMono", ICCV 2023):
     both are Monodepth2's pose network (ResNet-18 on a 6-channel image pair, outputs x 0.01);
   * `disp_to_depth` of Monodepth2; loading ImageNet and released GasMono/Monodepth2 checkpoints
     from local files, strictly (`load_imagenet_weights`, `load_model_folder`);
-  * a command line: `python gasmono.py --inspect FOLDER` and `python gasmono.py --benchmark`.
+  * a command line: `python gasmono.py --inspect FOLDER` and `python gasmono.py --benchmark` (timings at each
+    --precision, alternated, beside the authors' net; --profile: one training step of preset o).
+
+Mixed precision (`autocast`): under bf16/fp16 autocast the disparities and pose outputs come out in fp32 (they
+feed the geometry), and CRPE's depthwise convolutions run in fp32 (faster on CPU); without autocast nothing changes.
 
 Input normalisation happens once, here, inside the encoders (`normalize_image`): the ResNet-18
 encoders use Monodepth2's (x - 0.45) / 0.225; MPViT uses the ImageNet mean/std its ImageNet
@@ -68,6 +72,8 @@ LINEAR_INIT_STD = 0.02  # MPViT init_weights: trunc_normal_(std=0.02) for Linear
 TORCHVISION_CLASSIFIER_PREFIX = "fc."  # torchvision resnet18's ImageNet classifier, unused by the encoders
 METADATA_KEYS = ("height", "width", "use_stereo")  # Monodepth2 stores these in encoder.pth
 FOLDER_NAMES = ("encoder", "depth", "trans_encoder", "trans", "pose_encoder", "pose")  # GasMono model folder
+PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}  # --precision: autocast dtype
+AUTHORS_NET = "mpvit_small_authors"  # --benchmark: mpvit_small in authors_mode, the released forward
 
 MPVIT_SIZES = {  # MPViT (Lee et al. 2022) model variants: the published sizes
     "tiny": {"layers": (1, 2, 4, 1), "dims": (64, 96, 176, 216), "mlp_ratio": 2},
@@ -75,6 +81,11 @@ MPVIT_SIZES = {  # MPViT (Lee et al. 2022) model variants: the published sizes
     "small": {"layers": (1, 3, 6, 3), "dims": (64, 128, 216, 288), "mlp_ratio": 4},
     "base": {"layers": (1, 3, 8, 3), "dims": (128, 224, 368, 480), "mlp_ratio": 4},
 }
+
+
+def autocast(device, precision):
+    """torch.autocast of --precision on `device` (fp32: disabled). bf16 runs on CPU and CUDA, fp16 on CUDA."""
+    return torch.autocast(device.type, dtype=PRECISIONS[precision], enabled=precision != "fp32")
 
 
 def normalize_image(x, mean, std):
@@ -270,10 +281,13 @@ class ConvRelPosEnc(nn.Module):
 
     def forward(self, q, v, size):
         B, h, N, Ch = q.shape
-        v_img = v.transpose(-1, -2).reshape(B, h * Ch, size[0], size[1])  # (B,h*Ch,H,W)
-        parts = torch.split(v_img, self.channel_splits, dim=1)
-        conv_v = torch.cat([conv(p) for conv, p in zip(self.conv_list, parts)], dim=1)  # (B,h*Ch,H,W)
-        return q * conv_v.reshape(B, h, Ch, N).transpose(-1, -2)  # (B,h,N,Ch)
+        # in the weights' dtype (fp32) under autocast: on CPU (oneDNN) the backward of a 5x5/7x7 depthwise conv is
+        # 4-5x faster in fp32 than in bf16, channels_last (measured); a no-op without autocast
+        with torch.autocast(v.device.type, enabled=False):
+            v_img = v.to(self.conv_list[0].weight.dtype).transpose(-1, -2).reshape(B, h * Ch, size[0], size[1])
+            parts = torch.split(v_img, self.channel_splits, dim=1)
+            conv_v = torch.cat([conv(p) for conv, p in zip(self.conv_list, parts)], dim=1)  # (B,h*Ch,H,W)
+        return q * conv_v.to(q.dtype).reshape(B, h, Ch, N).transpose(-1, -2)  # (B,h,N,Ch)
 
 
 class FactorAttention(nn.Module):
@@ -545,7 +559,7 @@ class DepthDecoder(nn.Module):
         for i in range(4, -1, -1):
             x = self._up_and_skip("upconv", i, x, features)
             if i < NUM_SCALES:
-                disps[i] = torch.sigmoid(self.convs[("dispconv", i)](x))  # (B,1,H/2^i,W/2^i)
+                disps[i] = torch.sigmoid(self.convs[("dispconv", i)](x).float())  # (B,1,H/2^i,W/2^i) fp32
         return [disps[s] for s in range(NUM_SCALES)]
 
     def _forward_convex(self, features):
@@ -560,7 +574,7 @@ class DepthDecoder(nn.Module):
         return [disps[s] for s in range(NUM_SCALES)]
 
     def _full_resolution_disp(self, x, y, s):
-        disp = torch.sigmoid(self.convs[("dispconv", s)](x))  # (B,1,H/2^s,W/2^s)
+        disp = torch.sigmoid(self.convs[("dispconv", s)](x).float())  # (B,1,H/2^s,W/2^s) fp32 under autocast
         if self.authors_mode and s == 0:
             return disp  # the authors apply no mask at scale 0
         mask = MASK_SCALE * self.convs[("mask", s)](y)  # (B,9*4^s,H/2^s,W/2^s)
@@ -617,7 +631,7 @@ class PairHead(nn.Module):
         x = feat  # (B,512,h,w)
         for conv in self.net[:-1]:
             x = F.relu(conv(x))  # (B,256,h,w)
-        return self.net[-1](x).mean(dim=(2, 3))  # (B,out_channels)
+        return self.net[-1](x).float().mean(dim=(2, 3))  # (B,out_channels) fp32 under autocast: poses are geometry
 
 
 class AlignNet(nn.Module):
@@ -826,6 +840,8 @@ def inspect_folder(folder, depth_net=None):
 
 
 def _bench_model(name):
+    if name == AUTHORS_NET:
+        return build_depth_net("mpvit_small", authors_mode=True)
     if name == "alignnet":
         return AlignNet()
     if name == "posenet":
@@ -833,74 +849,94 @@ def _bench_model(name):
     return build_depth_net(name)
 
 
-def _run(model, imgs):
-    out = model(*imgs)
-    return sum(o.mean() for o in out)  # scalar touching every output
+def _run(model, imgs, precision):
+    with autocast(imgs[0].device, precision):
+        out = model(*imgs)
+    return sum(o.float().mean() for o in out)  # scalar touching every output
 
 
-def _median_times(fn, repeats):
-    """Median wall-clock and process-CPU seconds of fn() over `repeats` runs, after one warm-up run."""
-    fn()
-    wall, cpu = [], []
-    for _ in range(repeats):
-        wall0, cpu0 = time.perf_counter(), time.process_time()
+def alternated_times(fns, repeats, device):
+    """Median wall-clock and process-CPU seconds of each fn, after one warm-up each, the fns run in turn
+    (A B A B ...) so that a load change on a shared machine hits all alike."""
+    for fn in fns:
         fn()
-        wall.append(time.perf_counter() - wall0)
-        cpu.append(time.process_time() - cpu0)
-    return statistics.median(wall), statistics.median(cpu)
+    wall, cpu = [[] for _ in fns], [[] for _ in fns]
+    for _ in range(repeats):
+        for k, fn in enumerate(fns):
+            wall0, cpu0 = time.perf_counter(), time.process_time()
+            fn()
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            wall[k].append(time.perf_counter() - wall0)
+            cpu[k].append(time.process_time() - cpu0)
+    return [(statistics.median(w), statistics.median(c)) for w, c in zip(wall, cpu)]
 
 
-def _bench_row(name, height, width, batch_size, repeats, gen):
-    model = _bench_model(name)
+def _bench_case(name, precision, height, width, batch_size, gen, device, channels_last=False):
+    """(forward, forward_backward, row) of one net at one precision."""
+    memory_format = torch.channels_last if channels_last else torch.contiguous_format
+    model = _bench_model(name).to(device, memory_format=memory_format)
     n_in = 2 if name in ("alignnet", "posenet") else 1
-    imgs = [torch.rand(batch_size, 3, height, width, generator=gen) for _ in range(n_in)]  # (B,3,H,W) each
+    imgs = [torch.rand(batch_size, 3, height, width, generator=gen).to(device) for _ in range(n_in)]  # (B,3,H,W)
 
     def forward():
         with torch.no_grad():
-            _run(model.eval(), imgs)
+            _run(model.eval(), imgs, precision)
 
     def forward_backward():
         model.train().zero_grad()
-        _run(model, imgs).backward()
+        _run(model, imgs, precision).backward()
 
-    fwd, fwd_cpu = _median_times(forward, repeats)
-    fb, fb_cpu = _median_times(forward_backward, repeats)
-    return {"net": name, "height": height, "width": width, "batch_size": batch_size,
-            "params": count_parameters(model), "forward_s": fwd, "forward_cpu_s": fwd_cpu,
-            "forward_backward_s": fb, "forward_backward_cpu_s": fb_cpu}
+    row = {"net": name, "precision": precision, "channels_last": channels_last, "height": height, "width": width,
+           "batch_size": batch_size, "params": count_parameters(model)}
+    return forward, forward_backward, row
 
 
-def benchmark(names, sizes, batch_size, repeats):
-    """Time forward (eval, no grad) and forward+backward (train) on CPU: wall-clock and process CPU seconds.
+def benchmark(names, sizes, batch_size, repeats, precisions=("fp32",), base="resnet18", device=None,
+              channels_last=False):
+    """Time forward (eval, no grad) and forward+backward (train): wall-clock and process CPU seconds.
 
-    Returns one dict per (size, net); ratios are of CPU seconds (robust on a shared machine)
-    relative to the Monodepth2 depth net "resnet18", always measured first at each size.
+    Returns one dict per (size, net, precision); ratios are to `base` in fp32 (contiguous) at the same size,
+    every case alternated with the others, of CPU seconds on CPU (robust on a shared machine), wall-clock on
+    CUDA. channels_last: the other nets in that memory format.
     """
+    device = device or torch.device("cpu")
     gen = torch.Generator().manual_seed(0)
-    rows = []
+    cases = [(base, "fp32")] + [(n, p) for n in names for p in precisions if (n, p) != (base, "fp32")]
+    rows, col = [], 1 if device.type == "cpu" else 0  # which seconds the ratios use: (wall, cpu)[col]
     for height, width in sizes:
-        base = None
-        for name in ["resnet18"] + [n for n in names if n != "resnet18"]:
-            row = _bench_row(name, height, width, batch_size, repeats, gen)
-            if base is None:
-                base = row
-            row["forward_ratio"] = row["forward_cpu_s"] / base["forward_cpu_s"]
-            row["forward_backward_ratio"] = row["forward_backward_cpu_s"] / base["forward_backward_cpu_s"]
+        built = [_bench_case(n, p, height, width, batch_size, gen, device, channels_last and k > 0)
+                 for k, (n, p) in enumerate(cases)]
+        fwd = alternated_times([b[0] for b in built], repeats, device)
+        fb = alternated_times([b[1] for b in built], repeats, device)
+        for (_, _, row), (f, f_cpu), (b, b_cpu) in zip(built, fwd, fb):
+            row.update(forward_s=f, forward_cpu_s=f_cpu, forward_backward_s=b, forward_backward_cpu_s=b_cpu,
+                       forward_ratio=(f, f_cpu)[col] / fwd[0][col],
+                       forward_backward_ratio=(b, b_cpu)[col] / fb[0][col])
             rows.append(row)
-            print(f"{name:16s} {height:4d}x{width:<4d} {row['params']:>12,d} {row['forward_s']:8.3f} "
-                  f"{row['forward_cpu_s']:8.3f} {row['forward_backward_s']:8.3f} {row['forward_backward_cpu_s']:8.3f} "
+            print(f"{row['net']:20s} {row['precision']:5s} {'cl' if row['channels_last'] else '':2s} "
+                  f"{height:4d}x{width:<4d} {row['params']:>12,d} {f:8.3f} {f_cpu:8.3f} {b:8.3f} {b_cpu:8.3f} "
                   f"{row['forward_ratio']:7.2f} {row['forward_backward_ratio']:7.2f}", flush=True)
     return rows
 
 
 def main(argv=None):
-    bench_nets = list(DEPTH_NETS) + ["alignnet", "posenet"]
-    parser = argparse.ArgumentParser(description="GasMono networks: inspect a model folder or benchmark on CPU.")
+    bench_nets = list(DEPTH_NETS) + [AUTHORS_NET, "alignnet", "posenet"]
+    parser = argparse.ArgumentParser(description="GasMono networks: inspect a model folder or benchmark them.")
     mode = parser.add_mutually_exclusive_group(required=True)
     mode.add_argument("--inspect", metavar="FOLDER", help="load a model folder strictly, print parameter counts")
-    mode.add_argument("--benchmark", action="store_true", help="time forward and forward+backward on CPU")
+    mode.add_argument("--benchmark", action="store_true", help="time forward and forward+backward")
     parser.add_argument("--depth_net", choices=list(DEPTH_NETS), help="depth net of the folder (default: inferred)")
-    parser.add_argument("--nets", default=",".join(bench_nets), help=f"comma-separated, from {bench_nets}")
+    parser.add_argument("--nets", default=",".join(bench_nets), help=f"comma-separated, from {bench_nets} "
+                        f"({AUTHORS_NET}: mpvit_small in authors_mode, the released forward)")
+    parser.add_argument("--base", default="resnet18", choices=bench_nets, help="ratios are to this net in fp32")
+    parser.add_argument("--precision", nargs="+", default=["fp32"], choices=list(PRECISIONS),
+                        help="autocast precisions, each net timed at each (fp16: CUDA only)")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    parser.add_argument("--tuned", action="store_true", help="nets other than --base in channels_last (train.py's "
+                        "--channels_last); with --profile also train.py's --compile_loss")
+    parser.add_argument("--profile", action="store_true", help="instead: torch.profiler's top operators by self "
+                        "time in one training step of preset o (benchmarks/train_speed.py), at the first precision")
     parser.add_argument("--height", type=int, help="benchmark one size (default: 256x320 and 128x160)")
     parser.add_argument("--width", type=int)
     parser.add_argument("--batch_size", type=int, default=2)
@@ -917,12 +953,20 @@ def main(argv=None):
     bad = [n for n in names if n not in bench_nets]
     if bad or (args.height is None) != (args.width is None):
         parser.error(f"unknown nets {bad}" if bad else "give both --height and --width")
+    if "fp16" in args.precision and args.device == "cpu":
+        parser.error("--precision fp16 needs --device cuda; use bf16 on CPU")
+    device = torch.device(args.device)
+    if args.profile:
+        from benchmarks import train_speed  # imported here: it imports train, which imports this module
+        train_speed.profile_step("o", args.height or 256, args.width or 320, args.batch_size, args.precision[0],
+                                 device, tuned=args.tuned)
+        return
     sizes = [(args.height, args.width)] if args.height else [(256, 320), (128, 160)]
-    print(f"CPU, {torch.get_num_threads()} threads, batch {args.batch_size}, median of {args.repeats} runs; seconds "
-          "wall-clock and CPU; ratios of CPU seconds relative to resnet18 (Monodepth2) at the same size")
-    print(f"{'net':16s} {'size':9s} {'params':>12s} {'fwd':>8s} {'fwd cpu':>8s} {'f+b':>8s} {'f+b cpu':>8s} "
-          f"{'fwd x':>7s} {'f+b x':>7s}")
-    rows = benchmark(names, sizes, args.batch_size, args.repeats)
+    print(f"{device}, {torch.get_num_threads()} CPU threads, batch {args.batch_size}, median of {args.repeats} runs, "
+          f"alternated; seconds wall-clock and CPU; ratios of CPU seconds to {args.base} in fp32 at the same size")
+    print(f"{'net':20s} {'prec':5s} {'mf':2s} {'size':9s} {'params':>12s} {'fwd':>8s} {'fwd cpu':>8s} {'f+b':>8s} "
+          f"{'f+b cpu':>8s} {'fwd x':>7s} {'f+b x':>7s}")
+    rows = benchmark(names, sizes, args.batch_size, args.repeats, args.precision, args.base, device, args.tuned)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)

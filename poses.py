@@ -195,7 +195,9 @@ def warp(img_s, depth_t, T_t_to_s, K, inv_K):
     Pixels whose coordinates are not finite (a NaN depth or pose) come out NaN, so the loss shows them;
     grid_sample itself only sees finite coordinates capped at GRID_LIMIT (NaN there can crash its backward)."""
     _, _, H, W = depth_t.shape
-    grid = project(backproject(depth_t, inv_K), K, T_t_to_s, H, W)  # (B,H,W,2)
+    dtype = torch.promote_types(depth_t.dtype, torch.float32)  # under --precision bf16/fp16 the geometry is fp32
+    with torch.autocast(depth_t.device.type, enabled=False):
+        grid = project(backproject(depth_t.to(dtype), inv_K.to(dtype)), K.to(dtype), T_t_to_s.to(dtype), H, W)
     finite = torch.isfinite(grid).all(-1, keepdim=True)  # (B,H,W,1)
     safe = torch.where(finite, grid, 0.0).clamp(-GRID_LIMIT, GRID_LIMIT)  # (B,H,W,2)
     sampled = F.grid_sample(img_s, safe, mode="bilinear", padding_mode="border", align_corners=True)  # (B,C,H,W)

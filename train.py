@@ -203,6 +203,13 @@ class Config:
     max_nonfinite: int = option(5, "abort after this many non-finite losses in a row (each skips its step)")
     # system
     device: str = option("auto", "device", choices=("auto", "cpu", "cuda"))
+    precision: str = option("fp32", "autocast of the networks and losses: bf16 (CPU, CUDA) or fp16 (CUDA only, with "
+                                    "a gradient scaler); the warp's geometry stays fp32",
+                            choices=tuple(gasmono.PRECISIONS))
+    channels_last: bool = option(False, "networks in the channels_last memory format (README: faster on CPU)")
+    compile_loss: bool = option(False, "torch.compile the photometric error of Eq. 4: the same values (to 1e-6), 3.7x "
+                                       "faster on CPU (README); compiles for ~25 s at the first step, needs a C++ "
+                                       "compiler")
     seed: int = option(0, "random seed (initialisation, data order, augmentation)")
     num_workers: int = option(4, "data loader worker processes")
     colmap_workers: int = option(2, "--data synthetic: sequences COLMAP registers in parallel processes")
@@ -353,6 +360,8 @@ def validate(cfg):
         raise ConfigError("--predict needs --out DIR for the depth PNGs")
     if cfg.resume and cfg.load_weights_folder:
         raise ConfigError("--resume continues <log_dir>/<model_name>; drop --load_weights_folder or --resume")
+    if cfg.precision == "fp16" and (cfg.device == "cpu" or cfg.device == "auto" and not torch.cuda.is_available()):
+        raise ConfigError("--precision fp16 needs CUDA (its gradient scaler is CUDA's); use --precision bf16 on CPU")
 
 
 def parse_config(argv=None):
@@ -558,11 +567,16 @@ def full_resolution(disp, size):
     return disp if disp.shape[-2:] == size else F.interpolate(disp, size, mode="bilinear", align_corners=False)
 
 
-def reprojection_errors(pairs, depth, T):
-    """Eq. 1 then Eq. 4: F(warp(I_s, D_t, T_{t->s}), I_t) for every source. depth (B,1,H,W) -> (B,S,H,W)."""
+COMPILED_PHOTOMETRIC_ERROR = torch.compile(losses.photometric_error, dynamic=False)  # compiles at its first call
+
+
+def reprojection_errors(pairs, depth, T, cfg):
+    """Eq. 1 then Eq. 4: F(warp(I_s, D_t, T_{t->s}), I_t) for every source. depth (B,1,H,W) -> (B,S,H,W).
+    --compile_loss: Eq. 4 by COMPILED_PHOTOMETRIC_ERROR."""
     num_sources = pairs.source.shape[0] // depth.shape[0]
     warped = poses.warp(pairs.source, depth.repeat(num_sources, 1, 1, 1), T, pairs.K, pairs.inv_K)  # (S*B,3,H,W)
-    return per_source(losses.photometric_error(warped, pairs.target_rep), num_sources)
+    photometric_error = COMPILED_PHOTOMETRIC_ERROR if cfg.compile_loss else losses.photometric_error
+    return per_source(photometric_error(warped, pairs.target_rep), num_sources)
 
 
 class Outputs(NamedTuple):
@@ -601,9 +615,9 @@ def scale_terms(pairs, disp_native, disp_full, T, T_R, cfg, scale):
     scale's own disparity against the image at its size weighted 1/2^s (Monodepth2), and the ISD error map
     (per-pixel minimum over sources of the Optim_t reconstruction error, no identity)."""
     depth = to_depth(disp_full, cfg)  # (B,1,H,W)
-    err_t = reprojection_errors(pairs, depth, T)  # (B,S,H,W)
+    err_t = reprojection_errors(pairs, depth, T, cfg)  # (B,S,H,W)
     rec_t, mask = losses.min_reprojection(err_t, pairs.identity)  # (B,1,H,W) x2
-    rec_r = losses.min_reprojection(reprojection_errors(pairs, depth, T_R), pairs.identity)[0].mean() \
+    rec_r = losses.min_reprojection(reprojection_errors(pairs, depth, T_R, cfg), pairs.identity)[0].mean() \
         if T_R is not None else rec_t.new_zeros(())
     image = F.interpolate(pairs.target, disp_native.shape[-2:], mode="area")  # (B,3,h_s,w_s)
     smooth = losses.smoothness(disp_native, image) / 2 ** scale
@@ -658,21 +672,31 @@ class BatchResult(NamedTuple):
     labels: list  # ISD (disp_best, error_min) after each iteration (Algorithm 1); empty without ISD
 
 
-def train_batch(nets, optimizer, preset, batch, cfg, epoch, device):
-    """Algorithm 1: `iterations` times forward, losses (ISD against the best so far), backward, step.
+def grad_scaler(cfg, device):
+    """fp16's dynamic loss scaling (torch.amp.GradScaler); for fp32 and bf16 a disabled one, a pass-through."""
+    return torch.amp.GradScaler(device.type, enabled=cfg.precision == "fp16")
+
+
+def train_batch(nets, optimizer, preset, batch, cfg, epoch, device, scaler=None):
+    """Algorithm 1: `iterations` times forward, losses (ISD against the best so far), backward, step, under
+    --precision's autocast; `scaler` keeps fp16's loss scale across batches (default: a fresh grad_scaler).
     Returns a BatchResult."""
     iterations, isd_weight = isd_schedule(cfg, preset, epoch)
+    scaler = scaler or grad_scaler(cfg, device)
     pairs = make_pairs(batch, device)
     best, history, labels = None, [], []
     for _ in range(iterations):
-        loss, terms, best = compute_losses(forward(nets, preset, pairs, cfg), pairs, cfg, preset, best, isd_weight)
+        with gasmono.autocast(device, cfg.precision):  # poses.warp keeps its geometry in fp32
+            loss, terms, best = compute_losses(forward(nets, preset, pairs, cfg), pairs, cfg, preset, best,
+                                               isd_weight)
         labels += [best] if best is not None else []
         optimizer.zero_grad(set_to_none=True)
         if not all_finite(loss):
             history.append(None)
             break
-        loss.backward()
-        optimizer.step()
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)  # fp16: skipped when a scaled gradient overflowed
+        scaler.update()
         history.append(terms)
     return BatchResult(history, labels)
 
@@ -1241,6 +1265,7 @@ class Run:
     step: int = 0
     iteration: int = 0
     nonfinite: int = 0  # non-finite losses in a row
+    scaler: torch.amp.GradScaler = None  # --precision fp16's loss scale (grad_scaler)
 
 
 def init_distributed(cfg):
@@ -1281,7 +1306,8 @@ def load_imagenet(nets, cfg):
 def build_run(cfg, preset, device, world):
     """Networks (seeded), AdamW over all of them, the per-epoch exponential learning-rate decay."""
     seed_everything(cfg.seed)
-    nets = {k: net.to(device) for k, net in build_nets(cfg, preset).items()}
+    memory_format = torch.channels_last if cfg.channels_last else torch.contiguous_format
+    nets = {k: net.to(device, memory_format=memory_format) for k, net in build_nets(cfg, preset).items()}
     load_imagenet(nets, cfg)
     if cfg.load_weights_folder:
         absent = load_weights(cfg.load_weights_folder, nets, require_all=False)
@@ -1293,7 +1319,7 @@ def build_run(cfg, preset, device, world):
     # fused: one kernel over all parameters; unfused, AdamW took 20% of a CPU training step of preset o (profiled)
     optimizer = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, fused=True)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=cfg.lr_gamma)
-    return Run(nets, called, optimizer, scheduler)
+    return Run(nets, called, optimizer, scheduler, scaler=grad_scaler(cfg, device))
 
 
 def resume_run(run, run_dir, cfg):
@@ -1341,7 +1367,7 @@ def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
     total, count = 0.0, 0
     for index, batch in enumerate(loader):
         start = time.time()
-        history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device).history
+        history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device, run.scaler).history
         for k, terms in enumerate(history):
             if terms is None:
                 continue

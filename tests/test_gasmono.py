@@ -299,6 +299,27 @@ def test_monodepth2_depth_net_matches_the_transcribed_decoder():
         torch.testing.assert_close(disps[s], expected[s])
 
 
+@pytest.mark.parametrize("name", ["resnet18", "mpvit_tiny"])
+def test_bf16_autocast_gives_fp32_disparities_near_fp32_at_every_scale(name):
+    torch.manual_seed(0)
+    net = gasmono.build_depth_net(name).eval()
+    img = torch.rand(2, 3, 64, 96)
+    with torch.no_grad():
+        reference = net(img)
+        with gasmono.autocast(img.device, "bf16"):
+            disps = net(img)
+    for s, (d, ref) in enumerate(zip(disps, reference)):
+        assert d.dtype == torch.float32 and torch.isfinite(d).all(), s  # the sigmoid runs in fp32 under autocast
+        torch.testing.assert_close(d, ref, atol=0.02, rtol=0)  # bf16 networks: 8-bit mantissa
+
+
+def test_bf16_autocast_gives_fp32_poses():
+    imgs = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
+    with torch.no_grad(), gasmono.autocast(imgs[0].device, "bf16"):
+        outputs = gasmono.AlignNet()(*imgs) + gasmono.PoseNet()(*imgs)
+    assert all(o.dtype == torch.float32 and torch.isfinite(o).all() for o in outputs)
+
+
 def test_authors_mode_decoder_multiplies_by_8_and_skips_the_scale0_mask():
     torch.manual_seed(0)
     ours = gasmono.DepthDecoder(gasmono.RESNET_CHANNELS).eval()
@@ -505,8 +526,14 @@ ALIGNNET_PARAMETERS = 11_176_512 + 9_408 + 1_313_544  # torchvision resnet18 wit
 def test_benchmark_rows_have_times_and_ratios_against_monodepth2():
     """Reference: AlignNet's size from its architecture (a pair ResNet-18 plus Monodepth2's pose head,
     512->256 1x1, two 256 3x3, 256->8 1x1) and ratios to the Monodepth2 row measured first."""
-    rows = gasmono.benchmark(["alignnet"], [(64, 64)], batch_size=1, repeats=1)
-    assert [r["net"] for r in rows] == ["resnet18", "alignnet"]
-    assert rows[1]["params"] == ALIGNNET_PARAMETERS
+    rows = gasmono.benchmark(["alignnet"], [(64, 64)], batch_size=1, repeats=1, precisions=("fp32", "bf16"))
+    assert [(r["net"], r["precision"]) for r in rows] == [("resnet18", "fp32"), ("alignnet", "fp32"),
+                                                          ("alignnet", "bf16")]
+    assert rows[0]["forward_ratio"] == 1.0 and rows[1]["params"] == ALIGNNET_PARAMETERS
     assert rows[1]["forward_ratio"] == pytest.approx(rows[1]["forward_cpu_s"] / rows[0]["forward_cpu_s"])
     assert all(r[k] > 0 for r in rows for k in ("forward_s", "forward_cpu_s", "forward_backward_s"))
+
+
+def test_benchmark_refuses_fp16_on_cpu_in_one_line():
+    result = run_cli("--benchmark", "--precision", "fp16")
+    assert result.returncode != 0 and "fp16 needs --device cuda" in result.stderr.strip().splitlines()[-1]

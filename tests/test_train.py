@@ -1,6 +1,7 @@
 """train.py: presets, the training step against geometric references, ISD wiring, learning, resume,
 DDP, evaluation and prediction. Tiny data rendered by data.py; coarse poses faked from GT (scaled per scene)."""
 import json
+import math
 import os
 import subprocess
 import sys
@@ -15,6 +16,7 @@ import gasmono
 import losses
 import poses
 import train
+from benchmarks import precision
 
 SIZE = 64  # the smallest input the encoders accept (1/32 map > reflection padding)
 POSE_SCALES = {"scene_000": 0.5, "scene_001": 2.0}  # COLMAP-like arbitrary scale per scene
@@ -146,9 +148,9 @@ def test_gt_depth_and_rescaled_coarse_pose_reconstruct_the_target(root, tmp_path
     T_star = poses.refine_translation(pairs.T_cp, 1 / factor, torch.zeros(4, 3))  # Eq. 2
     T_gt = batch["T_gt"].transpose(0, 1).reshape(-1, 4, 4)  # (S*B,4,4) source-major
     torch.testing.assert_close(T_star, T_gt, atol=1e-5, rtol=1e-5)
-    err = train.reprojection_errors(pairs, batch["depth_gt"], T_star)  # (B,S,H,W)
+    err = train.reprojection_errors(pairs, batch["depth_gt"], T_star, cfg)  # (B,S,H,W)
     assert err.mean() < 0.5 * pairs.identity.mean()
-    wrong = train.reprojection_errors(pairs, batch["depth_gt"], pairs.T_cp)  # unscaled coarse pose
+    wrong = train.reprojection_errors(pairs, batch["depth_gt"], pairs.T_cp, cfg)  # unscaled coarse pose
     assert err.mean() < wrong.mean()
 
 
@@ -242,8 +244,9 @@ def test_full_preset_overfits_one_pair(root, tmp_path):
     assert rec[-1] < 0.75 * rec[0], rec
 
 
-def test_non_finite_losses_skip_steps_then_abort_naming_the_batch(root, tmp_path):
-    cfg = tiny_config(root, tmp_path, preset="b", max_nonfinite=2)
+@pytest.mark.parametrize("mode", ["fp32", "bf16"])
+def test_non_finite_losses_skip_steps_then_abort_naming_the_batch(root, tmp_path, mode):
+    cfg = tiny_config(root, tmp_path, preset="b", max_nonfinite=2, precision=mode)
     preset = train.PRESETS["b"]
     run = train.build_run(cfg, preset, torch.device("cpu"), 1)
     batch = first_batch(cfg, preset)
@@ -253,6 +256,40 @@ def test_non_finite_losses_skip_steps_then_abort_naming_the_batch(root, tmp_path
         train.run_epoch(run, [batch, batch, batch], preset, cfg, torch.device("cpu"), None, rank=1)
     assert all(torch.equal(p, q) for p, q in zip(run.nets["depth"].parameters(), before))
     assert run.step == 1  # the first batch was skipped, the second aborted
+
+
+def test_compiled_photometric_error_is_the_eager_one_with_its_gradient():
+    g = torch.Generator().manual_seed(0)
+    pred, target = torch.rand(4, 3, 64, 64, generator=g).requires_grad_(), torch.rand(4, 3, 64, 64, generator=g)
+    eager = losses.photometric_error(pred, target)
+    (grad,) = torch.autograd.grad(eager.square().sum(), pred)
+    compiled = train.COMPILED_PHOTOMETRIC_ERROR(pred, target)
+    torch.testing.assert_close(compiled, eager, atol=1e-6, rtol=0)
+    torch.testing.assert_close(torch.autograd.grad(compiled.square().sum(), pred)[0], grad, atol=1e-6, rtol=0)
+
+
+def test_channels_last_and_the_compiled_loss_train_as_the_defaults(root, tmp_path):
+    preset = train.PRESETS["o"]
+    history = {}
+    for fast in (False, True):
+        cfg = tiny_config(root, tmp_path, preset="o", channels_last=fast, compile_loss=fast)
+        run = train.build_run(cfg, preset, torch.device("cpu"), 1)
+        assert run.nets["depth"].decoder.convs[("mask", 0)][0].weight.is_contiguous(
+            memory_format=torch.channels_last) == fast
+        history[fast] = train.train_batch(run.called, run.optimizer, preset, first_batch(cfg, preset), cfg, 0,
+                                          torch.device("cpu"), run.scaler)
+    for default, fast in zip(history[False], history[True]):
+        assert fast == pytest.approx(default, rel=1e-4, abs=1e-6)
+
+
+def test_bf16_loss_curve_lies_within_the_seed_noise_of_fp32(root, tmp_path):
+    """Preset o (all three networks, Optim_R, ISD's 2 iterations) on the same 3 batches: bf16 autocast stays
+    closer to fp32 from the same initialisation than fp32 from another seed is (the seed noise)."""
+    cfg = tiny_config(root, tmp_path, preset="o")
+    curves = precision.loss_curves(cfg, [("fp32", 0), ("fp32", 1), ("bf16", 0)], steps=3)
+    assert all(len(c) == 6 and all(math.isfinite(v) for v in c) for c in curves.values())
+    noise = precision.mean_gap(curves[("fp32", 0)], curves[("fp32", 1)])
+    assert precision.mean_gap(curves[("bf16", 0)], curves[("fp32", 0)]) < 0.1 * noise, curves  # measured: 1/80
 
 
 # ---------------------------------------------------------------------------
@@ -282,6 +319,7 @@ def test_run_folder_layout(trained):
          train.TRAIN_STATE_FILE])
     for name in ("config.json", "log.jsonl", "metrics.json", "plots/loss.png", "plots/depth_1.png"):
         assert os.path.isfile(os.path.join(folder, name)), name
+    assert train.read_json(os.path.join(folder, "config.json"))["precision"] == "fp32"  # --precision's default
     records = train.read_log(os.path.join(folder, "log.jsonl"))
     steps = [r for r in records if r["type"] == "step"]
     assert len(steps) == 2 * 2 * 2  # epochs x batches x ISD iterations
@@ -500,6 +538,7 @@ def test_dataset_overrides_apply_only_to_flags_not_given():
     (["--data", "nyu"], "--data nyu needs --data_path"),
     (["--data", "nyu", "--data_path", "/nonexistent/nyu"], "train_files.txt not found"),
     (["--eval_only"], "need --load_weights_folder"),
+    (["--precision", "fp16", "--device", "cpu"], "use --precision bf16 on CPU"),
 ])
 def test_bad_flags_and_missing_data_give_one_line_errors(argv, message, capsys, tmp_path):
     assert train.main(argv + ["--log_dir", str(tmp_path)]) == 1
