@@ -39,7 +39,8 @@ def loss_curves(cfg, cases, steps, device=torch.device("cpu")):
         run = train.build_run(case_cfg, preset, device, 1)
         curves[(precision, seed)] = [
             terms["loss"] if terms else math.nan for batch in batches
-            for terms in train.train_batch(run.called, run.optimizer, preset, batch, case_cfg, 0, device, run.scaler)]
+            for terms in train.train_batch(run.called, run.optimizer, preset, batch, case_cfg, 0, device,
+                                           run.scaler).history]
     return curves
 
 

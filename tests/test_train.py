@@ -277,7 +277,7 @@ def test_channels_last_and_the_compiled_loss_train_as_the_defaults(root, tmp_pat
         assert run.nets["depth"].decoder.convs[("mask", 0)][0].weight.is_contiguous(
             memory_format=torch.channels_last) == fast
         history[fast] = train.train_batch(run.called, run.optimizer, preset, first_batch(cfg, preset), cfg, 0,
-                                          torch.device("cpu"), run.scaler)
+                                          torch.device("cpu"), run.scaler).history
     for default, fast in zip(history[False], history[True]):
         assert fast == pytest.approx(default, rel=1e-4, abs=1e-6)
 
