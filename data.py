@@ -964,6 +964,199 @@ def export_7scenes_sequences(root, scene, out, stride=1):
 
 
 # ---------------------------------------------------------------------------
+# Your own video (issue #11): keyframes of any video OpenCV reads, in the layout above
+# ---------------------------------------------------------------------------
+
+VIDEO_MAX_WIDTH = 640  # issue #11: frames are stored at the video's own size, down to at most 640 px wide
+MIN_KEPT_FRAMES = poses.MIN_FRAMES  # frame ids -1, 0, +1
+BLUR_FRACTION = 0.2  # ours: a frame whose variance of the Laplacian is under 0.2x its neighbours' median is blurred
+BLUR_WINDOW = 9  # ours: neighbours = 9 frames around it; the clip's median flagged sharp views of plain walls
+DUPLICATE_MOTION_PX = 0.5  # ours: a median feature displacement under half a pixel is a repeated frame
+MIN_MOTION_FRACTION = 0.02  # ours: default --min_motion, 2% of the stored width (13 px at 640)
+MAX_CORNERS = 300  # Shi-Tomasi corners tracked from the last kept frame (cv2.goodFeaturesToTrack)
+CORNER_QUALITY = 0.01  # relative corner quality (OpenCV's sample value)
+CORNER_MIN_DISTANCE_PX = 5
+MIN_TRACKED = 8  # ours: with fewer corners tracked the motion is unknown and the frame is kept
+FRAMES_TXT = "frames.txt"  # <out>/<stem>/frames.txt: `name source_index time_s` per kept frame
+
+
+class VideoFrames:
+    """Opened video: its decoded frames in order as RGB uint8 at the storage size, with its frame rate."""
+
+    def __init__(self, path, height=None, width=None):
+        self.path = str(path)
+        if not os.path.isfile(self.path):
+            raise FileNotFoundError(f"video {self.path} does not exist")
+        capture = cv2.VideoCapture(self.path)
+        ok, first = capture.read() if capture.isOpened() else (False, None)
+        self.fps = capture.get(cv2.CAP_PROP_FPS) if ok else 0.0
+        capture.release()
+        if not ok:
+            raise poses.InputError(f"{self.path} is not a video OpenCV can read (no frame could be decoded)")
+        h0, w0 = first.shape[:2]
+        scale = min(1.0, VIDEO_MAX_WIDTH / w0)
+        self.height = height or (round(h0 * width / w0) if width else round(h0 * scale))
+        self.width = width or (round(w0 * height / h0) if height else round(w0 * scale))
+
+    def __iter__(self):
+        """Yield (source index, time in seconds, RGB (H,W,3)) for every decoded frame."""
+        capture = cv2.VideoCapture(self.path)
+        index = 0
+        while True:
+            ok, bgr = capture.read()
+            if not ok:
+                break
+            time_s = index / self.fps if self.fps > 0 else capture.get(cv2.CAP_PROP_POS_MSEC) / 1000
+            if bgr.shape[:2] != (self.height, self.width):
+                bgr = cv2.resize(bgr, (self.width, self.height), interpolation=cv2.INTER_AREA)
+            yield index, time_s, np.ascontiguousarray(bgr[..., ::-1])
+            index += 1
+        capture.release()
+
+
+def grey(rgb):
+    """RGB uint8 (H,W,3) -> grey uint8 (H,W)."""
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+
+
+def sharpness(grey_image):
+    """Variance of the Laplacian (Pech-Pacheco et al. 2000): low on blurred frames."""
+    return float(cv2.Laplacian(grey_image, cv2.CV_64F).var())
+
+
+def feature_motion_px(previous, current):
+    """Median displacement (px) of Shi-Tomasi corners of `previous` tracked into `current` (pyramidal
+    Lucas-Kanade) -> float, or inf when too few corners are found or tracked to tell."""
+    corners = cv2.goodFeaturesToTrack(previous, MAX_CORNERS, CORNER_QUALITY, CORNER_MIN_DISTANCE_PX)  # (N,1,2)
+    if corners is None or len(corners) < MIN_TRACKED:
+        return math.inf
+    tracked, status, _ = cv2.calcOpticalFlowPyrLK(previous, current, corners, None)  # (N,1,2), (N,1)
+    found = status[:, 0] == 1
+    if found.sum() < MIN_TRACKED:
+        return math.inf
+    return float(np.median(np.linalg.norm((tracked - corners)[found, 0], axis=1)))
+
+
+@dataclass
+class Keyframes:
+    """What `select_keyframes` kept, as (source index, time_s, RGB) in order, and why it skipped the rest."""
+    kept: list
+    read: int
+    skipped: dict  # reason -> count
+
+
+def frame_verdict(index, motion, blurred, last_index, every, min_motion):
+    """Why a frame is skipped (a Keyframes.skipped reason), or None to keep it."""
+    if blurred:
+        return "blurred"
+    if last_index is None:
+        return None
+    if motion < DUPLICATE_MOTION_PX:
+        return "duplicate"
+    if every:
+        return None if index - last_index >= every else "between --every"
+    return None if motion >= min_motion else "too little motion"
+
+
+def blurred_frames(scores):
+    """Per frame: is its sharpness under BLUR_FRACTION x the median of the BLUR_WINDOW frames around it?"""
+    half = BLUR_WINDOW // 2
+    return [score < BLUR_FRACTION * np.median(scores[max(0, i - half):i + half + 1])
+            for i, score in enumerate(scores)]
+
+
+def select_keyframes(video, min_motion=None, every=None, max_frames=None):
+    """Keyframes of a VideoFrames: a first pass measures every frame's sharpness (`blurred_frames`); the
+    second keeps a sharp frame when its corners moved `min_motion` px (median) since the last kept frame, or,
+    with `every`, every N-th source frame that is no duplicate."""
+    scores = [sharpness(grey(rgb)) for _, _, rgb in video]
+    blurred = blurred_frames(scores)
+    min_motion = MIN_MOTION_FRACTION * video.width if min_motion is None else min_motion
+    kept, skipped, last = [], {}, None
+    for index, time_s, rgb in video:
+        if max_frames and len(kept) >= max_frames:
+            break
+        current = grey(rgb)
+        motion = feature_motion_px(last, current) if last is not None else math.inf
+        why = frame_verdict(index, motion, blurred[index], kept[-1][0] if kept else None, every, min_motion)
+        if why:
+            skipped[why] = skipped.get(why, 0) + 1
+            continue
+        kept.append((index, time_s, rgb))
+        last = current
+    return Keyframes(kept, len(scores), skipped)
+
+
+def write_video_sequence(folder, keyframes):
+    """Kept frames as <folder>/<k:06d>.jpg and <folder>/frames.txt (`name source_index time_s`)."""
+    folder.mkdir(parents=True)
+    rows = []
+    for k, (index, time_s, rgb) in enumerate(keyframes.kept):
+        path = folder / image_name(k)
+        if not cv2.imwrite(str(path), rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
+            raise OSError(f"could not write {path}")
+        rows.append(f"{image_name(k)} {index} {time_s:.6f}\n")
+    (folder / FRAMES_TXT).write_text("".join(rows))
+
+
+def read_frames_txt(path):
+    """<stem>/frames.txt -> list of (name, source index, time_s)."""
+    rows = [line.split() for line in Path(path).read_text().splitlines() if line.strip()]
+    return [(name, int(index), float(time_s)) for name, index, time_s in rows]
+
+
+def video_sequences(out):
+    """{sequence name: kept frames} of the video sequences under `out` (the folders with a frames.txt)."""
+    return {p.name: len(read_frames_txt(p / FRAMES_TXT)) for p in sorted(Path(out).iterdir())
+            if (p / FRAMES_TXT).is_file()}
+
+
+def extract_video(video_path, out, height=None, width=None, max_frames=None, min_motion=None, every=None,
+                  overwrite=False):
+    """`python data.py video`: keyframes of a video -> <out>/<stem>/<frame:06d>.jpg + frames.txt, and split
+    files over every video sequence in <out> (train, and val frames % VAL_EVERY == VAL_OFFSET). Written into
+    <out>/<stem>.tmp_<pid> and renamed when complete -> (Keyframes, sequence folder)."""
+    stem = Path(video_path).stem
+    out = Path(out)
+    dest = out / stem
+    if dest.exists() and not overwrite:
+        raise FileExistsError(f"{dest} exists; pass --overwrite to replace it, or choose another --out")
+    keyframes = select_keyframes(VideoFrames(video_path, height, width), min_motion, every, max_frames)
+    if len(keyframes.kept) < MIN_KEPT_FRAMES:
+        skipped = ", ".join(f"{n} {why}" for why, n in keyframes.skipped.items()) or "none skipped"
+        static = " (a static camera: no motion to learn depth from)" if keyframes.skipped.get("duplicate", 0) \
+            + keyframes.skipped.get("too little motion", 0) > keyframes.read / 2 else ""
+        raise poses.InputError(f"{video_path}: kept {len(keyframes.kept)} of {keyframes.read} frames ({skipped})"
+                               f"{static}; need at least {MIN_KEPT_FRAMES}: use a longer video, a lower "
+                               f"--min_motion or --every")
+    tmp = out / f"{stem}.tmp_{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        write_video_sequence(tmp, keyframes)
+        if dest.exists():
+            shutil.rmtree(dest)
+        os.rename(tmp, dest)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    sequences = video_sequences(out)
+    splits = {split: [] for split in SPLIT_NAMES}
+    for name, frames in sequences.items():
+        for split, lines in make_splits([name], frames, test_scenes=0).items():
+            splits[split] += lines
+    for split, lines in splits.items():  # atomically: a killed run leaves the previous split files
+        poses.atomic_write_text(str(out / f"{split}_files.txt"), "".join(f"{s} {f} {side}\n" for s, f, side in lines))
+    return keyframes, dest
+
+
+def keyframes_report(video_path, keyframes, dest):
+    """The one-paragraph report of `python data.py video`."""
+    skipped = sum(keyframes.skipped.values())
+    reasons = ", ".join(f"{n} {why}" for why, n in sorted(keyframes.skipped.items())) or "none"
+    return (f"{video_path}: read {keyframes.read} frames, kept {len(keyframes.kept)}, skipped {skipped} ({reasons}) "
+            f"-> {dest}/<frame:06d>.jpg, {dest / FRAMES_TXT}")
+
+
+# ---------------------------------------------------------------------------
 # Statistics and command line
 # ---------------------------------------------------------------------------
 
@@ -1049,6 +1242,17 @@ def main(argv=None):
     seven.add_argument("--scene", required=True, choices=SEVEN_SCENES)
     seven.add_argument("--out", required=True)
     seven.add_argument("--stride", type=int, default=1, help="keep every stride-th frame")
+    video = commands.add_parser("video", help="keyframes of your own video in this layout (issue #11)")
+    video.add_argument("--video", required=True, help="any video file OpenCV reads")
+    video.add_argument("--out", required=True, help="frames go to OUT/<video stem>/, split files to OUT/")
+    video.add_argument("--height", type=int, help="stored height (default: the video's, scaled with --width)")
+    video.add_argument("--width", type=int, help=f"stored width (default: the video's, at most {VIDEO_MAX_WIDTH})")
+    video.add_argument("--max_frames", type=int, help="stop after keeping this many frames")
+    video.add_argument("--min_motion", type=float, help="keep a frame when the median feature moved this many "
+                                                        f"px since the last kept one (default {MIN_MOTION_FRACTION} "
+                                                        "x width)")
+    video.add_argument("--every", type=int, help="keep every N-th frame instead (blurred and repeated ones skipped)")
+    video.add_argument("--overwrite", action="store_true", help="replace OUT/<video stem>/")
     args = parser.parse_args(argv)
     if args.command == "synthetic":
         start = time.perf_counter()
@@ -1061,6 +1265,10 @@ def main(argv=None):
         print_stats(args.data_path)
     elif args.command == "nyu_test":
         print(f"wrote {extract_nyu_test(args.mat, args.splits, args.out)} test images to {args.out}")
+    elif args.command == "video":
+        keyframes, dest = extract_video(args.video, args.out, args.height, args.width, args.max_frames,
+                                        args.min_motion, args.every, args.overwrite)
+        print(keyframes_report(args.video, keyframes, dest))
     else:
         splits = export_7scenes_sequences(args.data_path, args.scene, args.out, args.stride)
         print(f"wrote {args.scene} training sequences to {args.out}: {len(splits['train'])} train, "
