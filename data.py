@@ -990,6 +990,7 @@ class VideoFrames:
         capture = cv2.VideoCapture(self.path)
         ok, first = capture.read() if capture.isOpened() else (False, None)
         self.fps = capture.get(cv2.CAP_PROP_FPS) if ok else 0.0
+        self.frames = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) if ok else 0  # the container's count (may be off)
         capture.release()
         if not ok:
             raise poses.InputError(f"{self.path} is not a video OpenCV can read (no frame could be decoded)")

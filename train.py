@@ -1067,6 +1067,70 @@ def run_predict(cfg, device):
                                + "; ".join(skipped))
 
 
+VIDEO_CODEC = "mp4v"  # a fourcc that the opencv-python wheels write to .mp4 without extra codecs
+DEFAULT_FPS = 30.0  # frame rate of the depth video when the input's container does not give one
+
+
+def is_video(path):
+    """--predict of a file that is not a jpg/png image: read as a video (any container OpenCV reads)."""
+    return os.path.isfile(path) and not path.lower().endswith(poses.IMAGE_EXTENSIONS)
+
+
+def disparity_colours(depth):
+    """Depth (H,W) metres -> RGB uint8 (H,W,3): disparity through magma from its minimum to its 95th
+    percentile, the colours of --predict's _disp.jpeg previews (matplotlib.image.imsave's normalisation)."""
+    disp = 1 / depth
+    low, high = disp.min(), np.percentile(disp, PREVIEW_PERCENTILE)
+    normed = np.clip((disp - low) / max(high - low, 1e-12), 0, 1)  # (H,W)
+    return (matplotlib.colormaps["magma"](normed)[..., :3] * 255).round().astype(np.uint8)
+
+
+def print_frame_progress(done, total, start):
+    """--predict of a video: one status line, rewritten in place on a terminal, else a line every 10%."""
+    fill = ProgressBar.WIDTH * done // max(total, 1)
+    elapsed = time.time() - start
+    line = f"depth video [{'#' * fill}{'.' * (ProgressBar.WIDTH - fill)}] {done}/{total} frames, {elapsed:.0f} s"
+    if sys.stderr.isatty():
+        sys.stderr.write("\r" + line)
+    elif 10 * done // total != 10 * (done - 1) // total:
+        sys.stderr.write(line + "\n")
+    sys.stderr.flush()
+
+
+@torch.no_grad()
+def run_predict_video(cfg, device):
+    """--predict FILE.mp4: per decoded frame (at data.py video's storage size) a 16-bit PNG in millimetres,
+    <out>/<stem>_depth/<frame:06d>.png, and <out>/<stem>_depth.mp4 with colour and colour-mapped disparity
+    side by side, one frame per input frame (written under a temporary name, renamed when complete)."""
+    depth_net = load_depth_net(cfg, device)
+    factor = prediction_scale(cfg)
+    video = data.VideoFrames(cfg.predict)
+    stem = os.path.splitext(os.path.basename(cfg.predict))[0]
+    png_dir = os.path.join(cfg.out, f"{stem}_depth")
+    os.makedirs(png_dir, exist_ok=True)
+    path = os.path.join(cfg.out, f"{stem}_depth.mp4")
+    tmp = os.path.join(cfg.out, f".tmp_{os.getpid()}_{stem}_depth.mp4")
+    writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*VIDEO_CODEC), video.fps or DEFAULT_FPS,
+                             (2 * video.width, video.height))
+    if not writer.isOpened():
+        raise ConfigError(f"OpenCV cannot write {path} with codec {VIDEO_CODEC}")
+    warn_if_stretched(cfg.predict, (video.height, video.width), cfg)
+    start, count = time.time(), 0
+    try:
+        for index, _, rgb in video:
+            disp = predict_disparity(depth_net, network_input(rgb, cfg).to(device))  # (1,1,H,W)
+            depth = depth_at(disp, rgb.shape[:2], cfg).cpu().numpy() * factor  # (H0,W0) metres
+            cv2.imwrite(os.path.join(png_dir, f"{index:06d}.png"), data.depth_to_png16(depth))
+            writer.write(np.concatenate([rgb, disparity_colours(depth)], axis=1)[..., ::-1])  # (H0,2W0,3) BGR
+            count = index + 1
+            print_frame_progress(count, max(video.frames, count), start)
+    finally:
+        writer.release()
+    os.replace(tmp, path)
+    print(f"\nwrote depth of {count} frames to {png_dir} (16-bit PNG, millimetres, scale {factor:.4f}) and {path}")
+    return path
+
+
 # ---------------------------------------------------------------------------
 # Logging
 # ---------------------------------------------------------------------------
@@ -1406,7 +1470,9 @@ def main(argv=None):
     """Command-line entry: train (default), --eval_only or --predict; one-line errors with the fix."""
     try:
         cfg = parse_config(argv)
-        if cfg.predict:
+        if cfg.predict and is_video(cfg.predict):
+            run_predict_video(cfg, init_distributed(cfg)[2])
+        elif cfg.predict:
             run_predict(cfg, init_distributed(cfg)[2])
         elif cfg.eval_only:
             run_eval_only(cfg, init_distributed(cfg)[2])

@@ -1,13 +1,17 @@
 """Tests of issue #11, depth from your own video: keyframe extraction (data.py video), its bad-input errors,
 the depth video (train.py --predict FILE.mp4), training on folders and the one command (--data video)."""
+import dataclasses
 import os
 
 import cv2
 import numpy as np
 import pytest
+import torch
 
 import data
+import gasmono
 import poses
+import train
 
 H, W = 64, 96  # tiny renders: a 16-frame room renders in ~1.5 s
 FRAMES = 16
@@ -101,3 +105,33 @@ def run_data_cli(argv):
         data.main(argv)
     except (FileNotFoundError, FileExistsError, ValueError) as error:
         raise SystemExit(f"data.py: error: {error}")
+
+
+# ---------------------------------------------------------------------------
+# Depth video: train.py --predict FILE.mp4
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    """An untrained ResNet-18 depth network (preset a) saved as a weights folder at the video's size."""
+    folder = str(tmp_path_factory.mktemp("weights"))
+    cfg = train.make_config(dict(preset="a", height=H, width=W, data_path=folder))
+    nets = train.build_nets(cfg, train.PRESETS["a"], depth_only=True)
+    gasmono.save_model_folder(folder, train.checkpoint_modules(nets), H, W)
+    train.write_json(os.path.join(folder, "config.json"), dataclasses.asdict(cfg))
+    return folder, cfg, nets["depth"].eval()
+
+
+def test_depth_video_has_a_frame_and_a_png_per_input_frame(video, weights, tmp_path):
+    folder, cfg, net = weights
+    assert train.main(["--predict", video, "--load_weights_folder", folder, "--out", str(tmp_path)]) == 0
+    out = decoded(str(tmp_path / "room_depth.mp4"))
+    source = decoded(video)
+    assert out.shape == (FRAMES, H, 2 * W, 3)
+    assert np.abs(out[:, :, :W].astype(float) - source).mean() < 5  # left: the colour frames (mp4 loss)
+    pngs = sorted(os.listdir(tmp_path / "room_depth"))
+    assert pngs == [f"{i:06d}.png" for i in range(FRAMES)]
+    rgb = torch.from_numpy(source[3]).permute(2, 0, 1)[None].float() / 255  # (1,3,H,W): already the net's size
+    with torch.no_grad():
+        depth = gasmono.disp_to_depth(net(rgb)[0], cfg.min_depth, cfg.max_depth)[1][0, 0].numpy()  # (H,W)
+    png = cv2.imread(str(tmp_path / "room_depth" / "000003.png"), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_allclose(png / 1000.0, depth, atol=1e-3)
