@@ -614,6 +614,15 @@ def scene_K_from_txt(scene_dir, image_size):
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
+def scene_K_colmap(scene_dir, image_size):
+    """Your own sequences (`python data.py video`): the intrinsics COLMAP used, given or estimated, from
+    <root>/colmap/<scene>/intrinsics.txt `fx fy cx cy` in stored pixels -> K (3,3). `image_size` is unused."""
+    scene_dir = Path(scene_dir)
+    path = scene_dir.parent / poses.COLMAP_DIR / scene_dir.name / poses.INTRINSICS_NAME
+    fx, fy, cx, cy = poses.read_intrinsics_txt(str(path))
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
 def scale_intrinsics(K, sx, sy):
     """K (3,3) after resizing by sx, sy with pixel centres at integers: f' = s f, c' = s (c + 1/2) - 1/2."""
     K = K.copy()

@@ -23,6 +23,7 @@ functions are pure, batched and device-agnostic.
 import argparse
 import dataclasses
 import json
+import math
 import multiprocessing
 import os
 import shutil
@@ -381,13 +382,16 @@ def image_size(path):
 def extract_and_match(database, image_dir, names, intrinsics, options):
     """SIFT on every frame with one shared, known PINHOLE camera; sequential matching + geometric verification.
 
-    `intrinsics` (fx, fy, cx, cy) are in pixels with pixel centres at integers, as everywhere in this project.
+    `intrinsics` (fx, fy, cx, cy) are in pixels with pixel centres at integers, as everywhere in this project;
+    None leaves the camera uncalibrated (COLMAP's focal prior, pairs verified by fundamental matrices).
     """
     pycolmap = import_pycolmap()
-    fx, fy, cx, cy = intrinsics
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "PINHOLE"
-    reader.camera_params = ",".join(f"{v:.10g}" for v in (fx, fy, cx + COLMAP_PIXEL_OFFSET, cy + COLMAP_PIXEL_OFFSET))
+    if intrinsics is not None:
+        fx, fy, cx, cy = intrinsics
+        reader.camera_params = ",".join(f"{v:.10g}" for v in (fx, fy, cx + COLMAP_PIXEL_OFFSET,
+                                                               cy + COLMAP_PIXEL_OFFSET))
     extraction = pycolmap.FeatureExtractionOptions()  # max_image_size -1: frames at their stored resolution
     extraction.num_threads = options.num_threads
     extraction.sift.max_num_features = options.max_features
@@ -530,6 +534,120 @@ def run_colmap(image_dir, intrinsics, workdir, options=None):
                    mean_reprojection_error=error, median_point_depth=median_depth)
     if reason is not None:
         raise ColmapFailure({**summary, "reason": reason})
+    return poses, summary
+
+
+# --- unknown intrinsics (issue #11): one shared pinhole camera, its focal from a sweep, refined in BA ---
+# COLMAP's self-calibration (focal refined in bundle adjustment from its prior 1.2 max(W, H)) was off by 5.6-12%
+# on real frames (issue #11) and by +28% (fx) on a rendered room (README): from that far the refinement stops
+# in a wrong minimum. So GLOMAP first maps the first SWEEP_FRAMES frames once per candidate focal held fixed;
+# the focal with the lowest mean reprojection error and its two grid neighbours then each start a mapping with
+# the focal refined; the estimate is the mean of their fx and fy, their spread its uncertainty.
+
+FOCAL_GRID = (0.5, 1.5, 11)  # ours: candidate fx / W, geometric (11.6% apart); 53-90 deg fields of view, NYUv2 0.81
+SWEEP_FRAMES = 30  # ours: frames mapped per candidate (each candidate is one GLOMAP run)
+INTRINSICS_NAME = "intrinsics.txt"  # contract: written beside poses.txt, `fx fy cx cy`; training reads it
+
+
+def camera_size(database):
+    """(width, height) of the shared camera of a COLMAP database."""
+    pycolmap = import_pycolmap()
+    with pycolmap.Database.open(database) as db:
+        camera = db.read_all_cameras()[0]
+    return camera.width, camera.height
+
+
+def centred_intrinsics(focal, width, height):
+    """(fx, fy, cx, cy), ours (pixel centres at integers): square pixels, principal point at the centre."""
+    return focal, focal, (width - 1) / 2, (height - 1) / 2
+
+
+def map_with_focal(database, image_dir, workdir, focal, frames, options, refine=False):
+    """GLOMAP on a copy of the matched `database` with the shared camera's focal set to `focal` (held fixed,
+    or refined in bundle adjustment) -> (mean reprojection error px, (fx, fy) of the model); (inf, None)
+    when fewer than min_registered_fraction of `frames` are registered."""
+    pycolmap = import_pycolmap()
+    name = f"focal_{focal:.4f}_{'refined' if refine else 'fixed'}"
+    copy = os.path.join(workdir, f"{name}.db")
+    shutil.copy(database, copy)
+    with pycolmap.Database.open(copy) as db:
+        camera = db.read_all_cameras()[0]
+        camera.params = [focal, focal, camera.width / 2, camera.height / 2]  # COLMAP's centre: W/2, H/2
+        camera.has_prior_focal_length = True
+        db.update_camera(camera)
+    pipeline = global_options(options)
+    pipeline.mapper.bundle_adjustment.refine_focal_length = refine
+    sparse = os.path.join(workdir, name)
+    os.makedirs(sparse)
+    models = pycolmap.global_mapping(copy, image_dir, sparse, pipeline)
+    model = max(models.values(), key=lambda m: m.num_reg_images(), default=None)
+    registered = len(reconstruction_poses(model, options.min_frame_points)) if model is not None else 0
+    if registered < options.min_registered_fraction * frames:
+        return math.inf, None
+    camera = next(iter(model.cameras.values()))
+    return model.compute_mean_reprojection_error(), (camera.focal_length_x, camera.focal_length_y)
+
+
+def estimate_focal(image_dir, names, workdir, options):
+    """One shared focal (px) for the frames `names` of image_dir -> (intrinsics (fx, fy, cx, cy), record for
+    summary.json: the estimate, its source, its spread over the refinements, the sweep)."""
+    pycolmap = import_pycolmap()
+    pycolmap.logging.minloglevel = GLOG_WARNING
+    os.makedirs(workdir, exist_ok=True)
+    database = os.path.join(workdir, "sweep.db")
+    subset = names[:SWEEP_FRAMES]
+    extract_and_match(database, image_dir, subset, None, options)
+    width, height = camera_size(database)
+    low, high, count = FOCAL_GRID
+    grid = width * np.geomspace(low, high, count)
+    errors = [map_with_focal(database, image_dir, workdir, f, len(subset), options)[0] for f in grid]
+    if not np.isfinite(errors).any():
+        raise ColmapFailure({"image_dir": os.path.abspath(image_dir), "registered": False, "frames": len(names),
+                             "frames_registered": 0, "seconds": 0.0, "reason": f"COLMAP registered too few of the "
+                             f"first {len(subset)} frames at every focal from {low} to {high} x width"})
+    best = int(np.argmin(errors))
+    starts = grid[max(best - 1, 0):best + 2]
+    refined = [map_with_focal(database, image_dir, workdir, f, len(subset), options, refine=True)[1] for f in starts]
+    focals = np.array([f for pair in refined if pair is not None for f in pair])  # fx and fy of each refinement
+    if not len(focals):
+        focals = np.array([grid[best]])
+    focal = float(focals.mean())
+    record = {"source": "estimated", "focal": focal, "focal_over_width": focal / width,
+              "spread_percent": float(100 * focals.std() / focal), "sweep_frames": len(subset),
+              "refined_from": [float(f) for f in starts], "refined": [list(pair) if pair else None for pair in refined],
+              "sweep": [[float(f), e if math.isfinite(e) else None] for f, e in zip(grid, errors)]}
+    return centred_intrinsics(focal, width, height), record
+
+
+def write_intrinsics_txt(path, intrinsics):
+    """`fx fy cx cy` in pixels (pixel centres at integers), the format read_intrinsics_txt reads."""
+    atomic_write_text(path, " ".join(f"{v:.6f}" for v in intrinsics) + "\n")
+
+
+def folder_poses(image_dir, out_dir, intrinsics, options):
+    """`--data folder`: coarse poses of one folder of frames -> out_dir/intrinsics.txt, poses.txt and
+    summary.json (last) -> (poses, summary). intrinsics None: estimated (`estimate_focal`). Raises
+    ColmapFailure after saving the excluded-sequence summary."""
+    workdir = os.path.join(out_dir, WORKDIR_NAME)
+    start = time.time()
+    if intrinsics is None:
+        try:
+            intrinsics, record = estimate_focal(image_dir, list_frames(image_dir), workdir, options)
+        except ColmapFailure as failure:
+            save_sequence(out_dir, {}, failure.summary)
+            raise
+        finally:
+            shutil.rmtree(workdir, ignore_errors=True)
+    else:
+        record = {"source": "given", "focal": float(intrinsics[0])}
+    record["seconds"] = time.time() - start
+    poses, summary = colmap_with_retry(image_dir, intrinsics, workdir, options)
+    summary["focal_estimate"] = record
+    if not summary["registered"]:
+        save_sequence(out_dir, {}, summary)
+        raise ColmapFailure(summary)
+    write_intrinsics_txt(os.path.join(out_dir, INTRINSICS_NAME), intrinsics)
+    save_sequence(out_dir, poses, summary)
     return poses, summary
 
 
@@ -834,8 +952,10 @@ def parse_args(argv=None):
                              "`python data.py 7scenes`): every <data_path>/<scene>/")
     parser.add_argument("--data_path", required=True, help="the frame folder (folder) or the dataset root")
     parser.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
-                        help="pixel intrinsics of the frames (--data folder)")
-    parser.add_argument("--out", help="output folder for poses.txt + summary.json (--data folder)")
+                        help="pixel intrinsics of the frames (--data folder; default: estimated, one shared "
+                             "focal by a sweep, written to OUT/intrinsics.txt)")
+    parser.add_argument("--out", help="output folder for poses.txt + summary.json (--data folder; default "
+                                      "DATA_PATH/../colmap/<sequence>, where train.py --data folder looks)")
     parser.add_argument("--workers", type=int, default=1, help="sequences processed in parallel")
     parser.add_argument("--overwrite", action="store_true", help="redo sequences that are already done")
     parser.add_argument("--keep_workdir", action="store_true", help="keep COLMAP's database and model (colmap_work/)")
@@ -849,8 +969,9 @@ def parse_args(argv=None):
     parser.add_argument("--evaluate", action="store_true", help="compare with <scene>/poses_gt.txt (synthetic)")
     parser.add_argument("--cpose", help="also export the authors' layout to CPOSE/<scene>/<frame:04d>.npy")
     args = parser.parse_args(argv)
-    if args.data == "folder" and (args.intrinsics is None or args.out is None):
-        parser.error("--data folder needs --intrinsics FX FY CX CY and --out OUT_DIR")
+    if args.data == "folder" and args.out is None:  # beside the other sequences: <root>/colmap/<sequence>
+        folder = os.path.normpath(args.data_path)
+        args.out = scene_output_dir(os.path.dirname(folder), os.path.basename(folder))
     if args.data == "folder" and args.evaluate:
         parser.error("--evaluate compares a dataset with its poses_gt.txt files: use --data synthetic")
     return args
@@ -859,12 +980,12 @@ def parse_args(argv=None):
 def main_folder(args, options):
     """`--data folder`: poses of one folder of frames -> OUT_DIR/poses.txt + summary.json; exit status."""
     try:
-        poses, summary = run_colmap(args.data_path, args.intrinsics, os.path.join(args.out, WORKDIR_NAME), options)
+        poses, summary = folder_poses(args.data_path, args.out, args.intrinsics, options)
     except ColmapFailure as failure:
-        save_sequence(args.out, {}, failure.summary)
         print(f"error: COLMAP could not register {failure}; no poses written", file=sys.stderr)
         return 1
-    save_sequence(args.out, poses, summary)
+    focal = summary["focal_estimate"]
+    print(f"focal {focal['focal']:.2f} px ({focal['source']}) -> {os.path.join(args.out, INTRINSICS_NAME)}")
     if args.cpose:
         export_authors_cpose(poses, args.cpose)
     print(f"{len(poses)}/{summary['frames']} frames registered in {summary['seconds']:.1f} s, mean reprojection "

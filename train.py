@@ -57,6 +57,8 @@ NUM_SCALES = 4  # decoder outputs, scales 0-3 (Sec. 3.2.1)
 MIN_SIZE = 64  # the 1/32 feature map must exceed the decoders' reflection padding of 1
 DATASET_INTRINSICS = {"synthetic": data.scene_K_from_txt, "nyu": data.scene_K_nyu,  # MonoDataset intrinsics_fn
                       "7scenes": data.scene_K_from_txt}  # 7-Scenes: sequences exported by `python data.py 7scenes`
+DATASET_INTRINSICS["folder"] = data.scene_K_colmap  # your own frames: the K COLMAP used (poses.py intrinsics.txt)
+DATASET_INTRINSICS["video"] = data.scene_K_colmap  # --data video trains on the folder it extracts
 EVAL_ONLY_DATA = ("scannet",)  # zero-shot test sets (Sec. 4.1): no training split
 SCENE_CHOICES = ("all",) + data.SEVEN_SCENES  # --scene of --data 7scenes
 DATASET_SETUP = {  # how to put a training set at --data_path, in the error that finds none there
@@ -65,6 +67,8 @@ DATASET_SETUP = {  # how to put a training set at --data_path, in the error that
            "val_files.txt (README, Datasets: NYUv2)",
     "7scenes": "export a scene with `python data.py 7scenes --data_path 7SCENES_ROOT --scene SCENE --out DIR`",
     "scannet": "ScanNet is a test set only: evaluate with --eval_only",
+    "folder": "extract a video's frames with `python data.py video --video FILE --out DIR`",
+    "video": "pass --video FILE: its frames are extracted there",
 }
 NYU_TEST_DIR = "nyu_test"  # default --test_path under --data_path: `python data.py nyu_test --out` writes it
 CHECKPOINT_PREFIX = "weights_"  # Monodepth2: <log_dir>/<model_name>/models/weights_<epoch>/
@@ -166,8 +170,9 @@ class Config:
     """Every setting of a run. Defaults are the paper's NYUv2 settings (Sec. 4.1); `--data synthetic`
     (the default dataset) replaces a few of them by DATASET_OVERRIDES so that it runs on a laptop CPU."""
     # data
-    data: str = option("synthetic", "dataset", choices=("synthetic", "nyu", "7scenes", "scannet"))
+    data: str = option("synthetic", "dataset", choices=("synthetic", "nyu", "7scenes", "scannet", "folder", "video"))
     data_path: str = option(None, "dataset root (synthetic: rendered there when missing)", type=str)
+    video: str = option(None, "--data video: your video; frames -> COLMAP -> training -> depth video", type=str)
     height: int = option(256, "input height, a multiple of 32 (Sec. 4.1: 320x256)")
     width: int = option(320, "input width, a multiple of 32")
     frame_ids: tuple = option((0, -1, 1), "frames: the target 0 first, then the sources", type=int, nargs="+")
@@ -242,6 +247,8 @@ DATASET_OVERRIDES = {
     # (decoding small jpgs is cheap). On a machine shared with other jobs, --threads 1 is often faster.
     "synthetic": dict(data_path=os.path.join("data", "synthetic"), height=64, width=96, mpvit="mpvit_tiny",
                       batch_size=4, num_epochs=5, isd_start_epoch=4, num_workers=0),
+    "folder": {},  # your own sequences: the paper's settings (start from NYUv2 weights with --load_weights_folder)
+    "video": dict(data_path=os.path.join("data", "videos")),  # frames of every video go to data/videos/<stem>/
 }
 # data.write_synthetic_dataset arguments of the default dataset: 96 training rooms of 12 frames (COLMAP excludes
 # the ones it cannot register), 8 validation rooms and 16 held-out test rooms. Many short rooms, not a few long
@@ -342,6 +349,10 @@ def validate(cfg):
         raise ConfigError("--data scannet --eval_only needs --test_path (the exported ScanNet root) and --test_list")
     if cfg.data == "7scenes" and cfg.eval_only and not cfg.test_path:
         raise ConfigError("--data 7scenes --eval_only needs --test_path, the 7-Scenes root holding <scene>/seq-XX/")
+    if cfg.data == "folder" and not cfg.eval_only and not cfg.predict and not cfg.data_path:
+        raise ConfigError("--data folder trains on <data_path>/<sequence>/ folders: pass --data_path DIR")
+    if cfg.data == "video" and not cfg.eval_only and not cfg.predict and not cfg.video:
+        raise ConfigError("--data video needs --video FILE (any video OpenCV reads)")
     if cfg.data == "7scenes" and not cfg.eval_only and not cfg.predict and not cfg.data_path:
         raise ConfigError("--data 7scenes trains on sequences exported by `python data.py 7scenes --out DIR`: "
                           "pass that DIR as --data_path (and --test_path for the test frames)")
@@ -701,6 +712,10 @@ def prepare_data(cfg, preset):
     scenes = sorted({scene for scene, _, _ in data.read_split(split)})
     missing = [s for s in scenes if poses.read_summary(poses.scene_output_dir(cfg.data_path, s)) is None
                and not os.path.isfile(os.path.join(poses.scene_output_dir(cfg.data_path, s), poses.POSES_NAME))]
+    if missing and cfg.data in ("folder", "video"):  # one COLMAP run per sequence folder
+        raise ConfigError(f"no coarse poses for {len(missing)} of {len(scenes)} sequences in {coarse_pose_dir(cfg)} "
+                          f"(first: {missing[0]}): run `python poses.py --data folder --data_path "
+                          f"{os.path.join(cfg.data_path, missing[0])}` for each")
     if missing and cfg.data != "synthetic":
         raise ConfigError(f"no coarse poses for {len(missing)} of {len(scenes)} training scenes in "
                           f"{coarse_pose_dir(cfg)}: run `python poses.py --data {cfg.data} --data_path "
@@ -1466,6 +1481,61 @@ def finish(run, cfg, preset, run_dir, log, device, rank):
     return metrics
 
 
+# ---------------------------------------------------------------------------
+# One command: your video -> frames -> COLMAP -> training -> depth video (issue #11)
+# ---------------------------------------------------------------------------
+
+def video_frames(cfg, root, stem):
+    """Keyframes of --video into <root>/<stem>/, unless extracted there before -> the frame folder."""
+    frames_dir = os.path.join(root, stem)
+    if os.path.isfile(os.path.join(frames_dir, data.FRAMES_TXT)):
+        print(f"frames: {frames_dir} (extracted before; delete {root} to extract again)", flush=True)
+    else:
+        keyframes, dest = data.extract_video(cfg.video, root)
+        print("frames: " + data.keyframes_report(cfg.video, keyframes, dest), flush=True)
+    return frames_dir
+
+
+def video_poses(cfg, root, stem, frames_dir):
+    """Coarse poses of the frame folder with the focal estimated (cached in <root>/colmap/<stem>/); a
+    sequence COLMAP cannot register is an error naming the video."""
+    out_dir = poses.scene_output_dir(root, stem)
+    summary = poses.read_summary(out_dir)
+    if summary is None:
+        options = poses.ColmapOptions(num_threads=os.cpu_count() or 1)
+        try:
+            _, summary = poses.folder_poses(frames_dir, out_dir, None, options)
+        except poses.ColmapFailure as failure:
+            summary = failure.summary
+    if not summary["registered"]:
+        raise poses.InputError(f"{cfg.video}: COLMAP could not register its frames ({summary['reason']}); "
+                               f"nothing to train on")
+    focal = summary["focal_estimate"]
+    print(f"coarse poses: {os.path.join(out_dir, poses.POSES_NAME)}, {summary['frames_registered']}/"
+          f"{summary['frames']} frames; focal {focal['focal']:.1f} px ({focal['source']}) in "
+          f"{os.path.join(out_dir, poses.INTRINSICS_NAME)}", flush=True)
+
+
+def run_video(cfg):
+    """--data video --video FILE: one dataset root per video, <data_path>/<stem>/ (frames in <stem>/, COLMAP in
+    colmap/<stem>/), each step skipped when its output is there; then training on that root as --data folder
+    and the depth video of every frame of FILE -> the depth video's path."""
+    stem = os.path.splitext(os.path.basename(cfg.video))[0]
+    root = os.path.join(cfg.data_path, stem)
+    frames_dir = video_frames(cfg, root, stem)
+    video_poses(cfg, root, stem, frames_dir)
+    run_cfg = dataclasses.replace(cfg, data_path=root)
+    train(run_cfg)
+    run_dir = os.path.join(cfg.log_dir, cfg.model_name)
+    weights = last_checkpoint(os.path.join(run_dir, "models"))
+    print(f"model: {weights}", flush=True)
+    out = cfg.out or os.path.join(run_dir, "depth")
+    predict_cfg = dataclasses.replace(run_cfg, predict=cfg.video, load_weights_folder=weights, out=out)
+    path = run_predict_video(predict_cfg, init_distributed(predict_cfg)[2])
+    print(f"depth video: {path}\ndepth PNGs: {os.path.join(out, stem + '_depth')}", flush=True)
+    return path
+
+
 def main(argv=None):
     """Command-line entry: train (default), --eval_only or --predict; one-line errors with the fix."""
     try:
@@ -1476,6 +1546,8 @@ def main(argv=None):
             run_predict(cfg, init_distributed(cfg)[2])
         elif cfg.eval_only:
             run_eval_only(cfg, init_distributed(cfg)[2])
+        elif cfg.data == "video":
+            run_video(cfg)
         else:
             train(cfg)
     except (ConfigError, FileNotFoundError, poses.InputError, gasmono.CheckpointError, NonFiniteLoss) as error:
