@@ -1139,8 +1139,9 @@ def extract_video(video_path, out, height=None, width=None, max_frames=None, min
         raise poses.InputError(f"{video_path}: kept {len(keyframes.kept)} of {keyframes.read} frames ({skipped})"
                                f"{static}; need at least {MIN_KEPT_FRAMES}: use a longer video, a lower "
                                f"--min_motion or --every")
+    for stale in out.glob(f"{stem}.tmp_*"):  # left by a killed extraction
+        shutil.rmtree(stale, ignore_errors=True)
     tmp = out / f"{stem}.tmp_{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
     try:
         write_video_sequence(tmp, keyframes)
         if dest.exists():

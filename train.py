@@ -1139,10 +1139,15 @@ def run_predict_video(cfg, device):
             writer.write(np.concatenate([rgb, disparity_colours(depth)], axis=1)[..., ::-1])  # (H0,2W0,3) BGR
             count = index + 1
             print_frame_progress(count, max(video.frames, count), start)
-    finally:
+    except BaseException:  # no half-written depth video under the final name
         writer.release()
+        os.remove(tmp)
+        raise
+    writer.release()
     os.replace(tmp, path)
-    print(f"\nwrote depth of {count} frames to {png_dir} (16-bit PNG, millimetres, scale {factor:.4f}) and {path}")
+    if sys.stderr.isatty():
+        sys.stderr.write("\n")  # end the progress line
+    print(f"wrote depth of {count} frames to {png_dir} (16-bit PNG, millimetres, scale {factor:.4f}) and {path}")
     return path
 
 
@@ -1518,7 +1523,7 @@ def video_poses(cfg, root, stem, frames_dir):
 
 def run_video(cfg):
     """--data video --video FILE: one dataset root per video, <data_path>/<stem>/ (frames in <stem>/, COLMAP in
-    colmap/<stem>/), each step skipped when its output is there; then training on that root as --data folder
+    colmap/<stem>/), each step skipped when its output is there; then training on that root (as --data folder)
     and the depth video of every frame of FILE -> the depth video's path."""
     stem = os.path.splitext(os.path.basename(cfg.video))[0]
     root = os.path.join(cfg.data_path, stem)

@@ -7,7 +7,9 @@ intrinsics. Reported per room: the focal error in percent, and the median / max 
 against GT (poses.evaluate_poses) for both runs; also COLMAP's plain self-calibration (focal refined from its
 prior 1.2 max(W, H)) as the baseline the issue asks to beat.
 
-Run from the repository root:  python -m benchmarks.video_focal [--rooms 3] [--frames 30] [--size 256x320]
+A room that COLMAP cannot register (under 70% of its frames) is reported as excluded, as training would.
+
+Run from the repository root:  python -m benchmarks.video_focal [--seeds 0 1 2] [--frames 30] [--size 256x320]
 """
 import argparse
 import os
@@ -72,7 +74,7 @@ def room_row(seed, frames, height, width, root, options):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--rooms", type=int, default=3)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="rooms: renderer seeds")
     parser.add_argument("--frames", type=int, default=30)
     parser.add_argument("--size", default="256x320", help="HxW of the rendered video")
     args = parser.parse_args(argv)
@@ -81,8 +83,12 @@ def main(argv=None):
     print(f"{'room':>4}{'focal err %':>12}{'spread %':>9}{'plain fx, fy err %':>20}{'rot med/max est':>17}"
           f"{'rot med/max true K':>20}{'sweep s':>8}")
     with tempfile.TemporaryDirectory() as root:
-        for seed in range(args.rooms):
-            r = room_row(seed, args.frames, height, width, root, options)
+        for seed in args.seeds:
+            try:
+                r = room_row(seed, args.frames, height, width, root, options)
+            except poses.ColmapFailure as failure:
+                print(f"{seed:>4}  excluded: {failure.summary['reason']}", flush=True)
+                continue
             plain = "failed" if r["plain_error"] is None else ", ".join(f"{e:+.1f}" for e in r["plain_error"])
             print(f"{r['room']:>4}{r['focal_error']:>+12.2f}{r['spread']:>9.2f}{plain:>20}"
                   f"{r['est'][0]:>9.3f}/{r['est'][1]:.3f}{r['gt'][0]:>12.3f}/{r['gt'][1]:.3f}{r['seconds']:>8.0f}",

@@ -135,3 +135,99 @@ def test_depth_video_has_a_frame_and_a_png_per_input_frame(video, weights, tmp_p
         depth = gasmono.disp_to_depth(net(rgb)[0], cfg.min_depth, cfg.max_depth)[1][0, 0].numpy()  # (H,W)
     png = cv2.imread(str(tmp_path / "room_depth" / "000003.png"), cv2.IMREAD_UNCHANGED)
     np.testing.assert_allclose(png / 1000.0, depth, atol=1e-3)
+
+
+# ---------------------------------------------------------------------------
+# Unknown intrinsics: poses.py --data folder without --intrinsics
+
+FOCAL_SIZE = (128, 192)  # (H, W): at 64x96 COLMAP registered 14/19 frames and the focal was 19% off
+FOCAL_FRAMES = 24
+MAX_FOCAL_ERROR = 0.03  # issue #11: the estimate within 3% of the true focal
+MAX_ROTATION_RATIO = 1.5  # issue #11: relative rotation errors within 1.5x of those with the true intrinsics
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    """A 128x192 room video, its frames, and COLMAP with the focal estimated and with the true one."""
+    root = tmp_path_factory.mktemp("focal")
+    sequence = data.render_sequence([0, 0], FOCAL_FRAMES, *FOCAL_SIZE)
+    _, image_dir = data.extract_video(write_video(root / "room.mp4", sequence.images), root, min_motion=0.0)
+    assert poses.main(["--data", "folder", "--data_path", str(image_dir)]) == 0
+    K = sequence.K
+    true_dir = root / "true_K"
+    poses.folder_poses(str(image_dir), str(true_dir), (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), poses.ColmapOptions())
+    gt = {name: sequence.poses[index] for name, index, _ in data.read_frames_txt(image_dir / data.FRAMES_TXT)}
+    return root, sequence, poses.scene_output_dir(str(root), "room"), str(true_dir), gt
+
+
+def test_estimated_focal_is_within_3_percent_and_recorded(calibrated):
+    _, sequence, out_dir, _, _ = calibrated
+    fx, fy, cx, cy = poses.read_intrinsics_txt(os.path.join(out_dir, poses.INTRINSICS_NAME))
+    true = sequence.K[0, 0]
+    assert abs(fx / true - 1) < MAX_FOCAL_ERROR and fy == fx
+    assert (cx, cy) == ((FOCAL_SIZE[1] - 1) / 2, (FOCAL_SIZE[0] - 1) / 2)
+    summary = poses.read_summary(out_dir)
+    assert summary["focal_estimate"]["source"] == "estimated"
+    assert summary["focal_estimate"]["focal"] == pytest.approx(fx, abs=1e-5)
+    assert summary["intrinsics"] == pytest.approx([fx, fy, cx, cy], abs=1e-5)  # COLMAP mapped with exactly these
+
+
+def test_rotations_with_the_estimate_are_as_good_as_with_the_true_focal(calibrated):
+    _, _, out_dir, true_dir, gt = calibrated
+    estimated = poses.evaluate_poses(poses.read_poses_txt(os.path.join(out_dir, poses.POSES_NAME)), gt)["rotation"]
+    known = poses.evaluate_poses(poses.read_poses_txt(os.path.join(true_dir, poses.POSES_NAME)), gt)["rotation"]
+    assert len(estimated) == len(known) == FOCAL_FRAMES - 1
+    assert np.median(estimated) <= MAX_ROTATION_RATIO * np.median(known)
+
+
+def test_given_intrinsics_are_recorded_as_given(calibrated, tmp_path):
+    root, sequence, _, true_dir, _ = calibrated
+    K = sequence.K
+    assert poses.read_summary(true_dir)["focal_estimate"]["source"] == "given"
+    assert poses.read_intrinsics_txt(os.path.join(true_dir, poses.INTRINSICS_NAME)) == pytest.approx(
+        (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), abs=1e-5)
+
+
+def test_folder_training_uses_the_intrinsics_colmap_used(calibrated, tmp_path):
+    root, _, out_dir, _, _ = calibrated
+    cfg = train.make_config(dict(data="folder", data_path=str(root), preset="b", height=H, width=W, batch_size=2,
+                                 num_workers=0, log_dir=str(tmp_path)))
+    dataset = train.training_set(cfg, train.PRESETS["b"])
+    fx = poses.read_intrinsics_txt(os.path.join(out_dir, poses.INTRINSICS_NAME))[0]
+    assert dataset[0]["K"][0, 0].item() == pytest.approx(fx * W / FOCAL_SIZE[1], rel=1e-5)  # at the network size
+    assert {scene for scene, _, _ in dataset.lines} == {"room"}
+
+
+# ---------------------------------------------------------------------------
+# One command: train.py --data video
+
+ONE_COMMAND = ["--preset", "b", "--height", str(H), "--width", str(W), "--batch_size", "2", "--num_epochs", "1",
+               "--max_steps", "1", "--num_workers", "0"]
+
+
+QUICK_FOCAL_GRID = (0.7, 0.9, 3)  # these tests check the plumbing, not the focal: 3 + 3 GLOMAP runs, not 11 + 3
+
+
+def test_one_command_writes_a_model_and_a_depth_video_of_every_frame(video, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(poses, "FOCAL_GRID", QUICK_FOCAL_GRID)
+    argv = ["--data", "video", "--video", video, "--data_path", str(tmp_path / "videos"), "--log_dir",
+            str(tmp_path / "runs")] + ONE_COMMAND
+    assert train.main(argv) == 0
+    run = tmp_path / "runs" / "video_b"
+    assert os.path.isfile(run / "models" / "weights_0" / "encoder.pth")
+    assert decoded(str(run / "depth" / "room_depth.mp4")).shape[0] == FRAMES
+    printed = capsys.readouterr().out
+    for artefact in ("frames:", "coarse poses:", "model:", "depth video:"):
+        assert artefact in printed
+
+
+def test_one_command_on_a_sequence_colmap_cannot_register_trains_nothing(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(poses, "FOCAL_GRID", QUICK_FOCAL_GRID)
+    noise = np.random.default_rng(0).integers(0, 256, (8, H, W, 3), dtype=np.uint8)  # unrelated frames
+    path = write_video(tmp_path / "noise.mp4", noise)
+    argv = ["--data", "video", "--video", path, "--data_path", str(tmp_path / "videos"), "--log_dir",
+            str(tmp_path / "runs")] + ONE_COMMAND
+    assert train.main(argv) == 1
+    error = capsys.readouterr().err.strip().splitlines()[-1]
+    assert path in error and "COLMAP could not register" in error
+    assert not (tmp_path / "runs").exists()
