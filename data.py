@@ -1049,7 +1049,7 @@ def feature_motion_px(previous, current):
 
 @dataclass
 class Keyframes:
-    """What `select_keyframes` kept, as (source index, time_s, RGB) in order, and why it skipped the rest."""
+    """What `select_keyframes` kept, as (source index, time_s) in order, and why it skipped the rest."""
     kept: list
     read: int
     skipped: dict  # reason -> count
@@ -1075,10 +1075,11 @@ def blurred_frames(scores):
             for i, score in enumerate(scores)]
 
 
-def select_keyframes(video, min_motion=None, every=None, max_frames=None):
+def select_keyframes(video, min_motion=None, every=None, max_frames=None, keep=None):
     """Keyframes of a VideoFrames: a first pass measures every frame's sharpness (`blurred_frames`); the
     second keeps a sharp frame when its corners moved `min_motion` px (median) since the last kept frame, or,
-    with `every`, every N-th source frame that is no duplicate."""
+    with `every`, every N-th source frame that is no duplicate. `keep(k, rgb)` receives the k-th kept frame
+    as it is found (frames are never all held in memory)."""
     scores = [sharpness(grey(rgb)) for _, _, rgb in video]
     blurred = blurred_frames(scores)
     min_motion = MIN_MOTION_FRACTION * video.width if min_motion is None else min_motion
@@ -1092,21 +1093,32 @@ def select_keyframes(video, min_motion=None, every=None, max_frames=None):
         if why:
             skipped[why] = skipped.get(why, 0) + 1
             continue
-        kept.append((index, time_s, rgb))
+        if keep is not None:
+            keep(len(kept), rgb)
+        kept.append((index, time_s))
         last = current
     return Keyframes(kept, len(scores), skipped)
 
 
-def write_video_sequence(folder, keyframes):
-    """Kept frames as <folder>/<k:06d>.jpg and <folder>/frames.txt (`name source_index time_s`)."""
-    folder.mkdir(parents=True)
-    rows = []
-    for k, (index, time_s, rgb) in enumerate(keyframes.kept):
+def jpg_writer(folder):
+    """keep(k, rgb) for select_keyframes: the k-th kept frame as <folder>/<k:06d>.jpg."""
+    def keep(k, rgb):
         path = folder / image_name(k)
         if not cv2.imwrite(str(path), rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
             raise OSError(f"could not write {path}")
-        rows.append(f"{image_name(k)} {index} {time_s:.6f}\n")
-    (folder / FRAMES_TXT).write_text("".join(rows))
+    return keep
+
+
+def check_enough_frames(video_path, keyframes):
+    """A clip that kept fewer than MIN_KEPT_FRAMES frames is an error naming the file, and the reasons."""
+    if len(keyframes.kept) >= MIN_KEPT_FRAMES:
+        return
+    skipped = ", ".join(f"{n} {why}" for why, n in keyframes.skipped.items()) or "none skipped"
+    static = " (a static camera: no motion to learn depth from)" if keyframes.skipped.get("duplicate", 0) \
+        + keyframes.skipped.get("too little motion", 0) > keyframes.read / 2 else ""
+    raise poses.InputError(f"{video_path}: kept {len(keyframes.kept)} of {keyframes.read} frames ({skipped})"
+                           f"{static}; need at least {MIN_KEPT_FRAMES}: use a longer video, a lower "
+                           f"--min_motion or --every")
 
 
 def read_frames_txt(path):
@@ -1131,19 +1143,16 @@ def extract_video(video_path, out, height=None, width=None, max_frames=None, min
     dest = out / stem
     if dest.exists() and not overwrite:
         raise FileExistsError(f"{dest} exists; pass --overwrite to replace it, or choose another --out")
-    keyframes = select_keyframes(VideoFrames(video_path, height, width), min_motion, every, max_frames)
-    if len(keyframes.kept) < MIN_KEPT_FRAMES:
-        skipped = ", ".join(f"{n} {why}" for why, n in keyframes.skipped.items()) or "none skipped"
-        static = " (a static camera: no motion to learn depth from)" if keyframes.skipped.get("duplicate", 0) \
-            + keyframes.skipped.get("too little motion", 0) > keyframes.read / 2 else ""
-        raise poses.InputError(f"{video_path}: kept {len(keyframes.kept)} of {keyframes.read} frames ({skipped})"
-                               f"{static}; need at least {MIN_KEPT_FRAMES}: use a longer video, a lower "
-                               f"--min_motion or --every")
+    video = VideoFrames(video_path, height, width)
     for stale in out.glob(f"{stem}.tmp_*"):  # left by a killed extraction
         shutil.rmtree(stale, ignore_errors=True)
     tmp = out / f"{stem}.tmp_{os.getpid()}"
+    tmp.mkdir(parents=True)
     try:
-        write_video_sequence(tmp, keyframes)
+        keyframes = select_keyframes(video, min_motion, every, max_frames, keep=jpg_writer(tmp))
+        check_enough_frames(video_path, keyframes)
+        (tmp / FRAMES_TXT).write_text("".join(f"{image_name(k)} {index} {time_s:.6f}\n"
+                                              for k, (index, time_s) in enumerate(keyframes.kept)))
         if dest.exists():
             shutil.rmtree(dest)
         os.rename(tmp, dest)

@@ -67,9 +67,9 @@ def test_min_motion_and_every_thin_the_frames(video, tmp_path):
     motion = data.select_keyframes(data.VideoFrames(video), min_motion=6.0)
     every = data.select_keyframes(data.VideoFrames(video), every=3)
     assert MIN_KEPT <= len(motion.kept) < FRAMES - 1 and motion.skipped["too little motion"] > 0
-    assert [index for index, _, _ in every.kept] == [0, 3, 7, 10, 13]  # 6 is blurred: 7 follows 3
+    assert [index for index, _ in every.kept] == [0, 3, 7, 10, 13]  # 6 is blurred: 7 follows 3
     capped = data.select_keyframes(data.VideoFrames(video), min_motion=0.0, max_frames=4)
-    assert [index for index, _, _ in capped.kept] == [0, 1, 2, 3]
+    assert [index for index, _ in capped.kept] == [0, 1, 2, 3]
 
 
 def test_storage_size_defaults_to_the_video_and_follows_width(video):
