@@ -1,0 +1,233 @@
+"""Tests of issue #11, depth from your own video: keyframe extraction (data.py video), its bad-input errors,
+the depth video (train.py --predict FILE.mp4), training on folders and the one command (--data video)."""
+import dataclasses
+import os
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import data
+import gasmono
+import poses
+import train
+
+H, W = 64, 96  # tiny renders: a 16-frame room renders in ~1.5 s
+FRAMES = 16
+FPS = 10
+BLURRED_FRAME = 6  # the frame of `video` replaced by a blurred copy
+BLUR_KERNEL = (15, 15)  # a Gaussian blur that removes the texture's detail
+MIN_KEPT = data.MIN_KEPT_FRAMES
+
+
+def write_video(path, frames, fps=FPS):
+    """RGB frames (F,H,W,3) -> an .mp4 written by cv2.VideoWriter, as a user's camera would."""
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (frames.shape[2], frames.shape[1]))
+    for rgb in frames:
+        writer.write(np.ascontiguousarray(rgb[..., ::-1]))
+    writer.release()
+    return str(path)
+
+
+def decoded(path):
+    """Every frame of a video as OpenCV decodes it, RGB (F,H,W,3)."""
+    return np.stack([rgb for _, _, rgb in data.VideoFrames(path)])
+
+
+@pytest.fixture(scope="module")
+def room():
+    return data.render_sequence([0, 0], FRAMES, H, W)
+
+
+@pytest.fixture(scope="module")
+def video(room, tmp_path_factory):
+    """A synthetic room rendered to an .mp4, one frame blurred."""
+    frames = room.images.copy()
+    frames[BLURRED_FRAME] = cv2.GaussianBlur(frames[BLURRED_FRAME], BLUR_KERNEL, 0)
+    return write_video(tmp_path_factory.mktemp("video") / "room.mp4", frames)
+
+
+def test_extraction_keeps_sharp_frames_and_records_their_source(video, tmp_path):
+    keyframes, dest = data.extract_video(video, tmp_path, min_motion=0.0)
+    assert keyframes.read == FRAMES and keyframes.skipped == {"blurred": 1}
+    rows = data.read_frames_txt(dest / data.FRAMES_TXT)
+    assert [index for _, index, _ in rows] == [i for i in range(FRAMES) if i != BLURRED_FRAME]
+    np.testing.assert_allclose([t for _, _, t in rows], [i / FPS for _, i, _ in rows], atol=1e-6)
+    source = decoded(video)
+    for name, index, _ in rows:  # each jpg is the frame frames.txt names (up to JPEG loss)
+        stored = data.read_image(dest / name).astype(float)
+        errors = [np.abs(stored - frame).mean() for frame in source]
+        assert int(np.argmin(errors)) == index and errors[index] < 3
+    lines = data.read_split(tmp_path / "train_files.txt") + data.read_split(tmp_path / "val_files.txt")
+    assert sorted(frame for _, frame, _ in lines) == list(range(1, len(rows) - 1))
+
+
+def test_min_motion_and_every_thin_the_frames(video, tmp_path):
+    motion = data.select_keyframes(data.VideoFrames(video), min_motion=6.0)
+    every = data.select_keyframes(data.VideoFrames(video), every=3)
+    assert MIN_KEPT <= len(motion.kept) < FRAMES - 1 and motion.skipped["too little motion"] > 0
+    assert [index for index, _ in every.kept] == [0, 3, 7, 10, 13]  # 6 is blurred: 7 follows 3
+    capped = data.select_keyframes(data.VideoFrames(video), min_motion=0.0, max_frames=4)
+    assert [index for index, _ in capped.kept] == [0, 1, 2, 3]
+
+
+def test_storage_size_defaults_to_the_video_and_follows_width(video):
+    assert (data.VideoFrames(video).height, data.VideoFrames(video).width) == (H, W)
+    half = data.VideoFrames(video, width=W // 2)
+    assert (half.height, half.width) == (H // 2, W // 2)
+    assert next(iter(half))[2].shape == (H // 2, W // 2, 3)
+
+
+@pytest.mark.parametrize("case", ["not a video", "too short", "static"])
+def test_bad_videos_give_one_line_errors_and_write_nothing(case, room, tmp_path, capsys):
+    if case == "not a video":
+        path = tmp_path / "notes.mp4"
+        path.write_text("not a video\n")
+        message = "is not a video"
+    elif case == "too short":
+        path = write_video(tmp_path / "short.mp4", room.images[:2])
+        message = "of 2 frames"
+    else:
+        path = write_video(tmp_path / "static.mp4", np.repeat(room.images[:1], 8, axis=0))
+        message = "static camera"
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exit_info:
+        run_data_cli(["video", "--video", str(path), "--out", str(out)])
+    assert message in str(exit_info.value) and str(path) in str(exit_info.value)
+    assert "\n" not in str(exit_info.value)
+    assert not out.exists() or not any(out.iterdir())
+
+
+def run_data_cli(argv):
+    """data.py's __main__: main() with its one-line error exit."""
+    try:
+        data.main(argv)
+    except (FileNotFoundError, FileExistsError, ValueError) as error:
+        raise SystemExit(f"data.py: error: {error}")
+
+
+# ---------------------------------------------------------------------------
+# Depth video: train.py --predict FILE.mp4
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    """An untrained ResNet-18 depth network (preset a) saved as a weights folder at the video's size."""
+    folder = str(tmp_path_factory.mktemp("weights"))
+    cfg = train.make_config(dict(preset="a", height=H, width=W, data_path=folder))
+    nets = train.build_nets(cfg, train.PRESETS["a"], depth_only=True)
+    gasmono.save_model_folder(folder, train.checkpoint_modules(nets), H, W)
+    train.write_json(os.path.join(folder, "config.json"), dataclasses.asdict(cfg))
+    return folder, cfg, nets["depth"].eval()
+
+
+def test_depth_video_has_a_frame_and_a_png_per_input_frame(video, weights, tmp_path):
+    folder, cfg, net = weights
+    assert train.main(["--predict", video, "--load_weights_folder", folder, "--out", str(tmp_path)]) == 0
+    out = decoded(str(tmp_path / "room_depth.mp4"))
+    source = decoded(video)
+    assert out.shape == (FRAMES, H, 2 * W, 3)
+    assert np.abs(out[:, :, :W].astype(float) - source).mean() < 5  # left: the colour frames (mp4 loss)
+    pngs = sorted(os.listdir(tmp_path / "room_depth"))
+    assert pngs == [f"{i:06d}.png" for i in range(FRAMES)]
+    rgb = torch.from_numpy(source[3]).permute(2, 0, 1)[None].float() / 255  # (1,3,H,W): already the net's size
+    with torch.no_grad():
+        depth = gasmono.disp_to_depth(net(rgb)[0], cfg.min_depth, cfg.max_depth)[1][0, 0].numpy()  # (H,W)
+    png = cv2.imread(str(tmp_path / "room_depth" / "000003.png"), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_allclose(png / 1000.0, depth, atol=1e-3)
+
+
+# ---------------------------------------------------------------------------
+# Unknown intrinsics: poses.py --data folder without --intrinsics
+
+FOCAL_SIZE = (128, 192)  # (H, W): at 64x96 COLMAP registered 14/19 frames and the focal was 19% off
+FOCAL_FRAMES = 24
+MAX_FOCAL_ERROR = 0.03  # issue #11: the estimate within 3% of the true focal
+MAX_ROTATION_RATIO = 1.5  # issue #11: relative rotation errors within 1.5x of those with the true intrinsics
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    """A 128x192 room video, its frames, and COLMAP with the focal estimated and with the true one."""
+    root = tmp_path_factory.mktemp("focal")
+    sequence = data.render_sequence([0, 0], FOCAL_FRAMES, *FOCAL_SIZE)
+    _, image_dir = data.extract_video(write_video(root / "room.mp4", sequence.images), root, min_motion=0.0)
+    assert poses.main(["--data", "folder", "--data_path", str(image_dir)]) == 0
+    K = sequence.K
+    true_dir = root / "true_K"
+    poses.folder_poses(str(image_dir), str(true_dir), (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), poses.ColmapOptions())
+    gt = {name: sequence.poses[index] for name, index, _ in data.read_frames_txt(image_dir / data.FRAMES_TXT)}
+    return root, sequence, poses.scene_output_dir(str(root), "room"), str(true_dir), gt
+
+
+def test_estimated_focal_is_within_3_percent_and_recorded(calibrated):
+    _, sequence, out_dir, _, _ = calibrated
+    fx, fy, cx, cy = poses.read_intrinsics_txt(os.path.join(out_dir, poses.INTRINSICS_NAME))
+    true = sequence.K[0, 0]
+    assert abs(fx / true - 1) < MAX_FOCAL_ERROR and fy == fx
+    assert (cx, cy) == ((FOCAL_SIZE[1] - 1) / 2, (FOCAL_SIZE[0] - 1) / 2)
+    summary = poses.read_summary(out_dir)
+    assert summary["focal_estimate"]["source"] == "estimated"
+    assert summary["focal_estimate"]["focal"] == pytest.approx(fx, abs=1e-5)
+    assert summary["intrinsics"] == pytest.approx([fx, fy, cx, cy], abs=1e-5)  # COLMAP mapped with exactly these
+
+
+def test_rotations_with_the_estimate_are_as_good_as_with_the_true_focal(calibrated):
+    _, _, out_dir, true_dir, gt = calibrated
+    estimated = poses.evaluate_poses(poses.read_poses_txt(os.path.join(out_dir, poses.POSES_NAME)), gt)["rotation"]
+    known = poses.evaluate_poses(poses.read_poses_txt(os.path.join(true_dir, poses.POSES_NAME)), gt)["rotation"]
+    assert len(estimated) == len(known) == FOCAL_FRAMES - 1
+    assert np.median(estimated) <= MAX_ROTATION_RATIO * np.median(known)
+
+
+def test_given_intrinsics_are_recorded_as_given(calibrated, tmp_path):
+    root, sequence, _, true_dir, _ = calibrated
+    K = sequence.K
+    assert poses.read_summary(true_dir)["focal_estimate"]["source"] == "given"
+    assert poses.read_intrinsics_txt(os.path.join(true_dir, poses.INTRINSICS_NAME)) == pytest.approx(
+        (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), abs=1e-5)
+
+
+def test_folder_training_uses_the_intrinsics_colmap_used(calibrated, tmp_path):
+    root, _, out_dir, _, _ = calibrated
+    cfg = train.make_config(dict(data="folder", data_path=str(root), preset="b", height=H, width=W, batch_size=2,
+                                 num_workers=0, log_dir=str(tmp_path)))
+    dataset = train.training_set(cfg, train.PRESETS["b"])
+    fx = poses.read_intrinsics_txt(os.path.join(out_dir, poses.INTRINSICS_NAME))[0]
+    assert dataset[0]["K"][0, 0].item() == pytest.approx(fx * W / FOCAL_SIZE[1], rel=1e-5)  # at the network size
+    assert {scene for scene, _, _ in dataset.lines} == {"room"}
+
+
+# ---------------------------------------------------------------------------
+# One command: train.py --data video
+
+ONE_COMMAND = ["--preset", "b", "--height", str(H), "--width", str(W), "--batch_size", "2", "--num_epochs", "1",
+               "--max_steps", "1", "--num_workers", "0"]
+
+
+QUICK_FOCAL_GRID = (0.7, 0.9, 3)  # these tests check the plumbing, not the focal: 3 + 3 GLOMAP runs, not 11 + 3
+
+
+def test_one_command_writes_a_model_and_a_depth_video_of_every_frame(video, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(poses, "FOCAL_GRID", QUICK_FOCAL_GRID)
+    argv = ["--data", "video", "--video", video, "--data_path", str(tmp_path / "videos"), "--log_dir",
+            str(tmp_path / "runs")] + ONE_COMMAND
+    assert train.main(argv) == 0
+    run = tmp_path / "runs" / "video_b"
+    assert os.path.isfile(run / "models" / "weights_0" / "encoder.pth")
+    assert decoded(str(run / "depth" / "room_depth.mp4")).shape[0] == FRAMES
+    printed = capsys.readouterr().out
+    for artefact in ("frames:", "coarse poses:", "model:", "depth video:"):
+        assert artefact in printed
+
+
+def test_one_command_on_a_sequence_colmap_cannot_register_trains_nothing(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(poses, "FOCAL_GRID", QUICK_FOCAL_GRID)
+    noise = np.random.default_rng(0).integers(0, 256, (8, H, W, 3), dtype=np.uint8)  # unrelated frames
+    path = write_video(tmp_path / "noise.mp4", noise)
+    argv = ["--data", "video", "--video", path, "--data_path", str(tmp_path / "videos"), "--log_dir",
+            str(tmp_path / "runs")] + ONE_COMMAND
+    assert train.main(argv) == 1
+    error = capsys.readouterr().err.strip().splitlines()[-1]
+    assert path in error and "COLMAP could not register" in error
+    assert not (tmp_path / "runs").exists()
