@@ -243,19 +243,24 @@ def matrix_to_quaternion(R):
     return q.numpy()
 
 
-def atomic_write_text(path, text):
-    """Write text to `path` through a temporary file in the same folder and os.replace (no partial files)."""
+def atomic_write(path, write, mode="w"):
+    """Call write(f) on a temporary file in `path`'s folder, then os.replace it onto `path`: readers see the
+    old file or the whole new one, never part of it (a killed write leaves a .tmp_* file, not a torn one)."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp_", suffix=os.path.basename(path))
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        with os.fdopen(fd, mode) as f:
+            write(f)
         os.chmod(tmp, FILE_MODE)  # mkstemp creates 0600 files
         os.replace(tmp, path)
     except BaseException:
         os.unlink(tmp)
         raise
+
+
+def atomic_write_text(path, text):
+    atomic_write(path, lambda f: f.write(text))
 
 
 def write_poses_txt(path, poses):
@@ -705,18 +710,6 @@ def frame_index(name):
     return int(stem)
 
 
-def save_npy_atomic(path, array):
-    """np.save through a temporary file in the same folder and os.replace (no partial files)."""
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=".tmp_", suffix=".npy")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.save(f, array)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def export_authors_cpose(poses, out_dir):
     """Authors' layout: <out_dir>/<frame:04d>.npy = (2,4,4) [E_{t->t-1}, E_{t->t+1}], E_{t->s} = E_s E_t^-1.
 
@@ -729,7 +722,8 @@ def export_authors_cpose(poses, out_dir):
         if all(t + k in by_index for k in AUTHORS_FRAME_IDS):
             E_t = torch.from_numpy(np.stack([by_index[t]] * len(AUTHORS_FRAME_IDS)))  # (2,4,4)
             E_s = torch.from_numpy(np.stack([by_index[t + k] for k in AUTHORS_FRAME_IDS]))  # (2,4,4)
-            save_npy_atomic(os.path.join(out_dir, f"{t:04d}.npy"), relative_pose(E_t, E_s).numpy())
+            atomic_write(os.path.join(out_dir, f"{t:04d}.npy"), lambda f: np.save(f, relative_pose(E_t, E_s).numpy()),
+                         mode="wb")
             written += 1
     return written
 

@@ -1576,7 +1576,7 @@ def finish(run, cfg, preset, run_dir, log, device, rank):
 
 
 # ---------------------------------------------------------------------------
-# One command: your video -> frames -> COLMAP -> training -> depth video (issue #11)
+# One command: your video -> frames -> COLMAP -> training -> depth video
 # ---------------------------------------------------------------------------
 
 def video_frames(cfg, root, stem):

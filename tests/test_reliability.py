@@ -15,17 +15,9 @@ import data
 import gasmono
 import poses
 import train
-from test_train import SIZE, tiny_config, write_fake_colmap
+from test_train import SIZE, one_thread, tiny_config, write_fake_colmap  # noqa: F401 (one_thread: autouse fixture)
 
 ROOT_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def make_root(folder):
