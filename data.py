@@ -971,10 +971,10 @@ def export_7scenes_sequences(root, scene, out, stride=1):
 
 
 # ---------------------------------------------------------------------------
-# Your own video (issue #11): keyframes of any video OpenCV reads, in the layout above
+# Your own video: keyframes of any video OpenCV reads, in the layout above
 # ---------------------------------------------------------------------------
 
-VIDEO_MAX_WIDTH = 640  # issue #11: frames are stored at the video's own size, down to at most 640 px wide
+VIDEO_MAX_WIDTH = 640  # ours: frames are stored at the video's own size, down to at most 640 px wide
 MIN_KEPT_FRAMES = poses.MIN_FRAMES  # frame ids -1, 0, +1
 BLUR_FRACTION = 0.2  # ours: a frame whose variance of the Laplacian is under 0.2x its neighbours' median is blurred
 BLUR_WINDOW = 9  # ours: neighbours = 9 frames around it; the clip's median flagged sharp views of plain walls
@@ -1260,7 +1260,7 @@ def main(argv=None):
     seven.add_argument("--scene", required=True, choices=SEVEN_SCENES)
     seven.add_argument("--out", required=True)
     seven.add_argument("--stride", type=int, default=1, help="keep every stride-th frame")
-    video = commands.add_parser("video", help="keyframes of your own video in this layout (issue #11)")
+    video = commands.add_parser("video", help="keyframes of your own video in this layout")
     video.add_argument("--video", required=True, help="any video file OpenCV reads")
     video.add_argument("--out", required=True, help="frames go to OUT/<video stem>/, split files to OUT/")
     video.add_argument("--height", type=int, help="stored height (default: the video's, scaled with --width)")

@@ -556,9 +556,9 @@ def run_colmap(image_dir, intrinsics, workdir, options=None):
     return poses, summary
 
 
-# --- unknown intrinsics (issue #11): one shared pinhole camera, its focal from a sweep, refined in BA ---
+# --- unknown intrinsics: one shared pinhole camera, its focal from a sweep, refined in BA ---
 # COLMAP's self-calibration (focal refined in bundle adjustment from its prior 1.2 max(W, H)) was off by 5.6-12%
-# on real frames (issue #11) and by +28% (fx) on a rendered room (README): from that far the refinement stops
+# on 100 real indoor frames and by +28% (fx) on a rendered room (README): from that far the refinement stops
 # in a wrong minimum. So GLOMAP first maps the first SWEEP_FRAMES frames once per candidate focal held fixed;
 # the focal with the lowest mean reprojection error and its two grid neighbours then each start a mapping with
 # the focal refined; the estimate is the mean of their fx and fy, their spread its uncertainty.

@@ -14,6 +14,9 @@ Implements, from the paper:
 with the Monodepth2 conventions around them: checkpoint folders, evaluation with per-image median scaling,
 prediction to 16-bit PNG, and DistributedDataParallel under `torchrun`.
 
+Reading order: presets and Config, then the main job `train` and its loop, then what it calls (networks
+and checkpoints, one training step, data, evaluation and prediction, logging, the video command) and `main`.
+
 Pose convention: every network sees the pair (target, source) in that order and its output is read as
 T_{t->s} directly, for both source frames. Monodepth2 instead feeds frames in temporal order and inverts
 the pose of frame -1; both are learnable, ours keeps a single code path shared with the coarse poses.
@@ -230,6 +233,7 @@ class Config:
     pose_encoder_weights: str = option(None, "torchvision's ImageNet resnet18 file for the AlignNet and PoseNet "
                                              "encoders; default: from scratch", type=str)
     resume: bool = option(False, "continue the run in <log_dir>/<model_name> from its last checkpoint")
+    quiet: bool = option(False, "no per-batch progress bar (notebooks, benchmarks); epoch lines still print")
     # evaluation and prediction
     eval_only: bool = option(False, "evaluate --load_weights_folder on the test split, write metrics.json")
     predict: str = option(None, "write depth for this image or folder of images (needs --load_weights_folder)",
@@ -400,6 +404,247 @@ def read_json(path):
 def write_json(path, obj):
     """JSON written atomically (temp file + os.replace)."""
     poses.atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
+
+
+# ---------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------
+
+def train(cfg):
+    """The main job: data (rendered / COLMAP where missing), training, per-epoch validation and
+    checkpoints, the held-out evaluation. Returns the test metrics (rank 0) or None."""
+    rank, world, device = init_distributed(cfg)
+    preset = PRESETS[cfg.preset]
+    run_dir = os.path.join(cfg.log_dir, cfg.model_name)
+    start = time.time()
+    if rank == 0:
+        prepare_data(cfg, preset)
+        if not cfg.resume:
+            move_old_run(run_dir)
+        remove_unfinished_checkpoints(os.path.join(run_dir, "models"))
+        os.makedirs(os.path.join(run_dir, "plots"), exist_ok=True)
+        check_eval_splits(cfg)
+    barrier()
+    train_set = training_set(cfg, preset)
+    run = build_run(cfg, preset, device, world)
+    if cfg.resume:
+        resume_run(run, run_dir, cfg)
+    log = None
+    if rank == 0:
+        write_json(os.path.join(run_dir, "config.json"), dataclasses.asdict(cfg))
+        log = JsonLog(os.path.join(run_dir, "log.jsonl"), keep_until_epoch=run.epoch - 1)
+        print(f"training preset {cfg.preset} ({preset.meaning}), {cfg.depth_net}, {len(train_set)} items, "
+              f"{cfg.width}x{cfg.height}, {world} process(es) on {device}; writing {run_dir}", flush=True)
+    data_seconds = time.time() - start
+    for run.epoch in range(run.epoch, cfg.num_epochs):
+        if budget_spent(run, cfg):
+            break
+        train_loss = run_epoch(run, train_loader(train_set, cfg, run.epoch, rank, world), preset, cfg, device,
+                               log, rank, progress=not cfg.quiet)
+        run.scheduler.step()
+        if rank == 0:
+            end_epoch(run, cfg, run_dir, log, device, train_loss)
+        barrier()
+    train_seconds = time.time() - start - data_seconds
+    metrics = finish(run, cfg, preset, run_dir, log, device, rank)
+    if rank == 0:
+        test_seconds = time.time() - start - data_seconds - train_seconds
+        print(f"wall time {time.time() - start:.0f} s: data (render, COLMAP) {data_seconds:.0f} s, training with "
+              f"validation {train_seconds:.0f} s, test-split evaluation and baselines {test_seconds:.0f} s", flush=True)
+    return metrics
+
+
+def finish(run, cfg, preset, run_dir, log, device, rank):
+    """Rank 0: the held-out (test split) evaluation, printed and written to <run_dir>/metrics.json."""
+    metrics = None
+    if rank == 0:
+        log.close()
+        samples = eval_samples(cfg, "test")
+        if samples is not None:
+            metrics, _ = evaluate(run.nets["depth"], samples, cfg, device)
+            metrics["baselines"] = baselines(cfg, "test", device)
+            write_json(os.path.join(run_dir, "metrics.json"), metrics)
+            print("held-out evaluation (test split):\n" + metrics_table(metrics, metrics["baselines"]), flush=True)
+    barrier()
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    return metrics
+
+
+@dataclasses.dataclass
+class Run:
+    """What a training run holds: networks (raw and as called, maybe DDP-wrapped), optimiser, progress."""
+    nets: dict
+    called: dict
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    epoch: int = 0
+    step: int = 0
+    iteration: int = 0
+    nonfinite: int = 0  # non-finite losses in a row
+    scaler: torch.amp.GradScaler = None  # --precision fp16's loss scale (grad_scaler)
+
+
+def init_distributed(cfg):
+    """(rank, world size, device); under torchrun joins the process group (gloo on CPU, nccl on CUDA)."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = torch.device("cuda" if cfg.device == "auto" and torch.cuda.is_available() else
+                          "cpu" if cfg.device == "auto" else cfg.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda but no CUDA device is visible; use --device cpu")
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return 0, 1, device
+    if cfg.batch_size % world:
+        raise ConfigError(f"--batch_size {cfg.batch_size} does not split over {world} processes")
+    if device.type == "cuda":
+        device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))
+        torch.cuda.set_device(device)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return dist.get_rank(), world, device
+
+
+def barrier():
+    if dist.is_initialized():
+        dist.barrier()
+
+
+def load_imagenet(nets, cfg):
+    """ImageNet initialisation of the encoders from local files, when given (gasmono checks them strictly)."""
+    if cfg.depth_encoder_weights:
+        gasmono.load_imagenet_weights(nets["depth"].encoder, cfg.depth_encoder_weights)
+    for key in ("align", "pose"):
+        if cfg.pose_encoder_weights and key in nets:
+            gasmono.load_imagenet_weights(nets[key].encoder, cfg.pose_encoder_weights)
+
+
+def build_run(cfg, preset, device, world):
+    """Networks (seeded), AdamW over all of them, the per-epoch exponential learning-rate decay."""
+    seed_everything(cfg.seed)
+    memory_format = torch.channels_last if cfg.channels_last else torch.contiguous_format
+    nets = {k: net.to(device, memory_format=memory_format) for k, net in build_nets(cfg, preset).items()}
+    load_imagenet(nets, cfg)
+    if cfg.load_weights_folder:
+        absent = load_weights(cfg.load_weights_folder, nets, require_all=False)
+        print(f"loaded {cfg.load_weights_folder}" + (f"; {', '.join(absent)} start fresh" if absent else ""))
+    device_ids = [device] if device.type == "cuda" else None
+    called = {k: DistributedDataParallel(net, device_ids=device_ids) for k, net in nets.items()} if world > 1 \
+        else nets
+    params = [p for net in nets.values() for p in net.parameters()]
+    # fused: one kernel over all parameters; unfused, AdamW took 20% of a CPU training step of preset o (profiled)
+    optimizer = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, fused=True)
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=cfg.lr_gamma)
+    return Run(nets, called, optimizer, scheduler, scaler=grad_scaler(cfg, device))
+
+
+def resume_run(run, run_dir, cfg):
+    """Load the newest readable checkpoint of run_dir into `run`: weights, optimiser, scheduler, counters, RNG.
+    A damaged checkpoint (a truncated file) is skipped with a warning for the one before it."""
+    found = checkpoints(os.path.join(run_dir, "models"))
+    if not found:
+        raise ConfigError(f"--resume: no checkpoint in {run_dir}/models; start without --resume")
+    saved = read_json(os.path.join(found[max(found)], "config.json"))
+    changed = [k for k in MODEL_FIELDS if json.loads(json.dumps(getattr(cfg, k))) != saved.get(k)]
+    if changed:
+        raise ConfigError(f"--resume: {', '.join(changed)} differ from {found[max(found)]}/config.json; use "
+                          f"another --model_name for a new run")
+    for epoch in sorted(found, reverse=True):
+        try:
+            load_checkpoint(run, found[epoch])
+        except gasmono.CheckpointError as error:
+            warnings.warn(f"--resume: skipping a damaged checkpoint: {error}")
+            continue
+        print(f"resuming from {found[epoch]} at epoch {run.epoch}", flush=True)
+        return
+    raise ConfigError(f"--resume: every checkpoint in {run_dir}/models is damaged; start without --resume")
+
+
+def load_checkpoint(run, folder):
+    """Weights, optimiser, scheduler, counters and RNG of one checkpoint folder into `run`; every file is read
+    (gasmono.read_checkpoint names a damaged one) before anything is loaded."""
+    load_weights(folder, run.nets)  # validates every network file before loading any
+    optimizer_state = gasmono.read_checkpoint(os.path.join(folder, OPTIMIZER_FILE))
+    state = gasmono.read_checkpoint(os.path.join(folder, TRAIN_STATE_FILE))
+    run.optimizer.load_state_dict(optimizer_state)  # moves the state to the parameters' device
+    run.scheduler.load_state_dict(state["scheduler"])
+    run.epoch, run.step = state["epoch"] + 1, state["step"]
+    run.iteration = state.get("iteration", run.step)
+    set_rng_state(state["rng"])
+
+
+def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
+    """One epoch of train_batch over the loader, with the progress bar (rank 0, unless not `progress`),
+    the step log (when `log`, anything with JsonLog's write) and the non-finite guard; stops early when
+    cfg.max_steps is spent. Returns the mean loss."""
+    bar = ProgressBar(len(loader), f"epoch {run.epoch + 1}/{cfg.num_epochs}", enabled=rank == 0 and progress)
+    for net in run.nets.values():
+        net.train()
+    total, count = 0.0, 0
+    for index, batch in enumerate(loader):
+        start = time.time()
+        history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device, run.scaler).history
+        for k, terms in enumerate(history):
+            if terms is None:
+                continue
+            run.iteration += 1
+            if log is not None:
+                log.write(type="step", epoch=run.epoch, step=run.step, iteration=run.iteration, isd_iter=k,
+                          lr=run.optimizer.param_groups[0]["lr"], seconds=time.time() - start, **terms)
+        run.nonfinite = run.nonfinite + 1 if history[-1] is None else 0  # in a row, across epochs
+        if run.nonfinite:
+            where = ", ".join(f"{s}/{f}" for s, f in zip(batch["scene"], batch["frame"].tolist()))
+            warnings.warn(f"non-finite loss at epoch {run.epoch} batch {index} ({where}); step skipped")
+            if run.nonfinite >= cfg.max_nonfinite:
+                raise NonFiniteLoss(f"{run.nonfinite} non-finite losses in a row, the last at batch {index} "
+                                    f"({where}); lower --learning_rate or check these frames")
+        else:
+            total, count = total + history[-1]["loss"], count + 1
+            bar.update(index + 1, history[-1]["loss"])
+        run.step += 1
+        if budget_spent(run, cfg):
+            break
+    bar.close()
+    if not count:
+        raise NonFiniteLoss(f"every step of epoch {run.epoch} had a non-finite loss; lower --learning_rate")
+    return total / count
+
+
+def budget_spent(run, cfg):
+    return 0 < cfg.max_steps <= run.step
+
+
+def end_epoch(run, cfg, run_dir, log, device, train_loss):
+    """Rank 0: validation metrics (when the val split has GT depth), epoch record, checkpoint, plots."""
+    bad = [name for name, net in run.nets.items() if not all(torch.isfinite(p).all() for p in net.parameters())]
+    if bad:  # never evaluate, log or save broken weights over a good checkpoint
+        raise NonFiniteLoss(f"the {', '.join(bad)} weights became non-finite in epoch {run.epoch}; not saved: "
+                            f"resume from the last checkpoint with a lower --learning_rate")
+    record = {"train_loss": train_loss}
+    samples = eval_samples(cfg, "val")
+    if samples is not None:
+        record["val"], previews = evaluate(run.nets["depth"], samples, cfg, device)
+        plot_depths(previews, os.path.join(run_dir, "plots", f"depth_{run.epoch}.png"))
+        print(f"epoch {run.epoch + 1}: train loss {train_loss:.4f}, val abs_rel {record['val']['abs_rel']:.4f}"
+              f" a1 {record['val']['a1']:.4f}", flush=True)
+    log.write(type="epoch", epoch=run.epoch, step=run.step, **record)
+    save_checkpoint(os.path.join(run_dir, "models", f"{CHECKPOINT_PREFIX}{run.epoch}"), run, cfg)
+    plot_losses(log.path, os.path.join(run_dir, "plots", "loss.png"))
+
+
+def move_old_run(run_dir):
+    """A new run never deletes an earlier one: a run folder that already holds files is renamed to
+    <run_dir>_<time> first (--resume would have continued it)."""
+    if not os.path.isdir(run_dir) or not os.listdir(run_dir):
+        return
+    stamp = f"{os.path.normpath(run_dir)}_{time.strftime('%Y%m%d-%H%M%S')}"
+    aside, k = stamp, 1
+    while os.path.exists(aside):  # two reruns within one second
+        k += 1
+        aside = f"{stamp}_{k}"
+    os.rename(run_dir, aside)
+    print(f"{run_dir} held an earlier run: moved it to {aside} (use --resume to continue a run)", flush=True)
 
 
 # ---------------------------------------------------------------------------
@@ -1332,247 +1577,6 @@ def plot_depths(samples, out_path):
             ax.axis("off")
     fig.tight_layout()
     fig.savefig(out_path, dpi=80)
-
-
-# ---------------------------------------------------------------------------
-# Training
-# ---------------------------------------------------------------------------
-
-@dataclasses.dataclass
-class Run:
-    """What a training run holds: networks (raw and as called, maybe DDP-wrapped), optimiser, progress."""
-    nets: dict
-    called: dict
-    optimizer: torch.optim.Optimizer
-    scheduler: torch.optim.lr_scheduler.LRScheduler
-    epoch: int = 0
-    step: int = 0
-    iteration: int = 0
-    nonfinite: int = 0  # non-finite losses in a row
-    scaler: torch.amp.GradScaler = None  # --precision fp16's loss scale (grad_scaler)
-
-
-def init_distributed(cfg):
-    """(rank, world size, device); under torchrun joins the process group (gloo on CPU, nccl on CUDA)."""
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    device = torch.device("cuda" if cfg.device == "auto" and torch.cuda.is_available() else
-                          "cpu" if cfg.device == "auto" else cfg.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("--device cuda but no CUDA device is visible; use --device cpu")
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world == 1:
-        return 0, 1, device
-    if cfg.batch_size % world:
-        raise ConfigError(f"--batch_size {cfg.batch_size} does not split over {world} processes")
-    if device.type == "cuda":
-        device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))
-        torch.cuda.set_device(device)
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    return dist.get_rank(), world, device
-
-
-def barrier():
-    if dist.is_initialized():
-        dist.barrier()
-
-
-def load_imagenet(nets, cfg):
-    """ImageNet initialisation of the encoders from local files, when given (gasmono checks them strictly)."""
-    if cfg.depth_encoder_weights:
-        gasmono.load_imagenet_weights(nets["depth"].encoder, cfg.depth_encoder_weights)
-    for key in ("align", "pose"):
-        if cfg.pose_encoder_weights and key in nets:
-            gasmono.load_imagenet_weights(nets[key].encoder, cfg.pose_encoder_weights)
-
-
-def build_run(cfg, preset, device, world):
-    """Networks (seeded), AdamW over all of them, the per-epoch exponential learning-rate decay."""
-    seed_everything(cfg.seed)
-    memory_format = torch.channels_last if cfg.channels_last else torch.contiguous_format
-    nets = {k: net.to(device, memory_format=memory_format) for k, net in build_nets(cfg, preset).items()}
-    load_imagenet(nets, cfg)
-    if cfg.load_weights_folder:
-        absent = load_weights(cfg.load_weights_folder, nets, require_all=False)
-        print(f"loaded {cfg.load_weights_folder}" + (f"; {', '.join(absent)} start fresh" if absent else ""))
-    device_ids = [device] if device.type == "cuda" else None
-    called = {k: DistributedDataParallel(net, device_ids=device_ids) for k, net in nets.items()} if world > 1 \
-        else nets
-    params = [p for net in nets.values() for p in net.parameters()]
-    # fused: one kernel over all parameters; unfused, AdamW took 20% of a CPU training step of preset o (profiled)
-    optimizer = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, fused=True)
-    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=cfg.lr_gamma)
-    return Run(nets, called, optimizer, scheduler, scaler=grad_scaler(cfg, device))
-
-
-def resume_run(run, run_dir, cfg):
-    """Load the newest readable checkpoint of run_dir into `run`: weights, optimiser, scheduler, counters, RNG.
-    A damaged checkpoint (a truncated file) is skipped with a warning for the one before it."""
-    found = checkpoints(os.path.join(run_dir, "models"))
-    if not found:
-        raise ConfigError(f"--resume: no checkpoint in {run_dir}/models; start without --resume")
-    saved = read_json(os.path.join(found[max(found)], "config.json"))
-    changed = [k for k in MODEL_FIELDS if json.loads(json.dumps(getattr(cfg, k))) != saved.get(k)]
-    if changed:
-        raise ConfigError(f"--resume: {', '.join(changed)} differ from {found[max(found)]}/config.json; use "
-                          f"another --model_name for a new run")
-    for epoch in sorted(found, reverse=True):
-        try:
-            load_checkpoint(run, found[epoch])
-        except gasmono.CheckpointError as error:
-            warnings.warn(f"--resume: skipping a damaged checkpoint: {error}")
-            continue
-        print(f"resuming from {found[epoch]} at epoch {run.epoch}", flush=True)
-        return
-    raise ConfigError(f"--resume: every checkpoint in {run_dir}/models is damaged; start without --resume")
-
-
-def load_checkpoint(run, folder):
-    """Weights, optimiser, scheduler, counters and RNG of one checkpoint folder into `run`; every file is read
-    (gasmono.read_checkpoint names a damaged one) before anything is loaded."""
-    load_weights(folder, run.nets)  # validates every network file before loading any
-    optimizer_state = gasmono.read_checkpoint(os.path.join(folder, OPTIMIZER_FILE))
-    state = gasmono.read_checkpoint(os.path.join(folder, TRAIN_STATE_FILE))
-    run.optimizer.load_state_dict(optimizer_state)  # moves the state to the parameters' device
-    run.scheduler.load_state_dict(state["scheduler"])
-    run.epoch, run.step = state["epoch"] + 1, state["step"]
-    run.iteration = state.get("iteration", run.step)
-    set_rng_state(state["rng"])
-
-
-def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
-    """One epoch of train_batch over the loader, with the progress bar (rank 0, unless not `progress`),
-    the step log (when `log`, anything with JsonLog's write) and the non-finite guard; stops early when
-    cfg.max_steps is spent. Returns the mean loss."""
-    bar = ProgressBar(len(loader), f"epoch {run.epoch + 1}/{cfg.num_epochs}", enabled=rank == 0 and progress)
-    for net in run.nets.values():
-        net.train()
-    total, count = 0.0, 0
-    for index, batch in enumerate(loader):
-        start = time.time()
-        history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device, run.scaler).history
-        for k, terms in enumerate(history):
-            if terms is None:
-                continue
-            run.iteration += 1
-            if log is not None:
-                log.write(type="step", epoch=run.epoch, step=run.step, iteration=run.iteration, isd_iter=k,
-                          lr=run.optimizer.param_groups[0]["lr"], seconds=time.time() - start, **terms)
-        run.nonfinite = run.nonfinite + 1 if history[-1] is None else 0  # in a row, across epochs
-        if run.nonfinite:
-            where = ", ".join(f"{s}/{f}" for s, f in zip(batch["scene"], batch["frame"].tolist()))
-            warnings.warn(f"non-finite loss at epoch {run.epoch} batch {index} ({where}); step skipped")
-            if run.nonfinite >= cfg.max_nonfinite:
-                raise NonFiniteLoss(f"{run.nonfinite} non-finite losses in a row, the last at batch {index} "
-                                    f"({where}); lower --learning_rate or check these frames")
-        else:
-            total, count = total + history[-1]["loss"], count + 1
-            bar.update(index + 1, history[-1]["loss"])
-        run.step += 1
-        if budget_spent(run, cfg):
-            break
-    bar.close()
-    if not count:
-        raise NonFiniteLoss(f"every step of epoch {run.epoch} had a non-finite loss; lower --learning_rate")
-    return total / count
-
-
-def budget_spent(run, cfg):
-    return 0 < cfg.max_steps <= run.step
-
-
-def end_epoch(run, cfg, run_dir, log, device, train_loss):
-    """Rank 0: validation metrics (when the val split has GT depth), epoch record, checkpoint, plots."""
-    bad = [name for name, net in run.nets.items() if not all(torch.isfinite(p).all() for p in net.parameters())]
-    if bad:  # never evaluate, log or save broken weights over a good checkpoint
-        raise NonFiniteLoss(f"the {', '.join(bad)} weights became non-finite in epoch {run.epoch}; not saved: "
-                            f"resume from the last checkpoint with a lower --learning_rate")
-    record = {"train_loss": train_loss}
-    samples = eval_samples(cfg, "val")
-    if samples is not None:
-        record["val"], previews = evaluate(run.nets["depth"], samples, cfg, device)
-        plot_depths(previews, os.path.join(run_dir, "plots", f"depth_{run.epoch}.png"))
-        print(f"epoch {run.epoch + 1}: train loss {train_loss:.4f}, val abs_rel {record['val']['abs_rel']:.4f}"
-              f" a1 {record['val']['a1']:.4f}", flush=True)
-    log.write(type="epoch", epoch=run.epoch, step=run.step, **record)
-    save_checkpoint(os.path.join(run_dir, "models", f"{CHECKPOINT_PREFIX}{run.epoch}"), run, cfg)
-    plot_losses(log.path, os.path.join(run_dir, "plots", "loss.png"))
-
-
-def move_old_run(run_dir):
-    """A new run never deletes an earlier one: a run folder that already holds files is renamed to
-    <run_dir>_<time> first (--resume would have continued it)."""
-    if not os.path.isdir(run_dir) or not os.listdir(run_dir):
-        return
-    stamp = f"{os.path.normpath(run_dir)}_{time.strftime('%Y%m%d-%H%M%S')}"
-    aside, k = stamp, 1
-    while os.path.exists(aside):  # two reruns within one second
-        k += 1
-        aside = f"{stamp}_{k}"
-    os.rename(run_dir, aside)
-    print(f"{run_dir} held an earlier run: moved it to {aside} (use --resume to continue a run)", flush=True)
-
-
-def train(cfg):
-    """The main job: data (rendered / COLMAP where missing), training, per-epoch validation and
-    checkpoints, the held-out evaluation. Returns the test metrics (rank 0) or None."""
-    rank, world, device = init_distributed(cfg)
-    preset = PRESETS[cfg.preset]
-    run_dir = os.path.join(cfg.log_dir, cfg.model_name)
-    start = time.time()
-    if rank == 0:
-        prepare_data(cfg, preset)
-        if not cfg.resume:
-            move_old_run(run_dir)
-        remove_unfinished_checkpoints(os.path.join(run_dir, "models"))
-        os.makedirs(os.path.join(run_dir, "plots"), exist_ok=True)
-        check_eval_splits(cfg)
-    barrier()
-    train_set = training_set(cfg, preset)
-    run = build_run(cfg, preset, device, world)
-    if cfg.resume:
-        resume_run(run, run_dir, cfg)
-    log = None
-    if rank == 0:
-        write_json(os.path.join(run_dir, "config.json"), dataclasses.asdict(cfg))
-        log = JsonLog(os.path.join(run_dir, "log.jsonl"), keep_until_epoch=run.epoch - 1)
-        print(f"training preset {cfg.preset} ({preset.meaning}), {cfg.depth_net}, {len(train_set)} items, "
-              f"{cfg.width}x{cfg.height}, {world} process(es) on {device}; writing {run_dir}", flush=True)
-    data_seconds = time.time() - start
-    for run.epoch in range(run.epoch, cfg.num_epochs):
-        if budget_spent(run, cfg):
-            break
-        train_loss = run_epoch(run, train_loader(train_set, cfg, run.epoch, rank, world), preset, cfg, device,
-                               log, rank)
-        run.scheduler.step()
-        if rank == 0:
-            end_epoch(run, cfg, run_dir, log, device, train_loss)
-        barrier()
-    train_seconds = time.time() - start - data_seconds
-    metrics = finish(run, cfg, preset, run_dir, log, device, rank)
-    if rank == 0:
-        test_seconds = time.time() - start - data_seconds - train_seconds
-        print(f"wall time {time.time() - start:.0f} s: data (render, COLMAP) {data_seconds:.0f} s, training with "
-              f"validation {train_seconds:.0f} s, test-split evaluation and baselines {test_seconds:.0f} s", flush=True)
-    return metrics
-
-
-def finish(run, cfg, preset, run_dir, log, device, rank):
-    """Rank 0: the held-out (test split) evaluation, printed and written to <run_dir>/metrics.json."""
-    metrics = None
-    if rank == 0:
-        log.close()
-        samples = eval_samples(cfg, "test")
-        if samples is not None:
-            metrics, _ = evaluate(run.nets["depth"], samples, cfg, device)
-            metrics["baselines"] = baselines(cfg, "test", device)
-            write_json(os.path.join(run_dir, "metrics.json"), metrics)
-            print("held-out evaluation (test split):\n" + metrics_table(metrics, metrics["baselines"]), flush=True)
-    barrier()
-    if dist.is_initialized():
-        dist.destroy_process_group()
-    return metrics
 
 
 # ---------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Focal length from a rendered video with its intrinsics withheld (issue #11), and the coarse poses it gives.
+"""Focal length from a rendered video with its intrinsics withheld, and the coarse poses it gives.
 
 Each room of data.py's renderer is written to an .mp4 (cv2.VideoWriter), its frames extracted by
 `data.extract_video` (every frame kept, --min_motion 0), and COLMAP run twice by `poses.folder_poses`: with the

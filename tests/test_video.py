@@ -1,4 +1,4 @@
-"""Tests of issue #11, depth from your own video: keyframe extraction (data.py video), its bad-input errors,
+"""Depth from your own video: keyframe extraction (data.py video), its bad-input errors,
 the depth video (train.py --predict FILE.mp4), training on folders and the one command (--data video)."""
 import dataclasses
 import os
@@ -142,8 +142,8 @@ def test_depth_video_has_a_frame_and_a_png_per_input_frame(video, weights, tmp_p
 
 FOCAL_SIZE = (128, 192)  # (H, W): at 64x96 COLMAP registered 14/19 frames and the focal was 19% off
 FOCAL_FRAMES = 24
-MAX_FOCAL_ERROR = 0.03  # issue #11: the estimate within 3% of the true focal
-MAX_ROTATION_RATIO = 1.5  # issue #11: relative rotation errors within 1.5x of those with the true intrinsics
+MAX_FOCAL_ERROR = 0.03  # target: the estimate within 3% of the true focal
+MAX_ROTATION_RATIO = 1.5  # target: relative rotation errors within 1.5x of those with the true intrinsics
 
 
 @pytest.fixture(scope="module")
