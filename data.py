@@ -71,6 +71,20 @@ NOISE_CONTRAST = 2.0  # stretch of the noise blend weight around 1/2
 GRAIN_CELL_M = 0.05  # fine grain that keeps flat checker/stripe cells from being textureless ...
 GRAIN_AMPLITUDE = 0.4  # ... as a relative albedo variation
 POSTERS_RANGE = (1, 3)  # posters per "posters" wall, inclusive
+# --- sizes (m) and tones of each texture kind: ranges drawn per surface ---
+PLAIN_ALBEDO_RANGE = (0.55, 0.9)  # light, almost textureless walls and ceilings ...
+PLAIN_TINT = 0.08  # ... with a slight per-channel tint
+NOISE_CELL_RANGE_M = (0.1, 0.4)  # coarsest cell of a "noise" surface
+CHECKER_CELL_RANGE_M = (0.1, 0.4)  # checker square side
+STRIPE_PERIOD_RANGE_M = (0.08, 0.35)  # a dark and a light stripe
+PLANK_WIDTH_RANGE_M = (0.1, 0.25)
+PLANK_TONE_BASE, PLANK_TONE_SPAN = 0.7, 0.3  # brightness of each plank: base + span * U(0, 1)
+PLANK_JOINT_M, PLANK_JOINT_TONE = 0.01, 0.5  # dark joints between planks
+WOOD_COLOUR, WOOD_COLOUR_VARIATION = (0.55, 0.38, 0.22), 0.2  # RGB of a floor's wood, times 1 +- variation
+POSTER_HEIGHT_RANGE_M = (0.4, 1.0)
+POSTER_WIDTH_RANGE_M = (0.4, 1.2)
+POSTER_BOTTOM_RANGE_M = (0.9, 1.5)  # height of a poster's lower edge above the floor: eye level
+POSTER_FRAME_TONE, POSTER_FRAME_TEXELS = 0.15, 2  # the dark frame around a poster
 # --- light: one fixed point light; Lambertian shading is view-independent (brightness constancy) ---
 AMBIENT = 0.3
 DIFFUSE = 0.8
@@ -150,7 +164,7 @@ def mix(c1, c2, weight):
 
 def plain_texture(rng, shape):
     """An almost textureless, light, slightly tinted surface."""
-    colour = rng.uniform(0.55, 0.9) * (1 + rng.uniform(-0.08, 0.08, 3))
+    colour = rng.uniform(*PLAIN_ALBEDO_RANGE) * (1 + rng.uniform(-PLAIN_TINT, PLAIN_TINT, 3))
     variation = 1 + PLAIN_VARIATION * (value_noise(rng, shape, 1.0) - 0.5)  # (h,w)
     return (colour * variation[..., None]).astype(np.float32)
 
@@ -161,22 +175,23 @@ def pattern_texture(rng, kind, shape):
     c1, c2 = rng.uniform(*DARK_COLOUR_RANGE, 3), rng.uniform(*LIGHT_COLOUR_RANGE, 3)  # contrast in grey too
     grain = 1 + GRAIN_AMPLITUDE * (value_noise(rng, shape, GRAIN_CELL_M) - 0.5)  # (h,w)
     if kind == "noise":
-        weight = np.clip((value_noise(rng, shape, rng.uniform(0.1, 0.4)) - 0.5) * NOISE_CONTRAST + 0.5, 0, 1)
+        weight = np.clip((value_noise(rng, shape, rng.uniform(*NOISE_CELL_RANGE_M)) - 0.5) * NOISE_CONTRAST + 0.5,
+                         0, 1)
         return mix(c1, c2, weight) * grain[..., None]
     if kind == "checker":
-        size = rng.uniform(0.1, 0.4)
+        size = rng.uniform(*CHECKER_CELL_RANGE_M)
         cells = (np.floor(u / size) + np.floor(v / size)) % 2  # (h,w)
         return mix(c1, c2, cells) * grain[..., None]
     if kind == "stripes":
-        period = rng.uniform(0.08, 0.35)
+        period = rng.uniform(*STRIPE_PERIOD_RANGE_M)
         stripes = np.floor((u if rng.random() < 0.5 else v) / (period / 2)) % 2  # (h,w)
         return mix(c1, c2, stripes) * grain[..., None]
     if kind == "planks":
-        width = rng.uniform(0.1, 0.25)
+        width = rng.uniform(*PLANK_WIDTH_RANGE_M)
         plank = np.floor(v / width).astype(int)  # (h,w) plank index
-        tone = 0.7 + 0.3 * rng.random(plank.max() + 1)
-        gap = np.where(v % width < 0.01, 0.5, 1.0)  # dark joints between planks
-        wood = np.array([0.55, 0.38, 0.22]) * rng.uniform(0.8, 1.2)
+        tone = PLANK_TONE_BASE + PLANK_TONE_SPAN * rng.random(plank.max() + 1)
+        gap = np.where(v % width < PLANK_JOINT_M, PLANK_JOINT_TONE, 1.0)  # (h,w)
+        wood = np.array(WOOD_COLOUR) * rng.uniform(1 - WOOD_COLOUR_VARIATION, 1 + WOOD_COLOUR_VARIATION)
         return (wood * (tone[plank] * gap * grain)[..., None]).astype(np.float32)
     raise ValueError(f"unknown texture kind {kind!r}")
 
@@ -186,13 +201,14 @@ def posters_texture(rng, shape):
     texture = plain_texture(rng, shape)  # (h,w,3)
     h, w = shape
     for _ in range(rng.integers(POSTERS_RANGE[0], POSTERS_RANGE[1] + 1)):
-        ph = min(int(rng.uniform(0.4, 1.0) * TEXELS_PER_METRE), h // 2)
-        pw = min(int(rng.uniform(0.4, 1.2) * TEXELS_PER_METRE), w - 2)
-        top = min(int(rng.uniform(0.9, 1.5) * TEXELS_PER_METRE), h - ph)  # v grows upwards
+        ph = min(int(rng.uniform(*POSTER_HEIGHT_RANGE_M) * TEXELS_PER_METRE), h // 2)
+        pw = min(int(rng.uniform(*POSTER_WIDTH_RANGE_M) * TEXELS_PER_METRE), w - 2)
+        top = min(int(rng.uniform(*POSTER_BOTTOM_RANGE_M) * TEXELS_PER_METRE), h - ph)  # v grows upwards
         left = rng.integers(0, w - pw)
         poster = pattern_texture(rng, rng.choice(TEXTURED_KINDS), (ph, pw))
-        texture[top:top + ph, left:left + pw] = 0.15
-        texture[top + 2:top + ph - 2, left + 2:left + pw - 2] = poster[2:-2, 2:-2]
+        f = POSTER_FRAME_TEXELS
+        texture[top:top + ph, left:left + pw] = POSTER_FRAME_TONE
+        texture[top + f:top + ph - f, left + f:left + pw - f] = poster[f:-f, f:-f]
     return texture
 
 
