@@ -569,6 +569,8 @@ def load_checkpoint(run, folder):
     state = gasmono.read_checkpoint(os.path.join(folder, TRAIN_STATE_FILE))
     run.optimizer.load_state_dict(optimizer_state)  # moves the state to the parameters' device
     run.scheduler.load_state_dict(state["scheduler"])
+    if state.get("scaler"):  # {} unless --precision fp16
+        run.scaler.load_state_dict(state["scaler"])
     run.epoch, run.step = state["epoch"] + 1, state["step"]
     run.iteration = state.get("iteration", run.step)
     set_rng_state(state["rng"])
@@ -687,7 +689,8 @@ def save_checkpoint(folder, run, cfg):
     gasmono.save_model_folder(tmp, checkpoint_modules(run.nets), cfg.height, cfg.width)
     torch.save(run.optimizer.state_dict(), os.path.join(tmp, OPTIMIZER_FILE))
     torch.save({"epoch": run.epoch, "step": run.step, "iteration": run.iteration, "rng": rng_state(),
-                "scheduler": run.scheduler.state_dict()}, os.path.join(tmp, TRAIN_STATE_FILE))
+                "scheduler": run.scheduler.state_dict(), "scaler": run.scaler.state_dict()},  # scaler: fp16's scale
+               os.path.join(tmp, TRAIN_STATE_FILE))
     write_json(os.path.join(tmp, "config.json"), dataclasses.asdict(cfg))
     if os.path.isdir(folder):  # re-saving an epoch: move the old one aside first, rename is then atomic
         old = tmp + "_old"

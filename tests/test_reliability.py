@@ -148,6 +148,20 @@ def test_4_truncated_optimizer_state_resumes_from_the_previous_checkpoint(root, 
     assert os.path.getsize(adam) > 100
 
 
+def test_4_fp16_loss_scale_survives_a_checkpoint(root, tmp_path):
+    """fp16 runs only on CUDA; the GradScaler's state is saved and loaded the same way on the CPU."""
+    cfg = tiny_config(root, tmp_path, preset="b")
+    run = train.build_run(cfg, train.PRESETS["b"], torch.device("cpu"), 1)
+    run.scaler = torch.amp.GradScaler("cpu", init_scale=1024.0, enabled=True)
+    run.scaler.scale(torch.ones(()))  # the scale is created at its first use
+    run.scaler.update(512.0)  # as after an overflow
+    train.save_checkpoint(str(tmp_path / "weights_0"), run, cfg)
+    again = train.build_run(cfg, train.PRESETS["b"], torch.device("cpu"), 1)
+    again.scaler = torch.amp.GradScaler("cpu", enabled=True)
+    train.load_checkpoint(again, str(tmp_path / "weights_0"))
+    assert again.scaler.get_scale() == 512.0
+
+
 def test_4_torn_last_log_line_is_dropped_with_a_warning(root, tmp_path, capsys):
     assert run_main(train_argv(root, tmp_path, "--num_epochs", "1"), capsys)[0] == 0
     log = tmp_path / "r" / "log.jsonl"
