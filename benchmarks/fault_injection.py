@@ -26,11 +26,13 @@ import sys
 import tempfile
 import threading
 import time
+import warnings
 
 import torch
 
 import data
 import gasmono
+import poses
 import train
 
 PRESET = "m"  # MPViT + PoseNet + ISD: needs no coarse poses, and has the most RNG and optimiser state
@@ -134,23 +136,19 @@ def check_folder(run_dir):
                 gasmono.read_checkpoint(os.path.join(folder, f))
             except gasmono.CheckpointError as error:
                 problems.append(str(error))
-        with open(os.path.join(folder, "config.json")) as f:
-            json.load(f)
+        try:
+            train.read_json(os.path.join(folder, "config.json"))
+        except poses.InputError as error:
+            problems.append(str(error))
     log = os.path.join(run_dir, "log.jsonl")
     if os.path.isfile(log):
-        lines = [line for line in open(log) if line.strip()]
-        bad = [k for k, line in enumerate(lines) if not parses(line)]
-        if bad and bad != [len(lines) - 1]:
-            problems.append(f"log.jsonl has bad lines {bad} (only a torn last line is expected)")
+        try:  # the rule --resume applies: a torn last line is dropped, a bad line before it is an error
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                train.read_log(log)
+        except poses.InputError as error:
+            problems.append(str(error))
     return problems
-
-
-def parses(line):
-    try:
-        json.loads(line)
-        return True
-    except json.JSONDecodeError:
-        return False
 
 
 def compare(reference, run_dir):
