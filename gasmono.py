@@ -28,9 +28,13 @@ Authors' quirks and what we do (`authors_mode=True` reproduces the released forw
     combination stays in (0,1) -- and applies the scale-0 mask too (factor 1: a learned convex
     3x3 refinement), so every scale is treated alike and every released parameter is used.
   * AlignNet: the authors' scale is 0.01 * (mean of one conv channel), which starts near 0 and
-    so switches the translation off at the start of training; ours is s = exp(0.01 * raw) with a
-    zero-initialised last conv: exactly s = 1, dt = 0 at initialisation (the coarse COLMAP pose
-    is used as it is), s > 0 always, and the same slope as 1 + 0.01 raw at the start.
+    so switches the translation off at the start of training; ours is s = s_0 exp(b tanh(raw / b))
+    with a zero-initialised last conv: exactly s = s_0, dt = 0 at initialisation, s > 0 always, and
+    log s moves at the conv's own rate (no 0.01 factor: behind it log s moved ~3e-4 per Adam step and
+    stayed within 0.1% of 1 over a whole training run, measured), bounded within a factor e^b of s_0.
+  * PoseNet as Optim_R's residual (`residual=True`): its last conv is zero-initialised too, so T_r
+    starts at the identity and Optim_R begins from T* exactly instead of adding Monodepth2's random
+    initial rotation to it.
   * Their 8-channel AlignNet and 14-channel PoseNet heads are Monodepth2's decoder built for two
     frame slots; only slot 0 is read (dt = ch 0-2, s = ch 3; axis-angle = ch 0-2, translation =
     ch 3-5). We keep the layout so their files load, and read the same channels.
@@ -61,6 +65,7 @@ RESNET18_BLOCKS = (2, 2, 2, 2)  # torchvision resnet18
 RESNET_CHANNELS = (64, 64, 128, 256, 512)  # Monodepth2 ResnetEncoder.num_ch_enc
 POSE_HEAD_CHANNELS = 256  # Monodepth2 PoseDecoder
 OUTPUT_SCALE = 0.01  # Monodepth2 PoseDecoder: outputs scaled by 0.01
+LOG_SCALE_BOUND = math.log(1000.0)  # ours: AlignNet's |log(s / s_0)| stays below this (tanh): s within 1000x of s_0
 ALIGN_OUT_CHANNELS = 8  # GasMono TransDecoder: 2 frame slots x (dt 3, scale 1)
 POSE_OUT_CHANNELS = 14  # GasMono PoseDecoder: 2 frame slots x (axis-angle 3, translation 3, scale 1)
 MPVIT_PATHS = (2, 3, 3, 3)  # MPViT: paths per stage (all sizes)
@@ -637,40 +642,52 @@ class PairHead(nn.Module):
 class AlignNet(nn.Module):
     """AlignNet (Sec. 3.1.1): (target, source) pair -> scale s (B,1) and residual translation dt (B,3), Eq. 2.
 
-    Ours: s = exp(0.01 raw_s), dt = 0.01 raw_dt with a zero-initialised last conv, so s = 1 and
-    dt = 0 exactly at initialisation and s > 0 always. authors_mode: their default init and
+    Ours: log s = log s_0 + b tanh(raw_s / b) (b = LOG_SCALE_BOUND) and dt = 0.01 raw_dt, with a
+    zero-initialised last conv, so s = s_0 (`init_scale`, default 1) and dt = 0 exactly at initialisation,
+    s > 0 always, and log s moves as fast as the conv's output. authors_mode: their default init and
     s = 0.01 raw_s (starting near 0). Both read the authors' slot-0 channels: dt = 0-2, s = 3.
     The pair is stacked as given, (img_t, img_s); the authors stack frames in temporal order and
     negate dt for frame -1 (their trainer), which callers reproduce if they need it.
     """
 
-    def __init__(self, authors_mode=False):
+    def __init__(self, authors_mode=False, init_scale=1.0):
         super().__init__()
-        self.authors_mode = authors_mode
+        if not (math.isfinite(init_scale) and init_scale > 0):
+            raise ValueError(f"AlignNet init_scale {init_scale}: give a positive finite scale")
+        self.authors_mode, self.log_init_scale = authors_mode, math.log(init_scale)
         self.encoder = ResNetEncoder(num_input_images=2)
         self.decoder = PairHead(ALIGN_OUT_CHANNELS)
         if not authors_mode:
-            nn.init.zeros_(self.decoder.net[-1].weight)
-            nn.init.zeros_(self.decoder.net[-1].bias)
+            zero_last_conv(self.decoder)
 
     def forward(self, img_t, img_s):
-        raw = OUTPUT_SCALE * self.decoder(self.encoder(torch.cat([img_t, img_s], dim=1))[-1])  # (B,8)
-        dt = raw[:, 0:3]  # (B,3)
-        # Eq. 2: t* = s t_cp + dt
-        scale = raw[:, 3:4] if self.authors_mode else torch.exp(raw[:, 3:4])  # (B,1)
-        return scale, dt
+        raw = self.decoder(self.encoder(torch.cat([img_t, img_s], dim=1))[-1])  # (B,8)
+        dt = OUTPUT_SCALE * raw[:, 0:3]  # (B,3)
+        if self.authors_mode:
+            return OUTPUT_SCALE * raw[:, 3:4], dt
+        log_scale = self.log_init_scale + LOG_SCALE_BOUND * torch.tanh(raw[:, 3:4] / LOG_SCALE_BOUND)  # (B,1)
+        return torch.exp(log_scale), dt  # Eq. 2 uses them as t* = s t_cp + dt
+
+
+def zero_last_conv(head):
+    """Zero a PairHead's output conv: the head then outputs exactly 0 until its first update."""
+    nn.init.zeros_(head.net[-1].weight)
+    nn.init.zeros_(head.net[-1].bias)
 
 
 class PoseNet(nn.Module):
     """PoseNet (Monodepth2; Sec. 3.1.2 residual pose): pair -> axis-angle (B,3), translation (B,3), x 0.01.
 
-    Monodepth2's initialisation; reads the authors' slot-0 channels 0-5 of their 14-channel head.
+    Monodepth2's initialisation; `residual=True` (Optim_R's T_r) zero-initialises the last conv, so T_r
+    starts at the identity. Reads the authors' slot-0 channels 0-5 of their 14-channel head.
     """
 
-    def __init__(self):
+    def __init__(self, residual=False):
         super().__init__()
         self.encoder = ResNetEncoder(num_input_images=2)
         self.decoder = PairHead(POSE_OUT_CHANNELS)
+        if residual:
+            zero_last_conv(self.decoder)
 
     def forward(self, img_t, img_s):
         raw = OUTPUT_SCALE * self.decoder(self.encoder(torch.cat([img_t, img_s], dim=1))[-1])  # (B,14)

@@ -131,6 +131,22 @@ def compose(A, B):
     return A @ B
 
 
+def perturb_rotations(table, degrees, seed):
+    """Diagnostic noise: every cam_from_world pose E of a {name: (4,4) NumPy} table turned by its own rotation
+    of `degrees` about a random axis, E' = [R_n | 0] E (the camera centre stays), drawn once from `seed` in
+    the sorted names' order -> a new table. Relative poses E'_s E'_t^-1 then carry rotation errors of up to
+    2 x degrees: the inaccurate coarse rotations that Optim_R (Sec. 3.1.2) exists to correct."""
+    rng = np.random.default_rng(seed)
+    noisy = {}
+    for name in sorted(table):
+        axis = rng.standard_normal(3)
+        axis_angle = torch.from_numpy(axis / np.linalg.norm(axis) * math.radians(degrees))  # (3,)
+        R_n = np.eye(4)
+        R_n[:3, :3] = axis_angle_to_matrix(axis_angle[None])[0].numpy()  # (3,3)
+        noisy[name] = R_n @ table[name]  # (4,4)
+    return noisy
+
+
 def camera_centres(E):
     """Camera centres c = -R^T t of cam_from_world poses, (N,4,4) NumPy -> (N,3) in world units."""
     E = np.asarray(E)

@@ -39,6 +39,7 @@ import shutil
 import sys
 import time
 import warnings
+import zlib
 from typing import NamedTuple
 
 import cv2
@@ -89,6 +90,10 @@ NUM_PLOTTED_DEPTHS = 4  # depth maps drawn per epoch in plots/depth_<epoch>.png
 # put the consistent depth beyond max_depth.
 COARSE_DEPTH_FACTOR = 3.0
 MIN_PARALLAX_PX = 1.0  # measured: below ~1 px of parallax between target and sources nothing was learned
+RAW_UNITS_ALIGN_INIT_SCALE = 0.01  # --align_init_scale in COLMAP's raw units (--coarse_depth 0): TODO measured
+ALIGN_LR_FACTOR = 1.0  # --align_learning_rate / --learning_rate: TODO measured
+POSE_LR_FACTOR = 1.0  # --pose_learning_rate / --learning_rate: TODO measured
+NOISE_SEED = 0  # ours: --coarse_rotation_noise_deg draws, the same noisy poses for every training --seed
 
 
 # ---------------------------------------------------------------------------
@@ -194,9 +199,22 @@ class Config:
                                        "of its COLMAP points is this many metres: every sequence's arbitrary "
                                        "COLMAP scale lands inside the depth range (default: COARSE_DEPTH_FACTOR "
                                        "x min_depth; 0: COLMAP's own units, as the paper)", type=float)
+    align_init_scale: float = option(None, "AlignNet's scale s at initialisation, the same for every sequence: each "
+                                           "sequence's own scale is learned from there (default: 1 with the "
+                                           "--coarse_depth normalisation, RAW_UNITS_ALIGN_INIT_SCALE in COLMAP's "
+                                           "raw units)", type=float)
+    coarse_rotation_noise_deg: float = option(0.0, "DIAGNOSTIC, not for real training: turn every coarse pose of "
+                                                   "the training sequences by its own random rotation of this many "
+                                                   "degrees (random axis, drawn once with a fixed seed: the same "
+                                                   "in every epoch), the inaccurate COLMAP rotations Optim_R "
+                                                   "corrects; GT poses are never touched")
     # optimisation
     batch_size: int = option(12, "batch size (Sec. 4.1); under torchrun split over the processes")
     learning_rate: float = option(1e-4, "AdamW learning rate (Monodepth2's default)")
+    align_learning_rate: float = option(None, "AdamW learning rate of AlignNet (default: --learning_rate x "
+                                              "ALIGN_LR_FACTOR)", type=float)
+    pose_learning_rate: float = option(None, "AdamW learning rate of PoseNet (default: --learning_rate x "
+                                             "POSE_LR_FACTOR)", type=float)
     weight_decay: float = option(0.01, "AdamW weight decay (PyTorch's default)")
     lr_gamma: float = option(0.9, "learning rate multiplied by this after every epoch (authors' ExponentialLR)")
     num_epochs: int = option(40, "epochs (Sec. 4.1: 40 on NYUv2)")
@@ -318,6 +336,12 @@ def make_config(given=None, weights_config=None):
         cfg.model_name = f"{cfg.data}_{cfg.preset}"
     if cfg.coarse_depth is None:
         cfg.coarse_depth = COARSE_DEPTH_FACTOR * cfg.min_depth
+    if cfg.align_init_scale is None:
+        cfg.align_init_scale = 1.0 if cfg.coarse_depth else RAW_UNITS_ALIGN_INIT_SCALE
+    if cfg.align_learning_rate is None:
+        cfg.align_learning_rate = ALIGN_LR_FACTOR * cfg.learning_rate
+    if cfg.pose_learning_rate is None:
+        cfg.pose_learning_rate = POSE_LR_FACTOR * cfg.learning_rate
     validate(cfg)
     return cfg
 
@@ -343,8 +367,11 @@ def validate(cfg):
         raise ConfigError(f"--frame_ids {cfg.frame_ids}: give the target 0 first, then distinct sources, e.g. 0 -1 1")
     if not cfg.scales or not set(cfg.scales) <= set(range(NUM_SCALES)):
         raise ConfigError(f"--scales {cfg.scales}: choose among 0 1 2 3")
-    if not (math.isfinite(cfg.learning_rate) and cfg.learning_rate > 0):
-        raise ConfigError(f"--learning_rate {cfg.learning_rate}: give a positive finite number, e.g. 1e-4")
+    for name in ("learning_rate", "align_learning_rate", "pose_learning_rate", "align_init_scale"):
+        if not (math.isfinite(getattr(cfg, name)) and getattr(cfg, name) > 0):
+            raise ConfigError(f"--{name} {getattr(cfg, name)}: give a positive finite number, e.g. 1e-4")
+    if not (math.isfinite(cfg.coarse_rotation_noise_deg) and 0 <= cfg.coarse_rotation_noise_deg <= 180):
+        raise ConfigError(f"--coarse_rotation_noise_deg {cfg.coarse_rotation_noise_deg}: give degrees in [0, 180]")
     if not 0 < cfg.lr_gamma <= 1:
         raise ConfigError(f"--lr_gamma {cfg.lr_gamma}: give a factor in (0, 1], e.g. 0.9 (1: constant)")
     if not 0 < cfg.min_depth < cfg.max_depth:
@@ -532,11 +559,17 @@ def build_run(cfg, preset, device, world):
     device_ids = [device] if device.type == "cuda" else None
     called = {k: DistributedDataParallel(net, device_ids=device_ids) for k, net in nets.items()} if world > 1 \
         else nets
-    params = [p for net in nets.values() for p in net.parameters()]
     # fused: one kernel over all parameters; unfused, AdamW took 20% of a CPU training step of preset o (profiled)
-    optimizer = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, fused=True)
+    optimizer = torch.optim.AdamW(optimizer_groups(nets, cfg), weight_decay=cfg.weight_decay, fused=True)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=cfg.lr_gamma)
     return Run(nets, called, optimizer, scheduler, scaler=grad_scaler(cfg, device))
+
+
+def optimizer_groups(nets, cfg):
+    """AdamW parameter groups: the depth net at --learning_rate, AlignNet and PoseNet at their own rates
+    (group 0, the depth net's, is the one logged)."""
+    rates = {"depth": cfg.learning_rate, "align": cfg.align_learning_rate, "pose": cfg.pose_learning_rate}
+    return [{"params": list(net.parameters()), "lr": rates[name]} for name, net in nets.items()]
 
 
 def resume_run(run, run_dir, cfg):
@@ -657,9 +690,9 @@ def build_nets(cfg, preset, depth_only=False):
     """Only the networks the preset uses: depth always, AlignNet for Optim_t, PoseNet for (residual) pose."""
     nets = {"depth": gasmono.build_depth_net(cfg.depth_net)}
     if preset.uses_align and not depth_only:
-        nets["align"] = gasmono.AlignNet()
+        nets["align"] = gasmono.AlignNet(init_scale=cfg.align_init_scale)
     if preset.uses_pose and not depth_only:
-        nets["pose"] = gasmono.PoseNet()
+        nets["pose"] = gasmono.PoseNet(residual=preset.optim_R)  # Optim_R's T_r starts at the identity
     return nets
 
 
@@ -1135,6 +1168,10 @@ def training_set(cfg, preset):
     dataset = data.MonoDataset(cfg.data_path, lines, cfg.height, cfg.width, frame_ids=cfg.frame_ids,
                                coarse_pose_dir=coarse_pose_dir(cfg) if preset.uses_coarse else None,
                                is_train=True, intrinsics_fn=DATASET_INTRINSICS[cfg.data])
+    if preset.uses_coarse and cfg.coarse_rotation_noise_deg:  # diagnostic: inaccurate coarse rotations
+        dataset.coarse_poses = {scene: poses.perturb_rotations(table, cfg.coarse_rotation_noise_deg,
+                                                               (NOISE_SEED, zlib.crc32(scene.encode())))
+                                for scene, table in dataset.coarse_poses.items()}
     factors = coarse_scales(cfg, sorted({scene for scene, _, _ in lines})) if preset.uses_coarse else {}
     if factors:
         warn_low_parallax(cfg, dataset, factors)

@@ -1,21 +1,28 @@
-"""Does the method learn depth, and does the full GasMono beat Monodepth2? (Zhao et al., "GasMono", ICCV 2023)
+"""Does the method learn depth, and do its pose refinements do what the paper says? (Zhao et al., "GasMono",
+ICCV 2023)
 
 Implements, from the paper:
-  * Table 1, rows a (Monodepth2: PoseNet R, t), b (raw COLMAP R_cp, t_cp), g (R_cp, s t_cp + dt, Eq. 2) and
-    o (full GasMono) -- each trained by `train.train`, exactly the main job's code path, with several seeds
-    on the same rendered rooms and cached COLMAP poses, at one budget of epochs (the same batches);
+  * Table 1's rows (`ROWS`: a Monodepth2, b raw COLMAP, e s t_cp, g s t_cp + dt of Eq. 2, k/l MPViT + CP +
+    Optim_t without/with Optim_R, o full GasMono), each trained by `train.train`, exactly the main job's code
+    path, with several seeds on the same rendered rooms and cached COLMAP poses, at one budget of epochs;
+    the *-raw rows in COLMAP's raw units (`--coarse_depth 0`, the paper's setting), the *-rot rows with the
+    coarse rotations turned by NOISE_DEG (`--coarse_rotation_noise_deg`, the inaccurate indoor COLMAP poses
+    Optim_R exists for);
   * held-out evaluation after every epoch on rooms never trained on (`train.evaluate`: per-image median
     scaling), printed beside a constant depth map and the untrained network of the same evaluation;
   * Sec. 3.1.1 -- what AlignNet's scale s learns: per training room, the median s of its pairs against the
-    true ratio r = |k t_cp| / |t_gt| of the rescaled coarse translation to the metric one. Photometric
-    consistency needs s r = D_net / D_gt, so if the depth network keeps one scale across rooms, s r is the same
-    for every room while r varies: its spread across rooms, against r's, says how much of the per-sequence
-    scale AlignNet absorbed.
+    true ratio r = |k t_cp| / |t_gt| of the (rescaled) coarse translation to the metric one. Photometric
+    consistency needs s r = D_net / D_gt, so if the depth network keeps one scale across rooms, s = c / r:
+    the correlation of log s with log(1/r) across rooms says how much of the per-sequence scale AlignNet learned;
+  * Sec. 3.1.2 -- what Optim_R does to the rotation: the relative-rotation error against GT of the coarse
+    R_cp and of the composed T_r T*, on every training pair.
+GT poses are used only for these measurements, never in training.
 
 Usage, from the repository root:
-    python -m benchmarks.learning                          # writes benchmarks/learning_results.md + .png
-    python -m benchmarks.learning --presets a o --seeds 0 1 2 --num_epochs 6
-Settings are chosen on the validation rooms (train.py's per-epoch `val`), never on the test rooms.
+    python -m benchmarks.learning                          # writes benchmarks/learning_results.md, .json, .png
+    python -m benchmarks.learning --rows e-raw g-raw k l k-rot l-rot --results benchmarks/pose_refinement.md
+Finished runs are kept in --log_dir and reused by the next invocation. Settings are chosen on the
+validation rooms (train.py's per-epoch `val`), never on the test rooms.
 """
 import argparse
 import contextlib
@@ -30,6 +37,7 @@ import torch
 from matplotlib.figure import Figure
 
 try:
+    import poses
     import train
 except ModuleNotFoundError as error:  # `python benchmarks/learning.py` puts benchmarks/, not the repo, on the path
     raise SystemExit(f"benchmarks/learning.py: cannot import the modules ({error}); run it from the repository "
@@ -37,12 +45,21 @@ except ModuleNotFoundError as error:  # `python benchmarks/learning.py` puts ben
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS_FILE = os.path.join(REPO, "benchmarks", "learning_results.md")
-PLOT_FILE = os.path.join(REPO, "benchmarks", "learning_curves.png")
-PRESETS = ("a", "b", "g", "o")  # Monodepth2, raw COLMAP, Eq. 2, full GasMono
+RAW = {"coarse_depth": 0.0}  # COLMAP's raw units, as the paper: every sequence at its own arbitrary scale
+NOISE_DEG = 1.0  # --coarse_rotation_noise_deg of the *-rot rows
+NOISY = {"coarse_rotation_noise_deg": NOISE_DEG}
+ROWS = {  # name: (Table 1 preset, Config fields over the main job's, what the fields change)
+    "a": ("a", {}, ""), "b": ("b", {}, ""), "g": ("g", {}, ""), "o": ("o", {}, ""),
+    "b-raw": ("b", RAW, "COLMAP's raw units"), "e-raw": ("e", RAW, "COLMAP's raw units"),
+    "g-raw": ("g", RAW, "COLMAP's raw units"),
+    "k": ("k", {}, ""), "l": ("l", {}, ""),
+    "k-rot": ("k", NOISY, f"coarse rotations turned by {NOISE_DEG:g} deg"),
+    "l-rot": ("l", NOISY, f"coarse rotations turned by {NOISE_DEG:g} deg"),
+}
+DEFAULT_ROWS = ("a", "b", "g", "o", "b-raw")
 SEEDS = (0, 1)
 SCALE_PAIRS_PER_ROOM = 8  # training pairs per room whose AlignNet scale is measured
-RAW_B = "b-raw"  # row b with --coarse_depth 0
-RAW_NOTE = ", COLMAP's raw units (--coarse_depth 0)"
+ROTATION_BATCH = 8  # training items per forward pass when measuring rotation errors
 
 
 def run_job(job):
@@ -50,18 +67,55 @@ def run_job(job):
     <log_dir>/<name>.out -> result dict with the final metrics, the held-out curve and AlignNet's scales."""
     name, preset, seed, log_dir, fields = job
     cfg = train.make_config(dict(preset=preset, seed=seed, log_dir=log_dir, model_name=f"{name}_seed{seed}",
-                                 threads=1, **fields))
+                                 threads=1, quiet=True, **fields))
     os.makedirs(log_dir, exist_ok=True)
     start = time.time()
     with open(os.path.join(log_dir, f"{cfg.model_name}.out"), "w") as out, \
             contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
         metrics = train.train(cfg)
     curve = [(0, metrics["baselines"]["untrained"]["abs_rel"])] + held_out_curve(cfg)  # step 0: untrained
+    note = ROWS[name][2] if name in ROWS else ""
     result = dict(preset=name, seed=seed, metrics=metrics, seconds=time.time() - start, curve=curve,
-                  depth_net=cfg.depth_net, meaning=train.PRESETS[preset].meaning + RAW_NOTE * (name == RAW_B))
+                  val=validation_curve(cfg), depth_net=cfg.depth_net,
+                  meaning=train.PRESETS[preset].meaning + (f", {note}" if note else ""))
     if train.PRESETS[preset].uses_align:
         result["scales"] = learned_scales(cfg)
+    if train.PRESETS[preset].rotation == "coarse":
+        result["rotation"] = rotation_errors(cfg)
     return result
+
+
+def validation_curve(cfg):
+    """Validation AbsRel after every epoch, from the run's log (what settings are chosen on)."""
+    records = train.read_log(os.path.join(cfg.log_dir, cfg.model_name, "log.jsonl"))
+    return [r["val"]["abs_rel"] for r in records if r["type"] == "epoch" and "val" in r]
+
+
+def trained_nets(cfg):
+    """The networks of a run's last checkpoint, in eval mode (no drop-path noise)."""
+    preset = train.PRESETS[cfg.preset]
+    nets = train.build_nets(cfg, preset)
+    train.load_weights(train.last_checkpoint(os.path.join(cfg.log_dir, cfg.model_name, "models")), nets)
+    return {name: net.eval() for name, net in nets.items()}
+
+
+@torch.no_grad()
+def rotation_errors(cfg, nets=None):
+    """Relative-rotation errors against GT (degrees) on every training pair (source-major, as train.make_pairs):
+    {"coarse": the coarse R_cp the run trained with (noise included), "refined": Optim_R's composed T_r T*
+    (only for presets with Optim_R)}. nets: default the run's last checkpoint."""
+    preset = train.PRESETS[cfg.preset]
+    nets = trained_nets(cfg) if nets is None else nets
+    out = {"coarse": []} | ({"refined": []} if preset.optim_R else {})
+    loader = torch.utils.data.DataLoader(train.training_set(cfg, preset), batch_size=ROTATION_BATCH)
+    for batch in loader:
+        pairs = train.make_pairs(batch, torch.device("cpu"))
+        R_gt = batch["T_gt"].transpose(0, 1).reshape(-1, 4, 4)[:, :3, :3].double()  # (S*B,3,3) source-major
+        out["coarse"].append(poses.rotation_error_deg(pairs.T_cp[:, :3, :3].double(), R_gt))
+        if preset.optim_R:
+            T_R = train.forward(nets, preset, pairs, cfg).T_R  # (S*B,4,4)
+            out["refined"].append(poses.rotation_error_deg(T_R[:, :3, :3].double(), R_gt))
+    return {key: torch.cat(values).tolist() for key, values in out.items()}
 
 
 def held_out_curve(cfg):
@@ -81,10 +135,7 @@ def held_out_curve(cfg):
 def learned_scales(cfg):
     """{room: (median AlignNet s, median true ratio r)} over SCALE_PAIRS_PER_ROOM training pairs per room."""
     preset = train.PRESETS[cfg.preset]
-    folder = train.last_checkpoint(os.path.join(cfg.log_dir, cfg.model_name, "models"))
-    nets = train.build_nets(cfg, preset)
-    train.load_weights(folder, nets)
-    nets["align"].eval()
+    nets = trained_nets(cfg)
     dataset = train.training_set(cfg, preset)
     by_room = {}
     for index, (scene, _, _) in enumerate(dataset.lines):
@@ -120,13 +171,24 @@ def summary_rows(results):
     return rows
 
 
+def log_correlation(table):
+    """Pearson correlation of log s with log(1/r) across rooms of a {room: (s, r)} table (nan under 3 rooms)."""
+    s, r = (np.array([pair[k] for pair in table.values()]) for k in (0, 1))
+    return float(np.corrcoef(np.log(s), -np.log(r))[0, 1]) if len(table) > 2 else float("nan")
+
+
+def row_colours(results):
+    names = list(dict.fromkeys(r["preset"] for r in results))
+    return {name: f"C{i % 10}" for i, name in enumerate(names)}
+
+
 def plot_curves(results, baselines, path):
     fig = Figure(figsize=(7, 4))
     ax = fig.subplots()
-    colours = dict(zip(PRESETS + (RAW_B,), ("tab:red", "tab:orange", "tab:blue", "tab:green", "tab:grey")))
+    colours = row_colours(results)
     for r in results:
         steps, values = zip(*r["curve"])
-        ax.plot(steps, values, marker="o", color=colours.get(r["preset"]), alpha=0.8,
+        ax.plot(steps, values, marker="o", color=colours[r["preset"]], alpha=0.8,
                 label=f"{r['preset']} seed {r['seed']}")
     ax.axhline(baselines["constant"]["abs_rel"], color="k", ls="--", label="constant depth map")
     ax.set_xlabel("batches (0: the untrained network)")
@@ -136,52 +198,120 @@ def plot_curves(results, baselines, path):
     fig.savefig(path, dpi=90)
 
 
+def plot_scales(scales, path):
+    """AlignNet's learned s per training room against 1/r (log-log), one panel per run."""
+    fig = Figure(figsize=(4 * len(scales), 3.6))
+    for ax, (key, table) in zip(np.atleast_1d(fig.subplots(1, len(scales))), scales.items()):
+        s, r = (np.array([pair[k] for pair in table.values()]) for k in (0, 1))
+        ax.loglog(1 / r, s, "o", alpha=0.7)
+        ax.set_title(f"{key}: corr(log s, log 1/r) {log_correlation(table):.2f}", fontsize=9)
+        ax.set_xlabel("1 / r (true ratio, from GT poses)")
+        ax.set_ylabel("learned s")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+
+
+def plot_rotations(results, path):
+    """Histograms of the relative-rotation error against GT: the coarse R_cp and, with Optim_R, T_r T*."""
+    runs = [r for r in results if "refined" in r.get("rotation", {}) and r["seed"] == results[0]["seed"]]
+    fig = Figure(figsize=(4.5 * max(1, len(runs)), 3.6))
+    bins = np.logspace(-3, 1, 41)
+    for ax, r in zip(np.atleast_1d(fig.subplots(1, max(1, len(runs)))), runs):
+        for key, label in (("coarse", "coarse R_cp"), ("refined", "after Optim_R, T_r T*")):
+            values = np.asarray(r["rotation"][key])
+            ax.hist(values, bins=bins, alpha=0.6, label=f"{label}: median {np.median(values):.3f} deg")
+        ax.set_xscale("log")
+        ax.set_xlabel("relative rotation error against GT (deg)")
+        ax.set_title(f"{r['preset']} seed {r['seed']}", fontsize=9)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+
+
+def rotation_medians(runs):
+    """Mean over seeds of the median coarse and refined rotation errors (deg); None where not measured."""
+    medians = {key: [float(np.median(r["rotation"][key])) for r in runs if key in r.get("rotation", {})]
+               for key in ("coarse", "refined")}
+    return {key: float(np.mean(v)) if v else None for key, v in medians.items()}
+
+
 def write_results(path, results, rows, scales, command, wall):
     base = results[0]["metrics"]["baselines"]
-    lines = ["# Learning benchmark: held-out AbsRel of Table 1 rows a, b, g, o", "",
-             f"Command: `{command}` ({wall / 60:.1f} min wall on this machine, 2 CPU cores, no GPU). Held-out "
-             f"test rooms ({results[0]['metrics']['num_images']} images) never seen in training or validation; "
-             f"per-image median scaling. Curves: `{os.path.basename(PLOT_FILE)}`.", "",
-             "| preset | meaning | seeds | AbsRel (mean) | seed spread (max-min) | a1 | / constant | seconds per run |",
-             "|---|---|---|---|---|---|---|---|"]
-    for preset, row in rows.items():
-        lines.append(f"| {preset} | {row['meaning']} | {row['seeds']} | {row['abs_rel']:.4f} | {row['spread']:.4f} "
-                     f"| {row['a1']:.3f} | {row['abs_rel'] / base['constant']['abs_rel']:.3f} | {row['seconds']:.0f} |")
+    names = ", ".join(rows)
+    fmt = lambda v, spec=".3f": "-" if v is None or v != v else format(v, spec)  # None and nan print as "-"
+    lines = [f"# Learning benchmark: held-out AbsRel of rows {names}", "",
+             f"Command: `{command}` ({wall / 60:.1f} min wall on this machine, 2 CPU cores, no GPU; runs already in "
+             f"the log folder are reused). Held-out test rooms ({results[0]['metrics']['num_images']} images) never "
+             f"seen in training or validation; per-image median scaling. Validation AbsRel: 8 rooms of their own, "
+             f"what settings are chosen on. Rotation errors: median relative-rotation error against GT over the "
+             f"training pairs. corr: Pearson correlation across training rooms of log s (AlignNet) with log(1/r), "
+             f"r the true ratio of the (rescaled) coarse translation to the metric one.", "",
+             "| row | meaning | seeds | AbsRel (mean) | seed spread | a1 | / constant | final val AbsRel | "
+             "corr log s, log 1/r (per seed) | rot. err. coarse (deg) | after Optim_R | seconds per run |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, row in rows.items():
+        runs = [r for r in results if r["preset"] == name]
+        corr = " / ".join(fmt(log_correlation(r["scales"])) for r in runs if "scales" in r) or "-"
+        val = float(np.mean([r["val"][-1] for r in runs if r.get("val")])) if any(r.get("val") for r in runs) \
+            else None
+        rot = rotation_medians(runs)
+        lines.append(f"| {name} | {row['meaning']} | {row['seeds']} | {row['abs_rel']:.4f} | {row['spread']:.4f} | "
+                     f"{row['a1']:.3f} | {row['abs_rel'] / base['constant']['abs_rel']:.3f} | {fmt(val, '.4f')} | "
+                     f"{corr} | {fmt(rot['coarse'])} | {fmt(rot['refined'])} | {row['seconds']:.0f} |")
     untrained = {r["depth_net"]: r["metrics"]["baselines"]["untrained"] for r in results}
-    for name, m in [("constant depth map", base["constant"])] + [(f"untrained {net}, 0 steps", m)
-                                                                 for net, m in untrained.items()]:
-        lines.append(f"| - | {name} | - | {m['abs_rel']:.4f} | - | {m['a1']:.3f} | "
-                     f"{m['abs_rel'] / base['constant']['abs_rel']:.3f} | - |")
-    lines += ["", "Held-out AbsRel after each epoch (batches: AbsRel):", ""]
+    for label, m in [("constant depth map", base["constant"])] + [(f"untrained {net}, 0 steps", m)
+                                                                  for net, m in untrained.items()]:
+        lines.append(f"| - | {label} | - | {m['abs_rel']:.4f} | - | {m['a1']:.3f} | "
+                     f"{m['abs_rel'] / base['constant']['abs_rel']:.3f} | - | - | - | - | - |")
+    lines += ["", "Held-out AbsRel after each epoch (batches: AbsRel); validation AbsRel after each epoch:", ""]
     lines += [f"- {r['preset']} seed {r['seed']}: " + ", ".join(f"{s}: {v:.4f}" for s, v in r["curve"])
-              for r in results]
+              + "; val " + ", ".join(f"{v:.4f}" for v in r.get("val", [])) for r in results]
     for key, table in scales.items():
         s_r = [s * r for s, r in table.values()]
-        corr = (f"{np.corrcoef([s for s, _ in table.values()], [1 / r for _, r in table.values()])[0, 1]:.3f}"
-                if len(table) > 2 else "n/a")
         lines += ["", f"AlignNet scale of {key} per training room (s: learned, r = |k t_cp| / |t_gt|: the true ratio "
-                      f"left after --coarse_depth normalisation; consistency needs s r = D_net / D_gt):", "",
-                  "| room | s | r | s r |", "|---|---|---|---|"]
+                      f"left after the --coarse_depth normalisation, k = 1 in raw units; consistency needs "
+                      f"s r = D_net / D_gt):", "", "| room | s | r | s r |", "|---|---|---|---|"]
         lines += [f"| {room} | {s:.4f} | {r:.4f} | {s * r:.4f} |" for room, (s, r) in table.items()]
         lines += ["", f"Spread (std/mean) across rooms: r {spread([r for _, r in table.values()]):.3f}, "
-                      f"s {spread([s for s, _ in table.values()]):.3f}, s r {spread(s_r):.3f}; correlation of s "
-                      f"with 1/r {corr}."]
+                      f"s {spread([s for s, _ in table.values()]):.3f}, s r {spread(s_r):.3f}; correlation of log s "
+                      f"with log(1/r) {fmt(log_correlation(table))}."]
     with open(path, "w") as f:
         f.write("\n".join(lines) + "\n")
 
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--presets", nargs="+", default=list(PRESETS), choices=tuple(train.PRESETS))
+    parser.add_argument("--rows", nargs="+", default=list(DEFAULT_ROWS), choices=tuple(ROWS),
+                        help="rows to train: " + "; ".join(f"{k} = preset {p}{', ' + n if n else ''}"
+                                                           for k, (p, _, n) in ROWS.items()))
     parser.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
     parser.add_argument("--num_epochs", type=int, default=None, help="default: the main job's")
     parser.add_argument("--workers", type=int, default=2, help="runs trained at once, one torch thread each")
-    parser.add_argument("--raw_b", action=argparse.BooleanOptionalAction, default=True,
-                        help="also train row b in COLMAP's raw units (--coarse_depth 0)")
     parser.add_argument("--log_dir", default=os.path.join(REPO, "runs", "learning"))
-    parser.add_argument("--results", default=RESULTS_FILE)
-    parser.add_argument("--plot", default=PLOT_FILE)
+    parser.add_argument("--results", default=RESULTS_FILE, help="Markdown table; the raw results go beside it "
+                                                                "(.json), the plots too (.png)")
     return parser.parse_args(argv)
+
+
+def cached_result(job):
+    """A job's result saved by an earlier invocation (run_job writes <log_dir>/<name>_seed<k>.json), or None."""
+    name, _, seed, log_dir, _ = job
+    return train.read_json(os.path.join(log_dir, f"{name}_seed{seed}.json"))
+
+
+def train_jobs(jobs, workers):
+    """Results of every job: cached ones read back, the others trained `workers` at a time (each saved when
+    done, so an interrupted benchmark resumes where it stopped)."""
+    results = [r for r in map(cached_result, jobs) if r is not None]
+    todo = [job for job in jobs if cached_result(job) is None]
+    todo.sort(key=lambda job: not train.PRESETS[job[1]].mpvit)  # the longest (MPViT) runs first
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        for result in pool.imap_unordered(run_job, todo):
+            train.write_json(os.path.join(todo[0][3], f"{result['preset']}_seed{result['seed']}.json"), result)
+            results.append(result)
+            print(f"{result['preset']} seed {result['seed']}: held-out AbsRel {result['metrics']['abs_rel']:.4f} "
+                  f"in {result['seconds']:.0f} s", flush=True)
+    return results
 
 
 def main(argv=None):
@@ -189,23 +319,21 @@ def main(argv=None):
     fields = {} if args.num_epochs is None else {"num_epochs": args.num_epochs}
     start = time.time()
     train.prepare_data(train.make_config(dict(log_dir=args.log_dir, **fields)), train.FULL)  # render, COLMAP: once
-    jobs = [(preset, preset, seed, args.log_dir, fields) for seed in args.seeds for preset in args.presets]
-    if args.raw_b:  # row b in COLMAP's own units: what the per-sequence normalisation (--coarse_depth) prevents
-        jobs += [(RAW_B, "b", seed, args.log_dir, {**fields, "coarse_depth": 0.0}) for seed in args.seeds]
-    jobs.sort(key=lambda job: not train.PRESETS[job[1]].isd)  # the longest (ISD) runs first
-    results = []
-    with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
-        for result in pool.imap_unordered(run_job, jobs):
-            results.append(result)
-            print(f"{result['preset']} seed {result['seed']}: held-out AbsRel {result['metrics']['abs_rel']:.4f} "
-                  f"in {result['seconds']:.0f} s", flush=True)
-    order = list(PRESETS) + [RAW_B]
-    results.sort(key=lambda r: (order.index(r["preset"]) if r["preset"] in order else len(order), r["seed"]))
+    jobs = [(name, ROWS[name][0], seed, args.log_dir, {**fields, **ROWS[name][1]})
+            for seed in args.seeds for name in args.rows]
+    results = train_jobs(jobs, args.workers)
+    results.sort(key=lambda r: (args.rows.index(r["preset"]), r["seed"]))
     scales = {f"{r['preset']} seed {r['seed']}": r["scales"] for r in results
               if "scales" in r and r["seed"] == args.seeds[0]}
     command = "python -m benchmarks.learning " + " ".join(sys.argv[1:] if argv is None else argv)
+    stem = os.path.splitext(args.results)[0]
     write_results(args.results, results, summary_rows(results), scales, command.strip(), time.time() - start)
-    plot_curves(results, results[0]["metrics"]["baselines"], args.plot)
+    train.write_json(stem + ".json", results)
+    plot_curves(results, results[0]["metrics"]["baselines"], stem + "_curves.png")
+    if scales:
+        plot_scales(scales, stem + "_scales.png")
+    if any("refined" in r.get("rotation", {}) for r in results):
+        plot_rotations(results, stem + "_rotations.png")
     with open(args.results) as f:
         print(f.read())
 
