@@ -8,6 +8,10 @@ Implements, from the paper (Zhao et al., "GasMono", ICCV 2023), Sec. 3.3:
   * Algorithm 1 and Eq. 7 -- iterative self-distillation: the per-pixel best disparity over
     scales and iterations, distilled with log(|d_best - d| + 1) (`isd_select`, `isd_loss`);
   * Eq. 8 -- the total loss (`total_loss`);
+and, for `train.py --recipe authors`, the variants of the authors' code (github:zxcqlf/GasMono at 8a4c1ed):
+the relative L1 of their trainer.py:397 (`photometric_error(relative=True)`), their weights of Eq. 8's two
+reconstructions (`total_loss(rec_t_weight=...)`) and the error their ISD labels start from
+(`AUTHORS_ISD_INIT_ERROR`); README "Where we differ" lists them all;
 and the standard depth metrics (Eigen et al. 2014, as Monodepth2 computes them) with
 per-image median scaling (`depth_metrics`, `evaluate_depth`, `scale_statistics`), and the one scorer of a
 test set built on them (`evaluate_depths`, which train.evaluate feeds with the network's predictions).
@@ -23,6 +27,9 @@ SSIM_C2 = 0.03 ** 2
 BETA = 0.2  # weight of L_rec^Optim_R, Eq. 8
 LAMBDA_SMOOTH = 0.001  # weight of L_smooth, Eq. 8 (Monodepth2's disparity_smoothness)
 MU_ISD = 0.1  # weight of L_ISD, Eq. 8
+REC_T_WEIGHT = 1.0  # weight of L_rec^Optim_t, Eq. 8 (the authors' code: 0.2, their --www, trainer.py:493)
+RELATIVE_L1_EPS = 0.01  # authors' trainer.py:397: their L1 term is |I - I~| / (I + 0.01)
+AUTHORS_ISD_INIT_ERROR = 10.0  # authors' trainer.py:437: the error a first ISD label must beat, scale 0's included
 NORM_EPS = 1e-7  # Monodepth2: guards the mean-normalisation of disparity
 DELTA_BASE = 1.25  # threshold of the delta < 1.25^k accuracies
 
@@ -39,9 +46,11 @@ def ssim(x, y):
     return num / den
 
 
-def photometric_error(pred, target, alpha=SSIM_WEIGHT):
-    """Eq. 4: F = alpha (1 - SSIM)/2 + (1 - alpha) |pred - target|, averaged over channels -> (B,1,H,W)."""
-    l1 = (pred - target).abs().mean(1, keepdim=True)  # (B,1,H,W)
+def photometric_error(pred, target, alpha=SSIM_WEIGHT, relative=False):
+    """Eq. 4: F = alpha (1 - SSIM)/2 + (1 - alpha) |pred - target|, averaged over channels -> (B,1,H,W).
+    relative: the authors' L1, |pred - target| / (target + RELATIVE_L1_EPS) per channel (trainer.py:397)."""
+    diff = (pred - target).abs()  # (B,C,H,W)
+    l1 = (diff / (target + RELATIVE_L1_EPS) if relative else diff).mean(1, keepdim=True)  # (B,1,H,W)
     dssim = ((1 - ssim(pred, target)) / 2).clamp(0, 1).mean(1, keepdim=True)  # (B,1,H,W)
     return alpha * dssim + (1 - alpha) * l1
 
@@ -92,9 +101,10 @@ def isd_loss(disp, disp_best):
     return torch.log1p((disp_best.detach() - disp).abs()).mean()
 
 
-def total_loss(rec_t, rec_r, smooth, isd, beta=BETA, lam=LAMBDA_SMOOTH, mu=MU_ISD):
-    """Eq. 8: L = L_rec^Optim_t + beta L_rec^Optim_R + lambda L_smooth + mu L_ISD (terms already scale-averaged)."""
-    return rec_t + beta * rec_r + lam * smooth + mu * isd
+def total_loss(rec_t, rec_r, smooth, isd, beta=BETA, lam=LAMBDA_SMOOTH, mu=MU_ISD, rec_t_weight=REC_T_WEIGHT):
+    """Eq. 8: L = L_rec^Optim_t + beta L_rec^Optim_R + lambda L_smooth + mu L_ISD (terms already scale-averaged).
+    rec_t_weight multiplies L_rec^Optim_t: 1 in Eq. 8; the authors' code gives it 0.2 and Optim_R's 1."""
+    return rec_t_weight * rec_t + beta * rec_r + lam * smooth + mu * isd
 
 
 def depth_metrics(gt, pred):

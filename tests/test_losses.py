@@ -50,6 +50,17 @@ def test_photometric_error_is_eq4():
                                                                                       dtype=torch.float64))
 
 
+def test_relative_l1_divides_by_the_target_plus_eps():
+    """The authors' trainer.py:397: |target - pred| / (target + 0.01) per channel, then the channel mean."""
+    assert losses.RELATIVE_L1_EPS == 0.01
+    target = torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64).view(1, 3, 1, 1).expand(1, 3, 4, 4)
+    pred = target + 0.1
+    expected_l1 = (0.1 / 0.01 + 0.1 / 0.51 + 0.1 / 1.01) / 3
+    dssim = ((1 - losses.ssim(pred, target)) / 2).clamp(0, 1).mean(1, keepdim=True)
+    torch.testing.assert_close(losses.photometric_error(pred, target, relative=True), 0.85 * dssim + 0.15 * expected_l1)
+    torch.testing.assert_close(losses.photometric_error(pred, target), 0.85 * dssim + 0.15 * 0.1)
+
+
 def test_min_reprojection_picks_smaller_error_per_pixel():
     reproj = torch.tensor([[[[0.3, 0.1]], [[0.2, 0.4]]]])  # (1,2,1,2): two sources
     err, mask = losses.min_reprojection(reproj)
@@ -123,6 +134,10 @@ def test_total_loss_weights_are_eq8():
     assert (losses.BETA, losses.LAMBDA_SMOOTH, losses.MU_ISD) == (0.2, 0.001, 0.1)
     value = losses.total_loss(torch.tensor(1.0), torch.tensor(2.0), torch.tensor(3.0), torch.tensor(4.0))
     assert value.item() == pytest.approx(1 + 0.2 * 2 + 0.001 * 3 + 0.1 * 4)
+    # the authors' code: the Optim_t reconstruction 0.2 (--www), Optim_R's 1
+    authors = losses.total_loss(torch.tensor(1.0), torch.tensor(2.0), torch.tensor(3.0), torch.tensor(4.0), beta=1.0,
+                                rec_t_weight=0.2)
+    assert authors.item() == pytest.approx(0.2 * 1 + 2 + 0.001 * 3 + 0.1 * 4)
 
 
 def test_metrics_of_perfect_prediction():
