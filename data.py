@@ -11,7 +11,8 @@ Implements, for the paper (Zhao et al., "GasMono", ICCV 2023):
   * the training sample of Sec. 3.1 and Sec. 4.1 -- target frame 0 with neighbours -1 and +1,
     K at the network resolution, relative poses E_{t->s} = E_s E_t^-1 (Sec. 3.1) from ground truth
     and from COLMAP coarse poses (`MonoDataset`), split files (`read_split`);
-  * Monodepth2's colour augmentation, which GasMono's training code inherits;
+  * Monodepth2's colour augmentation, which GasMono's training code inherits, with its hue jitter and the
+    authors' per-frame draws as options (`color_jitter`), and the un-augmented frames for the losses;
   * the real datasets of Sec. 4.1 -- NYUv2 raw training sequences (the authors' normalised intrinsics),
     NYUv2's 654 labelled test images, 7-Scenes (test: the first of every 10 frames of the test sequences)
     and ScanNet (zero-shot test) -- and their evaluation protocols as named data (`EVAL_PROTOCOLS`;
@@ -126,10 +127,11 @@ SIDE = "l"  # the monocular split-file side column (Monodepth2 format)
 LOW_TEXTURE_GRADIENT = 0.01  # low texture: mean |grad I| (intensity in [0,1] per pixel) below this
 LOW_TEXTURE_WINDOW = 7  # ... over a 7x7 window
 SOBEL_NORM = 8.0  # a 3x3 Sobel response of a unit ramp
-# --- colour augmentation (Monodepth2: ColorJitter(0.2, 0.2, 0.2, 0.1) on half of the samples; hue left out) ---
+# --- colour augmentation (Monodepth2: ColorJitter(0.2, 0.2, 0.2, 0.1) on half of the samples; hue optional) ---
 BRIGHTNESS_JITTER = 0.2
 CONTRAST_JITTER = 0.2
 SATURATION_JITTER = 0.2
+HUE_JITTER = 0.1  # a hue shift of up to 0.1 of the colour circle (with `hue`)
 AUGMENT_PROBABILITY = 0.5
 LUMA_WEIGHTS = (0.299, 0.587, 0.114)  # ITU-R 601 grey, as torchvision
 
@@ -697,20 +699,42 @@ def read_depth_png(path):
     return depth.astype(np.float32) / DEPTH_PNG_SCALE
 
 
-def color_jitter(images, generator=None):
-    """Monodepth2 colour augmentation, the same for all frames (brightness constancy across frames holds):
-    x <- b x; x <- c (x - mean grey of the target) + mean; x <- s (x - grey) + grey; clamp. (F,3,H,W)."""
-    draws = torch.rand(4, generator=generator)  # always 4 draws: reproducible streams
+def color_jitter(images, generator=None, hue=False, per_frame=False):
+    """Monodepth2 colour augmentation of half of the samples: x <- b x; x <- c (x - mean grey) + mean;
+    x <- s (x - grey) + grey, each clamped to [0,1]; with `hue`, the hue then shifted by h (`shift_hue`). (F,3,H,W).
+    By default one draw of the factors serves all frames, around the target's mean grey (brightness constancy
+    across frames holds); `per_frame` draws them for each frame, around its own mean grey (the authors'
+    albumentations chain is drawn per frame, mono_dataset.py:204)."""
+    spreads = torch.tensor([BRIGHTNESS_JITTER, CONTRAST_JITTER, SATURATION_JITTER] + ([HUE_JITTER] if hue else []))
+    rows = len(images) if per_frame else 1
+    draws = torch.rand(1 + rows * len(spreads), generator=generator)  # the same count every call: reproducible streams
     if draws[0] >= AUGMENT_PROBABILITY:
         return images
-    jitter = torch.tensor([BRIGHTNESS_JITTER, CONTRAST_JITTER, SATURATION_JITTER])
-    b, c, s = (1 + (2 * draws[1:] - 1) * jitter).tolist()
+    offsets = ((2 * draws[1:] - 1).view(rows, -1) * spreads).view(rows, -1, 1, 1, 1)  # (rows,P,1,1,1)
+    b, c, s = 1 + offsets[:, 0], 1 + offsets[:, 1], 1 + offsets[:, 2]  # (rows,1,1,1) each
     luma = torch.tensor(LUMA_WEIGHTS).view(1, 3, 1, 1)
     x = (images * b).clamp(0, 1)  # (F,3,H,W)
-    mean = (x[:1] * luma).sum(1).mean()  # target frame's mean grey, shared by all frames
+    if per_frame:
+        mean = (x * luma).sum(1).mean((1, 2)).view(-1, 1, 1, 1)  # (F,1,1,1) each frame's mean grey
+    else:
+        mean = (x[:1] * luma).sum(1).mean()  # () the target frame's mean grey, shared by all frames
     x = ((x - mean) * c + mean).clamp(0, 1)  # (F,3,H,W)
     grey = (x * luma).sum(1, keepdim=True)  # (F,1,H,W)
-    return ((x - grey) * s + grey).clamp(0, 1)
+    x = ((x - grey) * s + grey).clamp(0, 1)  # (F,3,H,W)
+    return shift_hue(x, offsets[:, 3]) if hue else x
+
+
+def shift_hue(rgb, shift):
+    """torchvision's adjust_hue: to HSV, hue + shift (a fraction of the colour circle, mod 1), back to RGB.
+    rgb (F,3,H,W) in [0,1], shift broadcastable to (F,1,H,W)."""
+    value = rgb.max(1, keepdim=True)[0]  # (F,1,H,W)
+    chroma = value - rgb.min(1, keepdim=True)[0]  # (F,1,H,W)
+    saturation = chroma / torch.where(value > 0, value, 1.0)  # (F,1,H,W)
+    r, g, b = ((value - rgb) / torch.where(chroma > 0, chroma, 1.0)).split(1, 1)  # (F,1,H,W) each
+    sector = torch.where(value == rgb[:, :1], b - g, torch.where(value == rgb[:, 1:2], 2 + r - b, 4 + g - r))
+    hue = torch.where(chroma > 0, sector / 6 % 1, 0.0) + shift  # (F,1,H,W)
+    k = (torch.tensor([5.0, 3.0, 1.0]).view(1, 3, 1, 1) + 6 * hue) % 6  # (F,3,H,W)
+    return value - value * saturation * torch.minimum(k, 4 - k).clamp(0, 1)
 
 
 class MonoDataset(torch.utils.data.Dataset):
@@ -720,16 +744,20 @@ class MonoDataset(torch.utils.data.Dataset):
     `intrinsics_fn(scene_dir, (H0, W0)) -> K (3,3)` in stored pixels is the per-dataset hook.
     `aug_generator`: torch.Generator for the colour augmentation; None uses torch's global RNG, which
     DataLoader workers seed per worker and epoch (a shared generator would repeat across workers).
+    `aug_hue`, `aug_per_frame`: `color_jitter`'s hue and per-frame draws. `keep_raw`: training samples also
+    hold "raw_images", the frames before augmentation, for losses computed on them (Monodepth2, the authors).
     """
 
     def __init__(self, root, split_lines, height, width, frame_ids=(0, -1, 1), coarse_pose_dir=None,
-                 is_train=False, intrinsics_fn=scene_K_from_txt, aug_generator=None):
+                 is_train=False, intrinsics_fn=scene_K_from_txt, aug_generator=None, aug_hue=False,
+                 aug_per_frame=False, keep_raw=False):
         if frame_ids[0] != 0:
             raise ValueError(f"frame_ids must start with the target frame 0, got {frame_ids}")
         self.root, self.lines, self.height, self.width = Path(root), list(split_lines), height, width
         self.frame_ids, self.is_train, self.intrinsics_fn = tuple(frame_ids), is_train, intrinsics_fn
         self.coarse_pose_dir = None if coarse_pose_dir is None else Path(coarse_pose_dir)
-        self.aug_generator = aug_generator
+        self.aug_generator, self.aug_hue, self.aug_per_frame = aug_generator, aug_hue, aug_per_frame
+        self.keep_raw = keep_raw
         scenes = sorted({scene for scene, _, _ in self.lines})
         self.gt_poses = {s: self._optional_poses(self.root / s / "poses_gt.txt") for s in scenes}
         self.coarse_poses = {} if self.coarse_pose_dir is None else {
@@ -775,12 +803,13 @@ class MonoDataset(torch.utils.data.Dataset):
         h0, w0 = frames[0].shape[:2]
         resized = np.stack([cv2.resize(f, (self.width, self.height), interpolation=cv2.INTER_AREA)
                             for f in frames])  # (F,H,W,3)
-        images = torch.from_numpy(resized).permute(0, 3, 1, 2).float() / 255  # (F,3,H,W)
-        if self.is_train:
-            images = color_jitter(images, self.aug_generator)
+        raw = torch.from_numpy(resized).permute(0, 3, 1, 2).float() / 255  # (F,3,H,W)
+        images = color_jitter(raw, self.aug_generator, self.aug_hue, self.aug_per_frame) if self.is_train else raw
         K = self.intrinsics(scene, (h0, w0))
         sample = {"images": images, "K": torch.from_numpy(K).float(),
                   "inv_K": torch.from_numpy(np.linalg.inv(K)).float(), "scene": scene, "frame": frame}
+        if self.is_train and self.keep_raw:
+            sample["raw_images"] = raw
         if self.gt_poses[scene] is not None:
             sample["T_gt"] = self._relative_poses(self.gt_poses[scene], frame)
         if self.coarse_pose_dir is not None:

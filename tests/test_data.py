@@ -1,5 +1,7 @@
 """Tests of data.py: the synthetic renderer (determinism, room sizes, handheld motion, GT depth and pose
 that explain the images through Eq. 1), the on-disk layout and MonoDataset, and clear errors."""
+import colorsys
+
 import cv2
 import numpy as np
 import pytest
@@ -213,6 +215,66 @@ def test_colour_augmentation_is_shared_by_all_frames(dataset):
     jittered = [data.color_jitter(frames, torch.Generator().manual_seed(seed)) for seed in range(6)]
     jittered = next(j for j in jittered if not torch.equal(j, frames))
     assert torch.equal(jittered[0], jittered[1]) and torch.equal(jittered[0], jittered[2])
+
+
+def test_hue_shift_matches_colorsys():
+    """Reference: Python's colorsys, pixel by pixel (torchvision's adjust_hue does the same HSV round trip)."""
+    gen = torch.Generator().manual_seed(0)
+    rgb = torch.rand(2, 3, 3, 4, generator=gen, dtype=torch.float64)
+    rgb[0, :, 0, 0] = 0.5  # grey: no hue
+    rgb[0, :, 0, 1] = torch.tensor([0.9, 0.9, 0.2])  # a tie of the maximum
+    shift = torch.tensor([0.07, -0.1], dtype=torch.float64).view(2, 1, 1, 1)
+    expected = torch.zeros_like(rgb)
+    for f, i, j in np.ndindex(2, 3, 4):
+        h, s, v = colorsys.rgb_to_hsv(*rgb[f, :, i, j].tolist())
+        expected[f, :, i, j] = torch.tensor(colorsys.hsv_to_rgb((h + shift[f].item()) % 1, s, v))
+    torch.testing.assert_close(data.shift_hue(rgb, shift), expected)
+
+
+def per_frame_reference(frames, seed):
+    """color_jitter(per_frame=True) written out: the coin, then (b, c, s) of each frame, its own mean grey."""
+    draws = torch.rand(1 + 3 * len(frames), generator=torch.Generator().manual_seed(seed))
+    if draws[0] >= data.AUGMENT_PROBABILITY:
+        return frames
+    luma = torch.tensor(data.LUMA_WEIGHTS).view(3, 1, 1)
+    out = []
+    for k, x in enumerate(frames):
+        b, c, s = (1 + (2 * draws[1 + 3 * k:4 + 3 * k] - 1) * 0.2).tolist()
+        x = (x * b).clamp(0, 1)
+        mean = (x * luma).sum(0).mean()
+        x = ((x - mean) * c + mean).clamp(0, 1)
+        grey = (x * luma).sum(0, keepdim=True)
+        out.append(((x - grey) * s + grey).clamp(0, 1))
+    return torch.stack(out)
+
+
+def test_per_frame_jitter_draws_each_frame_and_hue_stays_in_range(dataset):
+    root, splits = dataset
+    plain = data.MonoDataset(root, splits["train"], H, W)[0]["images"]
+    frames = plain[:1].repeat(3, 1, 1, 1)
+    for seed in range(6):
+        jittered = data.color_jitter(frames, torch.Generator().manual_seed(seed), per_frame=True)
+        torch.testing.assert_close(jittered, per_frame_reference(frames, seed))
+    jittered = next(j for j in (data.color_jitter(frames, torch.Generator().manual_seed(seed), per_frame=True)
+                                for seed in range(6)) if not torch.equal(j, frames))
+    assert not torch.equal(jittered[0], jittered[1])  # each frame its own draw
+    for seed in range(6):
+        hued = data.color_jitter(plain, torch.Generator().manual_seed(seed), hue=True, per_frame=True)
+        assert hued.min() >= 0 and hued.max() <= 1 + 1e-6
+
+
+def test_keep_raw_returns_the_frames_before_augmentation(dataset):
+    root, splits = dataset
+    plain = data.MonoDataset(root, splits["train"], H, W)[0]["images"]
+    for seed in range(6):
+        sample = data.MonoDataset(root, splits["train"], H, W, is_train=True, keep_raw=True,
+                                  aug_generator=torch.Generator().manual_seed(seed))[0]
+        assert torch.equal(sample["raw_images"], plain)
+        changed = not torch.equal(sample["images"], plain)
+        if changed:
+            break
+    assert changed
+    assert "raw_images" not in data.MonoDataset(root, splits["train"], H, W, is_train=True)[0]
 
 
 def test_stats_and_cli(dataset, tmp_path, capsys):
