@@ -11,6 +11,9 @@ Implements, from the paper:
     total loss, averaged over scales (`compute_losses`, `scale_terms`);
   * Sec. 4.1 -- the training settings (`Config` defaults) and Table 1 -- every ablation row as a preset
     of switches over one code path (`PRESETS`);
+  * `--recipe authors` -- the loss and settings of the authors' code (github:zxcqlf/GasMono at 8a4c1ed) where
+    it departs from the paper's text (`AUTHORS_RECIPE`, `authors_terms`, `optimizer_groups`; README "Where we
+    differ");
 with the Monodepth2 conventions around them: checkpoint folders, evaluation with per-image median scaling,
 prediction to 16-bit PNG, and DistributedDataParallel under `torchrun`.
 
@@ -165,6 +168,9 @@ def presets_help():
 # Configuration and command line
 # ---------------------------------------------------------------------------
 
+RECIPES = ("paper", "authors")  # --recipe: the loss of the paper's text, or of the authors' code
+
+
 def option(default, help, **argparse_kwargs):
     """A Config field whose metadata generates its command-line flag."""
     return dataclasses.field(default=default, metadata={"help": help, **argparse_kwargs})
@@ -181,6 +187,10 @@ class Config:
     height: int = option(256, "input height, a multiple of 32 (Sec. 4.1: 320x256)")
     width: int = option(320, "input width, a multiple of 32")
     frame_ids: tuple = option((0, -1, 1), "frames: the target 0 first, then the sources", type=int, nargs="+")
+    aug_hue: bool = option(False, "colour augmentation with Monodepth2's hue jitter (+-0.1)")
+    aug_per_frame: bool = option(False, "colour jitter drawn for each frame, not once for all (as the authors' chain)")
+    unaugmented_loss: bool = option(False, "losses on the un-augmented frames, the networks on the jittered ones "
+                                           "(Monodepth2 and the authors' code)")
     scales: tuple = option((0, 1, 2, 3), "decoder scales in the loss", type=int, nargs="+")
     min_depth: float = option(0.1, "minimum depth in metres (indoor)")
     max_depth: float = option(10.0, "maximum depth in metres (indoor)")
@@ -201,6 +211,12 @@ class Config:
     lr_gamma: float = option(0.9, "learning rate multiplied by this after every epoch (authors' ExponentialLR)")
     num_epochs: int = option(40, "epochs (Sec. 4.1: 40 on NYUv2)")
     max_steps: int = option(0, "stop after this many batches, ending that epoch early (0: no limit)")
+    recipe: str = option("paper", "loss of the paper's text or of the authors' code; authors also changes the "
+                                  "defaults listed at the end (README: Where we differ)", choices=RECIPES)
+    depth_encoder_lr: float = option(None, "AdamW learning rate of the depth encoder, in a group of its own "
+                                           "(authors: 5e-5); default: --learning_rate", type=float)
+    rec_t_weight: float = option(losses.REC_T_WEIGHT, "weight of the Optim_t reconstruction when Optim_R follows "
+                                                      "(Eq. 8: 1; authors' --www: 0.2)")
     beta: float = option(losses.BETA, "beta of Eq. 8: weight of the Optim_R reconstruction")
     disparity_smoothness: float = option(losses.LAMBDA_SMOOTH, "lambda of Eq. 8: smoothness weight")
     isd_weight: float = option(losses.MU_ISD, "mu of Eq. 8: ISD weight")
@@ -274,6 +290,19 @@ MODEL_FIELDS = ("preset", "depth_net", "mpvit", "height", "width", "min_depth", 
                 "scales")  # from a weights folder's config.json (evaluation, prediction), checked by --resume
 
 
+AUTHORS_RECIPE = dict(  # --recipe authors: their run.sh and trainer.py at 8a4c1ed (the flags given still win)
+    rec_t_weight=0.2,  # run.sh --www 0.2 on the Optim_t reconstruction (trainer.py:493)
+    beta=1.0,  # the Optim_R reconstruction unweighted (trainer.py:506)
+    disparity_smoothness=1e-4,  # run.sh
+    isd_weight=0.2,  # run.sh --wpp 0.2
+    isd_start_epoch=10,  # trainer.py:220-223: one iteration per batch before epoch 10
+    isd_ramp_epochs=20,  # trainer.py:520-523: mu * epoch / 20 before epoch 20
+    learning_rate=1e-4,  # trainer.py:104: every network but the depth encoder
+    depth_encoder_lr=5e-5,  # run.sh --learning_rate 5e-5: the depth encoder's group (trainer.py:107-110)
+)
+RECIPE_OVERRIDES = {"paper": {}, "authors": AUTHORS_RECIPE}
+
+
 class ConfigError(ValueError):
     """A bad setting or missing input; its message names the fix."""
 
@@ -297,15 +326,18 @@ def build_parser():
 def overrides_help():
     lines = [f"  --data {name}: " + (", ".join(f"{k}={v}" for k, v in values.items()) or "the defaults above")
              for name, values in DATASET_OVERRIDES.items()]
-    return "per-dataset defaults (applied to flags not given):\n" + "\n".join(lines)
+    recipe = ", ".join(f"{k}={v}" for k, v in AUTHORS_RECIPE.items())
+    return ("per-dataset defaults (applied to flags not given):\n" + "\n".join(lines)
+            + f"\n--recipe authors (applied to flags not given, over the per-dataset defaults):\n  {recipe}")
 
 
 def make_config(given=None, weights_config=None):
     """Resolve a Config: explicit values > a weights folder's config.json (model fields) >
-    DATASET_OVERRIDES[data] > Config defaults; then fill derived fields and validate."""
+    RECIPE_OVERRIDES[recipe] > DATASET_OVERRIDES[data] > Config defaults; then fill derived fields and validate."""
     given = dict(given or {})
     check_weights_network(given, weights_config or {})
     values = dict(DATASET_OVERRIDES[given.get("data", Config.data)])
+    values.update(RECIPE_OVERRIDES[given.get("recipe", Config.recipe)])
     values.update({k: v for k, v in (weights_config or {}).items() if k in MODEL_FIELDS})
     values.update(given)
     for key in ("frame_ids", "scales"):
@@ -343,8 +375,10 @@ def validate(cfg):
         raise ConfigError(f"--frame_ids {cfg.frame_ids}: give the target 0 first, then distinct sources, e.g. 0 -1 1")
     if not cfg.scales or not set(cfg.scales) <= set(range(NUM_SCALES)):
         raise ConfigError(f"--scales {cfg.scales}: choose among 0 1 2 3")
-    if not (math.isfinite(cfg.learning_rate) and cfg.learning_rate > 0):
-        raise ConfigError(f"--learning_rate {cfg.learning_rate}: give a positive finite number, e.g. 1e-4")
+    for name in ("learning_rate", "depth_encoder_lr"):
+        rate = getattr(cfg, name)
+        if rate is not None and not (math.isfinite(rate) and rate > 0):
+            raise ConfigError(f"--{name} {rate}: give a positive finite number, e.g. 1e-4")
     if not 0 < cfg.lr_gamma <= 1:
         raise ConfigError(f"--lr_gamma {cfg.lr_gamma}: give a factor in (0, 1], e.g. 0.9 (1: constant)")
     if not 0 < cfg.min_depth < cfg.max_depth:
@@ -532,11 +566,22 @@ def build_run(cfg, preset, device, world):
     device_ids = [device] if device.type == "cuda" else None
     called = {k: DistributedDataParallel(net, device_ids=device_ids) for k, net in nets.items()} if world > 1 \
         else nets
-    params = [p for net in nets.values() for p in net.parameters()]
+    params = optimizer_groups(nets, cfg)
     # fused: one kernel over all parameters; unfused, AdamW took 20% of a CPU training step of preset o (profiled)
     optimizer = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, fused=True)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=cfg.lr_gamma)
     return Run(nets, called, optimizer, scheduler, scaler=grad_scaler(cfg, device))
+
+
+def optimizer_groups(nets, cfg):
+    """AdamW parameter groups (dicts): every network at --learning_rate; with --depth_encoder_lr the depth
+    encoder in a group of its own at that rate (the authors' trainer.py:102-113: MPViT 5e-5, the rest 1e-4)."""
+    if cfg.depth_encoder_lr is None:
+        return [{"params": [p for net in nets.values() for p in net.parameters()], "lr": cfg.learning_rate}]
+    encoder = {id(p) for p in nets["depth"].encoder.parameters()}
+    rest = [p for net in nets.values() for p in net.parameters() if id(p) not in encoder]
+    return [{"params": rest, "lr": cfg.learning_rate},
+            {"params": list(nets["depth"].encoder.parameters()), "lr": cfg.depth_encoder_lr}]
 
 
 def resume_run(run, run_dir, cfg):
@@ -760,6 +805,13 @@ def seed_everything(seed):
 # One training step (README "The method, and where each part lives")
 # ---------------------------------------------------------------------------
 
+class Frames(NamedTuple):
+    """Target and source frames, sources stacked source-major: row k*B + b is source k of item b."""
+    target: torch.Tensor  # (B,3,H,W) I_t
+    target_rep: torch.Tensor  # (S*B,3,H,W) I_t repeated for every source
+    source: torch.Tensor  # (S*B,3,H,W) I_s
+
+
 class Pairs(NamedTuple):
     """A batch as (target, source) pairs, sources stacked source-major: row k*B + b is source k of item b."""
     target: torch.Tensor  # (B,3,H,W) I_t
@@ -769,6 +821,13 @@ class Pairs(NamedTuple):
     inv_K: torch.Tensor  # (S*B,4,4)
     T_cp: torch.Tensor  # (S*B,4,4) coarse T_{t->s}, or None
     identity: torch.Tensor  # (B,S,H,W) F(I_s, I_t) of the unwarped sources (auto-mask)
+    raw: Frames = None  # the un-augmented frames the losses compare (--unaugmented_loss); None: the ones above
+
+
+def loss_frames(pairs):
+    """The frames that every loss compares and every warp samples: un-augmented under --unaugmented_loss
+    (Monodepth2, the authors), else the networks' inputs."""
+    return pairs.raw if pairs.raw is not None else Frames(pairs.target, pairs.target_rep, pairs.source)
 
 
 def per_source(err, num_sources):
@@ -776,17 +835,25 @@ def per_source(err, num_sources):
     return err.reshape(num_sources, -1, *err.shape[-2:]).transpose(0, 1)
 
 
-def make_pairs(batch, device):
-    """Move a MonoDataset batch to `device` and arrange it as (target, source) pairs."""
-    images = batch["images"].to(device)  # (B,F,3,H,W)
-    num_sources = images.shape[1] - 1
+def as_frames(images):
+    """(B,F,3,H,W) frames of a batch, the target first -> Frames."""
     target = images[:, 0]  # (B,3,H,W)
     source = images[:, 1:].transpose(0, 1).reshape(-1, *images.shape[2:])  # (S*B,3,H,W)
-    target_rep = target.repeat(num_sources, 1, 1, 1)  # (S*B,3,H,W)
+    return Frames(target, target.repeat(images.shape[1] - 1, 1, 1, 1), source)
+
+
+def make_pairs(batch, device, relative_l1=False):
+    """Move a MonoDataset batch to `device` and arrange it as (target, source) pairs; with "raw_images"
+    (--unaugmented_loss) the losses compare those. relative_l1: the identity errors of the authors' code."""
+    frames = as_frames(batch["images"].to(device))
+    raw = as_frames(batch["raw_images"].to(device)) if "raw_images" in batch else None
+    compared = raw if raw is not None else frames
+    num_sources = batch["images"].shape[1] - 1
     T_cp = batch["T_cp"].to(device).transpose(0, 1).reshape(-1, 4, 4) if "T_cp" in batch else None  # (S*B,4,4)
-    identity = per_source(losses.photometric_error(source, target_rep), num_sources)  # (B,S,H,W)
-    return Pairs(target, target_rep, source, batch["K"].to(device).repeat(num_sources, 1, 1),
-                 batch["inv_K"].to(device).repeat(num_sources, 1, 1), T_cp, identity)
+    identity = per_source(losses.photometric_error(compared.source, compared.target_rep, relative=relative_l1),
+                          num_sources)  # (B,S,H,W)
+    return Pairs(*frames, batch["K"].to(device).repeat(num_sources, 1, 1),
+                 batch["inv_K"].to(device).repeat(num_sources, 1, 1), T_cp, identity, raw)
 
 
 def estimate_pose(nets, preset, pairs):
@@ -829,13 +896,30 @@ def full_resolution(disp, size):
 COMPILED_PHOTOMETRIC_ERROR = torch.compile(losses.photometric_error, dynamic=False)  # compiles at its first call
 
 
-def reprojection_errors(pairs, depth, T, cfg):
-    """Eq. 1 then Eq. 4: F(warp(I_s, D_t, T_{t->s}), I_t) for every source. depth (B,1,H,W) -> (B,S,H,W).
+def uses_relative_l1(cfg):
+    """--recipe authors: Eq. 4's L1 term relative to the target, as the authors' trainer.py:397."""
+    return cfg.recipe == "authors"
+
+
+def warp_sources(pairs, depth, T, source=None):
+    """Eq. 1 for every source: warp(I_s, D_t, T_{t->s}) -> (S*B,3,H,W). depth (B,1,H,W); `source` (S*B,3,H,W)
+    replaces the loss frames' sources (the authors' Optim_R samples I~_t again)."""
+    source = loss_frames(pairs).source if source is None else source
+    depth = depth.repeat(source.shape[0] // depth.shape[0], 1, 1, 1)  # (S*B,1,H,W)
+    return poses.warp(source, depth, T, pairs.K, pairs.inv_K)
+
+
+def photometric_errors(pairs, warped, cfg):
+    """Eq. 4 of every warped source against the target: (S*B,3,H,W) -> (B,S,H,W).
     --compile_loss: Eq. 4 by COMPILED_PHOTOMETRIC_ERROR."""
-    num_sources = pairs.source.shape[0] // depth.shape[0]
-    warped = poses.warp(pairs.source, depth.repeat(num_sources, 1, 1, 1), T, pairs.K, pairs.inv_K)  # (S*B,3,H,W)
     photometric_error = COMPILED_PHOTOMETRIC_ERROR if cfg.compile_loss else losses.photometric_error
-    return per_source(photometric_error(warped, pairs.target_rep), num_sources)
+    err = photometric_error(warped, loss_frames(pairs).target_rep, relative=uses_relative_l1(cfg))  # (S*B,1,H,W)
+    return per_source(err, warped.shape[0] // pairs.target.shape[0])
+
+
+def reprojection_errors(pairs, depth, T, cfg, source=None):
+    """Eq. 1 then Eq. 4: F(warp(I_s, D_t, T_{t->s}), I_t) for every source. depth (B,1,H,W) -> (B,S,H,W)."""
+    return photometric_errors(pairs, warp_sources(pairs, depth, T, source), cfg)
 
 
 class Outputs(NamedTuple):
@@ -854,18 +938,17 @@ def forward(nets, preset, pairs, cfg):
     T, mean_scale = estimate_pose(nets, preset, pairs)  # (S*B,4,4)
     T_R = None
     if preset.optim_R:
-        depth = to_depth(full[0], cfg).repeat(pairs.source.shape[0] // full[0].shape[0], 1, 1, 1)  # (S*B,1,H,W)
-        warped = poses.warp(pairs.source, depth, T, pairs.K, pairs.inv_K)  # (S*B,3,H,W) I~_t with T*
+        warped = warp_sources(pairs, to_depth(full[0], cfg), T)  # (S*B,3,H,W) I~_t with T*
         T_R = residual_pose(nets["pose"], warped, pairs.target_rep, T)  # (S*B,4,4)
     return Outputs(native, full, T, T_R, mean_scale)
 
 
 class ScaleTerms(NamedTuple):
-    """The loss terms of one decoder scale (`scale_terms`)."""
+    """The loss terms of one decoder scale (`scale_terms`, `authors_terms`)."""
     rec_t: torch.Tensor  # () L_rec with T (Eq. 5), auto-masked
     rec_r: torch.Tensor  # () L_rec with T_r (x) T* (Optim_R), 0 without it
     smooth: torch.Tensor  # () L_smooth (Eq. 6) weighted 1/2^s
-    isd_error: torch.Tensor  # (B,1,H,W) per-pixel minimum over sources of the Optim_t error (Algorithm 1)
+    isd_error: torch.Tensor  # (B,1,H,W) per-pixel error that picks the ISD label (Algorithm 1)
     automask: torch.Tensor  # () share of pixels where a warped source beats the identity
 
 
@@ -878,26 +961,69 @@ def scale_terms(pairs, disp_native, disp_full, T, T_R, cfg, scale):
     rec_t, mask = losses.min_reprojection(err_t, pairs.identity)  # (B,1,H,W) x2
     rec_r = losses.min_reprojection(reprojection_errors(pairs, depth, T_R, cfg), pairs.identity)[0].mean() \
         if T_R is not None else rec_t.new_zeros(())
-    image = F.interpolate(pairs.target, disp_native.shape[-2:], mode="area")  # (B,3,h_s,w_s)
+    image = F.interpolate(loss_frames(pairs).target, disp_native.shape[-2:], mode="area")  # (B,3,h_s,w_s)
     smooth = losses.smoothness(disp_native, image) / 2 ** scale
     return ScaleTerms(rec_t.mean(), rec_r, smooth, err_t.min(1, keepdim=True)[0], mask.mean())
 
 
+def authors_optim_t(pairs, outputs, cfg):
+    """The authors' Optim_t term (trainer.py:272-302, 462-464, 489-493): I~_t warped once, with scale 0's depth
+    and T*, auto-masked, the same at every scale. Returns I~_t (S*B,3,H,W) and its L_rec ()."""
+    warped = warp_sources(pairs, to_depth(outputs.full[0], cfg), outputs.T)  # (S*B,3,H,W)
+    return warped, losses.min_reprojection(photometric_errors(pairs, warped, cfg), pairs.identity)[0].mean()
+
+
+def authors_scale(pairs, disp_full, T, cfg, scale, source=None):
+    """The reconstruction the authors' code optimises at weight 1 at one scale (trainer.py:442-512): the
+    sources, or `source` (I~_t under Optim_R, trainer.py:383-389), warped with T, auto-masked; and smoothness
+    of the full-size disparity against the full-size image (trainer.py:508-512). Returns the (B,1,H,W) error
+    map, which also picks the ISD label (trainer.py:502), L_smooth / 2^s and the auto-mask's share."""
+    err, mask = losses.min_reprojection(reprojection_errors(pairs, to_depth(disp_full, cfg), T, cfg, source),
+                                        pairs.identity)  # (B,1,H,W) x2
+    smooth = losses.smoothness(disp_full, loss_frames(pairs).target) / 2 ** scale
+    return err, smooth, mask.mean()
+
+
+def authors_terms(outputs, pairs, cfg, preset):
+    """ScaleTerms of every scale as the authors' code computes them (--recipe authors). Under Optim_R their
+    Optim_R warps I~_t a second time, with T_r alone ((T_r T*) T*^-1), and their Optim_t term is scale 0's at
+    every scale; without Optim_R (their code without --use_posegt) the one reconstruction warps the sources."""
+    source, T, rec_t = None, outputs.T, None
+    if preset.optim_R:
+        source, rec_t = authors_optim_t(pairs, outputs, cfg)
+        T = poses.compose(outputs.T_R, poses.invert_pose(outputs.T))  # (S*B,4,4) T_r
+    per_scale = []
+    for s in cfg.scales:
+        err, smooth, automask = authors_scale(pairs, outputs.full[s], T, cfg, s, source)
+        rec = err.mean()
+        per_scale.append(ScaleTerms(rec_t, rec, smooth, err, automask) if preset.optim_R else
+                         ScaleTerms(rec, rec.new_zeros(()), smooth, err, automask))
+    return per_scale
+
+
+def isd_start(disps, cfg):
+    """The (disp_best, error_min) an ISD label starts from: None (Algorithm 1: scale 0's own error), or under
+    --recipe authors scale 0's disparity at AUTHORS_ISD_INIT_ERROR (trainer.py:435-437)."""
+    return (disps[0], torch.full_like(disps[0], losses.AUTHORS_ISD_INIT_ERROR)) if cfg.recipe == "authors" else None
+
+
 def compute_losses(outputs, pairs, cfg, preset, best=None, isd_weight=1.0):
-    """Eq. 8 on scale-averaged terms. Returns the loss, a dict of logged floats, and the ISD pair
-    (disp_best, error_min) carried to the next iteration (Algorithm 1), or None without ISD."""
-    per_scale = [scale_terms(pairs, outputs.native[s], outputs.full[s], outputs.T, outputs.T_R, cfg, s)
-                 for s in cfg.scales]
+    """Eq. 8 on scale-averaged terms (--recipe authors: their code's terms and weights). Returns the loss, a
+    dict of logged floats, and the ISD pair (disp_best, error_min) carried to the next iteration
+    (Algorithm 1), or None without ISD."""
+    per_scale = authors_terms(outputs, pairs, cfg, preset) if cfg.recipe == "authors" else \
+        [scale_terms(pairs, outputs.native[s], outputs.full[s], outputs.T, outputs.T_R, cfg, s) for s in cfg.scales]
     rec_t, rec_r, smooth = (sum(getattr(terms, name) for terms in per_scale) / len(cfg.scales)
                             for name in ("rec_t", "rec_r", "smooth"))
     isd = rec_t.new_zeros(())
     if preset.isd:
         disps = [outputs.full[s] for s in cfg.scales]
-        best = losses.isd_select(disps, [terms.isd_error for terms in per_scale], best)  # Algorithm 1, rows 6-14
+        best = losses.isd_select(disps, [terms.isd_error for terms in per_scale],
+                                 isd_start(disps, cfg) if best is None else best)  # Algorithm 1, rows 6-14
         isd = sum(losses.isd_loss(d, best[0]) for d in disps) / len(disps)  # Eq. 7, averaged over scales
-    # Eq. 8: L = L_rec^t + beta L_rec^R + lambda L_smooth + mu L_ISD
+    # Eq. 8: L = L_rec^t + beta L_rec^R + lambda L_smooth + mu L_ISD (rec_t_weight on L_rec^t under Optim_R)
     loss = losses.total_loss(rec_t, rec_r, smooth, isd, cfg.beta, cfg.disparity_smoothness,
-                             cfg.isd_weight * isd_weight)
+                             cfg.isd_weight * isd_weight, cfg.rec_t_weight if preset.optim_R else 1.0)
     terms = {"loss": loss.item(), "rec_t": rec_t.item(), "rec_r": rec_r.item(), "smooth": smooth.item(),
              "isd": isd.item(), "automask": per_scale[0].automask.item(), "align_scale": outputs.mean_scale}
     return loss, terms, best if preset.isd else None
@@ -942,7 +1068,7 @@ def train_batch(nets, optimizer, preset, batch, cfg, epoch, device, scaler=None)
     Returns a BatchResult."""
     iterations, isd_weight = isd_schedule(cfg, preset, epoch)
     scaler = scaler or grad_scaler(cfg, device)
-    pairs = make_pairs(batch, device)
+    pairs = make_pairs(batch, device, uses_relative_l1(cfg))
     best, history, labels = None, [], []
     for _ in range(iterations):
         with gasmono.autocast(device, cfg.precision):  # poses.warp keeps its geometry in fp32
@@ -1134,7 +1260,8 @@ def training_set(cfg, preset):
         raise ConfigError(f"{path}: no usable items" + (" with coarse poses" if preset.uses_coarse else ""))
     dataset = data.MonoDataset(cfg.data_path, lines, cfg.height, cfg.width, frame_ids=cfg.frame_ids,
                                coarse_pose_dir=coarse_pose_dir(cfg) if preset.uses_coarse else None,
-                               is_train=True, intrinsics_fn=DATASET_INTRINSICS[cfg.data])
+                               is_train=True, intrinsics_fn=DATASET_INTRINSICS[cfg.data], aug_hue=cfg.aug_hue,
+                               aug_per_frame=cfg.aug_per_frame, keep_raw=cfg.unaugmented_loss)
     factors = coarse_scales(cfg, sorted({scene for scene, _, _ in lines})) if preset.uses_coarse else {}
     if factors:
         warn_low_parallax(cfg, dataset, factors)

@@ -103,6 +103,22 @@ def test_preset_builds_only_its_networks_and_all_get_gradients(root, tmp_path, k
         assert all(h["rec_r"] == 0 for h in history)
 
 
+def test_authors_recipe_step_on_unaugmented_frames_trains_every_network(root, tmp_path):
+    """--recipe authors (two AdamW groups) with every data option of theirs: one step, all networks updated."""
+    cfg = tiny_config(root, tmp_path, preset="o", recipe="authors", unaugmented_loss=True, aug_hue=True,
+                      aug_per_frame=True)
+    preset = train.PRESETS["o"]
+    run = train.build_run(cfg, preset, torch.device("cpu"), 1)
+    assert [group["lr"] for group in run.optimizer.param_groups] == [1e-4, 5e-5]
+    batch = first_batch(cfg, preset, size=1)
+    assert batch["raw_images"].shape == batch["images"].shape
+    before = {k: [p.detach().clone() for p in net.parameters()] for k, net in run.nets.items()}
+    result = train.train_batch(run.called, run.optimizer, preset, batch, cfg, 0, torch.device("cpu"))
+    assert len(result.history) == 2 and all(h is not None and h["rec_r"] > 0 for h in result.history)
+    for name, net in run.nets.items():
+        assert any(not torch.equal(p, q) for p, q in zip(net.parameters(), before[name])), f"{name} was not updated"
+
+
 class FakePoseNet(torch.nn.Module):
     def __init__(self, axisangle, translation):
         super().__init__()
