@@ -21,6 +21,8 @@ white: relative L1 errors there exceed their ISD start error 10), K, disparities
 (H/2^s, W/2^s) for two ISD iterations. Case `o`: --use_posegt --selfpp (our preset o); case `m`: --selfpp
 alone, PoseNet poses (our preset m).
 """
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -28,7 +30,7 @@ import torch
 import gasmono
 import train
 
-REFERENCE = np.load(__file__.rsplit("/", 1)[0] + "/reference/authors_losses.npz")
+REFERENCE = np.load(os.path.join(os.path.dirname(os.path.abspath(__file__)), "reference", "authors_losses.npz"))
 AUTHORS_COMMIT = "8a4c1edecc8ca7a13a1e721c8f4bcd076891f150"
 REL = 1e-5  # the issue's tolerance: relative, per term
 SCALES = (0, 1, 2, 3)
