@@ -165,6 +165,29 @@ def presets_help():
 # Configuration and command line
 # ---------------------------------------------------------------------------
 
+MAX_LOADER_WORKERS = 4  # ours: the fixed default before issue 21; never more than the CPUs this process may use
+
+
+def usable_cpus():
+    """CPUs this process may run on: the count PyTorch's DataLoader checks its workers against (it warns
+    about "excessive worker creation" above it)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+# The main job's small-image setting: synthetic rooms on 2 CPU cores in 15 minutes (README, Measured numbers):
+# small images, the tiny MPViT, 5 epochs with ISD's second iteration in the last one (the authors' code also
+# starts ISD late, at epoch 10 of 40), no loader workers (decoding small jpgs is cheap). --cpu applies it to any
+# dataset; fine-tuning (--load_weights_folder) keeps --mpvit, the network of the weights.
+CPU_SETTING = dict(height=64, width=96, mpvit="mpvit_tiny", batch_size=4, num_epochs=5, isd_start_epoch=4,
+                   num_workers=0)
+GPU_SETTING_DATA = ("nyu", "7scenes", "folder", "video")  # datasets whose defaults are the paper's GPU setting
+
+
+def setting_flags(values):
+    """{field: value} -> the flags that set them, `--height 64 --width 96 ...`."""
+    return " ".join(f"--{k} {v}" for k, v in values.items())
+
+
 def option(default, help, **argparse_kwargs):
     """A Config field whose metadata generates its command-line flag."""
     return dataclasses.field(default=default, metadata={"help": help, **argparse_kwargs})
@@ -211,6 +234,9 @@ class Config:
     max_nonfinite: int = option(5, "abort after this many non-finite losses in a row (each skips its step)")
     # system
     device: str = option("auto", "device", choices=("auto", "cpu", "cuda"))
+    cpu: bool = option(False, "the small-image CPU setting for the flags not given: "
+                              f"{setting_flags(CPU_SETTING)} (--data synthetic's; with --load_weights_folder "
+                              "--mpvit stays the weights' network)")
     precision: str = option("fp32", "autocast of the networks and losses: bf16 (CPU, CUDA) or fp16 (CUDA only, with "
                                     "a gradient scaler); the warp's geometry stays fp32",
                             choices=tuple(gasmono.PRECISIONS))
@@ -219,7 +245,8 @@ class Config:
                                        "faster on CPU (README); compiles for ~25 s at the first step, needs a C++ "
                                        "compiler")
     seed: int = option(0, "random seed (initialisation, data order, augmentation)")
-    num_workers: int = option(4, "data loader worker processes")
+    num_workers: int = option(min(MAX_LOADER_WORKERS, usable_cpus()), "data loader worker processes (default: "
+                                                                       f"min({MAX_LOADER_WORKERS}, usable CPUs))")
     colmap_workers: int = option(2, "--data synthetic: sequences COLMAP registers in parallel processes")
     threads: int = option(0, "torch CPU threads (0: PyTorch's default, one per core; on a shared machine 1 is "
                              "often faster)")
@@ -255,11 +282,9 @@ DATASET_OVERRIDES = {
     "nyu": {},  # the paper's settings are Config's own defaults
     "7scenes": {},  # fine-tuning from NYUv2 weights at the paper's settings
     "scannet": {},  # zero-shot evaluation of NYUv2 weights
-    # Synthetic rooms on 2 CPU cores in 15 minutes: small images, the tiny MPViT, 5 epochs with ISD's second
-    # iteration in the last one (the authors' code also starts ISD late, at epoch 10 of 40), no loader workers
-    # (decoding small jpgs is cheap). On a machine shared with other jobs, --threads 1 is often faster.
-    "synthetic": dict(data_path=os.path.join("data", "synthetic"), height=64, width=96, mpvit="mpvit_tiny",
-                      batch_size=4, num_epochs=5, isd_start_epoch=4, num_workers=0),
+    # Synthetic rooms on 2 CPU cores in 15 minutes: the CPU setting. On a machine shared with other jobs,
+    # --threads 1 is often faster.
+    "synthetic": dict(data_path=os.path.join("data", "synthetic"), **CPU_SETTING),
     "folder": {},  # your own sequences: the paper's settings (start from NYUv2 weights with --load_weights_folder)
     "video": dict(data_path=os.path.join("data", "videos")),  # frames of every video go to data/videos/<stem>/
 }
@@ -306,6 +331,8 @@ def make_config(given=None, weights_config=None):
     given = dict(given or {})
     check_weights_network(given, weights_config or {})
     values = dict(DATASET_OVERRIDES[given.get("data", Config.data)])
+    if given.get("cpu"):
+        values.update(cpu_setting(given))
     values.update({k: v for k, v in (weights_config or {}).items() if k in MODEL_FIELDS})
     values.update(given)
     for key in ("frame_ids", "scales"):
@@ -320,6 +347,32 @@ def make_config(given=None, weights_config=None):
         cfg.coarse_depth = COARSE_DEPTH_FACTOR * cfg.min_depth
     validate(cfg)
     return cfg
+
+
+def cpu_setting(given):
+    """The CPU_SETTING fields --cpu sets: all, but --mpvit when fine-tuning (the weights hold its network)."""
+    return {k: v for k, v in CPU_SETTING.items() if not (k == "mpvit" and given.get("load_weights_folder"))}
+
+
+def cpu_hint(cfg, cuda):
+    """One line when a run is about to train the paper's GPU setting without a GPU: the flags --cpu would
+    change. None when there is a GPU, --cpu is given, the dataset defaults to a CPU setting or nothing would
+    change."""
+    if cuda or cfg.cpu or cfg.data not in GPU_SETTING_DATA or cfg.eval_only or cfg.predict:
+        return None
+    changes = {k: v for k, v in cpu_setting(dataclasses.asdict(cfg)).items() if getattr(cfg, k) != v}
+    if not changes:
+        return None
+    return (f"no GPU found: --data {cfg.data} trains the paper's GPU setting ({cfg.depth_net} at {cfg.width}x"
+            f"{cfg.height}, batch {cfg.batch_size}, {cfg.num_epochs} epochs); for the small-image CPU setting add "
+            f"--cpu ({setting_flags(changes)})")
+
+
+def print_cpu_hint(cfg):
+    """cpu_hint's line, printed once (rank 0 under torchrun); the run then goes on with the setting given."""
+    hint = cpu_hint(cfg, torch.cuda.is_available())
+    if hint and os.environ.get("RANK", "0") == "0":
+        print(hint, flush=True)
 
 
 def check_weights_network(given, weights_config):
@@ -1647,10 +1700,12 @@ def main(argv=None):
             run_predict(cfg, init_distributed(cfg)[2])
         elif cfg.eval_only:
             run_eval_only(cfg, init_distributed(cfg)[2])
-        elif cfg.data == "video":
-            run_video(cfg)
         else:
-            train(cfg)
+            print_cpu_hint(cfg)
+            if cfg.data == "video":
+                run_video(cfg)
+            else:
+                train(cfg)
     except (ConfigError, FileNotFoundError, poses.InputError, gasmono.CheckpointError, NonFiniteLoss) as error:
         print(f"train.py: error: {one_line(error)}", file=sys.stderr)
         return 1

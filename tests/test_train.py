@@ -1,15 +1,18 @@
 """train.py: presets, the training step against geometric references, ISD wiring, learning, resume,
 DDP, evaluation and prediction. Tiny data rendered by data.py; coarse poses faked from GT (scaled per scene)."""
+import datetime
 import json
 import math
 import os
 import subprocess
 import sys
+import warnings
 
 import cv2
 import numpy as np
 import pytest
 import torch
+import torch.utils.data
 
 import data
 import gasmono
@@ -531,6 +534,34 @@ def test_dataset_overrides_apply_only_to_flags_not_given():
     assert (nyu.isd_iters, nyu.beta, nyu.disparity_smoothness, nyu.isd_weight) == (2, 0.2, 0.001, 0.1)
     assert nyu.model_name == "nyu_o"
     assert train.parse_config(["--preset", "a"]).depth_net == "resnet18"
+
+
+def test_cpu_applies_the_small_image_setting_to_flags_not_given():
+    video = ["--data", "video", "--video", "clip.mp4"]
+    cfg = train.parse_config(video + ["--cpu", "--num_epochs", "8"])
+    assert {k: getattr(cfg, k) for k in train.CPU_SETTING} == {**train.CPU_SETTING, "num_epochs": 8}
+    assert cfg.depth_net == "mpvit_tiny" and cfg.preset == "o"
+    tuned = train.parse_config(video + ["--cpu", "--load_weights_folder", "released"])
+    assert (tuned.height, tuned.mpvit) == (64, "mpvit_small")  # fine-tuning keeps the weights' network
+    assert train.parse_config(video).height == 256  # the paper's setting stays the default
+
+
+def test_without_a_gpu_the_paper_setting_prints_the_cpu_flags():
+    paper = train.parse_config(["--data", "folder", "--data_path", "somewhere"])
+    hint = train.cpu_hint(paper, cuda=False)
+    assert hint.startswith("no GPU found: --data folder trains the paper's GPU setting (mpvit_small at 320x256")
+    assert "add --cpu (--height 64 --width 96 --mpvit mpvit_tiny --batch_size 4 --num_epochs 5" in hint
+    assert "\n" not in hint and train.cpu_hint(paper, cuda=True) is None
+    assert train.cpu_hint(train.parse_config(["--data", "folder", "--data_path", "x", "--cpu"]), cuda=False) is None
+    assert train.cpu_hint(train.parse_config([]), cuda=False) is None  # synthetic: already the CPU setting
+
+
+def test_default_loader_workers_fit_the_machine_without_a_warning():
+    workers = train.Config.num_workers
+    assert workers == min(train.MAX_LOADER_WORKERS, train.usable_cpus()) and workers <= train.usable_cpus()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # PyTorch's "excessive worker creation" is a UserWarning
+        list(torch.utils.data.DataLoader(range(4), num_workers=workers))
 
 
 @pytest.mark.parametrize("argv, message", [
