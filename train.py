@@ -30,6 +30,7 @@ Usage:  python train.py                                  # synthetic rooms: rend
 import argparse
 import collections
 import dataclasses
+import datetime
 import itertools
 import json
 import math
@@ -492,11 +493,11 @@ def train(cfg):
     for run.epoch in range(run.epoch, cfg.num_epochs):
         if budget_spent(run, cfg):
             break
-        train_loss = run_epoch(run, train_loader(train_set, cfg, run.epoch, rank, world), preset, cfg, device,
-                               log, rank, progress=not cfg.quiet)
+        result = run_epoch(run, train_loader(train_set, cfg, run.epoch, rank, world), preset, cfg, device, log,
+                           rank, progress=not cfg.quiet)
         run.scheduler.step()
         if rank == 0:
-            end_epoch(run, cfg, run_dir, log, device, train_loss)
+            end_epoch(run, cfg, run_dir, log, device, result)
         barrier()
     train_seconds = time.time() - start - data_seconds
     metrics = finish(run, cfg, preset, run_dir, log, device, rank)
@@ -536,6 +537,7 @@ class Run:
     iteration: int = 0
     nonfinite: int = 0  # non-finite losses in a row
     scaler: torch.amp.GradScaler = None  # --precision fp16's loss scale (grad_scaler)
+    seconds_per_batch: float = None  # last measured (the first estimate, then each epoch's end); None before
 
 
 def init_distributed(cfg):
@@ -629,14 +631,21 @@ def load_checkpoint(run, folder):
     set_rng_state(state["rng"])
 
 
+class EpochResult(NamedTuple):
+    loss: float  # mean loss over the finite steps
+    batches: int  # batches trained (fewer than the loader's when --max_steps ran out)
+    seconds: float  # wall time of the epoch, data loading included
+
+
 def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
     """One epoch of train_batch over the loader, with the progress bar (rank 0, unless not `progress`),
-    the step log (when `log`, anything with JsonLog's write) and the non-finite guard; stops early when
-    cfg.max_steps is spent. Returns the mean loss."""
+    the step log (when `log`, anything with JsonLog's write), the non-finite guard and, in the first epoch
+    of a run, the total-time estimate (rank 0); stops early when cfg.max_steps is spent -> EpochResult."""
     bar = ProgressBar(len(loader), f"epoch {run.epoch + 1}/{cfg.num_epochs}", enabled=rank == 0 and progress)
     for net in run.nets.values():
         net.train()
-    total, count = 0.0, 0
+    total, count, epoch_start, first_done, start_step = 0.0, 0, time.time(), None, run.step
+    bar.later_s = seconds_after_epoch(run, cfg, len(loader), start_step)
     for index, batch in enumerate(loader):
         start = time.time()
         history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device, run.scaler).history
@@ -658,34 +667,87 @@ def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
             total, count = total + history[-1]["loss"], count + 1
             bar.update(index + 1, history[-1]["loss"])
         run.step += 1
+        first_done = first_done or time.time()
+        if rank == 0:
+            first_estimate(run, cfg, bar, index + 1, epoch_start, first_done, start_step)
         if budget_spent(run, cfg):
             break
     bar.close()
     if not count:
         raise NonFiniteLoss(f"every step of epoch {run.epoch} had a non-finite loss; lower --learning_rate")
-    return total / count
+    return EpochResult(total / count, index + 1, time.time() - epoch_start)
+
+
+def first_estimate(run, cfg, bar, done, epoch_start, first_done, start_step):
+    """Once per run, after ETA_WARMUP_BATCHES batches (or fewer when the epoch or --max_steps ends first): print
+    the run's total training time, timed from the end of the first batch (which pays one-off costs) or from the
+    epoch start when only one was done, and show the run's time left on the bar."""
+    if run.seconds_per_batch is not None or done < min(ETA_WARMUP_BATCHES, bar.total) and not budget_spent(run, cfg):
+        return
+    now = time.time()
+    run.seconds_per_batch = (now - first_done) / (done - 1) if done > 1 else now - epoch_start
+    max_batches = cfg.max_steps - start_step if cfg.max_steps else 0
+    start = datetime.datetime.fromtimestamp(epoch_start)
+    bar.close()  # ends the bar's line on a terminal; its next update starts a new one
+    print("training time: " + format_eta(cfg.num_epochs - run.epoch, bar.total, run.seconds_per_batch, start,
+                                         max_batches), flush=True)
+    bar.later_s = seconds_after_epoch(run, cfg, bar.total, start_step)
+
+
+def seconds_after_epoch(run, cfg, batches, start_step):
+    """Seconds the epochs after run.epoch (begun at start_step, `batches` each) take at the last measured rate,
+    --max_steps included; None before the first estimate."""
+    if run.seconds_per_batch is None:
+        return None
+    max_batches = cfg.max_steps - start_step - batches if cfg.max_steps else 0
+    if cfg.max_steps and max_batches <= 0:
+        return 0.0
+    return planned_batches(cfg.num_epochs - run.epoch - 1, batches, max_batches) * run.seconds_per_batch
 
 
 def budget_spent(run, cfg):
     return 0 < cfg.max_steps <= run.step
 
 
-def end_epoch(run, cfg, run_dir, log, device, train_loss):
-    """Rank 0: validation metrics (when the val split has GT depth), epoch record, checkpoint, plots."""
+def end_epoch(run, cfg, run_dir, log, device, result):
+    """Rank 0: validation metrics (when the val split has GT depth), the time left, the epoch line and record,
+    checkpoint, plots."""
+    start = time.time()
     bad = [name for name, net in run.nets.items() if not all(torch.isfinite(p).all() for p in net.parameters())]
     if bad:  # never evaluate, log or save broken weights over a good checkpoint
         raise NonFiniteLoss(f"the {', '.join(bad)} weights became non-finite in epoch {run.epoch}; not saved: "
                             f"resume from the last checkpoint with a lower --learning_rate")
-    record = {"train_loss": train_loss}
+    record = {"train_loss": result.loss}
     samples = eval_samples(cfg, "val")
     if samples is not None:
         record["val"], previews = evaluate(run.nets["depth"], samples, cfg, device)
         plot_depths(previews, os.path.join(run_dir, "plots", f"depth_{run.epoch}.png"))
-        print(f"epoch {run.epoch + 1}: train loss {train_loss:.4f}, val abs_rel {record['val']['abs_rel']:.4f}"
-              f" a1 {record['val']['a1']:.4f}", flush=True)
+    run.seconds_per_batch = (result.seconds + time.time() - start) / result.batches  # validation included
+    left, record["time_left"] = time_left(run, cfg, result.batches)
+    print(epoch_line(run, record) + (f"; left: {left}" if record["time_left"]["seconds"] else ""), flush=True)
     log.write(type="epoch", epoch=run.epoch, step=run.step, **record)
     save_checkpoint(os.path.join(run_dir, "models", f"{CHECKPOINT_PREFIX}{run.epoch}"), run, cfg)
     plot_losses(log.path, os.path.join(run_dir, "plots", "loss.png"))
+
+
+def time_left(run, cfg, batches):
+    """After epoch run.epoch, at run.seconds_per_batch: (format_eta's line, the log's {seconds_per_batch,
+    seconds, finishes}) of the epochs left, `batches` each, capped by --max_steps."""
+    now = datetime.datetime.now()
+    epochs = 0 if budget_spent(run, cfg) else cfg.num_epochs - run.epoch - 1
+    max_batches = cfg.max_steps - run.step if cfg.max_steps else 0
+    seconds = planned_batches(epochs, batches, max_batches) * run.seconds_per_batch
+    finishes = (now + datetime.timedelta(seconds=seconds)).isoformat(timespec="seconds")
+    line = format_eta(epochs, batches, run.seconds_per_batch, now, max_batches)
+    return line, {"seconds_per_batch": run.seconds_per_batch, "seconds": seconds, "finishes": finishes}
+
+
+def epoch_line(run, record):
+    """`epoch 3: train loss 0.1234, val abs_rel 0.2488 a1 0.5666` (val when the split has GT depth)."""
+    line = f"epoch {run.epoch + 1}: train loss {record['train_loss']:.4f}"
+    if "val" in record:
+        line += f", val abs_rel {record['val']['abs_rel']:.4f} a1 {record['val']['a1']:.4f}"
+    return line
 
 
 def move_old_run(run_dir):
@@ -1544,21 +1606,55 @@ def run_predict_video(cfg, device):
 # Logging
 # ---------------------------------------------------------------------------
 
+ETA_WARMUP_BATCHES = 3  # ours: the total-time estimate is printed after 3 batches, timed from the end of the first
+
+
+def planned_batches(epochs, batches, max_batches=0):
+    """epochs x batches, capped by max_batches when positive (--max_steps)."""
+    return min(epochs * batches, max_batches) if max_batches > 0 else epochs * batches
+
+
+def format_duration(seconds):
+    """Seconds -> `40 s`, `12 min` or `2 h 44 min`."""
+    if seconds < 60:
+        return f"{seconds:.0f} s"
+    minutes = round(seconds / 60)
+    return f"{minutes} min" if minutes < 60 else f"{minutes // 60} h {minutes % 60} min"
+
+
+def format_eta(epochs, batches, seconds_per_batch, now, max_batches=0):
+    """The time of `epochs` x `batches` batches (capped by max_batches > 0, --max_steps) from `now`, a datetime
+    -> `40 epochs x 6 batches at 41 s/batch: about 2 h 44 min (finishes ~17:40)`; the day is named when the
+    finish is not today."""
+    count = planned_batches(epochs, batches, max_batches)
+    seconds = count * seconds_per_batch
+    finish = now + datetime.timedelta(seconds=seconds)
+    when = f"{finish:%H:%M}" if finish.date() == now.date() else f"{finish:%a %d %b %H:%M}"
+    rate = f"{seconds_per_batch:.0f}" if seconds_per_batch >= 10 else f"{seconds_per_batch:.2g}"
+    capped = f" (--max_steps: {count})" if count < epochs * batches else ""
+    return (f"{epochs} epoch{'s' * (epochs != 1)} x {batches} batches{capped} at {rate} s/batch: about "
+            f"{format_duration(seconds)} (finishes ~{when})")
+
+
 class ProgressBar:
-    """One status line per epoch: poses.progress_bar over the batches, and the loss; plain lines every 10%
-    when not a terminal."""
+    """One status line per epoch: poses.progress_bar over the batches, the loss and, once estimated, the run's
+    time left; plain lines every 10% when not a terminal."""
     WIDTH = 24
 
     def __init__(self, total, label, enabled=True):
         self.total, self.label, self.enabled = total, label, enabled
         self.start, self.last_tenth = time.time(), -1
         self.tty = sys.stderr.isatty()
+        self.later_s = None  # seconds of the epochs after this one, when estimated: the run's time left is shown
 
     def update(self, done, loss):
         if not self.enabled:
             return
         bar = poses.progress_bar(done, self.total, self.start, "batches", self.WIDTH)
         line = f"{self.label} {bar}, loss {loss:.4f}"
+        if self.later_s is not None:
+            epoch_left = (time.time() - self.start) / done * (self.total - done)
+            line += f", run ~{format_duration(epoch_left + self.later_s)} left"
         tenth = 10 * done // max(self.total, 1)
         if self.tty:
             sys.stderr.write("\r" + line)

@@ -261,6 +261,33 @@ def test_non_finite_losses_skip_steps_then_abort_naming_the_batch(root, tmp_path
     assert run.step == 1  # the first batch was skipped, the second aborted
 
 
+def test_format_eta_of_a_known_run():
+    """Reference: 40 x 6 batches at 41 s = 9840 s = 2 h 44 min; from 14:56 that ends at 17:40."""
+    start = datetime.datetime(2024, 5, 6, 14, 56)
+    assert train.format_eta(40, 6, 41.0, start) == "40 epochs x 6 batches at 41 s/batch: about 2 h 44 min (finishes ~17:40)"
+    assert train.format_eta(1, 6, 0.5, start, max_batches=3) == \
+        "1 epoch x 6 batches (--max_steps: 3) at 0.5 s/batch: about 2 s (finishes ~14:56)"
+    assert train.format_eta(40, 6, 400.0, start).endswith("about 26 h 40 min (finishes ~Tue 07 May 17:36)")
+
+
+def test_the_first_batches_print_the_total_estimate_once_then_the_bar_shows_the_run(root, tmp_path, capsys):
+    cfg = tiny_config(root, tmp_path, preset="b", num_epochs=3)
+    preset = train.PRESETS["b"]
+    run = train.build_run(cfg, preset, torch.device("cpu"), 1)
+    batch = first_batch(cfg, preset)
+    result = train.run_epoch(run, [batch] * 4, preset, cfg, torch.device("cpu"), None, rank=0, progress=False)
+    assert (result.batches, run.step) == (4, 4) and result.seconds > 0 and math.isfinite(result.loss)
+    printed = capsys.readouterr().out.splitlines()
+    assert len(printed) == 1 and printed[0].startswith("training time: 3 epochs x 4 batches at ")
+    assert run.seconds_per_batch > 0
+    run.epoch = 1
+    train.run_epoch(run, [batch] * 2, preset, cfg, torch.device("cpu"), None, rank=0, progress=False)
+    assert capsys.readouterr().out == ""  # once per run
+    assert train.seconds_after_epoch(run, cfg, 4, start_step=0) == pytest.approx(4 * run.seconds_per_batch)
+    capped = tiny_config(root, tmp_path, preset="b", num_epochs=3, max_steps=6)
+    assert train.seconds_after_epoch(run, capped, 4, start_step=0) == pytest.approx(2 * run.seconds_per_batch)
+
+
 def test_compiled_photometric_error_is_the_eager_one_with_its_gradient():
     g = torch.Generator().manual_seed(0)
     pred, target = torch.rand(4, 3, 64, 64, generator=g).requires_grad_(), torch.rand(4, 3, 64, 64, generator=g)
@@ -332,6 +359,9 @@ def test_run_folder_layout(trained):
     assert set(metrics["baselines"]) == {"constant", "untrained"}
     assert metrics["num_images"] == 5
     assert records[-1]["val"]["num_images"] == 1
+    first, last = [r["time_left"] for r in records if r["type"] == "epoch"]
+    assert first["seconds"] == pytest.approx(2 * first["seconds_per_batch"]) and first["seconds"] > 0  # epoch 2 left
+    assert last["seconds"] == 0 and datetime.datetime.fromisoformat(first["finishes"])
 
 
 def test_constant_baseline_is_the_median_of_the_ground_truth(trained):
