@@ -1123,16 +1123,19 @@ def jpg_writer(folder):
     return keep
 
 
-def check_enough_frames(video_path, keyframes):
-    """A clip that kept fewer than MIN_KEPT_FRAMES frames is an error naming the file, and the reasons."""
-    if len(keyframes.kept) >= MIN_KEPT_FRAMES:
+EXTRACTION_FIX = "use a longer video, a lower --min_motion or --every"  # how `data.py video` keeps more frames
+
+
+def check_enough_frames(video_path, keyframes, min_frames=MIN_KEPT_FRAMES, fix=EXTRACTION_FIX):
+    """A clip that kept fewer than min_frames frames is an error naming the file, the counts, the reasons and
+    `fix`."""
+    if len(keyframes.kept) >= min_frames:
         return
     skipped = ", ".join(f"{n} {why}" for why, n in keyframes.skipped.items()) or "none skipped"
     static = " (a static camera: no motion to learn depth from)" if keyframes.skipped.get("duplicate", 0) \
         + keyframes.skipped.get("too little motion", 0) > keyframes.read / 2 else ""
     raise poses.InputError(f"{video_path}: kept {len(keyframes.kept)} of {keyframes.read} frames ({skipped})"
-                           f"{static}; need at least {MIN_KEPT_FRAMES}: use a longer video, a lower "
-                           f"--min_motion or --every")
+                           f"{static}; need at least {min_frames}: {fix}")
 
 
 def read_frames_txt(path):
@@ -1148,10 +1151,11 @@ def video_sequences(out):
 
 
 def extract_video(video_path, out, height=None, width=None, max_frames=None, min_motion=None, every=None,
-                  overwrite=False):
+                  overwrite=False, min_frames=MIN_KEPT_FRAMES, fix=EXTRACTION_FIX):
     """`python data.py video`: keyframes of a video -> <out>/<stem>/<frame:06d>.jpg + frames.txt, and split
     files over every video sequence in <out> (train, and val frames % VAL_EVERY == VAL_OFFSET). Written into
-    <out>/<stem>.tmp_<pid> and renamed when complete -> (Keyframes, sequence folder)."""
+    <out>/<stem>.tmp_<pid> and renamed when complete -> (Keyframes, sequence folder). Fewer than `min_frames`
+    kept frames is check_enough_frames's error (with `fix`), and nothing is written."""
     stem = Path(video_path).stem
     out = Path(out)
     dest = out / stem
@@ -1164,7 +1168,7 @@ def extract_video(video_path, out, height=None, width=None, max_frames=None, min
     tmp.mkdir(parents=True)
     try:
         keyframes = select_keyframes(video, min_motion, every, max_frames, keep=jpg_writer(tmp))
-        check_enough_frames(video_path, keyframes)
+        check_enough_frames(video_path, keyframes, min_frames, fix)
         (tmp / FRAMES_TXT).write_text("".join(f"{image_name(k)} {index} {time_s:.6f}\n"
                                               for k, (index, time_s) in enumerate(keyframes.kept)))
         if dest.exists():

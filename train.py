@@ -1736,14 +1736,36 @@ def plot_depths(samples, out_path):
 # ---------------------------------------------------------------------------
 
 def video_frames(cfg, root, stem):
-    """Keyframes of --video into <root>/<stem>/, unless extracted there before -> the frame folder."""
+    """Keyframes of --video into <root>/<stem>/, unless extracted there before -> the frame folder. Fewer
+    frames than the run needs (frames_needed) is a one-line error with both counts."""
     frames_dir = os.path.join(root, stem)
+    need, fix = frames_needed(cfg), more_frames_fix(cfg, root)
     if os.path.isfile(os.path.join(frames_dir, data.FRAMES_TXT)):
+        kept = len(data.read_frames_txt(os.path.join(frames_dir, data.FRAMES_TXT)))
+        if kept < need:
+            raise ConfigError(f"{frames_dir}: {kept} frames kept from {cfg.video}; need at least {need}: {fix}")
         print(f"frames: {frames_dir} (extracted before; delete {root} to extract again)", flush=True)
     else:
-        keyframes, dest = data.extract_video(cfg.video, root)
+        keyframes, dest = data.extract_video(cfg.video, root, min_frames=need, fix=fix)
         print("frames: " + data.keyframes_report(cfg.video, keyframes, dest), flush=True)
     return frames_dir
+
+
+def frames_needed(cfg):
+    """Keyframes a --data video run needs: the fewest F whose training items (data.make_splits's frames, the
+    validation ones excluded, with every --frame_ids neighbour among the F) fill one --batch_size batch."""
+    frames = data.MIN_KEPT_FRAMES
+    while len([f for _, f, _ in data.make_splits(["clip"], frames, test_scenes=0)["train"]
+               if all(0 <= f + i < frames for i in cfg.frame_ids)]) < cfg.batch_size:
+        frames += 1
+    return frames
+
+
+def more_frames_fix(cfg, root):
+    """The fix of a clip with too few keyframes for the run."""
+    return (f"one --batch_size {cfg.batch_size} batch needs them; use a longer video, a smaller --batch_size, "
+            f"or delete {root} and keep more frames with `python data.py video --video {cfg.video} --out {root} "
+            f"--min_motion PX` (or --every N), which this command then reuses")
 
 
 def video_poses(cfg, root, stem, frames_dir):

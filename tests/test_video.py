@@ -1,5 +1,6 @@
-"""Depth from your own video: keyframe extraction (data.py video), its bad-input errors,
-the depth video (train.py --predict FILE.mp4), training on folders and the one command (--data video)."""
+"""Depth from your own video: keyframe extraction (data.py video), its bad-input errors (also for the run's batch),
+the depth video (train.py --predict FILE.mp4), training on folders, the one command (--data video) and
+fine-tuning a weights folder with it."""
 import dataclasses
 import os
 
@@ -19,6 +20,15 @@ FPS = 10
 BLURRED_FRAME = 6  # the frame of `video` replaced by a blurred copy
 BLUR_KERNEL = (15, 15)  # a Gaussian blur that removes the texture's detail
 MIN_KEPT = data.MIN_KEPT_FRAMES
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tests share 2 cores with others: several OpenMP threads then slow everything down (as test_train.py)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def write_video(path, frames, fps=FPS):
@@ -231,3 +241,64 @@ def test_one_command_on_a_sequence_colmap_cannot_register_trains_nothing(tmp_pat
     error = capsys.readouterr().err.strip().splitlines()[-1]
     assert path in error and "COLMAP could not register" in error
     assert not (tmp_path / "runs").exists()
+
+
+def test_frames_needed_fill_one_batch():
+    """Reference: frames 1..F-2 are items, frame 5 goes to validation; with neighbours +-2 frames 1 and F-2 lack
+    one. Batch 12: F = 15 gives 13 - 1 = 12 items; with +-2, F = 17 gives 15 - 2 - 1 = 12."""
+    assert train.frames_needed(train.make_config(dict(batch_size=12))) == 15
+    assert train.frames_needed(train.make_config(dict(batch_size=12, frame_ids=(0, -2, 2)))) == 17
+
+
+@pytest.mark.parametrize("case", ["too short for the batch", "extracted before", "every keyframe rejected"])
+def test_a_clip_too_short_for_the_run_says_kept_and_needed_frames(case, room, video, tmp_path, capsys):
+    path, batch, need = video, 16, 20  # 16 frames, one blurred: at most 15 kept; 20 give 16 items
+    if case == "extracted before":
+        data.extract_video(video, tmp_path / "videos" / "room")
+    elif case == "every keyframe rejected":
+        path, batch, need = write_video(tmp_path / "static.mp4", np.repeat(room.images[:1], 8, axis=0)), 2, 4
+    argv = ["--data", "video", "--video", path, "--data_path", str(tmp_path / "videos"), "--log_dir",
+            str(tmp_path / "runs")] + ONE_COMMAND + ["--batch_size", str(batch)]
+    assert train.main(argv) == 1
+    error = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"need at least {need}: one --batch_size {batch} batch needs them" in error and path in error
+    assert (" frames kept from " if case == "extracted before" else ": kept ") in error
+    assert not (tmp_path / "videos" / poses.COLMAP_DIR).exists() and not (tmp_path / "runs").exists()
+
+
+def write_gt_colmap(root, stem, sequence):
+    """What video_poses caches in <root>/colmap/<stem>/, from the renderer's GT (COLMAP is tested above): the
+    kept frames' poses, the intrinsics and a summary."""
+    kept = {name: sequence.poses[index] for name, index, _ in data.read_frames_txt(root / stem / data.FRAMES_TXT)}
+    out_dir = poses.scene_output_dir(str(root), stem)
+    K = sequence.K
+    summary = {"registered": True, "scene": stem, "frames": len(kept), "frames_registered": len(kept),
+               "median_point_depth": float(np.median(sequence.depths)),
+               "focal_estimate": {"focal": K[0, 0], "source": "given"}}
+    poses.save_sequence(out_dir, kept, summary)
+    poses.write_intrinsics_txt(os.path.join(out_dir, poses.INTRINSICS_NAME), (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+
+
+def parameters(path):
+    """The learnt tensors of a saved network: its floating-point entries but the batch-norm running statistics."""
+    return {k: v for k, v in torch.load(path, map_location="cpu").items()
+            if torch.is_tensor(v) and v.is_floating_point() and "running_" not in k}
+
+
+def test_fine_tuning_a_weights_folder_on_a_video_trains_and_writes_its_depth_video(room, video, weights, tmp_path,
+                                                                                   capsys):
+    folder = weights[0]
+    root = tmp_path / "videos" / "room"
+    data.extract_video(video, root)  # the frames run_video extracts; then its COLMAP cache, faked from GT
+    write_gt_colmap(root, "room", room)
+    argv = ["--data", "video", "--video", video, "--data_path", str(tmp_path / "videos"), "--log_dir",
+            str(tmp_path / "runs"), "--load_weights_folder", folder] + ONE_COMMAND + ["--max_steps", "3"]
+    assert train.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert f"loaded {folder}" in printed and "training time: 1 epoch x " in printed
+    run = tmp_path / "runs" / "video_b"
+    assert decoded(str(run / "depth" / "room_depth.mp4")).shape[0] == FRAMES
+    loaded = parameters(os.path.join(folder, "encoder.pth"))
+    tuned = parameters(run / "models" / "weights_0" / "encoder.pth")
+    change = max((tuned[k] - loaded[k]).abs().max().item() for k in loaded)
+    assert 0 < change < 0.01  # 3 AdamW steps of 1e-4 from the loaded weights, not from a fresh initialisation
