@@ -246,8 +246,9 @@ class Config:
                                        "faster on CPU (README); compiles for ~25 s at the first step, needs a C++ "
                                        "compiler")
     seed: int = option(0, "random seed (initialisation, data order, augmentation)")
-    num_workers: int = option(min(MAX_LOADER_WORKERS, usable_cpus()), "data loader worker processes (default: "
-                                                                       f"min({MAX_LOADER_WORKERS}, usable CPUs))")
+    num_workers: int = option(min(MAX_LOADER_WORKERS, usable_cpus()), "data loader worker processes, min("
+                                                                       f"{MAX_LOADER_WORKERS}, the usable CPUs) "
+                                                                       "unless given")
     colmap_workers: int = option(2, "--data synthetic: sequences COLMAP registers in parallel processes")
     threads: int = option(0, "torch CPU threads (0: PyTorch's default, one per core; on a shared machine 1 is "
                              "often faster)")
