@@ -1,8 +1,9 @@
 """benchmarks/learning.py on tiny data: one job trains through train.train, its curve starts at the untrained
 network and ends at the run's own held-out metrics, AlignNet's scale is read against the true ratio, and the
-results file holds every row beside the constant baseline."""
+results file holds every row beside the constant baseline; video_end_to_end scores depth PNGs against GT."""
 import os
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -10,7 +11,7 @@ import torch
 import data
 import poses
 import train
-from benchmarks import ablation, learning
+from benchmarks import ablation, learning, video_end_to_end
 
 SIZE = 64
 
@@ -72,3 +73,13 @@ def test_ablation_trains_through_run_epoch_and_scores_through_train(tiny_root, t
     gt = torch.from_numpy(sample.depth).double()
     valid = (gt > 0.1) & (gt < 10.0)
     assert np.median(depth[valid.numpy()]) == pytest.approx(gt[valid].median().item(), rel=1e-3)
+
+
+def test_video_end_to_end_scores_depth_pngs_against_the_renderer(tmp_path):
+    """Reference: PNGs holding the GT at twice its scale score 0 after median scaling; a constant map does not."""
+    depths = data.render_sequence([0, 0], 3, SIZE, SIZE).depths  # (3,H,W) metres
+    for index, depth in enumerate(depths):
+        cv2.imwrite(str(tmp_path / f"{index:06d}.png"), data.depth_to_png16(2 * depth))
+    metrics, constant = video_end_to_end.score_depth_pngs(str(tmp_path), depths, 0.1, 10.0)
+    assert metrics["num_images"] == 3 and metrics["abs_rel"] < 1e-3 and metrics["median"] == pytest.approx(0.5, rel=1e-3)
+    assert constant["abs_rel"] > 0.05

@@ -1,0 +1,72 @@
+"""Your own video end to end on a rendered room, where GT depth exists: the wall time of `train.py --data video`
+(keyframes, COLMAP with the focal estimated, training, the depth video) and the accuracy of its depth.
+
+A room of data.py's renderer is written to an .mp4 at VIDEO_FPS; its handheld camera moves 10-16 cm and turns
+2-3 degrees per frame, so a 10-20 s clip is 100-200 frames. `train.main` runs on it with the flags given after
+`--` (default: --cpu, the small-image CPU setting). Every frame's depth PNG is then scored against the renderer's
+depth with per-image median scaling (losses.evaluate_depths, the synthetic protocol), beside a constant depth map
+(under median scaling: median(gt) everywhere), as the README's tables do.
+
+Run from the repository root:
+    python -m benchmarks.video_end_to_end [--seed 1] [--frames 150] [--size 256x320] [--out DIR] [-- TRAIN_FLAGS]
+"""
+import argparse
+import os
+import tempfile
+import time
+
+import torch
+
+import data
+import losses
+import train
+from benchmarks.video_focal import VIDEO_FPS, write_room_video
+
+STEM = "room"  # the video's name: its run writes <log_dir>/<model_name>/depth/room_depth/<frame:06d>.png
+
+
+def score_depth_pngs(png_dir, depths, min_depth, max_depth):
+    """Median-scaled metrics of the depth PNGs <png_dir>/<frame:06d>.png against GT depths (F,H,W) metres, and
+    of a constant depth map -> (metrics, constant's metrics)."""
+    preds = [data.read_depth_png(os.path.join(png_dir, f"{index:06d}.png")) for index in range(len(depths))]
+    pairs = [(torch.from_numpy(gt), torch.from_numpy(pred)) for gt, pred in zip(depths, preds)]  # (H,W) each
+    constant = [(gt, torch.ones_like(gt)) for gt, _ in pairs]
+    return (losses.evaluate_depths(pairs, min_depth, max_depth),
+            losses.evaluate_depths(constant, min_depth, max_depth))
+
+
+def run(seed, frames, height, width, out, flags):
+    """Render, run the one command, score -> (seconds, metrics, constant's metrics)."""
+    sequence = data.render_sequence([seed, 0], frames, height, width)
+    os.makedirs(out, exist_ok=True)
+    video = os.path.join(out, f"{STEM}.mp4")
+    write_room_video(video, sequence)
+    argv = ["--data", "video", "--video", video, "--data_path", os.path.join(out, "videos"), "--log_dir",
+            os.path.join(out, "runs"), "--model_name", STEM] + flags
+    start = time.time()
+    if train.main(argv) != 0:
+        raise SystemExit(f"train.py {' '.join(argv)} failed (its error is above)")
+    seconds = time.time() - start
+    cfg = train.read_json(os.path.join(out, "runs", STEM, "config.json"))
+    png_dir = os.path.join(out, "runs", STEM, "depth", f"{STEM}_depth")
+    return (seconds, *score_depth_pngs(png_dir, sequence.depths, cfg["min_depth"], cfg["max_depth"]))
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--frames", type=int, default=150, help=f"video frames at {VIDEO_FPS} fps")
+    parser.add_argument("--size", default="256x320", help="rendered HxW")
+    parser.add_argument("--out", help="working folder (default: a temporary one)")
+    parser.add_argument("flags", nargs="*", help="train.py flags, after --")
+    args = parser.parse_args(argv)
+    height, width = map(int, args.size.split("x"))
+    out = args.out or tempfile.mkdtemp(prefix="video_end_to_end_")
+    seconds, metrics, constant = run(args.seed, args.frames, height, width, out, args.flags or ["--cpu"])
+    print(f"room seed {args.seed}, {args.frames} frames ({args.frames / VIDEO_FPS:.0f} s at {VIDEO_FPS} fps), "
+          f"{height}x{width}, flags {' '.join(args.flags or ['--cpu'])}: {seconds / 60:.1f} min end to end; {out}")
+    print(train.metrics_table(metrics, {"constant": constant}))
+
+
+if __name__ == "__main__":
+    main()
