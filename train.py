@@ -181,7 +181,7 @@ def usable_cpus():
 # dataset; fine-tuning (--load_weights_folder) keeps --mpvit, the network of the weights.
 CPU_SETTING = dict(height=64, width=96, mpvit="mpvit_tiny", batch_size=4, num_epochs=5, isd_start_epoch=4,
                    num_workers=0)
-GPU_SETTING_DATA = ("nyu", "7scenes", "folder", "video")  # datasets whose defaults are the paper's GPU setting
+GPU_SETTING_DATA = ("nyu", "7scenes", "folder", "video")  # defaults: the paper's GPU setting (Sec. 4.1, Config)
 
 
 def setting_flags(values):
