@@ -33,6 +33,7 @@ Usage:  python train.py                                  # synthetic rooms: rend
 import argparse
 import collections
 import dataclasses
+import datetime
 import itertools
 import json
 import math
@@ -174,6 +175,27 @@ def presets_help():
 # ---------------------------------------------------------------------------
 
 RECIPES = ("paper", "authors")  # --recipe: the loss of the paper's text, or of the authors' code
+MAX_LOADER_WORKERS = 4  # ours: the earlier fixed default; never more than the CPUs this process may use
+
+
+def usable_cpus():
+    """CPUs this process may run on: the count PyTorch's DataLoader checks its workers against (it warns
+    about "excessive worker creation" above it)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+# The main job's small-image setting: synthetic rooms on 2 CPU cores in 15 minutes (README, Measured numbers):
+# small images, the tiny MPViT, 5 epochs with ISD's second iteration in the last one (the authors' code also
+# starts ISD late, at epoch 10 of 40), no loader workers (decoding small jpgs is cheap). --cpu applies it to any
+# dataset; fine-tuning (--load_weights_folder) keeps --mpvit, the network of the weights.
+CPU_SETTING = dict(height=64, width=96, mpvit="mpvit_tiny", batch_size=4, num_epochs=5, isd_start_epoch=4,
+                   num_workers=0)
+GPU_SETTING_DATA = ("nyu", "7scenes", "folder", "video")  # defaults: the paper's GPU setting (Sec. 4.1, Config)
+
+
+def setting_flags(values):
+    """{field: value} -> the flags that set them, `--height 64 --width 96 ...`."""
+    return " ".join(f"--{k} {v}" for k, v in values.items())
 
 
 def option(default, help, **argparse_kwargs):
@@ -245,6 +267,9 @@ class Config:
     max_nonfinite: int = option(5, "abort after this many non-finite losses in a row (each skips its step)")
     # system
     device: str = option("auto", "device", choices=("auto", "cpu", "cuda"))
+    cpu: bool = option(False, "the small-image CPU setting for the flags not given: "
+                              f"{setting_flags(CPU_SETTING)} (--data synthetic's; with --load_weights_folder "
+                              "--mpvit stays the weights' network)")
     precision: str = option("fp32", "autocast of the networks and losses: bf16 (CPU, CUDA) or fp16 (CUDA only, with "
                                     "a gradient scaler); the warp's geometry stays fp32",
                             choices=tuple(gasmono.PRECISIONS))
@@ -253,7 +278,9 @@ class Config:
                                        "faster on CPU (README); compiles for ~25 s at the first step, needs a C++ "
                                        "compiler")
     seed: int = option(0, "random seed (initialisation, data order, augmentation)")
-    num_workers: int = option(4, "data loader worker processes")
+    num_workers: int = option(min(MAX_LOADER_WORKERS, usable_cpus()), "data loader worker processes, min("
+                                                                       f"{MAX_LOADER_WORKERS}, the usable CPUs) "
+                                                                       "unless given")
     colmap_workers: int = option(2, "--data synthetic: sequences COLMAP registers in parallel processes")
     threads: int = option(0, "torch CPU threads (0: PyTorch's default, one per core; on a shared machine 1 is "
                              "often faster)")
@@ -289,11 +316,9 @@ DATASET_OVERRIDES = {
     "nyu": {},  # the paper's settings are Config's own defaults
     "7scenes": {},  # fine-tuning from NYUv2 weights at the paper's settings
     "scannet": {},  # zero-shot evaluation of NYUv2 weights
-    # Synthetic rooms on 2 CPU cores in 15 minutes: small images, the tiny MPViT, 5 epochs with ISD's second
-    # iteration in the last one (the authors' code also starts ISD late, at epoch 10 of 40), no loader workers
-    # (decoding small jpgs is cheap). On a machine shared with other jobs, --threads 1 is often faster.
-    "synthetic": dict(data_path=os.path.join("data", "synthetic"), height=64, width=96, mpvit="mpvit_tiny",
-                      batch_size=4, num_epochs=5, isd_start_epoch=4, num_workers=0),
+    # Synthetic rooms on 2 CPU cores in 15 minutes: the CPU setting. On a machine shared with other jobs,
+    # --threads 1 is often faster.
+    "synthetic": dict(data_path=os.path.join("data", "synthetic"), **CPU_SETTING),
     "folder": {},  # your own sequences: the paper's settings (start from NYUv2 weights with --load_weights_folder)
     "video": dict(data_path=os.path.join("data", "videos")),  # frames of every video go to data/videos/<stem>/
 }
@@ -353,10 +378,13 @@ def overrides_help():
 
 def make_config(given=None, weights_config=None):
     """Resolve a Config: explicit values > a weights folder's config.json (model fields) >
-    RECIPE_OVERRIDES[recipe] > DATASET_OVERRIDES[data] > Config defaults; then fill derived fields and validate."""
+    RECIPE_OVERRIDES[recipe] > CPU_SETTING (--cpu) > DATASET_OVERRIDES[data] > Config defaults; then fill derived
+    fields and validate."""
     given = dict(given or {})
     check_weights_network(given, weights_config or {})
     values = dict(DATASET_OVERRIDES[given.get("data", Config.data)])
+    if given.get("cpu"):
+        values.update(cpu_setting(given))
     values.update(RECIPE_OVERRIDES[given.get("recipe", Config.recipe)])
     values.update({k: v for k, v in (weights_config or {}).items() if k in MODEL_FIELDS})
     values.update(given)
@@ -378,6 +406,32 @@ def make_config(given=None, weights_config=None):
         cfg.pose_learning_rate = POSE_LR_FACTOR * cfg.learning_rate
     validate(cfg)
     return cfg
+
+
+def cpu_setting(given):
+    """The CPU_SETTING fields --cpu sets: all, but --mpvit when fine-tuning (the weights hold its network)."""
+    return {k: v for k, v in CPU_SETTING.items() if not (k == "mpvit" and given.get("load_weights_folder"))}
+
+
+def cpu_hint(cfg, cuda):
+    """One line when a run is about to train the paper's GPU setting without a GPU: the flags --cpu would
+    change. None when there is a GPU, --cpu is given, the dataset defaults to a CPU setting or nothing would
+    change."""
+    if cuda or cfg.cpu or cfg.data not in GPU_SETTING_DATA or cfg.eval_only or cfg.predict:
+        return None
+    changes = {k: v for k, v in cpu_setting(dataclasses.asdict(cfg)).items() if getattr(cfg, k) != v}
+    if not changes:
+        return None
+    return (f"no GPU found: --data {cfg.data} trains the paper's GPU setting ({cfg.depth_net} at {cfg.width}x"
+            f"{cfg.height}, batch {cfg.batch_size}, {cfg.num_epochs} epochs); for the small-image CPU setting add "
+            f"--cpu ({setting_flags(changes)})")
+
+
+def print_cpu_hint(cfg):
+    """cpu_hint's line, printed once (rank 0 under torchrun); the run then goes on with the setting given."""
+    hint = cpu_hint(cfg, torch.cuda.is_available())
+    if hint and os.environ.get("RANK", "0") == "0":
+        print(hint, flush=True)
 
 
 def check_weights_network(given, weights_config):
@@ -502,11 +556,11 @@ def train(cfg):
     for run.epoch in range(run.epoch, cfg.num_epochs):
         if budget_spent(run, cfg):
             break
-        train_loss = run_epoch(run, train_loader(train_set, cfg, run.epoch, rank, world), preset, cfg, device,
-                               log, rank, progress=not cfg.quiet)
+        result = run_epoch(run, train_loader(train_set, cfg, run.epoch, rank, world), preset, cfg, device, log,
+                           rank, progress=not cfg.quiet)
         run.scheduler.step()
         if rank == 0:
-            end_epoch(run, cfg, run_dir, log, device, train_loss)
+            end_epoch(run, cfg, run_dir, log, device, result)
         barrier()
     train_seconds = time.time() - start - data_seconds
     metrics = finish(run, cfg, preset, run_dir, log, device, rank)
@@ -546,6 +600,7 @@ class Run:
     iteration: int = 0
     nonfinite: int = 0  # non-finite losses in a row
     scaler: torch.amp.GradScaler = None  # --precision fp16's loss scale (grad_scaler)
+    seconds_per_batch: float = None  # last measured (the first estimate, then each epoch's end); None before
 
 
 def init_distributed(cfg):
@@ -651,14 +706,21 @@ def load_checkpoint(run, folder):
     set_rng_state(state["rng"])
 
 
+class EpochResult(NamedTuple):
+    loss: float  # mean loss over the finite steps
+    batches: int  # batches trained (fewer than the loader's when --max_steps ran out)
+    seconds: float  # wall time of the epoch, data loading included
+
+
 def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
     """One epoch of train_batch over the loader, with the progress bar (rank 0, unless not `progress`),
-    the step log (when `log`, anything with JsonLog's write) and the non-finite guard; stops early when
-    cfg.max_steps is spent. Returns the mean loss."""
+    the step log (when `log`, anything with JsonLog's write), the non-finite guard and, in the first epoch
+    of a run, the total-time estimate (rank 0); stops early when cfg.max_steps is spent -> EpochResult."""
     bar = ProgressBar(len(loader), f"epoch {run.epoch + 1}/{cfg.num_epochs}", enabled=rank == 0 and progress)
     for net in run.nets.values():
         net.train()
-    total, count = 0.0, 0
+    total, count, epoch_start, first_done, start_step = 0.0, 0, time.time(), None, run.step
+    bar.later_s = seconds_after_epoch(run, cfg, len(loader), start_step)
     for index, batch in enumerate(loader):
         start = time.time()
         history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device, run.scaler).history
@@ -680,34 +742,87 @@ def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
             total, count = total + history[-1]["loss"], count + 1
             bar.update(index + 1, history[-1]["loss"])
         run.step += 1
+        first_done = first_done or time.time()
+        if rank == 0:
+            first_estimate(run, cfg, bar, index + 1, epoch_start, first_done, start_step)
         if budget_spent(run, cfg):
             break
     bar.close()
     if not count:
         raise NonFiniteLoss(f"every step of epoch {run.epoch} had a non-finite loss; lower --learning_rate")
-    return total / count
+    return EpochResult(total / count, index + 1, time.time() - epoch_start)
+
+
+def first_estimate(run, cfg, bar, done, epoch_start, first_done, start_step):
+    """Once per run, after ETA_WARMUP_BATCHES batches (or fewer when the epoch or --max_steps ends first): print
+    the run's total training time, timed from the end of the first batch (which pays one-off costs) or from the
+    epoch start when only one was done, and show the run's time left on the bar."""
+    if run.seconds_per_batch is not None or done < min(ETA_WARMUP_BATCHES, bar.total) and not budget_spent(run, cfg):
+        return
+    now = time.time()
+    run.seconds_per_batch = (now - first_done) / (done - 1) if done > 1 else now - epoch_start
+    max_batches = cfg.max_steps - start_step if cfg.max_steps else 0
+    start = datetime.datetime.fromtimestamp(epoch_start)
+    bar.close()  # ends the bar's line on a terminal; its next update starts a new one
+    print("training time: " + format_eta(cfg.num_epochs - run.epoch, bar.total, run.seconds_per_batch, start,
+                                         max_batches), flush=True)
+    bar.later_s = seconds_after_epoch(run, cfg, bar.total, start_step)
+
+
+def seconds_after_epoch(run, cfg, batches, start_step):
+    """Seconds the epochs after run.epoch (begun at start_step, `batches` each) take at the last measured rate,
+    --max_steps included; None before the first estimate."""
+    if run.seconds_per_batch is None:
+        return None
+    max_batches = cfg.max_steps - start_step - batches if cfg.max_steps else 0
+    if cfg.max_steps and max_batches <= 0:
+        return 0.0
+    return planned_batches(cfg.num_epochs - run.epoch - 1, batches, max_batches) * run.seconds_per_batch
 
 
 def budget_spent(run, cfg):
     return 0 < cfg.max_steps <= run.step
 
 
-def end_epoch(run, cfg, run_dir, log, device, train_loss):
-    """Rank 0: validation metrics (when the val split has GT depth), epoch record, checkpoint, plots."""
+def end_epoch(run, cfg, run_dir, log, device, result):
+    """Rank 0: validation metrics (when the val split has GT depth), the time left, the epoch line and record,
+    checkpoint, plots."""
+    start = time.time()
     bad = [name for name, net in run.nets.items() if not all(torch.isfinite(p).all() for p in net.parameters())]
     if bad:  # never evaluate, log or save broken weights over a good checkpoint
         raise NonFiniteLoss(f"the {', '.join(bad)} weights became non-finite in epoch {run.epoch}; not saved: "
                             f"resume from the last checkpoint with a lower --learning_rate")
-    record = {"train_loss": train_loss}
+    record = {"train_loss": result.loss}
     samples = eval_samples(cfg, "val")
     if samples is not None:
         record["val"], previews = evaluate(run.nets["depth"], samples, cfg, device)
         plot_depths(previews, os.path.join(run_dir, "plots", f"depth_{run.epoch}.png"))
-        print(f"epoch {run.epoch + 1}: train loss {train_loss:.4f}, val abs_rel {record['val']['abs_rel']:.4f}"
-              f" a1 {record['val']['a1']:.4f}", flush=True)
+    run.seconds_per_batch = (result.seconds + time.time() - start) / result.batches  # validation included
+    left, record["time_left"] = time_left(run, cfg, result.batches)
+    print(epoch_line(run, record) + (f"; left: {left}" if record["time_left"]["seconds"] else ""), flush=True)
     log.write(type="epoch", epoch=run.epoch, step=run.step, **record)
     save_checkpoint(os.path.join(run_dir, "models", f"{CHECKPOINT_PREFIX}{run.epoch}"), run, cfg)
     plot_losses(log.path, os.path.join(run_dir, "plots", "loss.png"))
+
+
+def time_left(run, cfg, batches):
+    """After epoch run.epoch, at run.seconds_per_batch: (format_eta's line, the log's {seconds_per_batch,
+    seconds, finishes}) of the epochs left, `batches` each, capped by --max_steps."""
+    now = datetime.datetime.now()
+    epochs = 0 if budget_spent(run, cfg) else cfg.num_epochs - run.epoch - 1
+    max_batches = cfg.max_steps - run.step if cfg.max_steps else 0
+    seconds = planned_batches(epochs, batches, max_batches) * run.seconds_per_batch
+    finishes = (now + datetime.timedelta(seconds=seconds)).isoformat(timespec="seconds")
+    line = format_eta(epochs, batches, run.seconds_per_batch, now, max_batches)
+    return line, {"seconds_per_batch": run.seconds_per_batch, "seconds": seconds, "finishes": finishes}
+
+
+def epoch_line(run, record):
+    """`epoch 3: train loss 0.1234, val abs_rel 0.2488 a1 0.5666` (val when the split has GT depth)."""
+    line = f"epoch {run.epoch + 1}: train loss {record['train_loss']:.4f}"
+    if "val" in record:
+        line += f", val abs_rel {record['val']['abs_rel']:.4f} a1 {record['val']['a1']:.4f}"
+    return line
 
 
 def move_old_run(run_dir):
@@ -1652,21 +1767,55 @@ def run_predict_video(cfg, device):
 # Logging
 # ---------------------------------------------------------------------------
 
+ETA_WARMUP_BATCHES = 3  # ours: the total-time estimate is printed after 3 batches, timed from the end of the first
+
+
+def planned_batches(epochs, batches, max_batches=0):
+    """epochs x batches, capped by max_batches when positive (--max_steps)."""
+    return min(epochs * batches, max_batches) if max_batches > 0 else epochs * batches
+
+
+def format_duration(seconds):
+    """Seconds -> `40 s`, `12 min` or `2 h 44 min`."""
+    if seconds < 60:
+        return f"{seconds:.0f} s"
+    minutes = round(seconds / 60)
+    return f"{minutes} min" if minutes < 60 else f"{minutes // 60} h {minutes % 60} min"
+
+
+def format_eta(epochs, batches, seconds_per_batch, now, max_batches=0):
+    """The time of `epochs` x `batches` batches (capped by max_batches > 0, --max_steps) from `now`, a datetime
+    -> `40 epochs x 6 batches at 41 s/batch: about 2 h 44 min (finishes ~17:40)`; the day is named when the
+    finish is not today."""
+    count = planned_batches(epochs, batches, max_batches)
+    seconds = count * seconds_per_batch
+    finish = now + datetime.timedelta(seconds=seconds)
+    when = f"{finish:%H:%M}" if finish.date() == now.date() else f"{finish:%a %d %b %H:%M}"
+    rate = f"{seconds_per_batch:.0f}" if seconds_per_batch >= 10 else f"{seconds_per_batch:.2g}"
+    capped = f" (--max_steps: {count})" if count < epochs * batches else ""
+    return (f"{epochs} epoch{'s' * (epochs != 1)} x {batches} batches{capped} at {rate} s/batch: about "
+            f"{format_duration(seconds)} (finishes ~{when})")
+
+
 class ProgressBar:
-    """One status line per epoch: poses.progress_bar over the batches, and the loss; plain lines every 10%
-    when not a terminal."""
+    """One status line per epoch: poses.progress_bar over the batches, the loss and, once estimated, the run's
+    time left; plain lines every 10% when not a terminal."""
     WIDTH = 24
 
     def __init__(self, total, label, enabled=True):
         self.total, self.label, self.enabled = total, label, enabled
         self.start, self.last_tenth = time.time(), -1
         self.tty = sys.stderr.isatty()
+        self.later_s = None  # seconds of the epochs after this one, when estimated: the run's time left is shown
 
     def update(self, done, loss):
         if not self.enabled:
             return
         bar = poses.progress_bar(done, self.total, self.start, "batches", self.WIDTH)
         line = f"{self.label} {bar}, loss {loss:.4f}"
+        if self.later_s is not None:
+            epoch_left = (time.time() - self.start) / done * (self.total - done)
+            line += f", run ~{format_duration(epoch_left + self.later_s)} left"
         tenth = 10 * done // max(self.total, 1)
         if self.tty:
             sys.stderr.write("\r" + line)
@@ -1748,14 +1897,36 @@ def plot_depths(samples, out_path):
 # ---------------------------------------------------------------------------
 
 def video_frames(cfg, root, stem):
-    """Keyframes of --video into <root>/<stem>/, unless extracted there before -> the frame folder."""
+    """Keyframes of --video into <root>/<stem>/, unless extracted there before -> the frame folder. Fewer
+    frames than the run needs (frames_needed) is a one-line error with both counts."""
     frames_dir = os.path.join(root, stem)
+    need, fix = frames_needed(cfg), more_frames_fix(cfg, root)
     if os.path.isfile(os.path.join(frames_dir, data.FRAMES_TXT)):
+        kept = len(data.read_frames_txt(os.path.join(frames_dir, data.FRAMES_TXT)))
+        if kept < need:
+            raise ConfigError(f"{frames_dir}: {kept} frames kept from {cfg.video}; need at least {need}: {fix}")
         print(f"frames: {frames_dir} (extracted before; delete {root} to extract again)", flush=True)
     else:
-        keyframes, dest = data.extract_video(cfg.video, root)
+        keyframes, dest = data.extract_video(cfg.video, root, min_frames=need, fix=fix)
         print("frames: " + data.keyframes_report(cfg.video, keyframes, dest), flush=True)
     return frames_dir
+
+
+def frames_needed(cfg):
+    """Keyframes a --data video run needs: the fewest F whose training items (data.make_splits's frames, the
+    validation ones excluded, with every --frame_ids neighbour among the F) fill one --batch_size batch."""
+    frames = data.MIN_KEPT_FRAMES
+    while len([f for _, f, _ in data.make_splits(["clip"], frames, test_scenes=0)["train"]
+               if all(0 <= f + i < frames for i in cfg.frame_ids)]) < cfg.batch_size:
+        frames += 1
+    return frames
+
+
+def more_frames_fix(cfg, root):
+    """The fix of a clip with too few keyframes for the run."""
+    return (f"one --batch_size {cfg.batch_size} batch needs them; use a longer video, a smaller --batch_size, "
+            f"or delete {root} and keep more frames with `python data.py video --video {cfg.video} --out {root} "
+            f"--min_motion PX` (or --every N), which this command then reuses")
 
 
 def video_poses(cfg, root, stem, frames_dir):
@@ -1808,10 +1979,12 @@ def main(argv=None):
             run_predict(cfg, init_distributed(cfg)[2])
         elif cfg.eval_only:
             run_eval_only(cfg, init_distributed(cfg)[2])
-        elif cfg.data == "video":
-            run_video(cfg)
         else:
-            train(cfg)
+            print_cpu_hint(cfg)
+            if cfg.data == "video":
+                run_video(cfg)
+            else:
+                train(cfg)
     except (ConfigError, FileNotFoundError, poses.InputError, gasmono.CheckpointError, NonFiniteLoss) as error:
         print(f"train.py: error: {one_line(error)}", file=sys.stderr)
         return 1

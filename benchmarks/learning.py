@@ -288,6 +288,8 @@ def parse_args(argv=None):
     parser.add_argument("--num_epochs", type=int, default=None, help="default: the main job's")
     parser.add_argument("--workers", type=int, default=2, help="runs trained at once, one torch thread each")
     parser.add_argument("--log_dir", default=os.path.join(REPO, "runs", "learning"))
+    parser.add_argument("--cached_only", action="store_true",
+                        help="train nothing: write the tables from the runs already finished in --log_dir")
     parser.add_argument("--results", default=RESULTS_FILE, help="Markdown table; the raw results go beside it "
                                                                 "(.json), the plots too (.png)")
     return parser.parse_args(argv)
@@ -299,12 +301,12 @@ def cached_result(job):
     return train.read_json(os.path.join(log_dir, f"{name}_seed{seed}.json"))
 
 
-def train_jobs(jobs, workers):
+def train_jobs(jobs, workers, cached_only=False):
     """Results of every job: cached ones read back, the others trained `workers` at a time (each saved when
-    done, so an interrupted benchmark resumes where it stopped)."""
+    done, so an interrupted benchmark resumes where it stopped); cached_only: train nothing."""
     results = [r for r in map(cached_result, jobs) if r is not None]
-    todo = [job for job in jobs if cached_result(job) is None]
-    todo.sort(key=lambda job: not train.PRESETS[job[1]].mpvit)  # the longest (MPViT) runs first
+    todo = [job for job in jobs if cached_result(job) is None and not cached_only]
+    todo.sort(key=lambda job: (job[2], not train.PRESETS[job[1]].mpvit))  # by seed; the longest (MPViT) first
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
         for result in pool.imap_unordered(run_job, todo):
             train.write_json(os.path.join(todo[0][3], f"{result['preset']}_seed{result['seed']}.json"), result)
@@ -321,10 +323,12 @@ def main(argv=None):
     train.prepare_data(train.make_config(dict(log_dir=args.log_dir, **fields)), train.FULL)  # render, COLMAP: once
     jobs = [(name, ROWS[name][0], seed, args.log_dir, {**fields, **ROWS[name][1]})
             for seed in args.seeds for name in args.rows]
-    results = train_jobs(jobs, args.workers)
+    results = train_jobs(jobs, args.workers, args.cached_only)
+    if not results:
+        raise SystemExit(f"no finished run of {args.rows} in {args.log_dir}")
     results.sort(key=lambda r: (args.rows.index(r["preset"]), r["seed"]))
     scales = {f"{r['preset']} seed {r['seed']}": r["scales"] for r in results
-              if "scales" in r and r["seed"] == args.seeds[0]}
+              if "scales" in r and r["seed"] == min(args.seeds)}
     command = "python -m benchmarks.learning " + " ".join(sys.argv[1:] if argv is None else argv)
     stem = os.path.splitext(args.results)[0]
     write_results(args.results, results, summary_rows(results), scales, command.strip(), time.time() - start)

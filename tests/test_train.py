@@ -1,15 +1,18 @@
 """train.py: presets, the training step against geometric references, ISD wiring, learning, resume,
 DDP, evaluation and prediction. Tiny data rendered by data.py; coarse poses faked from GT (scaled per scene)."""
+import datetime
 import json
 import math
 import os
 import subprocess
 import sys
+import warnings
 
 import cv2
 import numpy as np
 import pytest
 import torch
+import torch.utils.data
 
 import data
 import gasmono
@@ -274,6 +277,33 @@ def test_non_finite_losses_skip_steps_then_abort_naming_the_batch(root, tmp_path
     assert run.step == 1  # the first batch was skipped, the second aborted
 
 
+def test_format_eta_of_a_known_run():
+    """Reference: 40 x 6 batches at 41 s = 9840 s = 2 h 44 min; from 14:56 that ends at 17:40."""
+    start = datetime.datetime(2024, 5, 6, 14, 56)
+    assert train.format_eta(40, 6, 41.0, start) == "40 epochs x 6 batches at 41 s/batch: about 2 h 44 min (finishes ~17:40)"
+    assert train.format_eta(1, 6, 0.5, start, max_batches=3) == \
+        "1 epoch x 6 batches (--max_steps: 3) at 0.5 s/batch: about 2 s (finishes ~14:56)"
+    assert train.format_eta(40, 6, 400.0, start).endswith("about 26 h 40 min (finishes ~Tue 07 May 17:36)")
+
+
+def test_the_first_batches_print_the_total_estimate_once_then_the_bar_shows_the_run(root, tmp_path, capsys):
+    cfg = tiny_config(root, tmp_path, preset="b", num_epochs=3)
+    preset = train.PRESETS["b"]
+    run = train.build_run(cfg, preset, torch.device("cpu"), 1)
+    batch = first_batch(cfg, preset)
+    result = train.run_epoch(run, [batch] * 4, preset, cfg, torch.device("cpu"), None, rank=0, progress=False)
+    assert (result.batches, run.step) == (4, 4) and result.seconds > 0 and math.isfinite(result.loss)
+    printed = capsys.readouterr().out.splitlines()
+    assert len(printed) == 1 and printed[0].startswith("training time: 3 epochs x 4 batches at ")
+    assert run.seconds_per_batch > 0
+    run.epoch = 1
+    train.run_epoch(run, [batch] * 2, preset, cfg, torch.device("cpu"), None, rank=0, progress=False)
+    assert capsys.readouterr().out == ""  # once per run
+    assert train.seconds_after_epoch(run, cfg, 4, start_step=0) == pytest.approx(4 * run.seconds_per_batch)
+    capped = tiny_config(root, tmp_path, preset="b", num_epochs=3, max_steps=6)
+    assert train.seconds_after_epoch(run, capped, 4, start_step=0) == pytest.approx(2 * run.seconds_per_batch)
+
+
 def test_compiled_photometric_error_is_the_eager_one_with_its_gradient():
     g = torch.Generator().manual_seed(0)
     pred, target = torch.rand(4, 3, 64, 64, generator=g).requires_grad_(), torch.rand(4, 3, 64, 64, generator=g)
@@ -345,6 +375,9 @@ def test_run_folder_layout(trained):
     assert set(metrics["baselines"]) == {"constant", "untrained"}
     assert metrics["num_images"] == 5
     assert records[-1]["val"]["num_images"] == 1
+    first, last = [r["time_left"] for r in records if r["type"] == "epoch"]
+    assert first["seconds"] == pytest.approx(2 * first["seconds_per_batch"]) and first["seconds"] > 0  # epoch 2 left
+    assert last["seconds"] == 0 and datetime.datetime.fromisoformat(first["finishes"])
 
 
 def test_constant_baseline_is_the_median_of_the_ground_truth(trained):
@@ -547,6 +580,34 @@ def test_dataset_overrides_apply_only_to_flags_not_given():
     assert (nyu.isd_iters, nyu.beta, nyu.disparity_smoothness, nyu.isd_weight) == (2, 0.2, 0.001, 0.1)
     assert nyu.model_name == "nyu_o"
     assert train.parse_config(["--preset", "a"]).depth_net == "resnet18"
+
+
+def test_cpu_applies_the_small_image_setting_to_flags_not_given():
+    video = ["--data", "video", "--video", "clip.mp4"]
+    cfg = train.parse_config(video + ["--cpu", "--num_epochs", "8"])
+    assert {k: getattr(cfg, k) for k in train.CPU_SETTING} == {**train.CPU_SETTING, "num_epochs": 8}
+    assert cfg.depth_net == "mpvit_tiny" and cfg.preset == "o"
+    tuned = train.parse_config(video + ["--cpu", "--load_weights_folder", "released"])
+    assert (tuned.height, tuned.mpvit) == (64, "mpvit_small")  # fine-tuning keeps the weights' network
+    assert train.parse_config(video).height == 256  # the paper's setting stays the default
+
+
+def test_without_a_gpu_the_paper_setting_prints_the_cpu_flags():
+    paper = train.parse_config(["--data", "folder", "--data_path", "somewhere"])
+    hint = train.cpu_hint(paper, cuda=False)
+    assert hint.startswith("no GPU found: --data folder trains the paper's GPU setting (mpvit_small at 320x256")
+    assert "add --cpu (--height 64 --width 96 --mpvit mpvit_tiny --batch_size 4 --num_epochs 5" in hint
+    assert "\n" not in hint and train.cpu_hint(paper, cuda=True) is None
+    assert train.cpu_hint(train.parse_config(["--data", "folder", "--data_path", "x", "--cpu"]), cuda=False) is None
+    assert train.cpu_hint(train.parse_config([]), cuda=False) is None  # synthetic: already the CPU setting
+
+
+def test_default_loader_workers_fit_the_machine_without_a_warning():
+    workers = train.Config.num_workers
+    assert workers == min(train.MAX_LOADER_WORKERS, train.usable_cpus()) and workers <= train.usable_cpus()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # PyTorch's "excessive worker creation" is a UserWarning
+        list(torch.utils.data.DataLoader(range(4), num_workers=workers))
 
 
 @pytest.mark.parametrize("argv, message", [
