@@ -94,9 +94,19 @@ NUM_PLOTTED_DEPTHS = 4  # depth maps drawn per epoch in plots/depth_<epoch>.png
 # put the consistent depth beyond max_depth.
 COARSE_DEPTH_FACTOR = 3.0
 MIN_PARALLAX_PX = 1.0  # measured: below ~1 px of parallax between target and sources nothing was learned
-RAW_UNITS_ALIGN_INIT_SCALE = 0.01  # --align_init_scale in COLMAP's raw units (--coarse_depth 0): TODO measured
-ALIGN_LR_FACTOR = 1.0  # --align_learning_rate / --learning_rate: TODO measured
-POSE_LR_FACTOR = 1.0  # --pose_learning_rate / --learning_rate: TODO measured
+# --align_init_scale in COLMAP's raw units (--coarse_depth 0): one constant for every sequence, so that s_0 x a
+# typical median COLMAP point depth (~37 units on the default rooms) lands near the untrained depth net's 0.2-0.4 m.
+# Each sequence's own scale is left to AlignNet. At s_0 = 1 the raw-unit parallax is hundreds of pixels and the
+# photometric loss has no usable gradient (row b in raw units collapses, measured).
+RAW_UNITS_ALIGN_INIT_SCALE = 0.01
+# --align_learning_rate / --learning_rate. Measured on validation rooms (row g in raw units, 2 epochs): AlignNet at
+# 1e-4, 3e-4, 5e-4, 1e-3 gave validation AbsRel 0.153, 0.165, 0.179, 0.190 (constant 0.161); above 1e-4 its s
+# froze at one value for every room.
+ALIGN_LR_FACTOR = 1.0
+# --pose_learning_rate / --learning_rate. Measured on validation rooms (row l, ResNet-18 depth, 1 deg of rotation
+# noise, 2 epochs): 1e-4 and 1e-3 gave validation AbsRel 0.190 and 0.190 and median rotation errors 1.480 and
+# 1.489 deg after Optim_R (1.489 before).
+POSE_LR_FACTOR = 1.0
 NOISE_SEED = 0  # ours: --coarse_rotation_noise_deg draws, the same noisy poses for every training --seed
 
 
