@@ -105,7 +105,7 @@ def rotation_errors(cfg, nets=None):
     {"coarse": the coarse R_cp the run trained with (noise included), "refined": Optim_R's composed T_r T*
     (only for presets with Optim_R)}. nets: default the run's last checkpoint."""
     preset = train.PRESETS[cfg.preset]
-    nets = trained_nets(cfg) if nets is None else nets
+    nets = {name: net.eval() for name, net in (trained_nets(cfg) if nets is None else nets).items()}
     out = {"coarse": []} | ({"refined": []} if preset.optim_R else {})
     loader = torch.utils.data.DataLoader(train.training_set(cfg, preset), batch_size=ROTATION_BATCH)
     for batch in loader:
@@ -132,10 +132,11 @@ def held_out_curve(cfg):
 
 
 @torch.no_grad()
-def learned_scales(cfg):
-    """{room: (median AlignNet s, median true ratio r)} over SCALE_PAIRS_PER_ROOM training pairs per room."""
+def learned_scales(cfg, nets=None):
+    """{room: (median AlignNet s, median true ratio r)} over SCALE_PAIRS_PER_ROOM training pairs per room.
+    nets: default the run's last checkpoint."""
     preset = train.PRESETS[cfg.preset]
-    nets = trained_nets(cfg)
+    align = (trained_nets(cfg) if nets is None else nets)["align"].eval()
     dataset = train.training_set(cfg, preset)
     by_room = {}
     for index, (scene, _, _) in enumerate(dataset.lines):
@@ -145,7 +146,7 @@ def learned_scales(cfg):
         picked = indices[:: max(1, len(indices) // SCALE_PAIRS_PER_ROOM)][:SCALE_PAIRS_PER_ROOM]
         batch = torch.utils.data.default_collate([dataset[i] for i in picked])
         pairs = train.make_pairs(batch, torch.device("cpu"))
-        scale, _ = nets["align"](pairs.target_rep, pairs.source)  # (S*B,1)
+        scale, _ = align(pairs.target_rep, pairs.source)  # (S*B,1)
         t_cp = pairs.T_cp[:, :3, 3].norm(dim=1)  # (S*B,) rescaled coarse translation
         t_gt = batch["T_gt"].transpose(0, 1).reshape(-1, 4, 4)[:, :3, 3].norm(dim=1)  # (S*B,) metres
         result[scene] = (scale.median().item(), (t_cp / t_gt).median().item())
