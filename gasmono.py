@@ -12,7 +12,7 @@ Implements, from the paper (Zhao et al., "GasMono", ICCV 2023):
   * `disp_to_depth` of Monodepth2; loading ImageNet and released GasMono/Monodepth2 checkpoints
     from local files, strictly (`load_imagenet_weights`, `load_model_folder`);
   * a command line: `python gasmono.py --inspect FOLDER` and `python gasmono.py --benchmark` (timings at each
-    --precision, alternated, beside the authors' net; --profile: one training step of preset o).
+    --precision, alternated, beside the authors' net).
 
 Mixed precision (`autocast`): under bf16/fp16 autocast the disparities and pose outputs come out in fp32 (they
 feed the geometry), and CRPE's depthwise convolutions run in fp32 (faster on CPU); without autocast nothing changes.
@@ -951,9 +951,7 @@ def main(argv=None):
                         help="autocast precisions, each net timed at each (fp16: CUDA only)")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     parser.add_argument("--tuned", action="store_true", help="nets other than --base in channels_last (train.py's "
-                        "--channels_last); with --profile also train.py's --compile_loss")
-    parser.add_argument("--profile", action="store_true", help="instead: torch.profiler's top operators by self "
-                        "time in one training step of preset o (benchmarks/train_speed.py), at the first precision")
+                        "--channels_last)")
     parser.add_argument("--height", type=int, help="benchmark one size (default: 256x320 and 128x160)")
     parser.add_argument("--width", type=int)
     parser.add_argument("--batch_size", type=int, default=2)
@@ -973,11 +971,6 @@ def main(argv=None):
     if "fp16" in args.precision and args.device == "cpu":
         parser.error("--precision fp16 needs --device cuda; use bf16 on CPU")
     device = torch.device(args.device)
-    if args.profile:
-        from benchmarks import train_speed  # imported here: it imports train, which imports this module
-        train_speed.profile_step("o", args.height or 256, args.width or 320, args.batch_size, args.precision[0],
-                                 device, tuned=args.tuned)
-        return
     sizes = [(args.height, args.width)] if args.height else [(256, 320), (128, 160)]
     print(f"{device}, {torch.get_num_threads()} CPU threads, batch {args.batch_size}, median of {args.repeats} runs, "
           f"alternated; seconds wall-clock and CPU; ratios of CPU seconds to {args.base} in fp32 at the same size")

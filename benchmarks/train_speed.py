@@ -4,11 +4,13 @@ One step is train.train_batch on one batch: every forward, loss, backward and Ad
 ISD presets (m, n, o) count their n = 2 iterations (Algorithm 1), at each --precision (autocast), and with
 --tuned also with train.py's --channels_last --compile_loss. Inputs are random images with the synthetic
 rooms' intrinsics and small random coarse poses, so no dataset is needed. The steps of all cases run in turn
-(A B A B ...), so that a load change on a shared machine hits all alike. --profile then prints
-torch.profiler's top operators by self time in one step of preset o (the full method).
+(A B A B ...), so that a load change on a shared machine hits all alike. --profile instead prints
+torch.profiler's top operators by self time in one step of preset o (the full method), at each --sizes
+(default 256x320) and --precision, with --tuned's speed options when given.
 
 Run from the repository root:  python -m benchmarks.train_speed [--sizes 128x160 256x320] [--presets a i o]
-                                   [--precision fp32 bf16] [--tuned] [--profile]
+                                   [--precision fp32 bf16] [--tuned]
+                               python -m benchmarks.train_speed --profile [--precision bf16] [--tuned]
 """
 import argparse
 
@@ -22,6 +24,8 @@ import train
 
 POSE_NOISE = 0.05  # axis-angle (rad) and translation (m) spread of the random coarse poses
 PROFILE_ROWS = 20  # operators listed by --profile
+TIMED_SIZES = ["128x160", "256x320"]  # HEIGHTxWIDTH timed by default
+PROFILE_SIZES = ["256x320"]  # profiled by default (--profile)
 TUNED = dict(channels_last=True, compile_loss=True)  # --tuned: train.py's speed options
 
 
@@ -70,7 +74,7 @@ def profile_step(key, height, width, batch_size, precision, device, mpvit="mpvit
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--sizes", nargs="+", default=["128x160", "256x320"], help="HEIGHTxWIDTH")
+    parser.add_argument("--sizes", nargs="+", help="HEIGHTxWIDTH (default: 128x160 256x320; with --profile 256x320)")
     parser.add_argument("--presets", nargs="+", default=["a", "i", "o"], choices=sorted(train.PRESETS))
     parser.add_argument("--precision", nargs="+", default=["fp32"], choices=list(gasmono.PRECISIONS),
                         help="autocast precisions, each preset timed at each (fp16: CUDA only)")
@@ -79,10 +83,17 @@ def main(argv=None):
     parser.add_argument("--mpvit", default="mpvit_small", help="MPViT size of presets i-o (paper: mpvit_small)")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     parser.add_argument("--tuned", action="store_true", help="also time every case with " + ", ".join(TUNED))
-    parser.add_argument("--profile", action="store_true", help="then profile one step of preset o per size and "
-                                                               "precision (tuned with --tuned)")
+    parser.add_argument("--profile", action="store_true", help="instead of timing: torch.profiler's top operators "
+                        "by self time in one step of preset o per size and precision (with --tuned: "
+                        + ", ".join(TUNED) + ")")
     args = parser.parse_args(argv)
     device = torch.device(args.device)
+    if args.profile:
+        for size in args.sizes or PROFILE_SIZES:
+            height, width = (int(v) for v in size.split("x"))
+            for precision in args.precision:
+                profile_step("o", height, width, args.batch_size, precision, device, args.mpvit, args.tuned)
+        return
     tunings = (False, True) if args.tuned else (False,)
     cases = [("a", "fp32", False)] + [(k, p, t) for k in args.presets for p in args.precision for t in tunings
                                       if (k, p, t) != ("a", "fp32", False)]
@@ -90,17 +101,13 @@ def main(argv=None):
     print(f"{device}, {torch.get_num_threads()} CPU threads, batch {args.batch_size}, median of {args.repeats} "
           f"steps after 1 warm-up, alternated; ratio = {('wall', 'CPU')[col]} seconds / those of preset a in fp32")
     print(f"{'preset':<8}{'prec':<6}{'tuned':<7}{'depth net':<12}{'size':>9}{'s/step':>9}{'cpu s':>9}{'ratio':>8}")
-    for size in args.sizes:
+    for size in args.sizes or TIMED_SIZES:
         height, width = (int(v) for v in size.split("x"))
         steps = [training_step(k, height, width, args.batch_size, args.mpvit, p, device, t) for k, p, t in cases]
         times = gasmono.alternated_times([step for step, _ in steps], args.repeats, device)
         for (key, precision, tuned), (_, depth_net), seconds in zip(cases, steps, times):
             print(f"{key:<8}{precision:<6}{'yes' if tuned else 'no':<7}{depth_net:<12}{size:>9}{seconds[0]:>9.2f}"
                   f"{seconds[1]:>9.2f}{seconds[col] / times[0][col]:>8.2f}", flush=True)
-    for size in args.sizes if args.profile else ():
-        height, width = (int(v) for v in size.split("x"))
-        for precision in args.precision:
-            profile_step("o", height, width, args.batch_size, precision, device, args.mpvit, args.tuned)
 
 
 if __name__ == "__main__":

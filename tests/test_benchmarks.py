@@ -1,6 +1,7 @@
 """benchmarks/learning.py on tiny data: one job trains through train.train, its curve starts at the untrained
 network and ends at the run's own held-out metrics, AlignNet's scale is read against the true ratio, and the
-results file holds every row beside the constant baseline; video_end_to_end scores depth PNGs against GT."""
+results file holds every row beside the constant baseline; video_end_to_end scores depth PNGs against GT;
+train_speed --profile profiles one step of preset o at 256x320 by default."""
 import os
 
 import cv2
@@ -11,7 +12,7 @@ import torch
 import data
 import poses
 import train
-from benchmarks import ablation, learning, video_end_to_end
+from benchmarks import ablation, learning, train_speed, video_end_to_end
 
 SIZE = 64
 
@@ -83,3 +84,11 @@ def test_video_end_to_end_scores_depth_pngs_against_the_renderer(tmp_path):
     metrics, constant = video_end_to_end.score_depth_pngs(str(tmp_path), depths, 0.1, 10.0)
     assert metrics["num_images"] == 3 and metrics["abs_rel"] < 1e-3 and metrics["median"] == pytest.approx(0.5, rel=1e-3)
     assert constant["abs_rel"] > 0.05
+
+
+def test_train_speed_profile_defaults_to_one_step_of_preset_o_at_256x320(monkeypatch):
+    calls = []
+    monkeypatch.setattr(train_speed, "profile_step", lambda *args: calls.append(args))
+    monkeypatch.setattr(train_speed, "training_step", lambda *args: pytest.fail("--profile times nothing"))
+    train_speed.main(["--profile", "--precision", "bf16", "--tuned"])
+    assert calls == [("o", 256, 320, 2, "bf16", torch.device("cpu"), "mpvit_small", True)]
