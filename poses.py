@@ -339,7 +339,7 @@ SUMMARY_NAME = "summary.json"
 WORKDIR_NAME = "colmap_work"  # COLMAP database + sparse model, removed after the run unless keep_workdir
 MIN_FRAMES = 3  # frame ids -1, 0, +1 need three frames (also GLOMAP's default min_model_size)
 MIN_REGISTERED_FRACTION = 0.7  # ours: a sequence with fewer registered frames is excluded (paper Sec. 4.1)
-MIN_FRAME_POINTS = 50  # measured (README): frames seeing fewer triangulated points had rotation errors up to 40 deg
+MIN_FRAME_POINTS = 50  # measured: frames seeing fewer triangulated points had rotation errors up to 40 deg
 NYU_INTRINSICS = (0.81, 1.08, 0.51, 0.53)  # authors' release: fx/W, fy/H, cx/W, cy/H of the raw NYUv2 frames
 MAPPERS = ("global", "incremental")  # GLOMAP (pycolmap.global_mapping) or COLMAP's incremental mapper
 COLMAP_SEED = 0  # fixed seed of COLMAP's RANSAC and mappers (multi-threaded reruns can still differ slightly)
@@ -351,8 +351,9 @@ AUTHORS_FRAME_IDS = (-1, 1)  # authors' cpose/<scene>/<frame:04d>.npy holds E_{t
 
 @dataclasses.dataclass
 class ColmapOptions:
-    """Settings of a COLMAP run on one sequence; the defaults were measured on synthetic rooms (README)."""
-    mapper: str = "global"  # measured (README): max relative rotation error 0.21 deg, incremental 1.9 deg
+    """Settings of a COLMAP run on one sequence; the defaults were measured on synthetic rooms
+    (benchmarks/README.md, COLMAP coarse poses)."""
+    mapper: str = "global"  # measured (benchmarks/README.md): max relative rotation error 0.21 deg, incremental 1.9 deg
     max_features: int = 4096  # SIFT features per frame: caps matching time on 640x480 frames (COLMAP: 8192)
     peak_threshold: float = 0.001  # SIFT contrast threshold; COLMAP's 0.0067 finds almost nothing on dim indoor walls
     overlap: int = 10  # sequential matching of frame i with i+1..i+10 (quadratic_overlap off)
@@ -574,10 +575,10 @@ def run_colmap(image_dir, intrinsics, workdir, options=None):
 
 # --- unknown intrinsics: one shared pinhole camera, its focal from a sweep, refined in BA ---
 # COLMAP's self-calibration (focal refined in bundle adjustment from its prior 1.2 max(W, H)) was off by 5.6-12%
-# on 100 real indoor frames and by +28% (fx) on a rendered room (README): from that far the refinement stops
-# in a wrong minimum. So GLOMAP first maps the first SWEEP_FRAMES frames once per candidate focal held fixed;
-# the focal with the lowest mean reprojection error and its two grid neighbours then each start a mapping with
-# the focal refined; the estimate is the mean of their fx and fy, their spread its uncertainty.
+# on 100 real indoor frames and by +28% (fx) on a rendered room (benchmarks/README.md): from that far the
+# refinement stops in a wrong minimum. So GLOMAP first maps the first SWEEP_FRAMES frames once per candidate
+# focal held fixed; the focal with the lowest mean reprojection error and its two grid neighbours then each start
+# a mapping with the focal refined; the estimate is the mean of their fx and fy, their spread its uncertainty.
 
 FOCAL_GRID = (0.5, 1.5, 11)  # ours: candidate fx / W, geometric (11.6% apart); 53-90 deg fields of view, NYUv2 0.81
 SWEEP_FRAMES = 30  # ours: frames mapped per candidate (each candidate is one GLOMAP run)

@@ -194,7 +194,7 @@ def usable_cpus():
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-# The main job's small-image setting: synthetic rooms on 2 CPU cores in 15 minutes (README, Measured numbers):
+# The main job's small-image setting: synthetic rooms on 2 CPU cores in 15 minutes (benchmarks/README.md, Main job):
 # small images, the tiny MPViT, 5 epochs with ISD's second iteration in the last one (the authors' code also
 # starts ISD late, at epoch 10 of 40), no loader workers (decoding small jpgs is cheap). --cpu applies it to any
 # dataset; fine-tuning (--load_weights_folder) keeps --mpvit, the network of the weights.
@@ -283,10 +283,11 @@ class Config:
     precision: str = option("fp32", "autocast of the networks and losses: bf16 (CPU, CUDA) or fp16 (CUDA only, with "
                                     "a gradient scaler); the warp's geometry stays fp32",
                             choices=tuple(gasmono.PRECISIONS))
-    channels_last: bool = option(False, "networks in the channels_last memory format (README: faster on CPU)")
+    channels_last: bool = option(False, "networks in the channels_last memory format (faster on CPU: "
+                                        "benchmarks/README.md)")
     compile_loss: bool = option(False, "torch.compile the photometric error of Eq. 4: the same values (to 1e-6), 3.7x "
-                                       "faster on CPU (README); compiles for ~25 s at the first step, needs a C++ "
-                                       "compiler")
+                                       "faster on CPU (benchmarks/README.md); compiles for ~25 s at the first step, "
+                                       "needs a C++ compiler")
     seed: int = option(0, "random seed (initialisation, data order, augmentation)")
     num_workers: int = option(min(MAX_LOADER_WORKERS, usable_cpus()), "data loader worker processes, min("
                                                                        f"{MAX_LOADER_WORKERS}, the usable CPUs) "
