@@ -1,6 +1,7 @@
 """benchmarks/learning.py on tiny data: one job trains through train.train, its curve starts at the untrained
 network and ends at the run's own held-out metrics, AlignNet's scale is read against the true ratio, and the
-results file holds every row beside the constant baseline; video_end_to_end scores depth PNGs against GT."""
+results file holds every row beside the constant baseline; benchmarks/yardstick.py's SILog loss against NumPy
+and the supervised loss falling on one batch; video_end_to_end scores depth PNGs against GT."""
 import os
 
 import cv2
@@ -11,7 +12,7 @@ import torch
 import data
 import poses
 import train
-from benchmarks import ablation, learning, video_end_to_end
+from benchmarks import ablation, learning, video_end_to_end, yardstick
 
 SIZE = 64
 
@@ -83,3 +84,39 @@ def test_video_end_to_end_scores_depth_pngs_against_the_renderer(tmp_path):
     metrics, constant = video_end_to_end.score_depth_pngs(str(tmp_path), depths, 0.1, 10.0)
     assert metrics["num_images"] == 3 and metrics["abs_rel"] < 1e-3 and metrics["median"] == pytest.approx(0.5, rel=1e-3)
     assert constant["abs_rel"] > 0.05
+
+
+def test_silog_loss_against_numpy_reference():
+    """Eigen et al. 2014 Eq. 4 per image over valid pixels, batch-averaged; lambda 1: scale invariant;
+    lambda 0: the mean squared log error. Image 0: d = (log 2, 0, 0) on its valid pixels."""
+    pred = torch.tensor([[2.0, 1.0, 3.0, 5.0], [1.5, 0.5, 4.0, 2.0]]).reshape(2, 1, 2, 2)
+    gt = torch.tensor([[1.0, 1.0, 3.0, 0.0], [1.0, 1.0, 2.0, 2.5]]).reshape(2, 1, 2, 2)
+    valid = gt > 0  # image 0: 3 valid pixels, image 1: 4
+    d = [np.log(p[m] / g[m]) for p, g, m in zip(pred.numpy(), gt.numpy(), valid.numpy())]
+    reference = lambda lam: np.mean([np.mean(x ** 2) - lam * np.mean(x) ** 2 for x in d])
+    assert yardstick.silog_loss(pred, gt, valid).item() == pytest.approx(reference(0.5), rel=1e-6)
+    assert yardstick.SILOG_LAMBDA == 0.5
+    by_hand = np.log(2) ** 2 / 3 - 0.5 * (np.log(2) / 3) ** 2  # image 0 alone
+    assert yardstick.silog_loss(pred[:1], gt[:1], valid[:1]).item() == pytest.approx(by_hand, rel=1e-6)
+    assert yardstick.silog_loss(7.0 * pred, gt, valid, lam=1.0).item() == pytest.approx(
+        yardstick.silog_loss(pred, gt, valid, lam=1.0).item(), abs=1e-6)
+    assert yardstick.silog_loss(pred, gt, valid, lam=0.0).item() == pytest.approx(
+        np.mean([np.mean(x ** 2) for x in d]), rel=1e-6)
+    with pytest.raises(ValueError, match="no valid GT pixel"):
+        yardstick.silog_loss(pred, gt, torch.zeros_like(valid))
+
+
+def test_supervised_loss_falls_on_one_batch(tiny_root):
+    """20 AdamW steps of the supervised loss on one fixed batch of the training items fit it: the loss falls
+    below half its start."""
+    cfg = train.make_config(dict(preset="b", depth_net="resnet18", data_path=tiny_root, height=SIZE, width=SIZE,
+                                 batch_size=2))
+    preset = train.PRESETS["b"]
+    dataset = yardstick.supervised_set(cfg, preset)
+    batch = torch.utils.data.default_collate([dataset[0], dataset[1]])
+    assert batch["depth_gt"].shape == (2, 1, SIZE, SIZE)  # stored size of the tiny rooms
+    run = yardstick.supervised_run(cfg, preset, torch.device("cpu"))
+    assert set(run.nets) == {"depth"}
+    losses = [yardstick.train_step(run, batch, cfg, torch.device("cpu")) for _ in range(20)]
+    assert losses[-1] < 0.5 * losses[0], losses
+
