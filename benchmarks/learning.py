@@ -3,11 +3,11 @@ ICCV 2023)
 
 Implements, from the paper:
   * Table 1's rows (`ROWS`: a Monodepth2, b raw COLMAP, e s t_cp, g s t_cp + dt of Eq. 2, k/l MPViT + CP +
-    Optim_t without/with Optim_R, o full GasMono), each trained by `train.train`, exactly the main job's code
-    path, with several seeds on the same rendered rooms and cached COLMAP poses, at one budget of epochs;
-    the *-raw rows in COLMAP's raw units (`--coarse_depth 0`, the paper's setting), the *-rot rows with the
-    coarse rotations turned by NOISE_DEG (`--coarse_rotation_noise_deg`, the inaccurate indoor COLMAP poses
-    Optim_R exists for);
+    Optim_t without/with Optim_R, o full GasMono), each trained by `train.train` (the sup-* yardstick rows
+    below excepted), exactly the main job's code path, with several seeds on the same rendered rooms and cached
+    COLMAP poses, at one budget of epochs; the *-raw rows in COLMAP's raw units (`--coarse_depth 0`, the paper's
+    setting), the *-rot rows with the coarse rotations turned by NOISE_DEG (`--coarse_rotation_noise_deg`, the
+    inaccurate indoor COLMAP poses Optim_R exists for);
   * held-out evaluation after every epoch on rooms never trained on (`train.evaluate`: per-image median
     scaling), printed beside a constant depth map and the untrained network of the same evaluation;
   * Sec. 3.1.1 -- what AlignNet's scale s learns: per training room, the median s of its pairs against the
@@ -15,12 +15,21 @@ Implements, from the paper:
     consistency needs s r = D_net / D_gt, so if the depth network keeps one scale across rooms, s = c / r:
     the correlation of log s with log(1/r) across rooms says how much of the per-sequence scale AlignNet learned;
   * Sec. 3.1.2 -- what Optim_R does to the rotation: the relative-rotation error against GT of the coarse
-    R_cp and of the composed T_r T*, on every training pair.
-GT poses are used only for these measurements, never in training.
+    R_cp and of the composed T_r T*, on every training pair;
+  * a supervised yardstick (`SUPERVISED`: sup-resnet18, sup-mpvit_tiny): the same depth network trained on the
+    renderer's GT depth by `yardstick.train_supervised` (Eigen et al. 2014's scale-invariant log loss) with the
+    same training items, batches, epochs, learning-rate schedule and input size, and each self-supervised row's
+    "gap closed" = (constant - row) / (constant - yardstick) of held-out AbsRel, against the yardstick of its
+    own depth network.
+The yardstick rows train the same network on the same frames with GT depth in place of photometric consistency,
+so they show how far this data, budget and network can go at all. "Gap closed" reads each self-supervised row as
+the fraction of that distance, from a constant depth map to its supervised yardstick, that it covers.
+GT poses are used only for these measurements, never in training; GT depth only in evaluation and the yardstick.
 
 Usage, from the repository root:
     python -m benchmarks.learning                          # writes benchmarks/learning_results.md, .json, .png
     python -m benchmarks.learning --rows e-raw g-raw k l k-rot l-rot --results benchmarks/pose_refinement.md
+    python -m benchmarks.learning --rows a b g o sup-resnet18 sup-mpvit_tiny   # with the gap-closed column
 Finished runs are kept in --log_dir and reused by the next invocation. Settings are chosen on the
 validation rooms (train.py's per-epoch `val`), never on the test rooms.
 """
@@ -39,6 +48,7 @@ from matplotlib.figure import Figure
 try:
     import poses
     import train
+    from benchmarks import yardstick
 except ModuleNotFoundError as error:  # `python benchmarks/learning.py` puts benchmarks/, not the repo, on the path
     raise SystemExit(f"benchmarks/learning.py: cannot import the modules ({error}); run it from the repository "
                      f"root as `python -m benchmarks.learning`") from error
@@ -55,7 +65,12 @@ ROWS = {  # name: (Table 1 preset, Config fields over the main job's, what the f
     "k": ("k", {}, ""), "l": ("l", {}, ""),
     "k-rot": ("k", NOISY, f"coarse rotations turned by {NOISE_DEG:g} deg"),
     "l-rot": ("l", NOISY, f"coarse rotations turned by {NOISE_DEG:g} deg"),
+    # the supervised yardstick: the depth net alone on GT depth, over the training items of a coarse-pose preset
+    # (those of every coarse-pose row: the frames COLMAP registered)
+    "sup-resnet18": ("b", {"depth_net": "resnet18"}, "supervised on GT depth: the items of preset b"),
+    "sup-mpvit_tiny": ("j", {"depth_net": "mpvit_tiny"}, "supervised on GT depth: the items of preset j"),
 }
+SUPERVISED = {"sup-resnet18": "resnet18", "sup-mpvit_tiny": "mpvit_tiny"}  # rows of yardstick.train_supervised
 DEFAULT_ROWS = ("a", "b", "g", "o", "b-raw")
 SEEDS = (0, 1)
 SCALE_PAIRS_PER_ROOM = 8  # training pairs per room whose AlignNet scale is measured
@@ -70,19 +85,26 @@ def run_job(job):
                                  threads=1, quiet=True, **fields))
     os.makedirs(log_dir, exist_ok=True)
     start = time.time()
+    supervised = name in SUPERVISED
     with open(os.path.join(log_dir, f"{cfg.model_name}.out"), "w") as out, \
             contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
-        metrics = train.train(cfg)
+        metrics = yardstick.train_supervised(cfg) if supervised else train.train(cfg)
     curve = [(0, metrics["baselines"]["untrained"]["abs_rel"])] + held_out_curve(cfg)  # step 0: untrained
-    note = ROWS[name][2] if name in ROWS else ""
     result = dict(preset=name, seed=seed, metrics=metrics, seconds=time.time() - start, curve=curve,
-                  val=validation_curve(cfg), depth_net=cfg.depth_net,
-                  meaning=train.PRESETS[preset].meaning + (f", {note}" if note else ""))
-    if train.PRESETS[preset].uses_align:
+                  val=validation_curve(cfg), depth_net=cfg.depth_net, meaning=row_meaning(name, preset, cfg))
+    if train.PRESETS[preset].uses_align and not supervised:
         result["scales"] = learned_scales(cfg)
-    if train.PRESETS[preset].rotation == "coarse":
+    if train.PRESETS[preset].rotation == "coarse" and not supervised:
         result["rotation"] = rotation_errors(cfg)
     return result
+
+
+def row_meaning(name, preset, cfg):
+    """What a row trains: the preset's meaning and the row's note; for a yardstick row its depth net and note."""
+    note = ROWS[name][2] if name in ROWS else ""
+    if name in SUPERVISED:
+        return f"{cfg.depth_net} {note}"
+    return train.PRESETS[preset].meaning + (f", {note}" if note else "")
 
 
 def validation_curve(cfg):
@@ -236,8 +258,21 @@ def rotation_medians(runs):
     return {key: float(np.mean(v)) if v else None for key, v in medians.items()}
 
 
+def gaps_closed(results, rows):
+    """{row: (constant - row) / (constant - yardstick)} of mean held-out AbsRel for each self-supervised row
+    whose depth net has a SUPERVISED row among `rows` (summary_rows) that beats the constant; None for the others
+    (a yardstick no better than a constant depth map measures no gap)."""
+    constant = results[0]["metrics"]["baselines"]["constant"]["abs_rel"]
+    nets = {r["preset"]: r["depth_net"] for r in results}
+    yardsticks = {nets[name]: rows[name]["abs_rel"] for name in rows
+                  if name in SUPERVISED and rows[name]["abs_rel"] < constant}
+    return {name: (constant - row["abs_rel"]) / (constant - yardsticks[nets[name]])
+            if name not in SUPERVISED and nets[name] in yardsticks else None for name, row in rows.items()}
+
+
 def write_results(path, results, rows, scales, command, wall):
     base = results[0]["metrics"]["baselines"]
+    gaps = gaps_closed(results, rows)
     names = ", ".join(rows)
     fmt = lambda v, spec=".3f": "-" if v is None or v != v else format(v, spec)  # None and nan print as "-"
     lines = [f"# Learning benchmark: held-out AbsRel of rows {names}", "",
@@ -246,10 +281,14 @@ def write_results(path, results, rows, scales, command, wall):
              f"seen in training or validation; per-image median scaling. Validation AbsRel: 8 rooms of their own, "
              f"what settings are chosen on. Rotation errors: median relative-rotation error against GT over the "
              f"training pairs. corr: Pearson correlation across training rooms of log s (AlignNet) with log(1/r), "
-             f"r the true ratio of the (rescaled) coarse translation to the metric one.", "",
-             "| row | meaning | seeds | AbsRel (mean) | seed spread | a1 | / constant | final val AbsRel | "
-             "corr log s, log 1/r (per seed) | rot. err. coarse (deg) | after Optim_R | seconds per run |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             f"r the true ratio of the (rescaled) coarse translation to the metric one. gap closed: (constant - row) / "
+             f"(constant - yardstick) of AbsRel, the yardstick being the sup-<net> row of the row's own depth "
+             f"network, trained on GT depth with the same items, batches and schedule (1: as good as supervision, "
+             f"0: no better than a constant depth map).", "",
+             "| row | meaning | seeds | AbsRel (mean) | seed spread | a1 | / constant | gap closed | "
+             "final val AbsRel | corr log s, log 1/r (per seed) | rot. err. coarse (deg) | after Optim_R | "
+             "seconds per run |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, row in rows.items():
         runs = [r for r in results if r["preset"] == name]
         corr = " / ".join(fmt(log_correlation(r["scales"])) for r in runs if "scales" in r) or "-"
@@ -257,13 +296,14 @@ def write_results(path, results, rows, scales, command, wall):
             else None
         rot = rotation_medians(runs)
         lines.append(f"| {name} | {row['meaning']} | {row['seeds']} | {row['abs_rel']:.4f} | {row['spread']:.4f} | "
-                     f"{row['a1']:.3f} | {row['abs_rel'] / base['constant']['abs_rel']:.3f} | {fmt(val, '.4f')} | "
-                     f"{corr} | {fmt(rot['coarse'])} | {fmt(rot['refined'])} | {row['seconds']:.0f} |")
+                     f"{row['a1']:.3f} | {row['abs_rel'] / base['constant']['abs_rel']:.3f} | {fmt(gaps[name])} | "
+                     f"{fmt(val, '.4f')} | {corr} | {fmt(rot['coarse'])} | {fmt(rot['refined'])} | "
+                     f"{row['seconds']:.0f} |")
     untrained = {r["depth_net"]: r["metrics"]["baselines"]["untrained"] for r in results}
     for label, m in [("constant depth map", base["constant"])] + [(f"untrained {net}, 0 steps", m)
                                                                   for net, m in untrained.items()]:
         lines.append(f"| - | {label} | - | {m['abs_rel']:.4f} | - | {m['a1']:.3f} | "
-                     f"{m['abs_rel'] / base['constant']['abs_rel']:.3f} | - | - | - | - | - |")
+                     f"{m['abs_rel'] / base['constant']['abs_rel']:.3f} | - | - | - | - | - | - |")
     lines += ["", "Held-out AbsRel after each epoch (batches: AbsRel); validation AbsRel after each epoch:", ""]
     lines += [f"- {r['preset']} seed {r['seed']}: " + ", ".join(f"{s}: {v:.4f}" for s, v in r["curve"])
               + "; val " + ", ".join(f"{v:.4f}" for v in r.get("val", [])) for r in results]

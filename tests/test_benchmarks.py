@@ -1,7 +1,8 @@
 """benchmarks/learning.py on tiny data: one job trains through train.train, its curve starts at the untrained
 network and ends at the run's own held-out metrics, AlignNet's scale is read against the true ratio, and the
-results file holds every row beside the constant baseline; benchmarks/yardstick.py's SILog loss against NumPy
-and the supervised loss falling on one batch; video_end_to_end scores depth PNGs against GT."""
+results file holds every row beside the constant baseline and the gap each row closes to its supervised
+yardstick; benchmarks/yardstick.py's SILog loss against NumPy, a supervised job through learning.run_job and the
+loss falling on one batch; video_end_to_end scores depth PNGs against GT."""
 import os
 
 import cv2
@@ -106,6 +107,26 @@ def test_silog_loss_against_numpy_reference():
         yardstick.silog_loss(pred, gt, torch.zeros_like(valid))
 
 
+def test_supervised_job_reports_its_run(tiny_root, tmp_path):
+    """Row sup-resnet18 goes through yardstick.train_supervised in train.train's run-folder layout: the held-out
+    curve starts at the untrained network and ends at the run's metrics; no AlignNet or rotation measurement."""
+    fields = dict(data_path=tiny_root, height=SIZE, width=SIZE, batch_size=2, num_epochs=2)
+    result = learning.run_job(("sup-resnet18", learning.ROWS["sup-resnet18"][0], 0, str(tmp_path),
+                               {**fields, **learning.ROWS["sup-resnet18"][1]}))
+    assert result["preset"] == "sup-resnet18" and result["depth_net"] == "resnet18"
+    assert "supervised" in result["meaning"] and "scales" not in result and "rotation" not in result
+    steps, values = zip(*result["curve"])
+    assert steps == (0, 2, 4)  # untrained, then after each epoch of 2 batches
+    assert values[0] == pytest.approx(result["metrics"]["baselines"]["untrained"]["abs_rel"])
+    assert values[-1] == pytest.approx(result["metrics"]["abs_rel"], rel=1e-6)
+    assert len(result["val"]) == 2 and all(np.isfinite(result["val"]))
+    records = train.read_log(str(tmp_path / "sup-resnet18_seed0" / "log.jsonl"))
+    assert [r["step"] for r in records if r["type"] == "step"] == [0, 1, 2, 3]
+    lrs = [r["lr"] for r in records if r["type"] == "step"]
+    cfg = train.make_config(dict(preset="b", **fields))
+    assert lrs == pytest.approx([cfg.learning_rate] * 2 + [cfg.learning_rate * cfg.lr_gamma] * 2)
+
+
 def test_supervised_loss_falls_on_one_batch(tiny_root):
     """20 AdamW steps of the supervised loss on one fixed batch of the training items fit it: the loss falls
     below half its start."""
@@ -120,3 +141,25 @@ def test_supervised_loss_falls_on_one_batch(tiny_root):
     losses = [yardstick.train_step(run, batch, cfg, torch.device("cpu")) for _ in range(20)]
     assert losses[-1] < 0.5 * losses[0], losses
 
+
+def fake_result(name, net, abs_rel, constant=0.22):
+    metrics = dict(abs_rel=abs_rel, a1=0.7, num_images=6,
+                   baselines={"constant": dict(abs_rel=constant, a1=0.6), "untrained": dict(abs_rel=0.23, a1=0.6)})
+    return dict(preset=name, seed=0, metrics=metrics, seconds=1.0, curve=[(0, 0.23), (4, abs_rel)], val=[0.2],
+                depth_net=net, meaning=name)
+
+
+def test_results_read_each_row_against_its_yardstick(tmp_path):
+    """gap closed = (constant - row) / (constant - yardstick) of the row's own depth net; '-' for a yardstick
+    row and for a row whose depth net has none."""
+    results = [fake_result("g", "resnet18", 0.18), fake_result("o", "mpvit_tiny", 0.19),
+               fake_result("sup-resnet18", "resnet18", 0.10)]
+    out = tmp_path / "results.md"
+    learning.write_results(str(out), results, learning.summary_rows(results), {}, "python -m benchmarks.learning", 1.0)
+    table = [line.split(" | ") for line in out.read_text().splitlines() if line.startswith("| ")]
+    column = table[0].index("gap closed")
+    cells = {row[0].strip("| "): row[column] for row in table[1:] if len(row) == len(table[0])}
+    assert cells["g"] == f"{(0.22 - 0.18) / (0.22 - 0.10):.3f}" == "0.333"
+    assert cells["o"] == "-" and cells["sup-resnet18"] == "-" and cells["-"] == "-"
+    worse = [results[0], fake_result("sup-resnet18", "resnet18", 0.25)]  # a yardstick above the constant's 0.22
+    assert learning.gaps_closed(worse, learning.summary_rows(worse)) == {"g": None, "sup-resnet18": None}
