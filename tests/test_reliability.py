@@ -80,7 +80,8 @@ def assert_same_weights(a, b):
 # 1. A rerun without --resume never deletes the earlier run --------------------------------------------------
 
 def test_1_reruns_within_one_second_keep_every_earlier_run(root, tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(train.time, "strftime", lambda fmt: "20261215-000000")  # all in the same second
+    # all in the same second (datetime's formatting calls time.strftime too, with a time tuple)
+    monkeypatch.setattr(train.time, "strftime", lambda fmt, *when: "20261215-000000")
     argv = train_argv(root, tmp_path, "--num_epochs", "1", "--max_steps", "1")
     for _ in range(3):
         assert run_main(argv, capsys)[0] == 0
