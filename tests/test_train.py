@@ -112,7 +112,7 @@ def test_authors_recipe_step_on_unaugmented_frames_trains_every_network(root, tm
                       aug_per_frame=True)
     preset = train.PRESETS["o"]
     run = train.build_run(cfg, preset, torch.device("cpu"), 1)
-    assert [group["lr"] for group in run.optimizer.param_groups] == [1e-4, 5e-5]
+    assert [group["lr"] for group in run.optimizer.param_groups] == [1e-4, 5e-5, 1e-4, 1e-4]  # +AlignNet, PoseNet
     batch = first_batch(cfg, preset, size=1)
     assert batch["raw_images"].shape == batch["images"].shape
     before = {k: [p.detach().clone() for p in net.parameters()] for k, net in run.nets.items()}
