@@ -15,7 +15,9 @@ import data
 import gasmono
 import poses
 import train
-from test_train import SIZE, one_thread, tiny_config, write_fake_colmap  # noqa: F401 (one_thread: autouse fixture)
+from test_train import SIZE, tiny_config, write_fake_colmap
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 ROOT_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -33,13 +33,7 @@ EXPECTED_NETS = {  # Table 1: which networks each row needs
 }
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tests share 2 cores with others: several OpenMP threads then slow everything down."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

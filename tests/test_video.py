@@ -22,13 +22,7 @@ BLUR_KERNEL = (15, 15)  # a Gaussian blur that removes the texture's detail
 MIN_KEPT = data.MIN_KEPT_FRAMES
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tests share 2 cores with others: several OpenMP threads then slow everything down (as test_train.py)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def write_video(path, frames, fps=FPS):
