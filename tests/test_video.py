@@ -275,7 +275,7 @@ def write_gt_colmap(root, stem, sequence):
 
 def parameters(path):
     """The learnt tensors of a saved network: its floating-point entries but the batch-norm running statistics."""
-    return {k: v for k, v in torch.load(path, map_location="cpu").items()
+    return {k: v for k, v in gasmono.read_checkpoint(path).items()
             if torch.is_tensor(v) and v.is_floating_point() and "running_" not in k}
 
 
