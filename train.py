@@ -245,11 +245,11 @@ class Config:
                                            "sequence's own scale is learned from there (default: 1 with the "
                                            "--coarse_depth normalisation, RAW_UNITS_ALIGN_INIT_SCALE in COLMAP's "
                                            "raw units)", type=float)
-    coarse_rotation_noise_deg: float = option(0.0, "DIAGNOSTIC, off by default (0), not for real training: turn every coarse pose of "
-                                                   "the training sequences by its own random rotation of this many "
-                                                   "degrees (random axis, drawn once with a fixed seed: the same "
-                                                   "in every epoch), the inaccurate COLMAP rotations Optim_R "
-                                                   "corrects; GT poses are never touched")
+    coarse_rotation_noise_deg: float = option(0.0, "DIAGNOSTIC, off by default (0), not for real training: turn "
+                                                   "every coarse pose of the training sequences by its own random "
+                                                   "rotation of this many degrees (random axis, drawn once with a "
+                                                   "fixed seed: the same in every epoch), the inaccurate COLMAP "
+                                                   "rotations Optim_R corrects; GT poses are never touched")
     # optimisation
     batch_size: int = option(12, "batch size (Sec. 4.1); under torchrun split over the processes")
     learning_rate: float = option(1e-4, "AdamW learning rate (Monodepth2's default)")
