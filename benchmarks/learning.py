@@ -345,9 +345,12 @@ def cached_result(job):
 def train_jobs(jobs, workers, cached_only=False):
     """Results of every job: cached ones read back, the others trained `workers` at a time (each saved when
     done, so an interrupted benchmark resumes where it stopped); cached_only: train nothing."""
-    results = [r for r in map(cached_result, jobs) if r is not None]
-    todo = [job for job in jobs if cached_result(job) is None and not cached_only]
+    cached = [(job, cached_result(job)) for job in jobs]  # each result file read once
+    results = [result for _, result in cached if result is not None]
+    todo = [] if cached_only else [job for job, result in cached if result is None]
     todo.sort(key=lambda job: (job[2], not train.PRESETS[job[1]].mpvit))  # by seed; the longest (MPViT) first
+    if not todo:  # nothing to train: no worker processes to start
+        return results
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
         for result in pool.imap_unordered(run_job, todo):
             train.write_json(os.path.join(todo[0][3], f"{result['preset']}_seed{result['seed']}.json"), result)
