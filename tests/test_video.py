@@ -147,7 +147,10 @@ def test_depth_video_has_a_frame_and_a_png_per_input_frame(video, weights, tmp_p
 FOCAL_SIZE = (128, 192)  # (H, W): at 64x96 COLMAP registered 14/19 frames and the focal was 19% off
 FOCAL_FRAMES = 24
 MAX_FOCAL_ERROR = 0.03  # target: the estimate within 3% of the true focal
-MAX_ROTATION_RATIO = 1.5  # target: relative rotation errors within 1.5x of those with the true intrinsics
+MAX_ROTATION_RATIO = 1.5  # target: mean relative rotation error within 1.5x of that with the true intrinsics
+COLMAP_THREADS = 1  # one thread makes both COLMAP runs deterministic (measured: 3 runs, identical poses); with 2,
+# GLOMAP's results varied run to run and a pair set whose errors are bimodal (~0.1 deg early, ~1 deg late) moved
+# the median across the two modes: CI failed on 0.167 vs 0.096 deg, where the means were equal
 
 
 @pytest.fixture(scope="module")
@@ -156,10 +159,11 @@ def calibrated(tmp_path_factory):
     root = tmp_path_factory.mktemp("focal")
     sequence = data.render_sequence([0, 0], FOCAL_FRAMES, *FOCAL_SIZE)
     _, image_dir = data.extract_video(write_video(root / "room.mp4", sequence.images), root, min_motion=0.0)
-    assert poses.main(["--data", "folder", "--data_path", str(image_dir)]) == 0
+    assert poses.main(["--data", "folder", "--data_path", str(image_dir), "--num_threads", str(COLMAP_THREADS)]) == 0
     K = sequence.K
     true_dir = root / "true_K"
-    poses.folder_poses(str(image_dir), str(true_dir), (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), poses.ColmapOptions())
+    poses.folder_poses(str(image_dir), str(true_dir), (K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
+                       poses.ColmapOptions(num_threads=COLMAP_THREADS))
     gt = {name: sequence.poses[index] for name, index, _ in data.read_frames_txt(image_dir / data.FRAMES_TXT)}
     return root, sequence, poses.scene_output_dir(str(root), "room"), str(true_dir), gt
 
@@ -181,7 +185,7 @@ def test_rotations_with_the_estimate_are_as_good_as_with_the_true_focal(calibrat
     estimated = poses.evaluate_poses(poses.read_poses_txt(os.path.join(out_dir, poses.POSES_NAME)), gt)["rotation"]
     known = poses.evaluate_poses(poses.read_poses_txt(os.path.join(true_dir, poses.POSES_NAME)), gt)["rotation"]
     assert len(estimated) == len(known) == FOCAL_FRAMES - 1
-    assert np.median(estimated) <= MAX_ROTATION_RATIO * np.median(known)
+    assert np.mean(estimated) <= MAX_ROTATION_RATIO * np.mean(known)
 
 
 def test_given_intrinsics_are_recorded_as_given(calibrated, tmp_path):
