@@ -1954,6 +1954,11 @@ def video_poses(cfg, root, stem, frames_dir):
     if not summary["registered"]:
         raise poses.InputError(f"{cfg.video}: COLMAP could not register its frames ({summary['reason']}); "
                                f"nothing to train on")
+    need = frames_needed(cfg)
+    if summary["frames_registered"] < need:  # fewer registered frames cannot fill one batch (training_set drops
+        raise ConfigError(f"{cfg.video}: COLMAP registered {summary['frames_registered']} of the "  # the rest)
+                          f"{summary['frames']} kept frames ({os.path.join(out_dir, poses.SUMMARY_NAME)}); "
+                          f"need at least {need}: {more_frames_fix(cfg, root)}")
     focal = summary["focal_estimate"]
     print(f"coarse poses: {os.path.join(out_dir, poses.POSES_NAME)}, {summary['frames_registered']}/"
           f"{summary['frames']} frames; focal {focal['focal']:.1f} px ({focal['source']}) in "

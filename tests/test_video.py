@@ -264,13 +264,28 @@ def test_a_clip_too_short_for_the_run_says_kept_and_needed_frames(case, room, vi
     assert not (tmp_path / "videos" / poses.COLMAP_DIR).exists() and not (tmp_path / "runs").exists()
 
 
-def write_gt_colmap(root, stem, sequence):
+def test_a_clip_colmap_mostly_fails_to_register_says_registered_and_needed_frames(video, room, tmp_path, capsys):
+    root, batch = tmp_path / "videos" / "room", 4
+    need = train.frames_needed(train.make_config(dict(batch_size=batch)))  # 6
+    kept = len(data.read_frames_txt(data.extract_video(video, root)[1] / data.FRAMES_TXT))  # 14, more than 6
+    write_gt_colmap(root, "room", room, registered=need - 1)  # COLMAP's cache: one frame short
+    argv = ["--data", "video", "--video", video, "--data_path", str(tmp_path / "videos"), "--log_dir",
+            str(tmp_path / "runs")] + ONE_COMMAND + ["--batch_size", str(batch)]
+    assert train.main(argv) == 1
+    error = capsys.readouterr().err.strip().splitlines()[-1]
+    assert kept > need and f"{video}: COLMAP registered {need - 1} of the {kept} kept frames" in error
+    assert f"need at least {need}: one --batch_size {batch} batch needs them" in error
+    assert not (tmp_path / "runs").exists()
+
+
+def write_gt_colmap(root, stem, sequence, registered=None):
     """What video_poses caches in <root>/colmap/<stem>/, from the renderer's GT (COLMAP is tested above): the
-    kept frames' poses, the intrinsics and a summary."""
-    kept = {name: sequence.poses[index] for name, index, _ in data.read_frames_txt(root / stem / data.FRAMES_TXT)}
+    first `registered` (default all) kept frames' poses, the intrinsics and a summary."""
+    rows = data.read_frames_txt(root / stem / data.FRAMES_TXT)
+    kept = {name: sequence.poses[index] for name, index, _ in rows[:registered]}
     out_dir = poses.scene_output_dir(str(root), stem)
     K = sequence.K
-    summary = {"registered": True, "scene": stem, "frames": len(kept), "frames_registered": len(kept),
+    summary = {"registered": True, "scene": stem, "frames": len(rows), "frames_registered": len(kept),
                "median_point_depth": float(np.median(sequence.depths)),
                "focal_estimate": {"focal": K[0, 0], "source": "given"}}
     poses.save_sequence(out_dir, kept, summary)
