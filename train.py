@@ -245,6 +245,11 @@ class Config:
                                            "sequence's own scale is learned from there (default: 1 with the "
                                            "--coarse_depth normalisation, RAW_UNITS_ALIGN_INIT_SCALE in COLMAP's "
                                            "raw units)", type=float)
+    coarse_scale_oracle: bool = option(False, "DIAGNOSTIC, off by default, not for real training: rescale each "
+                                              "training sequence's coarse translations to metres with its GT poses "
+                                              "(<data_path>/<scene>/poses_gt.txt: synthetic data), the perfect "
+                                              "per-sequence scale that AlignNet's s should learn; replaces the "
+                                              "--coarse_depth normalisation")
     coarse_rotation_noise_deg: float = option(0.0, "DIAGNOSTIC, off by default (0), not for real training: turn "
                                                    "every coarse pose of the training sequences by its own random "
                                                    "rotation of this many degrees (random axis, drawn once with a "
@@ -410,7 +415,7 @@ def make_config(given=None, weights_config=None):
     if cfg.coarse_depth is None:
         cfg.coarse_depth = COARSE_DEPTH_FACTOR * cfg.min_depth
     if cfg.align_init_scale is None:
-        cfg.align_init_scale = 1.0 if cfg.coarse_depth else RAW_UNITS_ALIGN_INIT_SCALE
+        cfg.align_init_scale = 1.0 if cfg.coarse_depth or cfg.coarse_scale_oracle else RAW_UNITS_ALIGN_INIT_SCALE
     if cfg.align_learning_rate is None:
         cfg.align_learning_rate = ALIGN_LR_FACTOR * cfg.learning_rate
     if cfg.pose_learning_rate is None:
@@ -1340,6 +1345,21 @@ def coarse_scales(cfg, scenes):
     return factors
 
 
+def oracle_scales(cfg, scenes):
+    """--coarse_scale_oracle: per-scene factors k = 1 / median(|t_cp| / |t_gt|) over consecutive frames, so that
+    k t_cp is in metres, from <data_path>/<scene>/poses_gt.txt (an error naming the file when it is missing)."""
+    factors = {}
+    for scene in scenes:
+        path = os.path.join(cfg.data_path, scene, "poses_gt.txt")
+        if not os.path.isfile(path):
+            raise ConfigError(f"--coarse_scale_oracle needs ground-truth poses and {path} is missing (synthetic "
+                              f"data from `python data.py synthetic` has them); drop the flag for real data")
+        colmap_scale = poses.evaluate_poses(poses.load_coarse_poses(cfg.data_path, scene),
+                                            poses.read_poses_txt(path))["scale"]  # (P,) |t_cp| / |t_gt|
+        factors[scene] = 1.0 / float(np.median(colmap_scale))
+    return factors
+
+
 def parallax_px(cfg, table, factor, fx):
     """Median image motion that depth explains between the target and its farthest source, in pixels at the
     network size: fx * (baseline between frames max|frame id| apart) / (median point depth), from a scene's
@@ -1422,8 +1442,10 @@ def training_set(cfg, preset):
         dataset.coarse_poses = {scene: poses.perturb_rotations(table, cfg.coarse_rotation_noise_deg,
                                                                (NOISE_SEED, zlib.crc32(scene.encode())))
                                 for scene, table in dataset.coarse_poses.items()}
-    factors = coarse_scales(cfg, sorted({scene for scene, _, _ in lines})) if preset.uses_coarse else {}
-    if factors:
+    scenes = sorted({scene for scene, _, _ in lines})
+    scaling = oracle_scales if cfg.coarse_scale_oracle else coarse_scales
+    factors = scaling(cfg, scenes) if preset.uses_coarse else {}
+    if factors and not cfg.coarse_scale_oracle:  # parallax_px assumes the --coarse_depth normalisation
         warn_low_parallax(cfg, dataset, factors)
     return RescaledCoarsePoses(dataset, factors) if factors else dataset
 
