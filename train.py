@@ -1561,7 +1561,7 @@ def score(pairs, cfg):
 def evaluate(depth_net, samples, cfg, device):
     """Held-out metrics as Monodepth2/GasMono compute them (`score`: per image under the dataset's
     protocol, averaged; Table 1's scale statistics of the median-scaling ratios) and the first few
-    (image, disparity) pairs for the plots."""
+    (image, disparity, GT depth) triples for the plots."""
     samples, previews = iter(samples), []
     first = next(samples, None)
     if first is None:
@@ -1571,7 +1571,7 @@ def evaluate(depth_net, samples, cfg, device):
         for sample in itertools.chain([first], samples):
             prediction = predict_sample(depth_net, sample, cfg, device)
             if len(previews) < NUM_PLOTTED_DEPTHS:
-                previews.append((prediction.image[0].cpu(), prediction.disp[0, 0].cpu()))
+                previews.append((prediction.image[0].cpu(), prediction.disp[0, 0].cpu(), prediction.gt.cpu().numpy()))
             yield prediction.gt, prediction.depth
 
     return score(pairs(), cfg), previews
@@ -1913,14 +1913,20 @@ def plot_losses(log_path, out_path):
 
 
 def plot_depths(samples, out_path):
-    """A few validation images above their predicted disparity."""
-    fig = Figure(figsize=(3 * len(samples), 5))
-    axes = fig.subplots(2, len(samples), squeeze=False)
-    for k, (image, disp) in enumerate(samples):
+    """A few validation images above their predicted disparity and the GT's (1 / GT depth, white where GT is
+    invalid), each in its own colour range: the shapes compare, not the scales."""
+    fig = Figure(figsize=(3 * len(samples), 7.5))
+    axes = fig.subplots(3, len(samples), squeeze=False)
+    for k, (image, disp, gt) in enumerate(samples):
         axes[0, k].imshow(image.permute(1, 2, 0).numpy())
         axes[1, k].imshow(disp.numpy(), cmap="magma", vmax=np.percentile(disp.numpy(), PREVIEW_PERCENTILE))
+        valid = gt > 0  # (H0,W0)
+        gt_disp = np.where(valid, 1.0 / np.where(valid, gt, 1.0), np.nan)  # (H0,W0)
+        axes[2, k].imshow(gt_disp, cmap="magma", vmax=np.nanpercentile(gt_disp, PREVIEW_PERCENTILE))
         for ax in axes[:, k]:
             ax.axis("off")
+    axes[1, 0].set_title("predicted disparity", loc="left", fontsize=9)
+    axes[2, 0].set_title("GT disparity (1 / depth)", loc="left", fontsize=9)
     fig.tight_layout()
     fig.savefig(out_path, dpi=80)
 

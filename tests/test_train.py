@@ -443,6 +443,20 @@ def test_eval_only_reproduces_the_final_metrics(trained, tmp_path, capsys):
     assert "abs_rel" in capsys.readouterr().out
 
 
+def test_depth_plots_show_the_validation_gt_beside_the_prediction(trained, tmp_path):
+    """Reference: the previews' GT is each validation sample's depth PNG as read by data.py."""
+    cfg, _ = trained
+    net = trained_depth_net(cfg)
+    _, previews = train.evaluate(net, train.eval_samples(cfg, "val"), cfg, torch.device("cpu"))
+    samples = list(train.eval_samples(cfg, "val"))[:len(previews)]
+    assert len(previews) == min(train.NUM_PLOTTED_DEPTHS, len(list(train.eval_samples(cfg, "val"))))
+    for (_, _, gt), sample in zip(previews, samples):
+        np.testing.assert_array_equal(gt, sample.depth)
+    out = tmp_path / "depth.png"
+    train.plot_depths(previews, str(out))
+    assert data.read_image(out).shape[0] > data.read_image(out).shape[1] / len(previews)  # three rows of pictures
+
+
 def trained_depth_net(cfg):
     """Reference loading path: gasmono's own model-folder loader on the last checkpoint."""
     net = gasmono.build_depth_net(cfg.depth_net).eval()
