@@ -246,10 +246,11 @@ class Config:
                                            "--coarse_depth normalisation, RAW_UNITS_ALIGN_INIT_SCALE in COLMAP's "
                                            "raw units)", type=float)
     coarse_scale_oracle: bool = option(False, "DIAGNOSTIC, off by default, not for real training: rescale each "
-                                              "training sequence's coarse translations to metres with its GT poses "
-                                              "(<data_path>/<scene>/poses_gt.txt: synthetic data), the perfect "
-                                              "per-sequence scale that AlignNet's s should learn; replaces the "
-                                              "--coarse_depth normalisation")
+                                              "training sequence's coarse translations with its GT poses "
+                                              "(<data_path>/<scene>/poses_gt.txt: synthetic data) to the metric "
+                                              "ones times one factor for all (the --coarse_depth level; metres "
+                                              "with --coarse_depth 0): the scale consistency AlignNet's s should "
+                                              "reach; replaces the per-sequence normalisation")
     coarse_rotation_noise_deg: float = option(0.0, "DIAGNOSTIC, off by default (0), not for real training: turn "
                                                    "every coarse pose of the training sequences by its own random "
                                                    "rotation of this many degrees (random axis, drawn once with a "
@@ -1346,9 +1347,11 @@ def coarse_scales(cfg, scenes):
 
 
 def oracle_scales(cfg, scenes):
-    """--coarse_scale_oracle: per-scene factors k = 1 / median(|t_cp| / |t_gt|) over consecutive frames, so that
-    k t_cp is in metres, from <data_path>/<scene>/poses_gt.txt (an error naming the file when it is missing)."""
-    factors = {}
+    """--coarse_scale_oracle: per-scene factors k = c / median(|t_cp| / |t_gt|) over consecutive frames, from
+    <data_path>/<scene>/poses_gt.txt, so that k t_cp is the metric translation times one c for all scenes: with
+    --coarse_depth, c = coarse_depth / (median over the scenes of their metric median COLMAP point depth), the
+    normalisation's depth level without its per-scene errors; c = 1 (metres) with --coarse_depth 0."""
+    metric, depths = {}, {}
     for scene in scenes:
         path = os.path.join(cfg.data_path, scene, "poses_gt.txt")
         if not os.path.isfile(path):
@@ -1356,8 +1359,11 @@ def oracle_scales(cfg, scenes):
                               f"data from `python data.py synthetic` has them); drop the flag for real data")
         colmap_scale = poses.evaluate_poses(poses.load_coarse_poses(cfg.data_path, scene),
                                             poses.read_poses_txt(path))["scale"]  # (P,) |t_cp| / |t_gt|
-        factors[scene] = 1.0 / float(np.median(colmap_scale))
-    return factors
+        metric[scene] = 1.0 / float(np.median(colmap_scale))
+        if cfg.coarse_depth:
+            depths[scene] = metric[scene] * cfg.coarse_depth / coarse_scales(cfg, [scene])[scene]  # metres
+    c = cfg.coarse_depth / float(np.median(list(depths.values()))) if cfg.coarse_depth else 1.0
+    return {scene: c * k for scene, k in metric.items()}
 
 
 def parallax_px(cfg, table, factor, fx):

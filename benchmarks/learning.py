@@ -58,12 +58,13 @@ RESULTS_FILE = os.path.join(REPO, "benchmarks", "learning_results.md")
 RAW = {"coarse_depth": 0.0}  # COLMAP's raw units, as the paper: every sequence at its own arbitrary scale
 NOISE_DEG = 1.0  # --coarse_rotation_noise_deg of the *-rot rows
 NOISY = {"coarse_rotation_noise_deg": NOISE_DEG}
-ORACLE = {"coarse_scale_oracle": True}  # diagnostic: every room's coarse translations in metres, from GT poses
+ORACLE = {"coarse_scale_oracle": True}  # diagnostic: every room's coarse translations at one scale, from GT poses
 ROWS = {  # name: (Table 1 preset, Config fields over the main job's, what the fields change)
     "a": ("a", {}, ""), "b": ("b", {}, ""), "g": ("g", {}, ""), "o": ("o", {}, ""),
     "b-raw": ("b", RAW, "COLMAP's raw units"), "e-raw": ("e", RAW, "COLMAP's raw units"),
     "g-raw": ("g", RAW, "COLMAP's raw units"),
-    "b-oracle": ("b", ORACLE, "coarse translations in metres (GT scale oracle)"),
+    "b-oracle": ("b", ORACLE, "every room's coarse translations at one scale (GT scale oracle)"),
+    "b-oracle-m": ("b", {**ORACLE, **RAW}, "coarse translations in metres (GT scale oracle)"),
     "k": ("k", {}, ""), "l": ("l", {}, ""),
     "k-rot": ("k", NOISY, f"coarse rotations turned by {NOISE_DEG:g} deg"),
     "l-rot": ("l", NOISY, f"coarse rotations turned by {NOISE_DEG:g} deg"),

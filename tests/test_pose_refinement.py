@@ -173,21 +173,19 @@ def test_rotation_noise_reaches_the_coarse_poses_only(root, tmp_path):
 # ---------------------------------------------------------------------------
 
 def test_scale_oracle_puts_the_coarse_translations_in_metres(root, tmp_path):
-    """Reference: room 0's coarse poses are its GT at 3x, so the oracle's factor is exactly 1/3 and T_cp equals
-    the GT relative pose; the --coarse_depth normalisation (median point depth 6 -> 0.3 m) gives 0.15x GT."""
+    """Reference: room 0's coarse poses are its GT at 3x, so with --coarse_depth 0 the oracle's factor is exactly
+    1/3 and T_cp equals the GT relative pose; with the normalisation's level and this one room, the oracle's
+    factor is the normalisation's (median point depth 6 COLMAP units = 2 m -> 0.3 m: 0.05)."""
     preset = train.PRESETS["g"]
-    oracle_cfg = config(root, tmp_path, coarse_scale_oracle=True)
-    assert oracle_cfg.align_init_scale == 1.0 and config(root, tmp_path, coarse_scale_oracle=True,
-                                                         coarse_depth=0.0).align_init_scale == 1.0
-    assert train.oracle_scales(oracle_cfg, ["scene_000"]) == {"scene_000": pytest.approx(1 / 3, rel=1e-6)}
+    metres_cfg = config(root, tmp_path, coarse_scale_oracle=True, coarse_depth=0.0)
+    assert metres_cfg.align_init_scale == 1.0
+    assert train.oracle_scales(metres_cfg, ["scene_000"]) == {"scene_000": pytest.approx(1 / 3, rel=1e-6)}
     torch.manual_seed(0)
-    oracle = train.training_set(oracle_cfg, preset)[0]
-    torch.manual_seed(0)
-    normalised = train.training_set(config(root, tmp_path), preset)[0]
+    oracle = train.training_set(metres_cfg, preset)[0]
     torch.testing.assert_close(oracle["T_cp"], oracle["T_gt"], rtol=0, atol=1e-5)
-    factor = train.COARSE_DEPTH_FACTOR * oracle_cfg.min_depth / 6.0 * 3.0  # coarse_depth / median depth x 3
-    torch.testing.assert_close(normalised["T_cp"][:, :3, 3], factor * oracle["T_gt"][:, :3, 3], rtol=1e-5,
-                               atol=1e-6)
+    level = config(root, tmp_path, coarse_scale_oracle=True)
+    assert train.oracle_scales(level, ["scene_000"]) == pytest.approx(train.coarse_scales(level, ["scene_000"]))
+    assert train.coarse_scales(level, ["scene_000"]) == {"scene_000": pytest.approx(0.05)}
 
 
 def test_scale_oracle_without_gt_poses_names_the_missing_file(root, tmp_path):

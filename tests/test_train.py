@@ -350,6 +350,21 @@ def run_dir(cfg):
     return os.path.join(cfg.log_dir, cfg.model_name)
 
 
+def test_scale_oracle_gives_every_scene_one_scale_at_the_normalisations_level(root, tmp_path):
+    """Reference: scene s's coarse translations are its GT times POSE_SCALES[s], so the oracle's factor is
+    c / POSE_SCALES[s], with c = coarse_depth / median of the scenes' GT median depths (1 with --coarse_depth 0);
+    the per-scene normalisation instead maps each scene's own median depth to coarse_depth."""
+    scenes = sorted(POSE_SCALES)
+    cfg = tiny_config(root, tmp_path, coarse_scale_oracle=True)
+    c = cfg.coarse_depth / np.median([gt_median_depth(root, scene) for scene in scenes])
+    assert train.oracle_scales(cfg, scenes) == pytest.approx({s: c / POSE_SCALES[s] for s in scenes}, rel=1e-4)
+    metres = tiny_config(root, tmp_path, coarse_scale_oracle=True, coarse_depth=0.0)
+    assert train.oracle_scales(metres, scenes) == pytest.approx({s: 1 / POSE_SCALES[s] for s in scenes}, rel=1e-4)
+    normalised = train.coarse_scales(cfg, scenes)
+    assert normalised == pytest.approx({s: cfg.coarse_depth / (POSE_SCALES[s] * gt_median_depth(root, s))
+                                        for s in scenes}, rel=1e-4)
+
+
 def test_run_folder_layout(trained):
     cfg, metrics = trained
     folder = run_dir(cfg)
