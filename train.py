@@ -87,6 +87,7 @@ TRAIN_STATE_FILE = "train_state.pth"  # ours: scheduler, epoch, step and RNG sta
 PREVIEW_PERCENTILE = 95  # Monodepth2: colour map of disparity clipped at its 95th percentile
 MAX_ASPECT_CHANGE = 1.25  # ours: --predict warns when resizing to the network size stretches an image more
 NUM_PLOTTED_DEPTHS = 4  # depth maps drawn per epoch in plots/depth_<epoch>.png
+PLOTTED_STRIDE = 10  # ours: the plotted images are 10 apart in their split (synthetic rooms: 10 test frames each)
 # --coarse_depth default: a sequence's median COLMAP point depth goes to 3 x min_depth (0.3 m indoors), so that
 # points at a third of the median still lie above min_depth, near the untrained depth net's output (sigmoid 0.5:
 # 0.2 m) where the photometric loss starts inside its basin. Chosen on validation rooms: at 1 m the loss stayed
@@ -595,9 +596,10 @@ def finish(run, cfg, preset, run_dir, log, device, rank):
         log.close()
         samples = eval_samples(cfg, "test")
         if samples is not None:
-            metrics, _ = evaluate(run.nets["depth"], samples, cfg, device)
+            metrics, previews = evaluate(run.nets["depth"], samples, cfg, device)
             metrics["baselines"] = baselines(cfg, "test", device)
             write_json(os.path.join(run_dir, "metrics.json"), metrics)
+            plot_depths(previews, os.path.join(run_dir, "plots", "depth_test.png"))
             print("held-out evaluation (test split):\n" + metrics_table(metrics, metrics["baselines"]), flush=True)
     barrier()
     if dist.is_initialized():
@@ -1566,17 +1568,17 @@ def score(pairs, cfg):
 
 def evaluate(depth_net, samples, cfg, device):
     """Held-out metrics as Monodepth2/GasMono compute them (`score`: per image under the dataset's
-    protocol, averaged; Table 1's scale statistics of the median-scaling ratios) and the first few
-    (image, disparity, GT depth) triples for the plots."""
+    protocol, averaged; Table 1's scale statistics of the median-scaling ratios) and a few (image, disparity,
+    GT depth) triples for the plots, PLOTTED_STRIDE images apart."""
     samples, previews = iter(samples), []
     first = next(samples, None)
     if first is None:
         raise ConfigError("the evaluation split holds no image")
 
     def pairs():
-        for sample in itertools.chain([first], samples):
+        for index, sample in enumerate(itertools.chain([first], samples)):
             prediction = predict_sample(depth_net, sample, cfg, device)
-            if len(previews) < NUM_PLOTTED_DEPTHS:
+            if index % PLOTTED_STRIDE == 0 and len(previews) < NUM_PLOTTED_DEPTHS:
                 previews.append((prediction.image[0].cpu(), prediction.disp[0, 0].cpu(), prediction.gt.cpu().numpy()))
             yield prediction.gt, prediction.depth
 
@@ -1620,26 +1622,30 @@ def metrics_table(metrics, baseline_rows=None):
 
 
 def run_eval_only(cfg, device):
-    """--eval_only: evaluate a weights folder on the test split; print and write metrics.json."""
+    """--eval_only: evaluate a weights folder on the test split; print and write metrics_<data>.json and a
+    picture of a few test images' depth beside their GT, depth_<data>.png."""
     depth_net = load_depth_net(cfg, device)
     render_if_missing(cfg)
+    previews = None
     if cfg.data == "7scenes" and cfg.scene == "all":
         metrics = evaluate_7scenes(depth_net, cfg, device)
     else:
-        metrics, _ = evaluate(depth_net, eval_samples(cfg, "test", required=True), cfg, device)
+        metrics, previews = evaluate(depth_net, eval_samples(cfg, "test", required=True), cfg, device)
         metrics["baselines"] = baselines(cfg, "test", device)
         print(metrics_table(metrics, metrics["baselines"]))
     out = cfg.out or cfg.load_weights_folder
     os.makedirs(out, exist_ok=True)
+    if previews:
+        plot_depths(previews, os.path.join(out, eval_metrics_name(cfg, "depth", ".png")))
     path = os.path.join(out, eval_metrics_name(cfg))  # one file per dataset: evaluations never overwrite another's
     write_json(path, {**metrics, "dataset": cfg.data, "weights": cfg.load_weights_folder})
     print(f"wrote {path}")
     return metrics
 
 
-def eval_metrics_name(cfg):
-    """File name of an --eval_only result: metrics_<data>[_<scene>].json."""
-    return f"metrics_{cfg.data}" + (f"_{cfg.scene}" if cfg.data == "7scenes" and cfg.scene != "all" else "") + ".json"
+def eval_metrics_name(cfg, kind="metrics", ext=".json"):
+    """File name of an --eval_only result: metrics_<data>[_<scene>].json (depth_<data>[_<scene>].png)."""
+    return f"{kind}_{cfg.data}" + (f"_{cfg.scene}" if cfg.data == "7scenes" and cfg.scene != "all" else "") + ext
 
 
 def evaluate_7scenes(depth_net, cfg, device):

@@ -65,6 +65,7 @@ ROWS = {  # name: (Table 1 preset, Config fields over the main job's, what the f
     "g-raw": ("g", RAW, "COLMAP's raw units"),
     "b-oracle": ("b", ORACLE, "every room's coarse translations at one scale (GT scale oracle)"),
     "b-oracle-m": ("b", {**ORACLE, **RAW}, "coarse translations in metres (GT scale oracle)"),
+    "g-authors": ("g", {"recipe": "authors"}, "the authors' loss recipe (--recipe authors)"),
     "k": ("k", {}, ""), "l": ("l", {}, ""),
     "k-rot": ("k", NOISY, f"coarse rotations turned by {NOISE_DEG:g} deg"),
     "l-rot": ("l", NOISY, f"coarse rotations turned by {NOISE_DEG:g} deg"),

@@ -372,7 +372,8 @@ def test_run_folder_layout(trained):
     assert sorted(os.listdir(os.path.join(folder, "models", "weights_1"))) == sorted(
         ["encoder.pth", "depth.pth", "trans_encoder.pth", "trans.pth", "adam.pth", "config.json",
          train.TRAIN_STATE_FILE])
-    for name in ("config.json", "log.jsonl", "metrics.json", "plots/loss.png", "plots/depth_1.png"):
+    for name in ("config.json", "log.jsonl", "metrics.json", "plots/loss.png", "plots/depth_1.png",
+                 "plots/depth_test.png"):
         assert os.path.isfile(os.path.join(folder, name)), name
     assert train.read_json(os.path.join(folder, "config.json"))["precision"] == "fp32"  # --precision's default
     records = train.read_log(os.path.join(folder, "log.jsonl"))
@@ -456,6 +457,7 @@ def test_eval_only_reproduces_the_final_metrics(trained, tmp_path, capsys):
     assert again == pytest.approx({k: v for k, v in metrics.items() if k != "baselines"},
                                   rel=1e-6)  # same weights; float32 kernels may differ in the last bits
     assert "abs_rel" in capsys.readouterr().out
+    assert (tmp_path / "depth_synthetic.png").is_file()  # a few test images beside their GT
 
 
 def test_depth_plots_show_the_validation_gt_beside_the_prediction(trained, tmp_path):
@@ -463,8 +465,8 @@ def test_depth_plots_show_the_validation_gt_beside_the_prediction(trained, tmp_p
     cfg, _ = trained
     net = trained_depth_net(cfg)
     _, previews = train.evaluate(net, train.eval_samples(cfg, "val"), cfg, torch.device("cpu"))
-    samples = list(train.eval_samples(cfg, "val"))[:len(previews)]
-    assert len(previews) == min(train.NUM_PLOTTED_DEPTHS, len(list(train.eval_samples(cfg, "val"))))
+    samples = list(train.eval_samples(cfg, "val"))[::train.PLOTTED_STRIDE][:train.NUM_PLOTTED_DEPTHS]
+    assert len(previews) == len(samples) > 0
     for (_, _, gt), sample in zip(previews, samples):
         np.testing.assert_array_equal(gt, sample.depth)
     out = tmp_path / "depth.png"
