@@ -186,13 +186,15 @@ def spread(values):
 
 
 def summary_rows(results):
-    """Per preset: mean and spread (max - min) over seeds of the final held-out AbsRel and a1."""
+    """Per preset: mean and spread (max - min) over seeds of the final held-out AbsRel, and the mean a1 and
+    scale_std."""
     rows = {}
     for preset in dict.fromkeys(r["preset"] for r in results):
         runs = [r for r in results if r["preset"] == preset]
         abs_rel = [r["metrics"]["abs_rel"] for r in runs]
         rows[preset] = dict(abs_rel=float(np.mean(abs_rel)), spread=float(np.ptp(abs_rel)),
                             a1=float(np.mean([r["metrics"]["a1"] for r in runs])),
+                            scale_std=float(np.mean([r["metrics"]["scale_std"] for r in runs])),
                             seconds=float(np.mean([r["seconds"] for r in runs])), seeds=len(runs),
                             meaning=runs[0]["meaning"])
     return rows
@@ -284,15 +286,16 @@ def write_results(path, results, rows, scales, command, wall):
              f"the log folder are reused). Held-out test rooms ({results[0]['metrics']['num_images']} images) never "
              f"seen in training or validation; per-image median scaling. Validation AbsRel: 8 rooms of their own, "
              f"what settings are chosen on. Rotation errors: median relative-rotation error against GT over the "
-             f"training pairs. corr: Pearson correlation across training rooms of log s (AlignNet) with log(1/r), "
+             f"training pairs. scale_std: Table 1's std of the per-image median-scaling ratios over their median "
+             f"(the depth's scale consistency across test images). corr: Pearson correlation across training rooms of log s (AlignNet) with log(1/r), "
              f"r the true ratio of the (rescaled) coarse translation to the metric one. gap closed: (constant - row) / "
              f"(constant - yardstick) of AbsRel, the yardstick being the sup-<net> row of the row's own depth "
              f"network, trained on GT depth with the same items, batches and schedule (1: as good as supervision, "
              f"0: no better than a constant depth map).", "",
-             "| row | meaning | seeds | AbsRel (mean) | seed spread | a1 | / constant | gap closed | "
+             "| row | meaning | seeds | AbsRel (mean) | seed spread | a1 | scale_std | / constant | gap closed | "
              "final val AbsRel | corr log s, log 1/r (per seed) | rot. err. coarse (deg) | after Optim_R | "
              "seconds per run |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, row in rows.items():
         runs = [r for r in results if r["preset"] == name]
         corr = " / ".join(fmt(log_correlation(r["scales"])) for r in runs if "scales" in r) or "-"
@@ -300,13 +303,14 @@ def write_results(path, results, rows, scales, command, wall):
             else None
         rot = rotation_medians(runs)
         lines.append(f"| {name} | {row['meaning']} | {row['seeds']} | {row['abs_rel']:.4f} | {row['spread']:.4f} | "
-                     f"{row['a1']:.3f} | {row['abs_rel'] / base['constant']['abs_rel']:.3f} | {fmt(gaps[name])} | "
+                     f"{row['a1']:.3f} | {row['scale_std']:.3f} | {row['abs_rel'] / base['constant']['abs_rel']:.3f} | "
+                     f"{fmt(gaps[name])} | "
                      f"{fmt(val, '.4f')} | {corr} | {fmt(rot['coarse'])} | {fmt(rot['refined'])} | "
                      f"{row['seconds']:.0f} |")
     untrained = {r["depth_net"]: r["metrics"]["baselines"]["untrained"] for r in results}
     for label, m in [("constant depth map", base["constant"])] + [(f"untrained {net}, 0 steps", m)
                                                                   for net, m in untrained.items()]:
-        lines.append(f"| - | {label} | - | {m['abs_rel']:.4f} | - | {m['a1']:.3f} | "
+        lines.append(f"| - | {label} | - | {m['abs_rel']:.4f} | - | {m['a1']:.3f} | {m['scale_std']:.3f} | "
                      f"{m['abs_rel'] / base['constant']['abs_rel']:.3f} | - | - | - | - | - | - |")
     lines += ["", "Held-out AbsRel after each epoch (batches: AbsRel); validation AbsRel after each epoch:", ""]
     lines += [f"- {r['preset']} seed {r['seed']}: " + ", ".join(f"{s}: {v:.4f}" for s, v in r["curve"])

@@ -152,8 +152,9 @@ def test_supervised_loss_falls_on_one_batch(tiny_root):
 
 
 def fake_result(name, net, abs_rel, constant=0.22):
-    metrics = dict(abs_rel=abs_rel, a1=0.7, num_images=6,
-                   baselines={"constant": dict(abs_rel=constant, a1=0.6), "untrained": dict(abs_rel=0.23, a1=0.6)})
+    metrics = dict(abs_rel=abs_rel, a1=0.7, scale_std=0.3, num_images=6,
+                   baselines={"constant": dict(abs_rel=constant, a1=0.6, scale_std=0.3),
+                              "untrained": dict(abs_rel=0.23, a1=0.6, scale_std=0.3)})
     return dict(preset=name, seed=0, metrics=metrics, seconds=1.0, curve=[(0, 0.23), (4, abs_rel)], val=[0.2],
                 depth_net=net, meaning=name)
 
