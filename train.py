@@ -1579,7 +1579,8 @@ def evaluate(depth_net, samples, cfg, device):
         for index, sample in enumerate(itertools.chain([first], samples)):
             prediction = predict_sample(depth_net, sample, cfg, device)
             if index % PLOTTED_STRIDE == 0 and len(previews) < NUM_PLOTTED_DEPTHS:
-                previews.append((prediction.image[0].cpu(), prediction.disp[0, 0].cpu(), prediction.gt.cpu().numpy()))
+                previews.append((prediction.image[0].cpu(), prediction.disp[0, 0].cpu(),  # (3,H,W), (H,W)
+                                 prediction.gt.cpu().numpy()))  # (H0,W0)
             yield prediction.gt, prediction.depth
 
     return score(pairs(), cfg), previews
@@ -1925,7 +1926,7 @@ def plot_losses(log_path, out_path):
 
 
 def plot_depths(samples, out_path):
-    """A few validation images above their predicted disparity and the GT's (1 / GT depth, white where GT is
+    """A few evaluation images above their predicted disparity and the GT's (1 / GT depth, white where GT is
     invalid), each in its own colour range: the shapes compare, not the scales."""
     fig = Figure(figsize=(3 * len(samples), 7.5))
     axes = fig.subplots(3, len(samples), squeeze=False)
@@ -1995,8 +1996,8 @@ def video_poses(cfg, root, stem, frames_dir):
         raise poses.InputError(f"{cfg.video}: COLMAP could not register its frames ({summary['reason']}); "
                                f"nothing to train on")
     need = frames_needed(cfg)
-    if summary["frames_registered"] < need:  # fewer registered frames cannot fill one batch (training_set drops
-        raise ConfigError(f"{cfg.video}: COLMAP registered {summary['frames_registered']} of the "  # the rest)
+    if summary["frames_registered"] < need:  # training_set drops the unregistered frames: too few for one batch
+        raise ConfigError(f"{cfg.video}: COLMAP registered {summary['frames_registered']} of the "
                           f"{summary['frames']} kept frames ({os.path.join(out_dir, poses.SUMMARY_NAME)}); "
                           f"need at least {need}: {more_frames_fix(cfg, root)}")
     focal = summary["focal_estimate"]
