@@ -288,8 +288,8 @@ def write_results(path, results, rows, scales, command, wall):
              f"what settings are chosen on. Rotation errors: median relative-rotation error against GT over the "
              f"training pairs. scale_std: Table 1's std of the per-image median-scaling ratios over their median "
              f"(the depth's scale consistency across test images). corr: Pearson correlation across training "
-             f"rooms of log s (AlignNet) with log(1/r), r the true ratio of the (rescaled) coarse translation to the metric one. gap closed: (constant - row) / "
-             f"(constant - yardstick) of AbsRel, the yardstick being the sup-<net> row of the row's own depth "
+             f"rooms of log s (AlignNet) with log(1/r), r the true ratio of the (rescaled) coarse translation to "
+             f"the metric one. gap closed: (constant - row) / (constant - yardstick) of AbsRel, the yardstick being the sup-<net> row of the row's own depth "
              f"network, trained on GT depth with the same items, batches and schedule (1: as good as supervision, "
              f"0: no better than a constant depth map).", "",
              "| row | meaning | seeds | AbsRel (mean) | seed spread | a1 | scale_std | / constant | gap closed | "
