@@ -289,9 +289,9 @@ def write_results(path, results, rows, scales, command, wall):
              f"training pairs. scale_std: Table 1's std of the per-image median-scaling ratios over their median "
              f"(the depth's scale consistency across test images). corr: Pearson correlation across training "
              f"rooms of log s (AlignNet) with log(1/r), r the true ratio of the (rescaled) coarse translation to "
-             f"the metric one. gap closed: (constant - row) / (constant - yardstick) of AbsRel, the yardstick being the sup-<net> row of the row's own depth "
-             f"network, trained on GT depth with the same items, batches and schedule (1: as good as supervision, "
-             f"0: no better than a constant depth map).", "",
+             f"the metric one. gap closed: (constant - row) / (constant - yardstick) of AbsRel, the yardstick "
+             f"being the sup-<net> row of the row's own depth network, trained on GT depth with the same items, "
+             f"batches and schedule (1: as good as supervision, 0: no better than a constant depth map).", "",
              "| row | meaning | seeds | AbsRel (mean) | seed spread | a1 | scale_std | / constant | gap closed | "
              "final val AbsRel | corr log s, log 1/r (per seed) | rot. err. coarse (deg) | after Optim_R | "
              "seconds per run |",
