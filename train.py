@@ -1941,6 +1941,7 @@ def plot_depths(samples, out_path):
     axes[1, 0].set_title("predicted disparity", loc="left", fontsize=9)
     axes[2, 0].set_title("GT disparity (1 / depth)", loc="left", fontsize=9)
     fig.tight_layout()
+    os.makedirs(os.path.dirname(out_path) or ".", exist_ok=True)
     fig.savefig(out_path, dpi=80)
 
 
