@@ -1353,7 +1353,7 @@ def oracle_scales(cfg, scenes):
     <data_path>/<scene>/poses_gt.txt, so that k t_cp is the metric translation times one c for all scenes: with
     --coarse_depth, c = coarse_depth / (median over the scenes of their metric median COLMAP point depth), the
     normalisation's depth level without its per-scene errors; c = 1 (metres) with --coarse_depth 0."""
-    metric, depths = {}, {}
+    metric = {}
     for scene in scenes:
         path = os.path.join(cfg.data_path, scene, "poses_gt.txt")
         if not os.path.isfile(path):
@@ -1362,9 +1362,10 @@ def oracle_scales(cfg, scenes):
         colmap_scale = poses.evaluate_poses(poses.load_coarse_poses(cfg.data_path, scene),
                                             poses.read_poses_txt(path))["scale"]  # (P,) |t_cp| / |t_gt|
         metric[scene] = 1.0 / float(np.median(colmap_scale))
-        if cfg.coarse_depth:
-            depths[scene] = metric[scene] * cfg.coarse_depth / coarse_scales(cfg, [scene])[scene]  # metres
-    c = cfg.coarse_depth / float(np.median(list(depths.values()))) if cfg.coarse_depth else 1.0
+    if not cfg.coarse_depth:
+        return metric
+    point_depths = [metric[scene] * cfg.coarse_depth / k for scene, k in coarse_scales(cfg, scenes).items()]  # m
+    c = cfg.coarse_depth / float(np.median(point_depths))
     return {scene: c * k for scene, k in metric.items()}
 
 
