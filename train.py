@@ -83,7 +83,7 @@ DATASET_SETUP = {  # how to put a training set at --data_path, in the error that
 NYU_TEST_DIR = "nyu_test"  # default --test_path under --data_path: `python data.py nyu_test --out` writes it
 CHECKPOINT_PREFIX = "weights_"  # Monodepth2: <log_dir>/<model_name>/models/weights_<epoch>/
 OPTIMIZER_FILE = "adam.pth"  # Monodepth2 name of the optimiser state
-TRAIN_STATE_FILE = "train_state.pth"  # ours: scheduler, epoch, step and RNG states for --resume
+TRAIN_STATE_FILE = "train_state.pth"  # ours: epoch, step and RNG states for --resume
 PREVIEW_PERCENTILE = 95  # Monodepth2: colour map of disparity clipped at its 95th percentile
 MAX_ASPECT_CHANGE = 1.25  # ours: --predict warns when resizing to the network size stretches an image more
 NUM_PLOTTED_DEPTHS = 4  # depth maps drawn per epoch in plots/depth_<epoch>.png
@@ -185,6 +185,7 @@ def presets_help():
 # Configuration and command line
 # ---------------------------------------------------------------------------
 
+LR_SCHEDULES = ("exponential", "cosine")  # --lr_schedule: the paper's per-epoch decay, or a short run's cosine
 RECIPES = ("paper", "authors")  # --recipe: the loss of the paper's text, or of the authors' code
 MAX_LOADER_WORKERS = 4  # ours: the earlier fixed default; never more than the CPUs this process may use
 
@@ -202,6 +203,46 @@ def usable_cpus():
 CPU_SETTING = dict(height=64, width=96, mpvit="mpvit_tiny", batch_size=4, num_epochs=5, isd_start_epoch=4,
                    num_workers=0)
 GPU_SETTING_DATA = ("nyu", "7scenes", "folder", "video")  # defaults: the paper's GPU setting (Sec. 4.1, Config)
+
+
+CPU_BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of native bf16 matrix products. Without them
+# bf16 is emulated: on an AVX2-only EPYC a 2048 GEMM ran at 1.3 GFLOP/s against fp32's 175, and a 3x3 convolution
+# under bf16 autocast 17x slower than fp32 (measured); with AMX the depth net trained in 0.65x fp32's time.
+
+
+def cpu_flags(path="/proc/cpuinfo"):
+    """The CPU's feature flags from Linux's /proc/cpuinfo; empty where the file is absent (then no native bf16 is
+    assumed)."""
+    if not os.path.isfile(path):
+        return frozenset()
+    with open(path) as f:
+        return frozenset(word for line in f if line.startswith("flags") for word in line.split(":", 1)[1].split())
+
+
+def native_bf16(flags):
+    """Whether CPU flags (cpu_flags) include a native bf16 matrix unit."""
+    return any(flag in flags for flag in CPU_BF16_FLAGS)
+
+
+def resolve_precision(precision, device_type, native):
+    """--precision as run on device_type ("cpu", "cuda"), `native`: the CPU has native bf16 -> fp32, bf16 or fp16.
+    auto: bf16 on a CPU with native bf16, fp32 on other CPUs and on CUDA (the paper's). bf16 asked for on a CPU
+    without native bf16 is a ConfigError: emulated, it runs many times slower than fp32."""
+    if device_type == "cpu" and precision == "bf16" and not native:
+        raise ConfigError("--precision bf16: this CPU has no native bf16 (no amx_bf16 or avx512_bf16 flag), so "
+                          "autocast would emulate it, ~17x slower than fp32 for a convolution (measured); use "
+                          "--precision fp32 (or auto)")
+    if precision == "auto":
+        return "bf16" if device_type == "cpu" and native else "fp32"
+    return precision
+
+
+def precision_line(cfg, device):
+    """The line a training run prints: its precision and why."""
+    if device.type != "cpu":
+        return f"precision {cfg.precision} on {device.type}"
+    kind = "has native bf16" if native_bf16(cpu_flags()) else "has no native bf16 (emulated bf16 is slow)"
+    return f"precision {cfg.precision}: this CPU {kind} ({torch.backends.cpu.get_cpu_capability()})"
 
 
 def setting_flags(values):
@@ -265,7 +306,11 @@ class Config:
     pose_learning_rate: float = option(None, "AdamW learning rate of PoseNet (default: --learning_rate x "
                                              "POSE_LR_FACTOR)", type=float)
     weight_decay: float = option(0.01, "AdamW weight decay (PyTorch's default)")
+    lr_schedule: str = option("exponential", "learning-rate schedule: exponential (x --lr_gamma after every epoch, "
+                                             "the authors' ExponentialLR) or cosine (a cosine decay to 0 at the "
+                                             "last batch; for short runs)", choices=LR_SCHEDULES)
     lr_gamma: float = option(0.9, "learning rate multiplied by this after every epoch (authors' ExponentialLR)")
+    warmup_steps: int = option(0, "batches of linear learning-rate warm-up from 0, before either schedule")
     num_epochs: int = option(40, "epochs (Sec. 4.1: 40 on NYUv2)")
     max_steps: int = option(0, "stop after this many batches, ending that epoch early (0: no limit)")
     recipe: str = option("paper", "loss of the paper's text or of the authors' code; authors also changes the "
@@ -287,9 +332,11 @@ class Config:
     cpu: bool = option(False, "the small-image CPU setting for the flags not given: "
                               f"{setting_flags(CPU_SETTING)} (--data synthetic's; with --load_weights_folder "
                               "--mpvit stays the weights' network)")
-    precision: str = option("fp32", "autocast of the networks and losses: bf16 (CPU, CUDA) or fp16 (CUDA only, with "
-                                    "a gradient scaler); the warp's geometry stays fp32",
-                            choices=tuple(gasmono.PRECISIONS))
+    precision: str = option("auto", "autocast of the networks and losses: bf16 (CPUs with native bf16, CUDA) or "
+                                    "fp16 (CUDA only, with a gradient scaler); the warp's geometry stays fp32. auto: "
+                                    "bf16 on a CPU with native bf16 (amx_bf16 or avx512_bf16), fp32 on other CPUs "
+                                    "and on CUDA (the paper's); decided at start and printed",
+                            choices=("auto",) + tuple(gasmono.PRECISIONS))
     channels_last: bool = option(False, "networks in the channels_last memory format (faster on CPU: "
                                         "benchmarks/README.md)")
     compile_loss: bool = option(False, "torch.compile the photometric error of Eq. 4: the same values (to 1e-6), 3.7x "
@@ -394,12 +441,15 @@ def overrides_help():
             + f"\n--recipe authors (applied to flags not given, over the per-dataset defaults):\n  {recipe}")
 
 
-def make_config(given=None, weights_config=None):
+def make_config(given=None, weights_config=None, run_config=None):
     """Resolve a Config: explicit values > a weights folder's config.json (model fields) >
     RECIPE_OVERRIDES[recipe] > CPU_SETTING (--cpu) > DATASET_OVERRIDES[data] > Config defaults; then fill derived
-    fields and validate."""
+    fields and validate. run_config (--resume: the run's own config.json) replaces everything under the explicit
+    values, so a resumed run keeps its settings when the defaults have changed since it started."""
     given = dict(given or {})
     check_weights_network(given, weights_config or {})
+    if run_config is not None:
+        return make_config(resumed_values(run_config) | given)
     values = dict(DATASET_OVERRIDES[given.get("data", Config.data)])
     if given.get("cpu"):
         values.update(cpu_setting(given))
@@ -422,8 +472,22 @@ def make_config(given=None, weights_config=None):
         cfg.align_learning_rate = ALIGN_LR_FACTOR * cfg.learning_rate
     if cfg.pose_learning_rate is None:
         cfg.pose_learning_rate = POSE_LR_FACTOR * cfg.learning_rate
+    cuda = cfg.device == "cuda" or cfg.device == "auto" and torch.cuda.is_available()
+    cfg.precision = resolve_precision(cfg.precision, "cuda" if cuda else "cpu", native_bf16(cpu_flags()))
     validate(cfg)
     return cfg
+
+
+# --resume of a run whose config.json predates a field: the value that reproduces how that run trained
+RESUMED_MISSING = dict(precision="fp32")  # before --precision auto, fp32 unless given
+CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(Config))
+
+
+def resumed_values(run_config):
+    """A run's saved config.json -> every Config field's value for make_config: Config's own defaults (with
+    RESUMED_MISSING) where the file predates a field, so no per-dataset or CPU default of today slips in."""
+    defaults = {f.name: f.default for f in dataclasses.fields(Config)} | RESUMED_MISSING
+    return defaults | {k: v for k, v in run_config.items() if k in CONFIG_FIELDS}
 
 
 def cpu_setting(given):
@@ -516,11 +580,16 @@ def validate(cfg):
 
 def parse_config(argv=None):
     """Config from the command line. For --eval_only and --predict, the weights folder's config.json (ours)
-    supplies the model fields not given; training from weights takes the preset and sizes given."""
+    supplies the model fields not given; training from weights takes the preset and sizes given; --resume takes
+    every setting not given from the run's config.json."""
     given = vars(build_parser().parse_args(argv))
     folder = given.get("load_weights_folder")
     use_folder = folder and (given.get("eval_only") or given.get("predict"))
     weights_config = read_json(os.path.join(folder, "config.json")) if use_folder else None
+    if given.get("resume"):  # the run's own settings (its config.json), under the flags given
+        first = make_config(given)
+        run_config = read_json(os.path.join(first.log_dir, first.model_name, "config.json"))
+        return make_config(given, run_config=run_config) if run_config is not None else first
     return make_config(given, weights_config)
 
 
@@ -570,13 +639,14 @@ def train(cfg):
         log = JsonLog(os.path.join(run_dir, "log.jsonl"), keep_until_epoch=run.epoch - 1)
         print(f"training preset {cfg.preset} ({preset.meaning}), {cfg.depth_net}, {len(train_set)} items, "
               f"{cfg.width}x{cfg.height}, {world} process(es) on {device}; writing {run_dir}", flush=True)
+        print(precision_line(cfg, device), flush=True)
     data_seconds = time.time() - start
     for run.epoch in range(run.epoch, cfg.num_epochs):
         if budget_spent(run, cfg):
             break
-        result = run_epoch(run, train_loader(train_set, cfg, run.epoch, rank, world), preset, cfg, device, log,
-                           rank, progress=not cfg.quiet)
-        run.scheduler.step()
+        loader = train_loader(train_set, cfg, run.epoch, rank, world)
+        run.total_steps = total_steps(cfg, len(loader))
+        result = run_epoch(run, loader, preset, cfg, device, log, rank, progress=not cfg.quiet)
         if rank == 0:
             end_epoch(run, cfg, run_dir, log, device, result)
         barrier()
@@ -613,7 +683,7 @@ class Run:
     nets: dict
     called: dict
     optimizer: torch.optim.Optimizer
-    scheduler: torch.optim.lr_scheduler.LRScheduler
+    total_steps: int = 0  # batches of the whole run (the cosine schedule's length); set by the training loop
     epoch: int = 0
     step: int = 0
     iteration: int = 0
@@ -658,7 +728,7 @@ def load_imagenet(nets, cfg):
 
 
 def build_run(cfg, preset, device, world):
-    """Networks (seeded), AdamW over all of them, the per-epoch exponential learning-rate decay."""
+    """Networks (seeded), AdamW over all of them (its rates set per batch by set_learning_rates)."""
     seed_everything(cfg.seed)
     memory_format = torch.channels_last if cfg.channels_last else torch.contiguous_format
     nets = {k: net.to(device, memory_format=memory_format) for k, net in build_nets(cfg, preset).items()}
@@ -671,8 +741,7 @@ def build_run(cfg, preset, device, world):
         else nets
     # fused: one kernel over all parameters; unfused, AdamW took 20% of a CPU training step of preset o (profiled)
     optimizer = torch.optim.AdamW(optimizer_groups(nets, cfg), weight_decay=cfg.weight_decay, fused=True)
-    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=cfg.lr_gamma)
-    return Run(nets, called, optimizer, scheduler, scaler=grad_scaler(cfg, device))
+    return Run(nets, called, optimizer, scaler=grad_scaler(cfg, device))
 
 
 def optimizer_groups(nets, cfg):
@@ -684,12 +753,38 @@ def optimizer_groups(nets, cfg):
     groups = [{"params": [p for p in nets["depth"].parameters() if id(p) not in in_encoder], "lr": cfg.learning_rate}]
     groups += [{"params": encoder, "lr": cfg.depth_encoder_lr}] if encoder else []
     rates = {"align": cfg.align_learning_rate, "pose": cfg.pose_learning_rate}
-    return groups + [{"params": list(nets[name].parameters()), "lr": rate} for name, rate in rates.items()
-                     if name in nets]
+    groups += [{"params": list(nets[name].parameters()), "lr": rate} for name, rate in rates.items() if name in nets]
+    return [dict(group, initial_lr=group["lr"]) for group in groups]  # initial_lr: the key ExponentialLR kept
+
+
+def learning_rate_factor(schedule, epoch, step, total_steps, gamma, warmup_steps):
+    """A group's learning rate at batch `step` (0-based) of `epoch`, over its initial rate, for a run of total_steps
+    batches. exponential: gamma^epoch (the authors' ExponentialLR, stepped after each epoch); cosine: a cosine
+    decay to 0 at the last batch (Loshchilov & Hutter, ICLR 2017, without restarts). Either is preceded by a
+    linear warm-up over warmup_steps batches (Goyal et al. 2017)."""
+    # cosine: 0.5 (1 + cos(pi p)),  p = (step - warmup) / (total - warmup) in [0, 1]
+    warm = min(1.0, (step + 1) / warmup_steps) if warmup_steps else 1.0
+    if schedule == "exponential":
+        return warm * gamma ** epoch
+    progress = min(1.0, max(0, step - warmup_steps) / max(1, total_steps - 1 - warmup_steps))
+    return warm * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def set_learning_rates(run, cfg):
+    """Every AdamW group at its initial rate times learning_rate_factor of the run's current batch."""
+    factor = learning_rate_factor(cfg.lr_schedule, run.epoch, run.step, run.total_steps, cfg.lr_gamma,
+                                  cfg.warmup_steps)
+    for group in run.optimizer.param_groups:
+        group["lr"] = group["initial_lr"] * factor
+
+
+def total_steps(cfg, batches_per_epoch):
+    """Batches of the whole run: every epoch's, capped by --max_steps."""
+    return min(cfg.num_epochs * batches_per_epoch, cfg.max_steps or math.inf)
 
 
 def resume_run(run, run_dir, cfg):
-    """Load the newest readable checkpoint of run_dir into `run`: weights, optimiser, scheduler, counters, RNG.
+    """Load the newest readable checkpoint of run_dir into `run`: weights, optimiser, counters, RNG.
     A damaged checkpoint (a truncated file) is skipped with a warning for the one before it."""
     found = checkpoints(os.path.join(run_dir, "models"))
     if not found:
@@ -711,13 +806,12 @@ def resume_run(run, run_dir, cfg):
 
 
 def load_checkpoint(run, folder):
-    """Weights, optimiser, scheduler, counters and RNG of one checkpoint folder into `run`; every file is read
+    """Weights, optimiser, counters and RNG of one checkpoint folder into `run`; every file is read
     (gasmono.read_checkpoint names a damaged one) before anything is loaded."""
     load_weights(folder, run.nets)  # validates every network file before loading any
     optimizer_state = gasmono.read_checkpoint(os.path.join(folder, OPTIMIZER_FILE))
     state = gasmono.read_checkpoint(os.path.join(folder, TRAIN_STATE_FILE))
-    run.optimizer.load_state_dict(optimizer_state)  # moves the state to the parameters' device
-    run.scheduler.load_state_dict(state["scheduler"])
+    run.optimizer.load_state_dict(optimizer_state)  # moves the state to the parameters' device; rates: per batch
     if state.get("scaler"):  # {} unless --precision fp16
         run.scaler.load_state_dict(state["scaler"])
     run.epoch, run.step = state["epoch"] + 1, state["step"]
@@ -742,6 +836,7 @@ def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
     bar.later_s = seconds_after_epoch(run, cfg, len(loader), start_step)
     for index, batch in enumerate(loader):
         start = time.time()
+        set_learning_rates(run, cfg)
         history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device, run.scaler).history
         for k, terms in enumerate(history):
             if terms is None:
@@ -898,7 +993,7 @@ def save_checkpoint(folder, run, cfg):
     gasmono.save_model_folder(tmp, checkpoint_modules(run.nets), cfg.height, cfg.width)
     torch.save(run.optimizer.state_dict(), os.path.join(tmp, OPTIMIZER_FILE))
     torch.save({"epoch": run.epoch, "step": run.step, "iteration": run.iteration, "rng": rng_state(),
-                "scheduler": run.scheduler.state_dict(), "scaler": run.scaler.state_dict()},  # scaler: fp16's scale
+                "scaler": run.scaler.state_dict()},  # scaler: fp16's scale; the learning rate follows from the step
                os.path.join(tmp, TRAIN_STATE_FILE))
     write_json(os.path.join(tmp, "config.json"), dataclasses.asdict(cfg))
     if os.path.isdir(folder):  # re-saving an epoch: move the old one aside first, rename is then atomic

@@ -1,6 +1,6 @@
 """A supervised yardstick for the learning benchmark: the depth network of a Table 1 row trained on the renderer's
 GT depth instead of photometric consistency, with everything else of train.train (training items, batches,
-epochs, AdamW and its per-epoch ExponentialLR, input size, checkpoints, validation and held-out evaluation).
+epochs, AdamW and its learning-rate schedule, input size, checkpoints, validation and held-out evaluation).
 
 Implements the scale-invariant log loss of Eigen, Puhrsch & Fergus, "Depth Map Prediction from a Single Image
 using a Multi-Scale Deep Network", NeurIPS 2014, Eq. 4, on the valid GT pixels of each training target frame.
@@ -72,6 +72,7 @@ def train_epoch(run, loader, cfg, device, log):
     total, start = 0.0, time.time()
     for index, batch in enumerate(loader):
         step_start = time.time()
+        train.set_learning_rates(run, cfg)
         loss = train_step(run, batch, cfg, device)
         run.iteration += 1
         log.write(type="step", epoch=run.epoch, step=run.step, iteration=run.iteration,
@@ -105,7 +106,7 @@ def supervised_set(cfg, preset):
 
 
 def supervised_run(cfg, preset, device):
-    """train.build_run (seeded depth net, AdamW at --learning_rate, ExponentialLR lr_gamma) of a preset that
+    """train.build_run (seeded depth net, AdamW at --learning_rate, train.set_learning_rates' schedule) of a preset that
     builds the depth net alone, so nothing else is initialised, optimised or saved."""
     if preset.uses_align or preset.uses_pose:
         raise train.ConfigError(f"preset {cfg.preset} builds AlignNet or PoseNet; the supervised yardstick trains "
@@ -135,7 +136,8 @@ def train_supervised(cfg):
     for run.epoch in range(cfg.num_epochs):
         if train.budget_spent(run, cfg):
             break
-        result = train_epoch(run, train.train_loader(train_set, cfg, run.epoch, 0, 1), cfg, device, log)
-        run.scheduler.step()
+        loader = train.train_loader(train_set, cfg, run.epoch, 0, 1)
+        run.total_steps = train.total_steps(cfg, len(loader))
+        result = train_epoch(run, loader, cfg, device, log)
         end_epoch(run, cfg, run_dir, log, device, result)
     return train.finish(run, cfg, preset, run_dir, log, device, rank=0)

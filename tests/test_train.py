@@ -1,5 +1,6 @@
 """train.py: presets, the training step against geometric references, ISD wiring, learning, resume,
 DDP, evaluation and prediction. Tiny data rendered by data.py; coarse poses faked from GT (scaled per scene)."""
+import dataclasses
 import datetime
 import json
 import math
@@ -259,7 +260,9 @@ def test_full_preset_overfits_one_pair(root, tmp_path):
 
 @pytest.mark.parametrize("mode", ["fp32", "bf16"])
 def test_non_finite_losses_skip_steps_then_abort_naming_the_batch(root, tmp_path, mode):
-    cfg = tiny_config(root, tmp_path, preset="b", max_nonfinite=2, precision=mode)
+    # bf16 set past make_config, which refuses it on a CPU without native bf16: the guard's mechanics under
+    # autocast are the same where it is emulated, only slower
+    cfg = dataclasses.replace(tiny_config(root, tmp_path, preset="b", max_nonfinite=2), precision=mode)
     preset = train.PRESETS["b"]
     run = train.build_run(cfg, preset, torch.device("cpu"), 1)
     batch = first_batch(cfg, preset)
