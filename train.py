@@ -196,12 +196,14 @@ def usable_cpus():
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-# The main job's small-image setting: synthetic rooms on 2 CPU cores in 15 minutes (benchmarks/README.md, Main job):
-# small images, the tiny MPViT, 5 epochs with ISD's second iteration in the last one (the authors' code also
-# starts ISD late, at epoch 10 of 40), no loader workers (decoding small jpgs is cheap). --cpu applies it to any
-# dataset; fine-tuning (--load_weights_folder) keeps --mpvit, the network of the weights.
-CPU_SETTING = dict(height=64, width=96, mpvit="mpvit_tiny", batch_size=4, num_epochs=5, isd_start_epoch=4,
-                   num_workers=0)
+# The main job's short-budget setting: synthetic rooms on 2 CPU cores in 15 minutes, rendering and COLMAP included,
+# chosen on the validation rooms by `python -m benchmarks.cpu_setting` (benchmarks/cpu_setting_results.md): small
+# images, the tiny MPViT, batch 8 at AdamW 1e-3 with 20 batches of warm-up and a cosine decay to 0, 3 epochs with
+# ISD's second iteration in the last one (the authors' code also starts ISD late, at epoch 10 of 40), no loader
+# workers (decoding small jpgs is cheap); --precision auto takes bf16 where the CPU has it natively. --cpu applies
+# it to any dataset; fine-tuning (--load_weights_folder) keeps --mpvit, the network of the weights.
+CPU_SETTING = dict(height=64, width=96, mpvit="mpvit_tiny", batch_size=8, learning_rate=1e-3, lr_schedule="cosine",
+                   warmup_steps=20, num_epochs=3, isd_start_epoch=2, num_workers=0)
 GPU_SETTING_DATA = ("nyu", "7scenes", "folder", "video")  # defaults: the paper's GPU setting (Sec. 4.1, Config)
 
 
@@ -550,6 +552,8 @@ def validate(cfg):
         raise ConfigError(f"--min_depth {cfg.min_depth} / --max_depth {cfg.max_depth}: need 0 < min < max")
     if cfg.max_steps < 0:
         raise ConfigError(f"--max_steps {cfg.max_steps}: give 0 (no limit) or a number of batches")
+    if cfg.warmup_steps < 0:
+        raise ConfigError(f"--warmup_steps {cfg.warmup_steps}: give 0 (no warm-up) or a number of batches")
     for name in ("batch_size", "num_epochs", "isd_iters", "max_nonfinite", "colmap_workers"):
         if getattr(cfg, name) < 1:
             raise ConfigError(f"--{name} must be at least 1")

@@ -85,14 +85,14 @@ def run_job(job):
                 val=val[-1], test=metrics, steps=records[-1]["step"])
 
 
-def train_jobs(jobs, workers):
-    """Results of every job: those an earlier invocation saved are read back, the others trained `workers` at a
-    time, each saved when done."""
+def train_jobs(jobs, workers, cached_only=False):
+    """Results of every job: those an earlier invocation saved (with the same fields) are read back, the others
+    trained `workers` at a time, each saved when done; cached_only: train nothing."""
     results, todo = [], []
     for job in jobs:
         saved = train.read_json(os.path.join(job[3], f"{job[0]}_seed{job[2]}.json"))
         (results.append(saved) if saved is not None and saved["fields"] == job[1] else todo.append(job))
-    if todo:
+    if todo and not cached_only:
         with multiprocessing.get_context("spawn").Pool(workers) as pool:
             for result in pool.imap_unordered(run_job, todo):
                 train.write_json(os.path.join(todo[0][3], f"{result['name']}_seed{result['seed']}.json"), result)
@@ -106,8 +106,9 @@ def fields_text(fields):
     return ", ".join(f"{k}={v}" for k, v in fields.items())
 
 
-def write_table(path, stage, results, val_constant, command):
-    """Markdown: one row per run, sorted by validation AbsRel; test AbsRel only in the final stage."""
+def write_table(path, stage, results, val_constant, command, missing=()):
+    """Markdown: one row per run, sorted by validation AbsRel; test AbsRel only in the final stage; the candidates
+    not run are named under it."""
     rows = sorted(results, key=lambda r: r["val"]["abs_rel"])
     test = stage == "final"
     lines = [f"## Stage {stage}", "", f"Command: `{command}`. Validation rooms (80 images); the constant depth "
@@ -121,6 +122,8 @@ def write_table(path, stage, results, val_constant, command):
                      f"{r['val']['abs_rel'] / val_constant['abs_rel']:.3f} | {curve} | {r['steps']} | "
                      f"{r['seconds']:.0f} |" + (f" {r['test']['abs_rel']:.4f} | {r['test']['a1']:.3f} |" if test
                                                else "") + f" {fields_text(r['fields'])} |")
+    if missing:
+        lines += ["", "Not run: " + ", ".join(f"{name} ({fields_text(SCREEN.get(name, {}))})" for name in missing)]
     text = "\n".join(lines) + "\n"
     old = open(path).read() if os.path.isfile(path) else "# CPU setting search (train.CPU_SETTING)\n\n"
     head, sep, tail = old.partition(f"## Stage {stage}\n")
@@ -132,22 +135,25 @@ def write_table(path, stage, results, val_constant, command):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--stage", choices=STAGES, default="screen")
-    parser.add_argument("--candidates", nargs="+", help="final stage: names of screened candidates to run at the "
-                                                        "full budget")
+    parser.add_argument("--candidates", nargs="+", choices=tuple(SCREEN), help="screen: the candidates to run "
+                        "(default all); final: the screened candidates to run at the full budget")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--workers", type=int, default=2, help="runs trained at once, one torch thread each")
     parser.add_argument("--log_dir", default=os.path.join(REPO, "runs", "cpu_setting"))
     parser.add_argument("--results", default=RESULTS_FILE)
+    parser.add_argument("--cached_only", action="store_true", help="train nothing: the table of the finished runs")
     args = parser.parse_args(argv)
-    candidates = SCREEN if args.stage == "screen" else {f"{name}-full": full_budget(SCREEN[name])
-                                                        for name in args.candidates}
+    names = args.candidates or list(SCREEN)
+    candidates = {name: SCREEN[name] for name in names} if args.stage == "screen" else \
+        {f"{name}-full": full_budget(SCREEN[name]) for name in names}
     cfg = train.make_config(dict(log_dir=args.log_dir))
     train.prepare_data(cfg, train.FULL)  # render, COLMAP: once
     val_constant = train.baselines(cfg, "val", torch.device("cpu"))["constant"]
     jobs = [(name, fields, seed, args.log_dir) for seed in args.seeds for name, fields in candidates.items()]
-    results = train_jobs(jobs, args.workers)
+    results = train_jobs(jobs, args.workers, args.cached_only)
+    missing = sorted({name for name, _, _, _ in jobs} - {r["name"] for r in results})
     command = "python -m benchmarks.cpu_setting " + " ".join(sys.argv[1:] if argv is None else argv)
-    write_table(args.results, args.stage, results, val_constant, command.strip())
+    write_table(args.results, args.stage, results, val_constant, command.strip(), missing)
     print(open(args.results).read())
 
 

@@ -133,7 +133,9 @@ def test_supervised_job_reports_its_run(tiny_root, tmp_path):
     assert [r["step"] for r in records if r["type"] == "step"] == [0, 1, 2, 3]
     lrs = [r["lr"] for r in records if r["type"] == "step"]
     cfg = train.make_config(dict(preset="b", **fields))
-    assert lrs == pytest.approx([cfg.learning_rate] * 2 + [cfg.learning_rate * cfg.lr_gamma] * 2)
+    assert lrs == pytest.approx([cfg.learning_rate * train.learning_rate_factor(cfg.lr_schedule, step // 2, step, 4,
+                                                                                cfg.lr_gamma, cfg.warmup_steps)
+                                 for step in range(4)])  # train.train's schedule: 2 epochs of 2 batches
 
 
 def test_supervised_loss_falls_on_one_batch(tiny_root):

@@ -113,7 +113,7 @@ def test_bad_refinement_settings_are_refused(root, tmp_path, flag, value):
 def test_one_step_moves_alignnet_at_its_own_learning_rate(root, tmp_path):
     """Adam's first step moves each parameter by about its group's learning rate: with AlignNet's rate 100x the
     depth net's, its output conv moves ~100x as far."""
-    cfg = config(root, tmp_path, coarse_depth=0.0, align_learning_rate=1e-2)
+    cfg = config(root, tmp_path, coarse_depth=0.0, learning_rate=1e-4, align_learning_rate=1e-2)
     preset = train.PRESETS["g"]
     run = train.build_run(cfg, preset, torch.device("cpu"), 1)
     before = {k: [p.detach().clone() for p in run.nets[k].parameters()] for k in ("depth", "align")}

@@ -624,7 +624,8 @@ def test_without_a_gpu_the_paper_setting_prints_the_cpu_flags():
     paper = train.parse_config(["--data", "folder", "--data_path", "somewhere"])
     hint = train.cpu_hint(paper, cuda=False)
     assert hint.startswith("no GPU found: --data folder trains the paper's GPU setting (mpvit_small at 320x256")
-    assert "add --cpu (--height 64 --width 96 --mpvit mpvit_tiny --batch_size 4 --num_epochs 5" in hint
+    assert f"add --cpu ({train.setting_flags(train.CPU_SETTING)})" in hint
+    assert "--height 64 --width 96 --mpvit mpvit_tiny --batch_size 8 --learning_rate 0.001" in hint
     assert "\n" not in hint and train.cpu_hint(paper, cuda=True) is None
     assert train.cpu_hint(train.parse_config(["--data", "folder", "--data_path", "x", "--cpu"]), cuda=False) is None
     assert train.cpu_hint(train.parse_config([]), cuda=False) is None  # synthetic: already the CPU setting
