@@ -21,7 +21,10 @@ x_cam = R x_world + t); intrinsics K, inv_K are (B,4,4) in pixels. All tensor
 functions are pure, batched and device-agnostic.
 """
 import argparse
+import contextlib
 import dataclasses
+import errno
+import fcntl
 import json
 import math
 import multiprocessing
@@ -259,24 +262,149 @@ def matrix_to_quaternion(R):
     return q.numpy()
 
 
-def atomic_write(path, write, mode="w"):
+def atomic_write(path, write, mode="w", needed=None):
     """Call write(f) on a temporary file in `path`'s folder, then os.replace it onto `path`: readers see the
-    old file or the whole new one, never part of it (a killed write leaves a .tmp_* file, not a torn one)."""
+    old file or the whole new one, never part of it (a killed write leaves a .tmp_* file, not a torn one). A full
+    disk is `NoSpace` naming `path` (`needed`: the bytes, where the caller knows them), the temporary file removed."""
     folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp_", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, mode) as f:
-            write(f)
-        os.chmod(tmp, FILE_MODE)  # mkstemp creates 0600 files
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    with no_space_is_an_error(path, needed):
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp_", suffix=os.path.basename(path))
+        try:
+            with os.fdopen(fd, mode) as f:
+                write(f)
+            os.chmod(tmp, FILE_MODE)  # mkstemp creates 0600 files
+            os.replace(tmp, path)
+        except BaseException:
+            os.unlink(tmp)
+            raise
 
 
 def atomic_write_text(path, text):
-    atomic_write(path, lambda f: f.write(text))
+    atomic_write(path, lambda f: f.write(text), needed=lambda: len(text.encode()))
+
+
+def atomic_write_bytes(path, raw):
+    atomic_write(path, lambda f: f.write(raw), mode="wb", needed=lambda: len(raw))
+
+
+# --- a full disk: one error naming the file, for every writer ---
+
+TORCH_SHORT_WRITE = "unexpected pos"  # torch.save's zip writer (inline_container.cc) when a write came up short:
+# how it reports a full disk (measured on a full tmpfs: "[enforce fail at inline_container.cc:672] . unexpected pos")
+
+
+class NoSpace(RuntimeError):
+    """A write failed because its disk is full; the message names the file, the bytes it needed (where known)
+    and the bytes free."""
+
+
+def format_bytes(count):
+    """`12.3 MB`, `512 B`: decimal units, as df -H and file managers show them."""
+    for unit in ("B", "kB", "MB", "GB"):
+        if count < 1000 or unit == "GB":
+            return f"{count:.0f} {unit}" if unit == "B" else f"{count:.1f} {unit}"
+        count /= 1000
+
+
+def free_bytes(path):
+    """Free bytes on the disk of `path` (of its nearest existing folder)."""
+    folder = os.path.dirname(os.path.abspath(path))
+    while not os.path.isdir(folder):
+        folder = os.path.dirname(folder)
+    return shutil.disk_usage(folder).free
+
+
+def no_space_message(path, needed=None):
+    """`PATH: no space left on device (the write needs 12.3 MB, 0 B free); free space ...`; needed() -> bytes,
+    or None where the writer cannot tell."""
+    size = needed() if needed is not None else None
+    need = f"the write needs {format_bytes(size)}" if size is not None else "how much the write needs is unknown"
+    return f"{path}: no space left on device ({need}, {format_bytes(free_bytes(path))} free); free space on that " \
+           f"disk, or write elsewhere, and rerun"
+
+
+@contextlib.contextmanager
+def no_space_is_an_error(path, needed=None):
+    """Turn a write in the block that failed for lack of space (OSError ENOSPC, or torch.save's short write) into
+    NoSpace naming `path`; every other error passes unchanged. needed() gives the bytes, where known."""
+    try:
+        yield
+    except OSError as error:
+        if error.errno != errno.ENOSPC:
+            raise
+        raise NoSpace(no_space_message(path, needed)) from None
+    except RuntimeError as error:
+        if isinstance(error, NoSpace) or TORCH_SHORT_WRITE not in str(error):
+            raise
+        raise NoSpace(no_space_message(path, needed)) from None
+
+
+class ByteCounter:
+    """A write-only file that only counts the bytes written to it (torch.save's size without a copy on disk)."""
+
+    def __init__(self):
+        self.count = 0
+
+    def write(self, raw):
+        self.count += len(raw)
+        return len(raw)
+
+    def flush(self):
+        pass
+
+
+def torch_bytes(obj):
+    """How many bytes torch.save(obj) writes."""
+    counter = ByteCounter()
+    torch.save(obj, counter)
+    return counter.count
+
+
+def save_torch(obj, path):
+    """torch.save, a full disk being NoSpace with the file's size."""
+    with no_space_is_an_error(path, lambda: torch_bytes(obj)):
+        torch.save(obj, path)
+
+
+# --- one process per folder: an OS lock on <folder>/.lock ---
+
+LOCK_NAME = ".lock"  # ours: <folder>/.lock, held with fcntl.flock (the OS drops it when its process dies, even
+# by SIGKILL, so a lock left by a dead process never blocks) and holding the holder's PID for the error message
+
+
+class FolderInUse(InputError):
+    """Another live process holds the folder's lock."""
+
+
+def lock_holder(lock_file):
+    """The PID written in a lock file, as text (the holder writes it right after taking the lock)."""
+    lock_file.seek(0)
+    pid = lock_file.read().strip()
+    return f"process {pid}" if pid else "a process that has just started"
+
+
+def lock_folder(folder, wait=False, purpose="a run"):
+    """Take the exclusive lock of `folder` (created when missing) -> the open lock file: the lock lasts until it
+    is closed or the process ends. Held by another process: FolderInUse naming the folder and the holder, or with
+    `wait`, a line saying so and a wait for it."""
+    os.makedirs(folder, exist_ok=True)
+    lock_file = open(os.path.join(folder, LOCK_NAME), "a+")
+    try:
+        fcntl.flock(lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = lock_holder(lock_file)
+        if not wait:
+            lock_file.close()
+            raise FolderInUse(f"{folder} is in use by {holder} ({purpose} there is still going); wait for it to "
+                              f"end, or write elsewhere (another --model_name or --log_dir)") from None
+        print(f"{folder} is in use by {holder}: waiting for it", file=sys.stderr, flush=True)
+        fcntl.flock(lock_file, fcntl.LOCK_EX)
+    lock_file.seek(0)
+    lock_file.truncate()
+    lock_file.write(f"{os.getpid()}\n")
+    lock_file.flush()
+    return lock_file
 
 
 def write_poses_txt(path, poses):
@@ -815,13 +943,20 @@ def process_scene(job):
     """Worker (module-level, spawn-safe): coarse poses of one scene unless cached -> its summary dict.
 
     A COLMAP failure is saved (registered: false) like a success; any other error is returned with
-    "error": true and not saved, so that the next run retries the scene.
+    "error": true and not saved, so that the next run retries the scene. The sequence's lock (`lock_folder`)
+    makes a second process (another poses.py, another run on the same data) wait, then take the cache.
     """
     data, root, scene, options, overwrite = job
     out_dir = scene_output_dir(root, scene)
-    cached = None if overwrite else read_summary(out_dir)
-    if cached is not None:
-        return {**cached, "cached": True}
+    with contextlib.closing(lock_folder(out_dir, wait=True, purpose="COLMAP")):  # one process per sequence
+        cached = None if overwrite else read_summary(out_dir)  # maybe written by the process we waited for
+        if cached is not None:
+            return {**cached, "cached": True}
+        return compute_scene(data, root, scene, options, out_dir)
+
+
+def compute_scene(data, root, scene, options, out_dir):
+    """process_scene's work, under the sequence's lock."""
     remove_stale_temp_files(out_dir)
     scene_dir = os.path.join(root, scene)
     try:
@@ -1005,7 +1140,8 @@ def parse_args(argv=None):
 def main_folder(args, options):
     """`--data folder`: poses of one folder of frames -> OUT_DIR/poses.txt + summary.json; exit status."""
     try:
-        poses, summary = folder_poses(args.data_path, args.out, args.intrinsics, options)
+        with contextlib.closing(lock_folder(args.out, wait=True, purpose="COLMAP")):  # one process per sequence
+            poses, summary = folder_poses(args.data_path, args.out, args.intrinsics, options)
     except ColmapFailure as failure:
         print(f"error: COLMAP could not register {failure}; no poses written", file=sys.stderr)
         return 1
@@ -1040,5 +1176,5 @@ if __name__ == "__main__":
     # python poses.py --data nyu|synthetic|7scenes --data_path ROOT [--workers N] [--overwrite] [--evaluate]
     try:
         sys.exit(main())
-    except (FileNotFoundError, ValueError) as error:  # bad paths and inputs: one line naming the file and fix
+    except (FileNotFoundError, ValueError, NoSpace) as error:  # bad paths and inputs, a full disk: one line
         sys.exit(f"poses.py: error: {error}")
