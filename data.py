@@ -531,11 +531,8 @@ def write_sequence(scene_dir, sequence):
     """Write one sequence in the on-disk layout (jpgs, depth/ PNGs in mm, intrinsics.txt, poses_gt.txt)."""
     (scene_dir / "depth").mkdir(parents=True)
     for i, (rgb, depth) in enumerate(zip(sequence.images, sequence.depths)):
-        path = scene_dir / image_name(i)
-        if not cv2.imwrite(str(path), rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
-            raise OSError(f"could not write {path}")
-        depth_mm = depth_to_png16(depth)
-        cv2.imwrite(str(scene_dir / "depth" / f"{i:06d}.png"), depth_mm)
+        write_image(scene_dir / image_name(i), rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        write_image(scene_dir / "depth" / f"{i:06d}.png", depth_to_png16(depth))
     fx, fy, cx, cy = sequence.K[0, 0], sequence.K[1, 1], sequence.K[0, 2], sequence.K[1, 2]
     (scene_dir / "intrinsics.txt").write_text(f"{fx:.6f} {fy:.6f} {cx:.6f} {cy:.6f}\n")
     gt = {image_name(i): E for i, E in enumerate(sequence.poses)}
@@ -684,6 +681,15 @@ def decoder_messages():
             os.close(saved)
             capture.seek(0)
             messages.extend(line for line in capture.read().decode(errors="replace").splitlines() if line.strip())
+
+
+def write_image(path, image, params=()):
+    """cv2.imwrite's arguments (BGR or single-channel image, format by the extension), encoded in memory and
+    written atomically: a failed write raises (cv2.imwrite only returns False), a full disk as poses.NoSpace."""
+    ok, encoded = cv2.imencode(os.path.splitext(str(path))[1], image, params)
+    if not ok:
+        raise ValueError(f"OpenCV cannot encode an image of shape {image.shape} as {path}")
+    poses.atomic_write_bytes(str(path), encoded.tobytes())
 
 
 def depth_to_png16(depth):
@@ -1030,41 +1036,64 @@ CORNER_QUALITY = 0.01  # relative corner quality (OpenCV's sample value)
 CORNER_MIN_DISTANCE_PX = 5
 MIN_TRACKED = 8  # ours: with fewer corners tracked the motion is unknown and the frame is kept
 FRAMES_TXT = "frames.txt"  # <out>/<stem>/frames.txt: `name source_index time_s` per kept frame
+DECODER_THREADS = 1  # ours: with FFmpeg's frame threads a damaged frame's error came with the read of the frame
+# before it (measured on a cut-off mp4); decoded in one thread, each error comes with its own frame
+
+
+def read_frame(capture):
+    """capture.read() -> (ok, BGR frame or None, the decoder's error lines while it decoded that frame)."""
+    with decoder_messages() as messages:
+        ok, bgr = capture.read()
+    return ok, bgr, messages
 
 
 class VideoFrames:
-    """Opened video: its decoded frames in order as RGB uint8 at the storage size, with its frame rate."""
+    """Opened video: its decoded frames in order as RGB uint8 at the storage size, with its frame rate. Reading
+    ends at the first frame that does not decode or that the decoder reports an error for, as at the cut of a
+    file copied halfway: frames past it are never made up. After a full read, `read` is the frames read and
+    `damage` the decoder's first error line there (None: the file ended cleanly)."""
 
     def __init__(self, path, height=None, width=None):
         self.path = str(path)
         if not os.path.isfile(self.path):
             raise FileNotFoundError(f"video {self.path} does not exist")
-        capture = cv2.VideoCapture(self.path)
-        ok, first = capture.read() if capture.isOpened() else (False, None)
+        capture = cv2.VideoCapture(self.path, cv2.CAP_ANY, [cv2.CAP_PROP_N_THREADS, DECODER_THREADS])
+        ok, first, messages = read_frame(capture) if capture.isOpened() else (False, None, [])
         self.fps = capture.get(cv2.CAP_PROP_FPS) if ok else 0.0
         self.frames = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) if ok else 0  # the container's count (may be off)
         capture.release()
-        if not ok:
-            raise poses.InputError(f"{self.path} is not a video OpenCV can read (no frame could be decoded)")
+        if not ok or messages:
+            why = f" (decoder: {messages[0]})" if messages else ""
+            raise poses.InputError(f"{self.path} is not a video OpenCV can read (no frame could be decoded{why})")
+        self.read, self.damage = None, None
         h0, w0 = first.shape[:2]
         scale = min(1.0, VIDEO_MAX_WIDTH / w0)
         self.height = height or (round(h0 * width / w0) if width else round(h0 * scale))
         self.width = width or (round(w0 * height / h0) if height else round(w0 * scale))
 
     def __iter__(self):
-        """Yield (source index, time in seconds, RGB (H,W,3)) for every decoded frame."""
-        capture = cv2.VideoCapture(self.path)
+        """Yield (source index, time in seconds, RGB (H,W,3)) for every frame up to the end or the damage."""
+        capture = cv2.VideoCapture(self.path, cv2.CAP_ANY, [cv2.CAP_PROP_N_THREADS, DECODER_THREADS])
         index = 0
-        while True:
-            ok, bgr = capture.read()
-            if not ok:
-                break
-            time_s = index / self.fps if self.fps > 0 else capture.get(cv2.CAP_PROP_POS_MSEC) / 1000
-            if bgr.shape[:2] != (self.height, self.width):
-                bgr = cv2.resize(bgr, (self.width, self.height), interpolation=cv2.INTER_AREA)
-            yield index, time_s, np.ascontiguousarray(bgr[..., ::-1])
-            index += 1
-        capture.release()
+        try:
+            while True:
+                ok, bgr, messages = read_frame(capture)
+                if not ok or messages:  # a decoder that stops returning frames, or reports damage, ends the read
+                    break
+                time_s = index / self.fps if self.fps > 0 else capture.get(cv2.CAP_PROP_POS_MSEC) / 1000
+                if bgr.shape[:2] != (self.height, self.width):
+                    bgr = cv2.resize(bgr, (self.width, self.height), interpolation=cv2.INTER_AREA)
+                yield index, time_s, np.ascontiguousarray(bgr[..., ::-1])
+                index += 1
+        finally:
+            capture.release()
+        self.read, self.damage = index, messages[0] if messages else None
+
+    def ended_early(self):
+        """The line that says where a damaged file's frames end (after a full read with `damage`)."""
+        listed = f" of the {self.frames} the container lists" if self.frames > self.read else ""
+        return (f"{self.path} ended early: read {self.read} frames{listed}, none after frame {self.read - 1} could "
+                f"be decoded (decoder: {self.damage}); the file was cut off or damaged there")
 
 
 def grey(rgb):
@@ -1096,6 +1125,7 @@ class Keyframes:
     kept: list
     read: int
     skipped: dict  # reason -> count
+    ended_early: str = None  # VideoFrames.ended_early's line when the file was cut off or damaged
 
 
 def frame_verdict(index, motion, blurred, last_index, every, min_motion):
@@ -1124,6 +1154,7 @@ def select_keyframes(video, min_motion=None, every=None, max_frames=None, keep=N
     with `every`, every N-th source frame that is no duplicate. `keep(k, rgb)` receives the k-th kept frame
     as it is found (frames are never all held in memory)."""
     scores = [sharpness(grey(rgb)) for _, _, rgb in video]
+    ended_early = video.ended_early() if video.damage else None
     blurred = blurred_frames(scores)
     min_motion = MIN_MOTION_FRACTION * video.width if min_motion is None else min_motion
     kept, skipped, last = [], {}, None
@@ -1140,15 +1171,13 @@ def select_keyframes(video, min_motion=None, every=None, max_frames=None, keep=N
             keep(len(kept), rgb)
         kept.append((index, time_s))
         last = current
-    return Keyframes(kept, len(scores), skipped)
+    return Keyframes(kept, len(scores), skipped, ended_early)
 
 
 def jpg_writer(folder):
     """keep(k, rgb) for select_keyframes: the k-th kept frame as <folder>/<k:06d>.jpg."""
     def keep(k, rgb):
-        path = folder / image_name(k)
-        if not cv2.imwrite(str(path), rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
-            raise OSError(f"could not write {path}")
+        write_image(folder / image_name(k), rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
     return keep
 
 
@@ -1163,8 +1192,9 @@ def check_enough_frames(video_path, keyframes, min_frames=MIN_KEPT_FRAMES, fix=E
     skipped = ", ".join(f"{n} {why}" for why, n in keyframes.skipped.items()) or "none skipped"
     static = " (a static camera: no motion to learn depth from)" if keyframes.skipped.get("duplicate", 0) \
         + keyframes.skipped.get("too little motion", 0) > keyframes.read / 2 else ""
+    ended = f" ({keyframes.ended_early})" if keyframes.ended_early else ""
     raise poses.InputError(f"{video_path}: kept {len(keyframes.kept)} of {keyframes.read} frames ({skipped})"
-                           f"{static}; need at least {min_frames}: {fix}")
+                           f"{static}{ended}; need at least {min_frames}: {fix}")
 
 
 def read_frames_txt(path):
@@ -1198,8 +1228,8 @@ def extract_video(video_path, out, height=None, width=None, max_frames=None, min
     try:
         keyframes = select_keyframes(video, min_motion, every, max_frames, keep=jpg_writer(tmp))
         check_enough_frames(video_path, keyframes, min_frames, fix)
-        (tmp / FRAMES_TXT).write_text("".join(f"{image_name(k)} {index} {time_s:.6f}\n"
-                                              for k, (index, time_s) in enumerate(keyframes.kept)))
+        poses.atomic_write_text(str(tmp / FRAMES_TXT), "".join(f"{image_name(k)} {index} {time_s:.6f}\n"
+                                                               for k, (index, time_s) in enumerate(keyframes.kept)))
         if dest.exists():
             shutil.rmtree(dest)
         os.rename(tmp, dest)
@@ -1219,8 +1249,9 @@ def keyframes_report(video_path, keyframes, dest):
     """The one-paragraph report of `python data.py video`."""
     skipped = sum(keyframes.skipped.values())
     reasons = ", ".join(f"{n} {why}" for why, n in sorted(keyframes.skipped.items())) or "none"
+    ended = f"\n{keyframes.ended_early}" if keyframes.ended_early else ""
     return (f"{video_path}: read {keyframes.read} frames, kept {len(keyframes.kept)}, skipped {skipped} ({reasons}) "
-            f"-> {dest}/<frame:06d>.jpg, {dest / FRAMES_TXT}")
+            f"-> {dest}/<frame:06d>.jpg, {dest / FRAMES_TXT}{ended}")
 
 
 # ---------------------------------------------------------------------------
@@ -1345,5 +1376,5 @@ def main(argv=None):
 if __name__ == "__main__":
     try:
         main()
-    except (FileNotFoundError, FileExistsError, ValueError) as error:  # bad paths and inputs: one line, the fix
+    except (FileNotFoundError, FileExistsError, ValueError, poses.NoSpace) as error:  # bad inputs, a full disk
         sys.exit(f"data.py: error: {error}")

@@ -34,6 +34,7 @@ import argparse
 import collections
 import dataclasses
 import datetime
+import io
 import itertools
 import json
 import math
@@ -547,15 +548,24 @@ def write_json(path, obj):
 
 def train(cfg):
     """The main job: data (rendered / COLMAP where missing), training, per-epoch validation and
-    checkpoints, the held-out evaluation. Returns the test metrics (rank 0) or None."""
+    checkpoints, the held-out evaluation. Returns the test metrics (rank 0) or None. Rank 0 holds the run
+    folder's lock from before anything is read or written until it returns (`claim_run_dir`)."""
     rank, world, device = init_distributed(cfg)
-    preset = PRESETS[cfg.preset]
     run_dir = os.path.join(cfg.log_dir, cfg.model_name)
+    lock = claim_run_dir(run_dir, fresh=not cfg.resume) if rank == 0 else None
+    try:
+        return train_locked(cfg, rank, world, device, run_dir)
+    finally:
+        if lock is not None:
+            lock.close()
+
+
+def train_locked(cfg, rank, world, device, run_dir):
+    """`train` once rank 0 holds the run folder."""
+    preset = PRESETS[cfg.preset]
     start = time.time()
     if rank == 0:
         prepare_data(cfg, preset)
-        if not cfg.resume:
-            move_old_run(run_dir)
         remove_unfinished_checkpoints(os.path.join(run_dir, "models"))
         os.makedirs(os.path.join(run_dir, "plots"), exist_ok=True)
         check_eval_splits(cfg)
@@ -844,11 +854,38 @@ def epoch_line(run, record):
     return line
 
 
+def claim_run_dir(run_dir, fresh):
+    """Lock the run folder (poses.lock_folder) before anything moves or is written -> the open lock file. A folder
+    a live process holds is poses.FolderInUse naming it and that process, and nothing is touched. A fresh run
+    (no --resume) then moves an earlier run aside (move_old_run, under its lock) and locks the new folder."""
+    if os.path.isdir(run_dir):
+        lock = poses.lock_folder(run_dir, purpose="a run")
+        if not fresh or not move_old_run(run_dir):
+            return lock
+        lock.close()
+    return poses.lock_folder(run_dir, purpose="a run")
+
+
+RUN_FOLDER_LEVELS = 2  # an --eval_only output is the run folder or lies at most 2 below it: <run>/models/weights_N
+
+
+def lock_enclosing_run(path):
+    """--eval_only writes into `path`: the lock of the run folder it lies in (the nearest of path and its
+    RUN_FOLDER_LEVELS parents holding a lock file), so that it is refused while a run writes there; None outside
+    any run folder."""
+    folder = os.path.abspath(path)
+    for _ in range(RUN_FOLDER_LEVELS + 1):
+        if os.path.isfile(os.path.join(folder, poses.LOCK_NAME)):
+            return poses.lock_folder(folder, purpose="a run")
+        folder = os.path.dirname(folder)
+    return None
+
+
 def move_old_run(run_dir):
-    """A new run never deletes an earlier one: a run folder that already holds files is renamed to
-    <run_dir>_<time> first (--resume would have continued it)."""
-    if not os.path.isdir(run_dir) or not os.listdir(run_dir):
-        return
+    """A new run never deletes an earlier one: a run folder that already holds files (other than its lock file)
+    is renamed to <run_dir>_<time> first (--resume would have continued it) -> whether it was moved."""
+    if not os.path.isdir(run_dir) or not set(os.listdir(run_dir)) - {poses.LOCK_NAME}:
+        return False
     stamp = f"{os.path.normpath(run_dir)}_{time.strftime('%Y%m%d-%H%M%S')}"
     aside, k = stamp, 1
     while os.path.exists(aside):  # two reruns within one second
@@ -856,6 +893,7 @@ def move_old_run(run_dir):
         aside = f"{stamp}_{k}"
     os.rename(run_dir, aside)
     print(f"{run_dir} held an earlier run: moved it to {aside} (use --resume to continue a run)", flush=True)
+    return True
 
 
 # ---------------------------------------------------------------------------
@@ -892,15 +930,16 @@ def load_weights(folder, nets, require_all=True):
 
 
 def save_checkpoint(folder, run, cfg):
-    """Write weights_<epoch>/ atomically: every file into a temporary folder, then one rename."""
+    """Write weights_<epoch>/ atomically: every file into a temporary folder, then one rename. A failed write
+    removes the temporary folder; a full disk is poses.NoSpace naming the checkpoint and its size."""
     tmp = os.path.join(os.path.dirname(folder), f".tmp_{os.path.basename(folder)}_{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
-    gasmono.save_model_folder(tmp, checkpoint_modules(run.nets), cfg.height, cfg.width)
-    torch.save(run.optimizer.state_dict(), os.path.join(tmp, OPTIMIZER_FILE))
-    torch.save({"epoch": run.epoch, "step": run.step, "iteration": run.iteration, "rng": rng_state(),
-                "scheduler": run.scheduler.state_dict(), "scaler": run.scaler.state_dict()},  # scaler: fp16's scale
-               os.path.join(tmp, TRAIN_STATE_FILE))
-    write_json(os.path.join(tmp, "config.json"), dataclasses.asdict(cfg))
+    with poses.no_space_is_an_error(folder, lambda: checkpoint_bytes(run, cfg)):
+        try:
+            write_checkpoint_files(tmp, run, cfg)
+        except BaseException:  # the space is freed before the error says how much is free
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
     if os.path.isdir(folder):  # re-saving an epoch: move the old one aside first, rename is then atomic
         old = tmp + "_old"
         os.rename(folder, old)
@@ -908,6 +947,28 @@ def save_checkpoint(folder, run, cfg):
         shutil.rmtree(old)
     else:
         os.rename(tmp, folder)
+
+
+def train_state(run):
+    """train_state.pth: what --resume needs besides the networks and the optimiser (scaler: fp16's loss scale)."""
+    return {"epoch": run.epoch, "step": run.step, "iteration": run.iteration, "rng": rng_state(),
+            "scheduler": run.scheduler.state_dict(), "scaler": run.scaler.state_dict()}
+
+
+def write_checkpoint_files(tmp, run, cfg):
+    """Every file of a checkpoint into the folder tmp (renamed into place by save_checkpoint)."""
+    gasmono.save_model_folder(tmp, checkpoint_modules(run.nets), cfg.height, cfg.width)
+    torch.save(run.optimizer.state_dict(), os.path.join(tmp, OPTIMIZER_FILE))
+    torch.save(train_state(run), os.path.join(tmp, TRAIN_STATE_FILE))
+    with open(os.path.join(tmp, "config.json"), "w") as f:  # inside the temporary folder: atomic with it
+        f.write(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
+
+
+def checkpoint_bytes(run, cfg):
+    """The size of a checkpoint on disk (the networks, optimiser, train state and config.json)."""
+    states = [module.state_dict() for module in checkpoint_modules(run.nets).values()]
+    return sum(poses.torch_bytes(state) for state in states + [run.optimizer.state_dict(), train_state(run)]) \
+        + len(json.dumps(dataclasses.asdict(cfg), indent=2)) + 1
 
 
 def remove_unfinished_checkpoints(models_dir):
@@ -1626,6 +1687,17 @@ def metrics_table(metrics, baseline_rows=None):
 def run_eval_only(cfg, device):
     """--eval_only: evaluate a weights folder on the test split; print and write metrics_<data>.json and a
     picture of a few test images' depth beside their GT, depth_<data>.png."""
+    out = cfg.out or cfg.load_weights_folder
+    lock = lock_enclosing_run(out)  # refused while a run writes there, before anything is read or written
+    try:
+        return eval_only_locked(cfg, device, out)
+    finally:
+        if lock is not None:
+            lock.close()
+
+
+def eval_only_locked(cfg, device, out):
+    """`run_eval_only` once it holds the run folder it writes into (when it writes into one)."""
     depth_net = load_depth_net(cfg, device)
     render_if_missing(cfg)
     previews = None
@@ -1635,7 +1707,6 @@ def run_eval_only(cfg, device):
         metrics, previews = evaluate(depth_net, eval_samples(cfg, "test", required=True), cfg, device)
         metrics["baselines"] = baselines(cfg, "test", device)
         print(metrics_table(metrics, metrics["baselines"]))
-    out = cfg.out or cfg.load_weights_folder
     os.makedirs(out, exist_ok=True)
     if previews:
         plot_depths(previews, os.path.join(out, eval_metrics_name(cfg, "depth", ".png")))
@@ -1731,9 +1802,11 @@ def run_predict(cfg, device):
         warn_if_stretched(path, rgb.shape[:2], cfg)
         disp = predict_disparity(depth_net, network_input(rgb, cfg).to(device))  # (1,1,H,W)
         depth = depth_at(disp, rgb.shape[:2], cfg).cpu().numpy() * factor  # (H0,W0) metres
-        cv2.imwrite(os.path.join(cfg.out, f"{stems[path]}_depth.png"), data.depth_to_png16(depth))
-        matplotlib.image.imsave(os.path.join(cfg.out, f"{stems[path]}_disp.jpeg"), 1 / depth, cmap="magma",
-                                vmax=np.percentile(1 / depth, PREVIEW_PERCENTILE))
+        data.write_image(os.path.join(cfg.out, f"{stems[path]}_depth.png"), data.depth_to_png16(depth))
+        preview = io.BytesIO()
+        matplotlib.image.imsave(preview, 1 / depth, cmap="magma", vmax=np.percentile(1 / depth, PREVIEW_PERCENTILE),
+                                format="jpeg")
+        poses.atomic_write_bytes(os.path.join(cfg.out, f"{stems[path]}_disp.jpeg"), preview.getvalue())
     print(f"wrote depth of {len(paths) - len(skipped)} of {len(paths)} images to {cfg.out} (16-bit PNG, "
           f"millimetres, scale {factor:.4f})")
     if skipped:
@@ -1794,7 +1867,7 @@ def run_predict_video(cfg, device):
         for index, _, rgb in video:
             disp = predict_disparity(depth_net, network_input(rgb, cfg).to(device))  # (1,1,H,W)
             depth = depth_at(disp, rgb.shape[:2], cfg).cpu().numpy() * factor  # (H0,W0) metres
-            cv2.imwrite(os.path.join(png_dir, f"{index:06d}.png"), data.depth_to_png16(depth))
+            data.write_image(os.path.join(png_dir, f"{index:06d}.png"), data.depth_to_png16(depth))
             writer.write(np.concatenate([rgb, disparity_colours(depth)], axis=1)[..., ::-1])  # (H0,2W0,3) BGR
             count = index + 1
             print_frame_progress(count, max(video.frames, count), start)
@@ -1803,11 +1876,29 @@ def run_predict_video(cfg, device):
         os.remove(tmp)
         raise
     writer.release()
+    check_video_written(tmp, path, count, video)
     os.replace(tmp, path)
     if sys.stderr.isatty():
         sys.stderr.write("\n")  # end the progress line
-    print(f"wrote depth of {count} frames to {png_dir} (16-bit PNG, millimetres, scale {factor:.4f}) and {path}")
+    ended = f"; {video.ended_early()}" if video.damage else ""
+    print(f"wrote depth of {count} frames to {png_dir} (16-bit PNG, millimetres, scale {factor:.4f}) and {path}"
+          f"{ended}")
     return path
+
+
+def check_video_written(tmp, path, count, video):
+    """OpenCV's VideoWriter reports no failed write: read the file back. Fewer frames than written is
+    poses.NoSpace when the disk has less room left than one frame, else an error naming the file."""
+    capture = cv2.VideoCapture(tmp)
+    frames = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) if capture.isOpened() else 0
+    capture.release()
+    if frames == count:
+        return
+    os.remove(tmp)
+    if poses.free_bytes(tmp) < 2 * video.width * video.height * 3:  # one uncompressed side-by-side frame
+        raise poses.NoSpace(poses.no_space_message(path))
+    raise ConfigError(f"OpenCV wrote {frames} of the {count} frames of {path} (codec {VIDEO_CODEC}); the PNGs in "
+                      f"{os.path.dirname(path)} are complete")
 
 
 # ---------------------------------------------------------------------------
@@ -1886,11 +1977,14 @@ class JsonLog:
         if os.path.isfile(path):
             records = [r for r in read_log(path) if r["epoch"] <= keep_until_epoch]
             poses.atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in records))
-        self.file = open(path, "a")
+        self.file = open(path, "ab", buffering=0)  # unbuffered: a failed write raises here, none is left for exit
 
     def write(self, **record):
-        self.file.write(json.dumps(record) + "\n")
-        self.file.flush()
+        line = (json.dumps(record) + "\n").encode()
+        with poses.no_space_is_an_error(self.path, lambda: len(line)):
+            written = 0
+            while written < len(line):  # a raw write may write part of what it was given
+                written += self.file.write(line[written:])
 
     def close(self):
         self.file.close()
@@ -1923,7 +2017,17 @@ def plot_losses(log_path, out_path):
         ax.set_title(term)
         ax.set_xlabel("optimiser step")
     fig.tight_layout()
-    fig.savefig(out_path, dpi=80)
+    save_figure(fig, out_path)
+
+
+PLOT_DPI = 80  # the plots' resolution: 320 px per 4-inch panel
+
+
+def save_figure(fig, out_path):
+    """A figure as PNG, encoded in memory then written atomically (a full disk: poses.NoSpace with its size)."""
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=PLOT_DPI)
+    poses.atomic_write_bytes(out_path, buffer.getvalue())
 
 
 def plot_depths(samples, out_path):
@@ -1942,8 +2046,7 @@ def plot_depths(samples, out_path):
     axes[1, 0].set_title("predicted disparity", loc="left", fontsize=9)
     axes[2, 0].set_title("GT disparity (1 / depth)", loc="left", fontsize=9)
     fig.tight_layout()
-    os.makedirs(os.path.dirname(out_path) or ".", exist_ok=True)
-    fig.savefig(out_path, dpi=80)
+    save_figure(fig, out_path)  # creates the folder
 
 
 # ---------------------------------------------------------------------------
@@ -2046,6 +2149,11 @@ def main(argv=None):
                 train(cfg)
     except (ConfigError, FileNotFoundError, poses.InputError, gasmono.CheckpointError, NonFiniteLoss) as error:
         print(f"train.py: error: {one_line(error)}", file=sys.stderr)
+        return 1
+    except poses.NoSpace as error:  # training: the complete checkpoints are intact and --resume continues them
+        resume = "" if cfg.predict or cfg.eval_only else " (with --resume: it continues from the last complete " \
+                                                           "checkpoint)"
+        print(f"train.py: error: {one_line(error)}{resume}", file=sys.stderr)
         return 1
     return 0
 
