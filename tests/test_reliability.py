@@ -1,10 +1,14 @@
 """Reliability: nothing a run wrote is lost, no input crashes the process, and every error is one line that
 names the file and the fix. One test (or more) per case of the reliability issue, each checking the exit code,
 the message and the files on disk; the killed-at-random-points check is benchmarks/fault_injection.py."""
+import errno
 import os
+import re
 import shutil
 import subprocess
 import sys
+import threading
+import time
 
 import cv2
 import numpy as np
@@ -432,3 +436,174 @@ def test_12_colmap_failure_is_retried_with_the_next_seed_and_recorded(tmp_path, 
     saved = poses.read_summary(poses.scene_output_dir(str(tmp_path), "scene_000"))
     assert [(a["seed"], a["registered"], a["reason"]) for a in saved["attempts"]] == [
         (poses.COLMAP_SEED, False, "flaky"), (poses.COLMAP_SEED + 1, True, None)]
+
+
+# Reliability, part 2 ----------------------------------------------------------------------------------------
+# 13. A cut-off video: test_video's test_a_cut_off_video_* and test_predict_on_a_cut_off_video_*.
+
+# 14. One run per folder at a time ---------------------------------------------------------------------------
+
+LOCK_WAIT_S = 60  # the first run's start (imports, data, its first epoch) takes ~5-10 s on 2 shared cores
+
+
+def start_run(argv):
+    """train.py in a process of its own, as from a second terminal."""
+    code = f"import sys, train; sys.exit(train.main({argv!r}))"
+    return subprocess.Popen([sys.executable, "-c", code], cwd=ROOT_DIR, env=dict(os.environ, OMP_NUM_THREADS="1"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def wait_for(condition, process):
+    for _ in range(LOCK_WAIT_S * 10):
+        if condition():
+            return
+        assert process.poll() is None, f"the first run ended with exit code {process.returncode}"
+        time.sleep(0.1)
+    raise AssertionError("the first run did not get there in time")
+
+
+def test_14_a_second_run_into_a_live_runs_folder_stops_and_touches_nothing(root, tmp_path, capsys):
+    first = start_run(train_argv(root, tmp_path, "--num_epochs", "50", "--threads", "1"))
+    run = tmp_path / "r"
+    try:
+        wait_for(lambda: os.path.isfile(run / "models" / "weights_0" / train.TRAIN_STATE_FILE), first)
+        before = sorted(os.listdir(tmp_path)), files_under(run / "models" / "weights_0")
+        for extra in ([], ["--resume"]):
+            code, errors, _ = run_main(train_argv(root, tmp_path, "--num_epochs", "1", *extra), capsys)
+            assert code == 1 and len(errors) == 1, extra
+            assert f"{run} is in use by process {first.pid}" in errors[0], errors[0]
+        code, errors, _ = run_main(["--eval_only", "--load_weights_folder", str(run / "models" / "weights_0"),
+                                    "--data_path", root], capsys)
+        assert code == 1 and len(errors) == 1 and f"in use by process {first.pid}" in errors[0]
+        assert (sorted(os.listdir(tmp_path)), files_under(run / "models" / "weights_0")) == before
+        assert first.poll() is None  # still training, in its own folder
+    finally:
+        first.kill()  # SIGKILL: the OS drops its lock
+        first.wait()
+    code, errors, out = run_main(train_argv(root, tmp_path, "--num_epochs", "1", "--resume"), capsys)
+    assert code == 0 and not errors and "resuming from" in out  # a dead process's lock never blocks
+
+
+def test_14_two_colmap_processes_on_one_sequence_compute_it_once(root, tmp_path, monkeypatch):
+    """Two workers (flock locks are per open file, so threads contend as processes do): one computes the
+    sequence while the other waits for it, then takes its cache."""
+    shutil.copytree(os.path.join(root, "scene_000"), tmp_path / "scene_000")
+    computed = []
+
+    def slow_colmap(image_dir, intrinsics, workdir, options):
+        computed.append(image_dir)
+        time.sleep(1.0)  # the second worker arrives while this one computes
+        gt = poses.read_poses_txt(os.path.join(image_dir, "poses_gt.txt"))
+        return gt, {"registered": True, "frames": len(gt), "frames_registered": len(gt), "seconds": 1.0}
+    monkeypatch.setattr(poses, "run_colmap", slow_colmap)
+    job = ("synthetic", str(tmp_path), "scene_000", poses.ColmapOptions(), False)
+    results = [None, None]
+    workers = [threading.Thread(target=lambda k=k: results.__setitem__(k, poses.process_scene(job))) for k in (0, 1)]
+    for worker in workers:
+        worker.start()
+        time.sleep(0.2)
+    for worker in workers:
+        worker.join()
+    assert len(computed) == 1 and results[1]["cached"] and not results[0].get("cached")
+    assert results[1]["frames_registered"] == results[0]["frames_registered"] == 7
+    assert len(poses.load_coarse_poses(str(tmp_path), "scene_000")) == 7
+
+
+# 15. A full disk --------------------------------------------------------------------------------------------
+
+TORCH_FULL_DISK = "[enforce fail at inline_container.cc:672] . unexpected pos 704 vs 598"  # measured on a full tmpfs
+
+
+class FullFile:
+    """A file on a full disk: every write raises ENOSPC (what the kernel says when the disk is full)."""
+
+    def __init__(self, real):
+        self.real = real
+
+    def write(self, raw):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.real.close()
+
+    def close(self):
+        self.real.close()
+
+
+def fill_disk_for(monkeypatch, suffix):
+    """Writes to files whose name ends with `suffix` fail as on a full disk: atomic writes (os.fdopen of their
+    temporary file) and the log's own file (train's open)."""
+    fdopen, real_open = os.fdopen, open
+
+    def full_fdopen(fd, *args, **kwargs):
+        f = fdopen(fd, *args, **kwargs)
+        return FullFile(f) if os.readlink(f"/proc/self/fd/{fd}").endswith(suffix) else f
+
+    def full_open(path, *args, **kwargs):
+        f = real_open(path, *args, **kwargs)
+        return FullFile(f) if str(path).endswith(suffix) and set(args[:1]) & {"a", "ab", "w", "wb"} else f
+    monkeypatch.setattr(os, "fdopen", full_fdopen)
+    monkeypatch.setattr(train, "open", full_open, raising=False)
+
+
+def test_15_a_full_disk_at_a_checkpoint_stops_in_one_line_and_resume_continues(root, tmp_path, capsys,
+                                                                              monkeypatch):
+    assert run_main(train_argv(root, tmp_path / "reference", "--num_epochs", "2"), capsys)[0] == 0
+    assert run_main(train_argv(root, tmp_path, "--num_epochs", "1"), capsys)[0] == 0
+    save = torch.save
+
+    def full(obj, f, *args, **kwargs):
+        if not isinstance(f, (str, os.PathLike)):  # in memory: poses.torch_bytes counting a checkpoint's size
+            return save(obj, f, *args, **kwargs)
+        with open(f, "wb") as partial:  # what a full disk leaves of the file
+            partial.write(b"PK\x03\x04")
+        raise RuntimeError(TORCH_FULL_DISK)
+    monkeypatch.setattr(torch, "save", full)
+    models = tmp_path / "r" / "models"
+    code, errors, _ = run_main(train_argv(root, tmp_path, "--num_epochs", "2", "--resume"), capsys)
+    assert code == 1 and len(errors) == 1
+    assert f"{models / 'weights_1'}: no space left on device (the write needs " in errors[0]
+    assert " MB, " in errors[0] and "free" in errors[0] and "--resume" in errors[0]
+    assert sorted(os.listdir(models)) == ["weights_0"]  # the temporary folder removed
+    train.load_checkpoint(train.build_run(tiny_config(root, tmp_path, preset="b"), train.PRESETS["b"],
+                                          torch.device("cpu"), 1), str(models / "weights_0"))
+    monkeypatch.setattr(torch, "save", save)  # space freed
+    code, errors, _ = run_main(train_argv(root, tmp_path, "--num_epochs", "2", "--resume"), capsys)
+    assert code == 0 and not errors
+    assert_same_weights(state_of(tmp_path / "reference" / "r" / "models" / "weights_1"), state_of(models / "weights_1"))
+
+
+@pytest.mark.parametrize("suffix", ["log.jsonl", "metrics.json", "depth_0.png", "config.json"])
+def test_15_a_full_disk_writing_the_log_metrics_or_a_plot_stops_in_one_line(root, tmp_path, capsys, monkeypatch,
+                                                                           suffix):
+    fill_disk_for(monkeypatch, suffix)
+    code, errors, _ = run_main(train_argv(root, tmp_path, "--num_epochs", "1"), capsys)
+    assert code == 1 and len(errors) == 1
+    path = next(p for p in [tmp_path / "r" / suffix, tmp_path / "r" / "plots" / suffix] if str(p) in errors[0])
+    assert re.search(f"{path}: no space left on device \\(the write needs [0-9.]+ k?B, [0-9.]+ [kMG]?B free\\)",
+                     errors[0]), errors[0]
+    models = tmp_path / "r" / "models"
+    assert not [n for n in (os.listdir(models) if models.is_dir() else []) if n.startswith(".tmp_")]
+    assert not [n for n in os.listdir(path.parent) if n.startswith(".tmp_")]
+
+
+@pytest.mark.parametrize("suffix", ["_depth.png", "_disp.jpeg"])
+def test_15_a_full_disk_writing_a_depth_png_stops_in_one_line(weights, root, tmp_path, capsys, monkeypatch, suffix):
+    fill_disk_for(monkeypatch, suffix)
+    image = os.path.join(root, "scene_001", "000003.jpg")
+    code, errors, _ = run_main(["--predict", image, "--load_weights_folder", weights, "--out", str(tmp_path)], capsys)
+    assert code == 1 and len(errors) == 1
+    assert f"{tmp_path / ('000003' + suffix)}: no space left on device (the write needs " in errors[0]
+    assert "--resume" not in errors[0]
+
+
+def test_15_a_full_disk_writing_the_colmap_cache_names_the_file(tmp_path, monkeypatch):
+    fill_disk_for(monkeypatch, poses.POSES_NAME)
+    out_dir = tmp_path / "colmap" / "scene_000"
+    with pytest.raises(poses.NoSpace, match=f"{out_dir / poses.POSES_NAME}: no space left on device \\(the write "
+                                            f"needs 100 B"):  # the header and one pose line
+        poses.save_sequence(str(out_dir), {"000000.jpg": np.eye(4)}, {"registered": True})
+    assert os.listdir(out_dir) == []  # no summary: the sequence counts as not done, and is redone

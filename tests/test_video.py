@@ -13,6 +13,7 @@ import data
 import gasmono
 import poses
 import train
+from benchmarks import mp4
 
 H, W = 64, 96  # tiny renders: a 16-frame room renders in ~1.5 s
 FRAMES = 16
@@ -139,6 +140,73 @@ def test_depth_video_has_a_frame_and_a_png_per_input_frame(video, weights, tmp_p
         depth = gasmono.disp_to_depth(net(rgb)[0], cfg.min_depth, cfg.max_depth)[1][0, 0].numpy()  # (H,W)
     png = cv2.imread(str(tmp_path / "room_depth" / "000003.png"), cv2.IMREAD_UNCHANGED)
     np.testing.assert_allclose(png / 1000.0, depth, atol=1e-3)
+
+
+# ---------------------------------------------------------------------------
+# A cut-off video: a phone clip copied halfway, a download that stopped
+
+CUT_FRACTION = 0.6  # of the streamable file's bytes kept: frames 0-6 of the 16 decode intact (measured)
+
+
+@pytest.fixture(scope="module")
+def cut_video(video, tmp_path_factory):
+    """The room video made streamable (index first: benchmarks/mp4.faststart) and cut at CUT_FRACTION."""
+    raw = mp4.faststart(open(video, "rb").read())
+    folder = tmp_path_factory.mktemp("cut")
+    (folder / "whole.mp4").write_bytes(raw)
+    (folder / "cut.mp4").write_bytes(raw[:int(CUT_FRACTION * len(raw))])
+    return str(folder / "whole.mp4"), str(folder / "cut.mp4")
+
+
+def intact_prefix(path, whole):
+    """How many leading frames of `path` OpenCV decodes to exactly the frames of `whole` (any decoder, threads)."""
+    intact, capture = 0, cv2.VideoCapture(path)
+    for frame in decoded(whole):
+        ok, bgr = capture.read()
+        if not ok or not np.array_equal(bgr[..., ::-1], frame):
+            break
+        intact += 1
+    return intact
+
+
+def test_a_streamable_mp4_is_the_same_video(video, cut_video):
+    np.testing.assert_array_equal(decoded(cut_video[0]), decoded(video))
+
+
+def test_a_cut_off_video_keeps_every_intact_frame_and_invents_none(cut_video, tmp_path):
+    whole, cut = cut_video
+    keyframes, dest = data.extract_video(cut, tmp_path, min_motion=0.0)
+    intact = intact_prefix(cut, whole)
+    assert 0 < intact < FRAMES and keyframes.read == intact  # up to the damage, not one frame further
+    rows = data.read_frames_txt(dest / data.FRAMES_TXT)
+    assert [index for _, index, _ in rows] == [i for i in range(intact) if i != BLURRED_FRAME]
+    source = decoded(whole)
+    for name, index, _ in rows:
+        assert np.abs(data.read_image(dest / name).astype(float) - source[index]).mean() < 3  # JPEG loss only
+    report = data.keyframes_report(cut, keyframes, dest)
+    assert f"{cut} ended early: read {intact} frames of the {FRAMES} the container lists" in report
+    assert len(report.splitlines()) == 2
+
+
+def test_a_cut_off_video_too_short_for_the_run_says_kept_and_needed(cut_video, tmp_path, capsys):
+    cut = cut_video[1]
+    argv = ["--data", "video", "--video", cut, "--data_path", str(tmp_path / "videos"), "--log_dir",
+            str(tmp_path / "runs")] + ONE_COMMAND + ["--batch_size", "12"]
+    assert train.main(argv) == 1
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and f"{cut}: kept " in error[0] and "ended early" in error[0]
+    assert "need at least 15: one --batch_size 12 batch needs them" in error[0]
+    assert not (tmp_path / "runs").exists()
+
+
+def test_predict_on_a_cut_off_video_writes_the_frames_it_decoded_and_says_so(cut_video, weights, tmp_path, capsys):
+    whole, cut = cut_video
+    assert train.main(["--predict", cut, "--load_weights_folder", weights[0], "--out", str(tmp_path)]) == 0
+    intact = intact_prefix(cut, whole)
+    assert sorted(os.listdir(tmp_path / "cut_depth")) == [f"{i:06d}.png" for i in range(intact)]
+    assert decoded(str(tmp_path / "cut_depth.mp4")).shape[0] == intact
+    last = capsys.readouterr().out.splitlines()[-1]
+    assert f"wrote depth of {intact} frames" in last and f"{cut} ended early: read {intact} frames" in last
 
 
 # ---------------------------------------------------------------------------
