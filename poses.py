@@ -361,12 +361,6 @@ def torch_bytes(obj):
     return counter.count
 
 
-def save_torch(obj, path):
-    """torch.save, a full disk being NoSpace with the file's size."""
-    with no_space_is_an_error(path, lambda: torch_bytes(obj)):
-        torch.save(obj, path)
-
-
 # --- one process per folder: an OS lock on <folder>/.lock ---
 
 LOCK_NAME = ".lock"  # ours: <folder>/.lock, held with fcntl.flock (the OS drops it when its process dies, even
