@@ -1050,8 +1050,8 @@ def read_frame(capture):
 class VideoFrames:
     """Opened video: its decoded frames in order as RGB uint8 at the storage size, with its frame rate. Reading
     ends at the first frame that does not decode or that the decoder reports an error for, as at the cut of a
-    file copied halfway: frames past it are never made up. After a full read, `read` is the frames read and
-    `damage` the decoder's first error line there (None: the file ended cleanly)."""
+    file copied halfway: frames past it are never made up (`__iter__`). After a full read, `read` is the frames
+    read and `damage` the decoder's first error line there (None: the file ended cleanly)."""
 
     def __init__(self, path, height=None, width=None):
         self.path = str(path)
@@ -1072,28 +1072,40 @@ class VideoFrames:
         self.width = width or (round(w0 * height / h0) if height else round(w0 * scale))
 
     def __iter__(self):
-        """Yield (source index, time in seconds, RGB (H,W,3)) for every frame up to the end or the damage."""
+        """Yield (source index, time in seconds, RGB (H,W,3)) for every frame up to the end or the damage. A frame
+        is yielded once the next read has shown it whole: when the read after it finds the file's end damaged (no
+        frame, an error), its own data may be cut short, and it decodes without an error (measured on a cut-off
+        mp4), so it is dropped too; a frame the next one was read after lies wholly before it in the file."""
         capture = cv2.VideoCapture(self.path, cv2.CAP_ANY, [cv2.CAP_PROP_N_THREADS, DECODER_THREADS])
-        index = 0
+        index, held = 0, None
         try:
             while True:
                 ok, bgr, messages = read_frame(capture)
+                if held is not None and (ok or not messages):
+                    yield held
+                    index += 1
                 if not ok or messages:  # a decoder that stops returning frames, or reports damage, ends the read
                     break
-                time_s = index / self.fps if self.fps > 0 else capture.get(cv2.CAP_PROP_POS_MSEC) / 1000
-                if bgr.shape[:2] != (self.height, self.width):
-                    bgr = cv2.resize(bgr, (self.width, self.height), interpolation=cv2.INTER_AREA)
-                yield index, time_s, np.ascontiguousarray(bgr[..., ::-1])
-                index += 1
+                held = (index, self.frame_time(capture, index), self.stored(bgr))
         finally:
             capture.release()
         self.read, self.damage = index, messages[0] if messages else None
 
+    def frame_time(self, capture, index):
+        """Seconds from the start of the frame just read, the index-th."""
+        return index / self.fps if self.fps > 0 else capture.get(cv2.CAP_PROP_POS_MSEC) / 1000
+
+    def stored(self, bgr):
+        """A decoded BGR frame -> RGB (H,W,3) at the storage size."""
+        if bgr.shape[:2] != (self.height, self.width):
+            bgr = cv2.resize(bgr, (self.width, self.height), interpolation=cv2.INTER_AREA)
+        return np.ascontiguousarray(bgr[..., ::-1])
+
     def ended_early(self):
         """The line that says where a damaged file's frames end (after a full read with `damage`)."""
         listed = f" of the {self.frames} the container lists" if self.frames > self.read else ""
-        return (f"{self.path} ended early: read {self.read} frames{listed}, none after frame {self.read - 1} could "
-                f"be decoded (decoder: {self.damage}); the file was cut off or damaged there")
+        return (f"{self.path} ended early: read {self.read} frames{listed}; the next could not be decoded "
+                f"(decoder: {self.damage}): the file was cut off or damaged there")
 
 
 def grey(rgb):

@@ -1894,8 +1894,9 @@ def check_video_written(tmp, path, count, video):
     capture.release()
     if frames == count:
         return
+    full = poses.free_bytes(tmp) < 2 * video.width * video.height * 3  # not one uncompressed side-by-side frame
     os.remove(tmp)
-    if poses.free_bytes(tmp) < 2 * video.width * video.height * 3:  # one uncompressed side-by-side frame
+    if full:
         raise poses.NoSpace(poses.no_space_message(path))
     raise ConfigError(f"OpenCV wrote {frames} of the {count} frames of {path} (codec {VIDEO_CODEC}); the PNGs in "
                       f"{os.path.dirname(path)} are complete")

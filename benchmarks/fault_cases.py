@@ -1,0 +1,384 @@
+"""Reliability, part 2, measured: a cut-off video, two runs into one folder and a full disk, each as a user meets it.
+
+  * cut:  a rendered room written as .mp4 by OpenCV (its index last) and made streamable (`benchmarks/mp4.faststart`:
+          the index first, as phones and `ffmpeg -movflags faststart` write it), cut at CUT_FRACTIONS of its bytes.
+          `python data.py video` on each cut: exit code, frames read and kept against the frames that decode intact
+          before the cut (a kept frame past them would be invented), the lines it printed; `train.py --predict` on
+          one cut.
+  * lock: fault_injection's small run (preset m, 64x64) started twice one second apart into one folder, as the
+          issue did; then, while a run trains, the same command with --resume and --eval_only into its weights;
+          then that run killed with SIGKILL and --resume started after it; and two `poses.py` started at once on
+          one dataset: how often COLMAP ran per room, and whether the cache is whole.
+  * disk: the same small run with --log_dir on a real tmpfs mounted in a user namespace (`unshare -rm`, no root),
+          filled to its last byte right before one chosen write (a checkpoint, a log line, a plot, metrics.json,
+          a --predict depth PNG, the depth video's end): the exit code and error line, what it left (every
+          checkpoint must load, no temporary file), then the filler deleted and --resume, compared bit for bit
+          with an uninterrupted run.
+
+Usage, from the repository root (a table per case; exit code 1 if any check failed):
+    python -m benchmarks.fault_cases                  # all three cases
+    python -m benchmarks.fault_cases --cases cut lock
+"""
+import argparse
+import dataclasses
+import errno
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import re
+import tempfile
+import time
+
+import cv2
+import numpy as np
+
+import data
+import gasmono
+import poses
+import train
+from benchmarks import mp4
+from benchmarks.fault_injection import NUM_EPOCHS, SIZE, check_folder, compare, train_argv
+from benchmarks.video_focal import write_room_video
+
+ROOT_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CASES = ("cut", "lock", "disk")
+VIDEO_FRAMES, VIDEO_SIZE = 40, (128, 192)  # the rendered clip: 4 s at 10 fps
+CUT_FRACTIONS = tuple(k / 20 for k in range(1, 20))  # of the streamable file's bytes kept: 5%, 10%, ... 95%
+LOCK_WAIT_S = 120  # a run's start and first checkpoint take ~10-20 s on 2 shared cores
+TMPFS_SIZE = "2g"  # the tmpfs' limit: room for the run (3 checkpoints of ~0.2 GB); the filler takes the rest
+FILL_CHUNKS = (1 << 20, 1 << 12, 1)  # filler writes: MiB blocks, then pages, then bytes, each until ENOSPC
+DISK_TRIALS = (("checkpoint", 1), ("checkpoint", 3), ("log", 6), ("plot", 2), ("metrics", 1), ("png", 5),
+               ("video", 1))  # (write filled before, its index among the run's writes of that kind)
+
+
+def python(*args, fault=None, cwd=ROOT_DIR):
+    """Run `python ARGS` (or, with a fault, train.main under it) -> (exit code, output, seconds)."""
+    if fault is not None:
+        args = ("-c", f"from benchmarks import fault_cases as f; f.child({list(args)!r}, {fault!r})")
+    start = time.time()
+    result = subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=cwd,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"))
+    return result.returncode, result.stdout + result.stderr, time.time() - start
+
+
+def error_lines(output):
+    return [line for line in output.splitlines() if ": error: " in line]
+
+
+def cell(text, width=160):
+    return text.replace("|", "/")[:width]
+
+
+# ---------------------------------------------------------------------------
+# cut: a cut-off video
+
+def opencv_frames(path):
+    """Every frame OpenCV's default reader returns (BGR), the ground truth beside data.VideoFrames."""
+    capture, frames = cv2.VideoCapture(path), []
+    while True:
+        ok, bgr = capture.read()
+        if not ok:
+            return frames
+        frames.append(bgr)
+
+
+def intact_frames(path, whole):
+    """Leading frames of `path` that decode exactly as those of `whole`."""
+    intact = 0
+    for a, b in zip(opencv_frames(whole), opencv_frames(path)):
+        if not np.array_equal(a, b):
+            break
+        intact += 1
+    return intact
+
+
+def cut_row(name, path, whole, work):
+    """`data.py video` on one file -> a table row and whether it passed."""
+    out = os.path.join(work, "frames_" + name)
+    code, output, seconds = python("data.py", "video", "--video", path, "--out", out, "--min_motion", "0")
+    intact = intact_frames(path, whole)
+    read = re.search(r"read (\d+) frames", output)
+    frames_txt = os.path.join(out, os.path.splitext(os.path.basename(path))[0], data.FRAMES_TXT)
+    kept = [index for _, index, _ in data.read_frames_txt(frames_txt)] if os.path.isfile(frames_txt) else []
+    invented = [index for index in kept if index >= intact]
+    read = int(read.group(1)) if read else 0
+    ok = not invented and (code == 0) == (intact >= data.MIN_KEPT_FRAMES) and read == intact
+    ok = ok and len(error_lines(output)) == (1 if code else 0) and (code or intact == VIDEO_FRAMES
+                                                                   or "ended early" in output)
+    lines = " / ".join(line for line in output.strip().splitlines() if "ended early" in line or "error" in line)
+    return (f"| {name} | {code} | {intact} | {read} | {len(kept)} | {len(invented)} | {seconds:.1f} | {cell(lines)} |",
+            ok)
+
+
+def predict_row(path, whole, work):
+    """`train.py --predict` on a cut file with an untrained network's weights folder."""
+    folder = os.path.join(work, "weights")
+    cfg = train.make_config(dict(preset="a", height=VIDEO_SIZE[0], width=VIDEO_SIZE[1], data_path=folder))
+    nets = train.build_nets(cfg, train.PRESETS["a"], depth_only=True)
+    gasmono.save_model_folder(folder, train.checkpoint_modules(nets), *VIDEO_SIZE)
+    train.write_json(os.path.join(folder, "config.json"), dataclasses.asdict(cfg))
+    out = os.path.join(work, "predict")
+    code, output, seconds = python("train.py", "--predict", path, "--load_weights_folder", folder, "--out", out)
+    stem = os.path.splitext(os.path.basename(path))[0]
+    pngs = len(os.listdir(os.path.join(out, stem + "_depth"))) if code == 0 else 0
+    video = len(list(data.VideoFrames(os.path.join(out, stem + "_depth.mp4")))) if code == 0 else 0
+    intact = intact_frames(path, whole)
+    ok = code == 0 and pngs == video == intact and "ended early" in output
+    last = next((line for line in output.splitlines() if line.startswith("wrote depth")), output[-150:])
+    return (f"| --predict {os.path.basename(path)} | {code} | {intact} | {pngs} PNGs, {video} video frames | | "
+            f"| {seconds:.1f} | {cell(last)} |"), ok
+
+
+def run_cut(work):
+    sequence = data.render_sequence([0, 0], VIDEO_FRAMES, *VIDEO_SIZE)
+    original = os.path.join(work, "room.mp4")
+    write_room_video(original, sequence)
+    raw = open(original, "rb").read()
+    whole = os.path.join(work, "whole.mp4")
+    open(whole, "wb").write(mp4.faststart(raw))
+    files = {"index last, cut at 0.5": (original, raw[:len(raw) // 2])}
+    streamable = open(whole, "rb").read()
+    files.update({f"streamable, cut at {f}": (whole, streamable[:int(f * len(streamable))]) for f in CUT_FRACTIONS})
+    rows, passed = [], []
+    for k, (name, (_, cut)) in enumerate(files.items()):
+        path = os.path.join(work, f"cut{k}.mp4")
+        open(path, "wb").write(cut)
+        row, ok = cut_row(name, path, whole if "streamable" in name else original, work)
+        rows.append(row)
+        passed.append(ok)
+    row, ok = predict_row(os.path.join(work, f"cut{len(files) // 2}.mp4"), whole, work)  # cut at 45%
+    rows.append(row)
+    passed.append(ok)
+    print(f"cut-off video ({VIDEO_FRAMES} frames, {VIDEO_SIZE[1]}x{VIDEO_SIZE[0]}, mp4v):\n"
+          "| file | exit | frames intact before the cut | frames read | kept | kept past the intact ones | seconds | "
+          "what it said |\n|---|---|---|---|---|---|---|---|\n" + "\n".join(rows))
+    return all(passed)
+
+
+# ---------------------------------------------------------------------------
+# lock: two runs into one folder, a live run's folder, a dead run's lock, two COLMAP processes
+
+def start(args):
+    return subprocess.Popen([sys.executable, *args], cwd=ROOT_DIR, env=dict(os.environ, OMP_NUM_THREADS="1"),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def run_argv(root, log_dir, *extra):
+    return ["train.py", *train_argv(root, log_dir, resume=False), *extra]
+
+
+def two_runs_one_second_apart(root, work):
+    """The issue's case: the same command twice, seeds 0 and 1, one second apart -> (row, ok)."""
+    log_dir = os.path.join(work, "two")
+    first = start(run_argv(root, log_dir, "--seed", "0"))
+    time.sleep(1.0)
+    second_code, second_output, seconds = python(*run_argv(root, log_dir, "--seed", "1"))
+    first_output = first.communicate()[0]
+    run_dir = os.path.join(log_dir, "run")
+    folders = sorted(os.listdir(log_dir))
+    complete = sorted(train.checkpoints(os.path.join(run_dir, "models"))) == list(range(NUM_EPOCHS))
+    ok = first.returncode == 0 and second_code == 1 and folders == ["run"] and complete \
+        and f"in use by process {first.pid}" in second_output and not check_folder(run_dir)
+    return (f"| two fresh runs 1 s apart | first {first.returncode}, second {second_code} ({seconds:.1f} s) | "
+            f"{folders}, {len(train.checkpoints(os.path.join(run_dir, 'models')))} checkpoints | "
+            f"{cell(' / '.join(error_lines(second_output)) or first_output[-100:])} |"), ok
+
+
+def wait_for_checkpoint(process, run_dir):
+    for _ in range(LOCK_WAIT_S * 10):
+        if train.checkpoints(os.path.join(run_dir, "models")) or process.poll() is not None:
+            return
+        time.sleep(0.1)
+
+
+def into_a_live_run(root, work):
+    """While a run trains: the same command, --resume, --eval_only into its weights; then SIGKILL and --resume."""
+    log_dir = os.path.join(work, "live")
+    run_dir = os.path.join(log_dir, "run")
+    first = start(run_argv(root, log_dir, "--num_epochs", "50"))
+    wait_for_checkpoint(first, run_dir)
+    weights = os.path.join(run_dir, "models", "weights_0")
+    tries = {"same command": run_argv(root, log_dir), "--resume": run_argv(root, log_dir, "--resume"),
+             "--eval_only": ["train.py", "--eval_only", "--load_weights_folder", weights, "--data_path", root]}
+    rows, passed = [], []
+    for name, argv in tries.items():
+        code, output, seconds = python(*argv)
+        lines = error_lines(output)
+        ok = code == 1 and len(lines) == 1 and f"in use by process {first.pid}" in lines[0]
+        ok = ok and sorted(os.listdir(log_dir)) == ["run"] and first.poll() is None
+        rows.append(f"| {name} into the live run | {code} ({seconds:.1f} s) | {sorted(os.listdir(log_dir))} | "
+                    f"{cell(' / '.join(lines))} |")
+        passed.append(ok)
+    first.send_signal(signal.SIGKILL)
+    first.wait()
+    code, output, seconds = python(*run_argv(root, log_dir, "--resume"))
+    ok = code == 0 and "resuming from" in output and not check_folder(run_dir)
+    resumed = next((line for line in output.splitlines() if "resuming from" in line), output[-100:])
+    rows.append(f"| --resume after a SIGKILL of the run | {code} ({seconds:.1f} s) | {sorted(os.listdir(log_dir))} | "
+                f"{cell(resumed)} |")
+    return rows, passed + [ok]
+
+
+def two_colmap_processes(root, work):
+    """Two `poses.py` at once on one dataset -> (row, ok): each room computed once, the cache whole."""
+    dataset = os.path.join(work, "colmap_data")
+    shutil.copytree(root, dataset)
+    shutil.rmtree(os.path.join(dataset, "colmap"), ignore_errors=True)
+    argv = ["poses.py", "--data", "synthetic", "--data_path", dataset, "--num_threads", "1"]
+    start_time = time.time()
+    processes = [start(argv), start(argv)]
+    outputs = [p.communicate()[0] for p in processes]
+    seconds = time.time() - start_time
+    cached = [next(line for line in out.splitlines() if "taken from the cache" in line) for out in outputs]
+    scenes = data.read_split(os.path.join(dataset, "train_files.txt"))
+    rooms = sorted({scene for scene, _, _ in scenes})
+    summaries = [poses.read_summary(poses.scene_output_dir(dataset, room)) for room in rooms]
+    whole = all(s is not None and s["registered"] == os.path.isfile(
+        os.path.join(poses.scene_output_dir(dataset, room), poses.POSES_NAME)) for room, s in zip(rooms, summaries))
+    fresh = sum(int(line.split("(")[1].split()[0]) for line in cached)  # rooms each took from the cache
+    ok = whole and all(p.returncode in (0, 1) for p in processes) and fresh == len(rooms)
+    return (f"| two poses.py at once, {len(rooms)} rooms | {[p.returncode for p in processes]} ({seconds:.1f} s) | "
+            f"COLMAP ran {2 * len(rooms) - fresh} times for {len(rooms)} rooms, cache whole: {whole} | "
+            f"{cell(' / '.join(cached))} |"), ok
+
+
+def run_lock(root, work):
+    rows, passed = [], []
+    for row, ok in [two_runs_one_second_apart(root, work), two_colmap_processes(root, work)]:
+        rows.append(row)
+        passed.append(ok)
+    live_rows, live_passed = into_a_live_run(root, work)
+    print("one run per folder:\n| case | exit codes (seconds) | left in the log folder | what it said |\n"
+          "|---|---|---|---|\n" + "\n".join(rows + live_rows))
+    return all(passed + live_passed)
+
+
+# ---------------------------------------------------------------------------
+# disk: a real full disk (tmpfs in a user namespace)
+
+def fill_disk(path):
+    """Write `path` until the disk holds not one more byte."""
+    with open(path, "wb", buffering=0) as f:
+        for size in FILL_CHUNKS:
+            block = bytes(size)
+            try:
+                while True:
+                    f.write(block)
+            except OSError as error:
+                if error.errno != errno.ENOSPC:
+                    raise
+
+
+def fill_before(module, name, index, filler, when=lambda *args, **kwargs: True):
+    """Make the index-th call of module.name (among those `when` accepts) fill the disk first."""
+    original, calls = getattr(module, name), [0]
+
+    def filled_first(*args, **kwargs):
+        if when(*args, **kwargs):
+            calls[0] += 1
+            if calls[0] == index:
+                fill_disk(filler)
+        return original(*args, **kwargs)
+    setattr(module, name, filled_first)
+
+
+def child(argv, fault):
+    """Entry of a run that meets a full disk: the fault armed, then train.main."""
+    kind, index, filler = fault["kind"], fault["index"], fault["filler"]
+    if kind == "checkpoint":
+        fill_before(train, "write_checkpoint_files", index, filler)
+    elif kind == "log":
+        fill_before(train.JsonLog, "write", index, filler)
+    elif kind == "plot":
+        fill_before(train, "save_figure", index, filler)
+    elif kind == "metrics":
+        fill_before(train, "write_json", index, filler, when=lambda path, obj: path.endswith("metrics.json"))
+    elif kind == "png":
+        fill_before(data, "write_image", index, filler)
+    else:  # the depth video's end: after the last PNG, before the writer finishes the file
+        fill_before(train, "print_frame_progress", index, filler, when=lambda done, total, start: done == total)
+    sys.exit(train.main(argv))
+
+
+def disk_trial(kind, index, root, mount, reference, video):
+    """One run (or --predict) meeting a full disk, then the space freed and the command rerun -> (row, ok)."""
+    log_dir = tempfile.mkdtemp(dir=mount)
+    filler = os.path.join(mount, "filler")
+    fault = {"kind": kind, "index": index, "filler": filler}
+    predict = kind in ("png", "video")
+    argv = (["--predict", video, "--load_weights_folder", os.path.join(reference, "models", "weights_0"),
+             "--out", log_dir] if predict else train_argv(root, log_dir, resume=False))
+    code, output, _ = python(*argv, fault=fault)
+    lines = error_lines(output)
+    run_dir = os.path.join(log_dir, "run")
+    left = check_folder(run_dir) + [os.path.relpath(os.path.join(folder, name), log_dir)
+                                    for folder, dirs, files in os.walk(log_dir) for name in dirs + files
+                                    if name.startswith(".tmp_")]
+    os.remove(filler)  # the space freed
+    again = argv if predict or not train.checkpoints(os.path.join(run_dir, "models")) else argv + ["--resume"]
+    code2, output2, _ = python("train.py", *again)
+    final = "predicted again" if predict and code2 == 0 else (compare(reference, run_dir) or "bit-identical") \
+        if code2 == 0 else error_lines(output2)
+    ok = code == 1 and len(lines) == 1 and "no space left on device" in lines[0] and not left and code2 == 0
+    ok = ok and final in ("bit-identical", "predicted again")
+    rerun = "the same command" if again is argv else "--resume"
+    shutil.rmtree(log_dir)
+    return (f"| {kind} #{index} | {code} | {cell(' / '.join(lines) or output[-150:], 260)} | {'; '.join(left) or 'ok'} | "
+            f"{rerun}: exit {code2}, {final} |"), ok
+
+
+def run_disk_inside(work, mount):
+    """In the user namespace: mount the tmpfs, an uninterrupted reference run, then every DISK_TRIALS case."""
+    subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={TMPFS_SIZE}", "none", mount], check=True)
+    root = os.path.join(work, "data")
+    reference_dir = os.path.join(work, "reference")
+    code, output, seconds = python(*run_argv(root, reference_dir))
+    if code != 0:
+        raise SystemExit(f"the uninterrupted reference run failed:\n{output}")
+    video = os.path.join(work, "clip.mp4")
+    write_room_video(video, data.render_sequence([0, 0], 12, SIZE, SIZE))
+    rows, passed = [], []
+    for kind, index in DISK_TRIALS:
+        row, ok = disk_trial(kind, index, root, mount, os.path.join(reference_dir, "run"), video)
+        rows.append(row)
+        passed.append(ok)
+    print(f"full disk (tmpfs of {TMPFS_SIZE}, filled right before the write; reference run {seconds:.0f} s):\n"
+          "| filled before | exit | error line | left on disk | after freeing the space |\n|---|---|---|---|---|\n"
+          + "\n".join(rows), flush=True)
+    return all(passed)
+
+
+def run_disk(work):
+    """The disk case in a user namespace of its own (`unshare -rm`: root there, none here), where it may mount."""
+    if shutil.which("unshare") is None:
+        print("full disk: not measured: `unshare` (util-linux) is not installed")
+        return False
+    mount = os.path.join(work, "tmpfs")
+    os.makedirs(mount)
+    command = ["unshare", "-rm", sys.executable, "-m", "benchmarks.fault_cases", "--inside", work]
+    result = subprocess.run(command, cwd=ROOT_DIR, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    return result.returncode == 0
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
+    parser.add_argument("--inside", help=argparse.SUPPRESS)  # the disk case, in its user namespace: WORK
+    args = parser.parse_args(argv)
+    if args.inside:
+        return 0 if run_disk_inside(args.inside, os.path.join(args.inside, "tmpfs")) else 1
+    passed = []
+    with tempfile.TemporaryDirectory(prefix="fault_cases_") as work:
+        root = os.path.join(work, "data")
+        data.write_synthetic_dataset(root, scenes=2, frames=7, height=SIZE, width=SIZE, seed=0)
+        for case in args.cases:
+            start_time = time.time()
+            passed.append({"cut": run_cut, "lock": lambda w: run_lock(root, w), "disk": run_disk}[case](work))
+            print(f"{case}: {'passed' if passed[-1] else 'FAILED'} in {time.time() - start_time:.0f} s\n", flush=True)
+    return 0 if all(passed) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
