@@ -232,8 +232,7 @@ def two_colmap_processes(root, work):
     outputs = [p.communicate()[0] for p in processes]
     seconds = time.time() - start_time
     cached = [next(line for line in out.splitlines() if "taken from the cache" in line) for out in outputs]
-    scenes = data.read_split(os.path.join(dataset, "train_files.txt"))
-    rooms = sorted({scene for scene, _, _ in scenes})
+    rooms = poses.dataset_scenes(dataset)
     summaries = [poses.read_summary(poses.scene_output_dir(dataset, room)) for room in rooms]
     whole = all(s is not None and s["registered"] == os.path.isfile(
         os.path.join(poses.scene_output_dir(dataset, room), poses.POSES_NAME)) for room, s in zip(rooms, summaries))
@@ -245,12 +244,14 @@ def two_colmap_processes(root, work):
 
 
 def run_lock(root, work):
+    _, _, imports = python("-c", "import train")  # a refused run's time is mostly this: its imports
     rows, passed = [], []
     for row, ok in [two_runs_one_second_apart(root, work), two_colmap_processes(root, work)]:
         rows.append(row)
         passed.append(ok)
     live_rows, live_passed = into_a_live_run(root, work)
-    print("one run per folder:\n| case | exit codes (seconds) | left in the log folder | what it said |\n"
+    print(f"one run per folder (`python -c 'import train'` alone: {imports:.1f} s):\n"
+          "| case | exit codes (seconds) | left in the log folder | what it said |\n"
           "|---|---|---|---|\n" + "\n".join(rows + live_rows))
     return all(passed + live_passed)
 
