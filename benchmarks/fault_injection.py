@@ -42,6 +42,7 @@ KINDS = ("step", "checkpoint", "log")
 MAX_KILLS_PER_TRIAL = 3  # a trial is killed up to this many times before it may finish
 NETWORK_FILES = ("encoder.pth", "depth.pth", "pose_encoder.pth", "pose.pth")
 CHECKPOINT_FILES = NETWORK_FILES + (train.OPTIMIZER_FILE, train.TRAIN_STATE_FILE, "config.json")
+WALL_TIME_KEYS = ("seconds", "time_left")  # log record fields that are clock readings, different in every run
 
 
 def train_argv(root, log_dir, resume):
@@ -164,8 +165,9 @@ def compare(reference, run_dir):
             b = torch.load(os.path.join(models, name, f), weights_only=True)
             if any(torch.is_tensor(v) and not torch.equal(v, b[k]) for k, v in a.items()):
                 differences.append(f"{name}/{f} differs")
-    steps = [{k: v for k, v in r.items() if k != "seconds"} for r in train.read_log(os.path.join(run_dir, "log.jsonl"))]
-    expected = [{k: v for k, v in r.items() if k != "seconds"}
+    steps = [{k: v for k, v in r.items() if k not in WALL_TIME_KEYS}
+             for r in train.read_log(os.path.join(run_dir, "log.jsonl"))]
+    expected = [{k: v for k, v in r.items() if k not in WALL_TIME_KEYS}
                 for r in train.read_log(os.path.join(reference, "log.jsonl"))]
     if steps != expected:
         differences.append("log.jsonl records differ")
