@@ -326,7 +326,7 @@ def disk_trial(kind, index, root, mount, reference, video):
     ok = ok and final in ("bit-identical", "predicted again")
     rerun = "the same command" if again is argv else "--resume"
     shutil.rmtree(log_dir)
-    return (f"| {kind} #{index} | {code} | {cell(' / '.join(lines) or output[-150:], 260)} | {'; '.join(left) or 'ok'} | "
+    return (f"| {kind} #{index} | {code} | {cell(' / '.join(lines) or output[-150:], 1000)} | {'; '.join(left) or 'ok'} | "
             f"{rerun}: exit {code2}, {final} |"), ok
 
 

@@ -94,9 +94,8 @@ def arm(kind, index, fraction):
         def killed_write(self, **record):
             if not due():
                 return write(self, **record)
-            line = json.dumps(record) + "\n"
+            line = (json.dumps(record) + "\n").encode()  # the log file is binary and unbuffered
             self.file.write(line[:max(1, int(fraction * len(line)))])
-            self.file.flush()
             die()
         train.JsonLog.write = killed_write
 
