@@ -16,7 +16,9 @@ Implements, for the paper (Zhao et al., "GasMono", ICCV 2023):
   * the real datasets of Sec. 4.1 -- NYUv2 raw training sequences (the authors' normalised intrinsics),
     NYUv2's 654 labelled test images, 7-Scenes (test: the first of every 10 frames of the test sequences)
     and ScanNet (zero-shot test) -- and their evaluation protocols as named data (`EVAL_PROTOCOLS`;
-    the scoring itself is train.score -> losses.evaluate_depths).
+    the scoring itself is train.score -> losses.evaluate_depths);
+  * keyframes of your own video (`extract_video`), read up to the first damaged frame of a cut-off file
+    (`VideoFrames`).
 
 On-disk layout (shared with the NYUv2 reader):
   <root>/<scene>/<frame:06d>.jpg        RGB frames

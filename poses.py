@@ -10,7 +10,10 @@ Implements, from the paper (Zhao et al., "GasMono", ICCV 2023):
   * Sec. 3.1 and 4.1 -- COLMAP coarse poses for every training sequence (`run_colmap`, `run_dataset`):
     pycolmap with the intrinsics held fixed, sequential matching and the global mapper (GLOMAP),
     sequences COLMAP cannot register excluded and reported, the authors' `cpose/` layout, and the
-    accuracy of coarse poses against ground truth (`evaluate_poses`).
+    accuracy of coarse poses against ground truth (`evaluate_poses`);
+  * for every writer of the project: atomic writes (`atomic_write`), a full disk as one error naming the file and
+    the bytes it needed (`no_space_is_an_error`, `NoSpace`), and one process per folder (`lock_folder`: a run
+    folder, a COLMAP sequence of the cache).
 
 Command line (see `python poses.py --help`):
   python poses.py --data folder --data_path DIR --intrinsics FX FY CX CY --out OUT_DIR

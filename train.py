@@ -15,7 +15,8 @@ Implements, from the paper:
     it departs from the paper's text (`AUTHORS_RECIPE`, `authors_terms`, `optimizer_groups`; README "Where we
     differ");
 with the Monodepth2 conventions around them: checkpoint folders, evaluation with per-image median scaling,
-prediction to 16-bit PNG, and DistributedDataParallel under `torchrun`.
+prediction to 16-bit PNG, and DistributedDataParallel under `torchrun`; and one process per run folder
+(`claim_run_dir`), a full disk as one line (`poses.NoSpace`).
 
 Reading order: presets and Config, then the main job `train` and its loop, then what it calls (networks
 and checkpoints, one training step, data, evaluation and prediction, logging, the video command) and `main`.
