@@ -169,19 +169,29 @@ def run_argv(root, log_dir, *extra):
     return ["train.py", *train_argv(root, log_dir, resume=False), *extra]
 
 
+def refused(argv):
+    """A train.py command expected to be refused -> (exit code, output, the process's seconds, train.main's)."""
+    code = (f"import sys, time, train; start = time.time(); code = train.main({argv[1:]!r}); "
+            f"print(f'train.main: {{time.time() - start:.3f}} s'); sys.exit(code)")
+    exit_code, output, seconds = python("-c", code)
+    in_main = re.search(r"train.main: ([0-9.]+) s", output)
+    return exit_code, output, seconds, float(in_main.group(1)) if in_main else float("nan")
+
+
 def two_runs_one_second_apart(root, work):
     """The issue's case: the same command twice, seeds 0 and 1, one second apart -> (row, ok)."""
     log_dir = os.path.join(work, "two")
     first = start(run_argv(root, log_dir, "--seed", "0"))
     time.sleep(1.0)
-    second_code, second_output, seconds = python(*run_argv(root, log_dir, "--seed", "1"))
+    second_code, second_output, seconds, in_main = refused(run_argv(root, log_dir, "--seed", "1"))
     first_output = first.communicate()[0]
     run_dir = os.path.join(log_dir, "run")
     folders = sorted(os.listdir(log_dir))
     complete = sorted(train.checkpoints(os.path.join(run_dir, "models"))) == list(range(NUM_EPOCHS))
     ok = first.returncode == 0 and second_code == 1 and folders == ["run"] and complete \
         and f"in use by process {first.pid}" in second_output and not check_folder(run_dir)
-    return (f"| two fresh runs 1 s apart | first {first.returncode}, second {second_code} ({seconds:.1f} s) | "
+    return (f"| two fresh runs 1 s apart | first {first.returncode}, second {second_code} ({seconds:.1f} s, "
+            f"{in_main:.3f} s in train.main) | "
             f"{folders}, {len(train.checkpoints(os.path.join(run_dir, 'models')))} checkpoints | "
             f"{cell(' / '.join(error_lines(second_output)) or first_output[-100:])} |"), ok
 
@@ -204,11 +214,12 @@ def into_a_live_run(root, work):
              "--eval_only": ["train.py", "--eval_only", "--load_weights_folder", weights, "--data_path", root]}
     rows, passed = [], []
     for name, argv in tries.items():
-        code, output, seconds = python(*argv)
+        code, output, seconds, in_main = refused(argv)
         lines = error_lines(output)
         ok = code == 1 and len(lines) == 1 and f"in use by process {first.pid}" in lines[0]
         ok = ok and sorted(os.listdir(log_dir)) == ["run"] and first.poll() is None
-        rows.append(f"| {name} into the live run | {code} ({seconds:.1f} s) | {sorted(os.listdir(log_dir))} | "
+        rows.append(f"| {name} into the live run | {code} ({seconds:.1f} s, {in_main:.3f} s in train.main) | "
+                    f"{sorted(os.listdir(log_dir))} | "
                     f"{cell(' / '.join(lines))} |")
         passed.append(ok)
     first.send_signal(signal.SIGKILL)
