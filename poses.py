@@ -37,6 +37,7 @@ import sys
 import tempfile
 import time
 import warnings
+import weakref
 
 import numpy as np
 import torch
@@ -374,6 +375,19 @@ class FolderInUse(InputError):
     """Another live process holds the folder's lock."""
 
 
+HELD_LOCKS = weakref.WeakSet()  # the lock files this process opened; a forked child closes its copies (below)
+
+
+def close_inherited_locks():
+    """In a forked child (a DataLoader worker): close the copies of the parent's lock files, so that the lock
+    ends with the parent (measured: a loader worker kept it 4-5 s after the parent was killed, until it exited)."""
+    for lock_file in list(HELD_LOCKS):
+        lock_file.close()
+
+
+os.register_at_fork(after_in_child=close_inherited_locks)
+
+
 def lock_holder(lock_file):
     """The PID written in a lock file, as text (the holder writes it right after taking the lock)."""
     lock_file.seek(0)
@@ -387,6 +401,7 @@ def lock_folder(folder, wait=False, purpose="a run"):
     `wait`, a line saying so and a wait for it."""
     os.makedirs(folder, exist_ok=True)
     lock_file = open(os.path.join(folder, LOCK_NAME), "a+")
+    HELD_LOCKS.add(lock_file)
     try:
         fcntl.flock(lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
