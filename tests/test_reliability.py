@@ -484,6 +484,19 @@ def test_14_a_second_run_into_a_live_runs_folder_stops_and_touches_nothing(root,
     assert code == 0 and not errors and "resuming from" in out  # a dead process's lock never blocks
 
 
+def test_14_a_forked_child_such_as_a_loader_worker_does_not_keep_the_lock(tmp_path):
+    lock = poses.lock_folder(str(tmp_path))
+    child = os.fork()
+    if child == 0:  # a DataLoader worker: lives on a while after its parent lets go
+        time.sleep(2)
+        os._exit(0)
+    lock.close()  # the parent's end (a SIGKILL closes its files the same way)
+    try:
+        poses.lock_folder(str(tmp_path)).close()  # FolderInUse if the child still held a copy
+    finally:
+        os.waitpid(child, 0)
+
+
 def test_14_two_colmap_processes_on_one_sequence_compute_it_once(root, tmp_path, monkeypatch):
     """Two workers (flock locks are per open file, so threads contend as processes do): one computes the
     sequence while the other waits for it, then takes its cache."""
