@@ -395,10 +395,10 @@ def lock_holder(lock_file):
     return f"process {pid}" if pid else "a process that has just started"
 
 
-def lock_folder(folder, wait=False, purpose="a run"):
+def lock_folder(folder, wait=False, elsewhere="write elsewhere (another --model_name or --log_dir)"):
     """Take the exclusive lock of `folder` (created when missing) -> the open lock file: the lock lasts until it
-    is closed or the process ends. Held by another process: FolderInUse naming the folder and the holder, or with
-    `wait`, a line saying so and a wait for it."""
+    is closed or the process ends. Held by another process: FolderInUse naming the folder, the holder and the
+    fix `elsewhere`, or with `wait`, a line saying so and a wait for it."""
     os.makedirs(folder, exist_ok=True)
     lock_file = open(os.path.join(folder, LOCK_NAME), "a+")
     HELD_LOCKS.add(lock_file)
@@ -408,8 +408,8 @@ def lock_folder(folder, wait=False, purpose="a run"):
         holder = lock_holder(lock_file)
         if not wait:
             lock_file.close()
-            raise FolderInUse(f"{folder} is in use by {holder} ({purpose} there is still going); wait for it to "
-                              f"end, or write elsewhere (another --model_name or --log_dir)") from None
+            raise FolderInUse(f"{folder} is in use by {holder} (a run there is still going); wait for it to end, "
+                              f"or {elsewhere}") from None
         print(f"{folder} is in use by {holder}: waiting for it", file=sys.stderr, flush=True)
         fcntl.flock(lock_file, fcntl.LOCK_EX)
     lock_file.seek(0)
@@ -960,7 +960,7 @@ def process_scene(job):
     """
     data, root, scene, options, overwrite = job
     out_dir = scene_output_dir(root, scene)
-    with contextlib.closing(lock_folder(out_dir, wait=True, purpose="COLMAP")):  # one process per sequence
+    with contextlib.closing(lock_folder(out_dir, wait=True)):  # one process per sequence
         cached = None if overwrite else read_summary(out_dir)  # maybe written by the process we waited for
         if cached is not None:
             return {**cached, "cached": True}
@@ -1152,7 +1152,7 @@ def parse_args(argv=None):
 def main_folder(args, options):
     """`--data folder`: poses of one folder of frames -> OUT_DIR/poses.txt + summary.json; exit status."""
     try:
-        with contextlib.closing(lock_folder(args.out, wait=True, purpose="COLMAP")):  # one process per sequence
+        with contextlib.closing(lock_folder(args.out, wait=True)):  # one process per sequence
             poses, summary = folder_poses(args.data_path, args.out, args.intrinsics, options)
     except ColmapFailure as failure:
         print(f"error: COLMAP could not register {failure}; no poses written", file=sys.stderr)

@@ -33,6 +33,7 @@ Usage:  python train.py                                  # synthetic rooms: rend
 """
 import argparse
 import collections
+import contextlib
 import dataclasses
 import datetime
 import io
@@ -955,11 +956,11 @@ def claim_run_dir(run_dir, fresh):
     a live process holds is poses.FolderInUse naming it and that process, and nothing is touched. A fresh run
     (no --resume) then moves an earlier run aside (move_old_run, under its lock) and locks the new folder."""
     if os.path.isdir(run_dir):
-        lock = poses.lock_folder(run_dir, purpose="a run")
+        lock = poses.lock_folder(run_dir)
         if not fresh or not move_old_run(run_dir):
             return lock
         lock.close()
-    return poses.lock_folder(run_dir, purpose="a run")
+    return poses.lock_folder(run_dir)
 
 
 RUN_FOLDER_LEVELS = 2  # an --eval_only output is the run folder or lies at most 2 below it: <run>/models/weights_N
@@ -972,7 +973,7 @@ def lock_enclosing_run(path):
     folder = os.path.abspath(path)
     for _ in range(RUN_FOLDER_LEVELS + 1):
         if os.path.isfile(os.path.join(folder, poses.LOCK_NAME)):
-            return poses.lock_folder(folder, purpose="a run")
+            return poses.lock_folder(folder, elsewhere="write elsewhere with --out")
         folder = os.path.dirname(folder)
     return None
 
@@ -2156,6 +2157,13 @@ def video_frames(cfg, root, stem):
     frames than the run needs (frames_needed) is a one-line error with both counts."""
     frames_dir = os.path.join(root, stem)
     need, fix = frames_needed(cfg), more_frames_fix(cfg, root)
+    with contextlib.closing(poses.lock_folder(root, wait=True)):  # one extraction of a video at a time
+        extract_once(cfg, root, frames_dir, need, fix)
+    return frames_dir
+
+
+def extract_once(cfg, root, frames_dir, need, fix):
+    """video_frames' work under the lock of the video's dataset root."""
     if os.path.isfile(os.path.join(frames_dir, data.FRAMES_TXT)):
         kept = len(data.read_frames_txt(os.path.join(frames_dir, data.FRAMES_TXT)))
         if kept < need:
@@ -2164,7 +2172,6 @@ def video_frames(cfg, root, stem):
     else:
         keyframes, dest = data.extract_video(cfg.video, root, min_frames=need, fix=fix)
         print("frames: " + data.keyframes_report(cfg.video, keyframes, dest), flush=True)
-    return frames_dir
 
 
 def frames_needed(cfg):
@@ -2188,13 +2195,14 @@ def video_poses(cfg, root, stem, frames_dir):
     """Coarse poses of the frame folder with the focal estimated (cached in <root>/colmap/<stem>/); a
     sequence COLMAP cannot register is an error naming the video."""
     out_dir = poses.scene_output_dir(root, stem)
-    summary = poses.read_summary(out_dir)
-    if summary is None:
-        options = poses.ColmapOptions(num_threads=os.cpu_count() or 1)
-        try:
-            _, summary = poses.folder_poses(frames_dir, out_dir, None, options)
-        except poses.ColmapFailure as failure:
-            summary = failure.summary
+    with contextlib.closing(poses.lock_folder(out_dir, wait=True)):  # one COLMAP run per sequence (poses.py's lock)
+        summary = poses.read_summary(out_dir)
+        if summary is None:
+            options = poses.ColmapOptions(num_threads=os.cpu_count() or 1)
+            try:
+                _, summary = poses.folder_poses(frames_dir, out_dir, None, options)
+            except poses.ColmapFailure as failure:
+                summary = failure.summary
     if not summary["registered"]:
         raise poses.InputError(f"{cfg.video}: COLMAP could not register its frames ({summary['reason']}); "
                                f"nothing to train on")

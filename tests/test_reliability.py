@@ -486,10 +486,13 @@ def test_14_a_second_run_into_a_live_runs_folder_stops_and_touches_nothing(root,
 
 def test_14_a_forked_child_such_as_a_loader_worker_does_not_keep_the_lock(tmp_path):
     lock = poses.lock_folder(str(tmp_path))
+    started, signal_start = os.pipe()
     child = os.fork()
     if child == 0:  # a DataLoader worker: lives on a while after its parent lets go
+        os.write(signal_start, b"1")  # its fork hooks have run
         time.sleep(2)
         os._exit(0)
+    os.read(started, 1)
     lock.close()  # the parent's end (a SIGKILL closes its files the same way)
     try:
         poses.lock_folder(str(tmp_path)).close()  # FolderInUse if the child still held a copy
