@@ -960,6 +960,9 @@ def process_scene(job):
     """
     data, root, scene, options, overwrite = job
     out_dir = scene_output_dir(root, scene)
+    cached = None if overwrite else read_summary(out_dir)
+    if cached is not None:  # no lock needed to read a finished cache (which may lie on a read-only disk)
+        return {**cached, "cached": True}
     with contextlib.closing(lock_folder(out_dir, wait=True)):  # one process per sequence
         cached = None if overwrite else read_summary(out_dir)  # maybe written by the process we waited for
         if cached is not None:
