@@ -15,7 +15,8 @@ Implements, from the paper:
     it departs from the paper's text (`AUTHORS_RECIPE`, `authors_terms`, `optimizer_groups`; README "Where we
     differ");
 with the Monodepth2 conventions around them: checkpoint folders, evaluation with per-image median scaling,
-prediction to 16-bit PNG, and DistributedDataParallel under `torchrun`.
+prediction to 16-bit PNG, and DistributedDataParallel under `torchrun`; and one process per run folder
+(`claim_run_dir`), a full disk as one line (`poses.NoSpace`).
 
 Reading order: presets and Config, then the main job `train` and its loop, then what it calls (networks
 and checkpoints, one training step, data, evaluation and prediction, logging, the video command) and `main`.
@@ -32,8 +33,10 @@ Usage:  python train.py                                  # synthetic rooms: rend
 """
 import argparse
 import collections
+import contextlib
 import dataclasses
 import datetime
+import io
 import itertools
 import json
 import math
@@ -620,15 +623,24 @@ def write_json(path, obj):
 
 def train(cfg):
     """The main job: data (rendered / COLMAP where missing), training, per-epoch validation and
-    checkpoints, the held-out evaluation. Returns the test metrics (rank 0) or None."""
+    checkpoints, the held-out evaluation. Returns the test metrics (rank 0) or None. Rank 0 holds the run
+    folder's lock from before anything is read or written until it returns (`claim_run_dir`)."""
     rank, world, device = init_distributed(cfg)
-    preset = PRESETS[cfg.preset]
     run_dir = os.path.join(cfg.log_dir, cfg.model_name)
+    lock = claim_run_dir(run_dir, fresh=not cfg.resume) if rank == 0 else None
+    try:
+        return train_locked(cfg, rank, world, device, run_dir)
+    finally:
+        if lock is not None:
+            lock.close()
+
+
+def train_locked(cfg, rank, world, device, run_dir):
+    """`train` once rank 0 holds the run folder."""
+    preset = PRESETS[cfg.preset]
     start = time.time()
     if rank == 0:
         prepare_data(cfg, preset)
-        if not cfg.resume:
-            move_old_run(run_dir)
         remove_unfinished_checkpoints(os.path.join(run_dir, "models"))
         os.makedirs(os.path.join(run_dir, "plots"), exist_ok=True)
         check_eval_splits(cfg)
@@ -943,11 +955,38 @@ def epoch_line(run, record):
     return line
 
 
+def claim_run_dir(run_dir, fresh):
+    """Lock the run folder (poses.lock_folder) before anything moves or is written -> the open lock file. A folder
+    a live process holds is poses.FolderInUse naming it and that process, and nothing is touched. A fresh run
+    (no --resume) then moves an earlier run aside (move_old_run, under its lock) and locks the new folder."""
+    if os.path.isdir(run_dir):
+        lock = poses.lock_folder(run_dir)
+        if not fresh or not move_old_run(run_dir):
+            return lock
+        lock.close()
+    return poses.lock_folder(run_dir)
+
+
+RUN_FOLDER_LEVELS = 2  # an --eval_only output is the run folder or lies at most 2 below it: <run>/models/weights_N
+
+
+def lock_enclosing_run(path):
+    """--eval_only writes into `path`: the lock of the run folder it lies in (the nearest of path and its
+    RUN_FOLDER_LEVELS parents holding a lock file), so that it is refused while a run writes there; None outside
+    any run folder."""
+    folder = os.path.abspath(path)
+    for _ in range(RUN_FOLDER_LEVELS + 1):
+        if os.path.isfile(os.path.join(folder, poses.LOCK_NAME)):
+            return poses.lock_folder(folder, elsewhere="write elsewhere with --out")
+        folder = os.path.dirname(folder)
+    return None
+
+
 def move_old_run(run_dir):
-    """A new run never deletes an earlier one: a run folder that already holds files is renamed to
-    <run_dir>_<time> first (--resume would have continued it)."""
-    if not os.path.isdir(run_dir) or not os.listdir(run_dir):
-        return
+    """A new run never deletes an earlier one: a run folder that already holds files (other than its lock file)
+    is renamed to <run_dir>_<time> first (--resume would have continued it) -> whether it was moved."""
+    if not os.path.isdir(run_dir) or not set(os.listdir(run_dir)) - {poses.LOCK_NAME}:
+        return False
     stamp = f"{os.path.normpath(run_dir)}_{time.strftime('%Y%m%d-%H%M%S')}"
     aside, k = stamp, 1
     while os.path.exists(aside):  # two reruns within one second
@@ -955,6 +994,7 @@ def move_old_run(run_dir):
         aside = f"{stamp}_{k}"
     os.rename(run_dir, aside)
     print(f"{run_dir} held an earlier run: moved it to {aside} (use --resume to continue a run)", flush=True)
+    return True
 
 
 # ---------------------------------------------------------------------------
@@ -991,15 +1031,16 @@ def load_weights(folder, nets, require_all=True):
 
 
 def save_checkpoint(folder, run, cfg):
-    """Write weights_<epoch>/ atomically: every file into a temporary folder, then one rename."""
+    """Write weights_<epoch>/ atomically: every file into a temporary folder, then one rename. A failed write
+    removes the temporary folder; a full disk is poses.NoSpace naming the checkpoint and its size."""
     tmp = os.path.join(os.path.dirname(folder), f".tmp_{os.path.basename(folder)}_{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
-    gasmono.save_model_folder(tmp, checkpoint_modules(run.nets), cfg.height, cfg.width)
-    torch.save(run.optimizer.state_dict(), os.path.join(tmp, OPTIMIZER_FILE))
-    torch.save({"epoch": run.epoch, "step": run.step, "iteration": run.iteration, "rng": rng_state(),
-                "scaler": run.scaler.state_dict()},  # scaler: fp16's scale; the learning rate follows from the step
-               os.path.join(tmp, TRAIN_STATE_FILE))
-    write_json(os.path.join(tmp, "config.json"), dataclasses.asdict(cfg))
+    with poses.no_space_is_an_error(folder, lambda: checkpoint_bytes(run, cfg)):
+        try:
+            write_checkpoint_files(tmp, run, cfg)
+        except BaseException:  # the space is freed before the error says how much is free
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
     if os.path.isdir(folder):  # re-saving an epoch: move the old one aside first, rename is then atomic
         old = tmp + "_old"
         os.rename(folder, old)
@@ -1007,6 +1048,29 @@ def save_checkpoint(folder, run, cfg):
         shutil.rmtree(old)
     else:
         os.rename(tmp, folder)
+
+
+def train_state(run):
+    """train_state.pth: what --resume needs besides the networks and the optimiser (scaler: fp16's loss scale; the
+    learning rate follows from the step)."""
+    return {"epoch": run.epoch, "step": run.step, "iteration": run.iteration, "rng": rng_state(),
+            "scaler": run.scaler.state_dict()}
+
+
+def write_checkpoint_files(tmp, run, cfg):
+    """Every file of a checkpoint into the folder tmp (renamed into place by save_checkpoint)."""
+    gasmono.save_model_folder(tmp, checkpoint_modules(run.nets), cfg.height, cfg.width)
+    torch.save(run.optimizer.state_dict(), os.path.join(tmp, OPTIMIZER_FILE))
+    torch.save(train_state(run), os.path.join(tmp, TRAIN_STATE_FILE))
+    with open(os.path.join(tmp, "config.json"), "w") as f:  # inside the temporary folder: atomic with it
+        f.write(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
+
+
+def checkpoint_bytes(run, cfg):
+    """The size of a checkpoint on disk (the networks, optimiser, train state and config.json)."""
+    states = [module.state_dict() for module in checkpoint_modules(run.nets).values()]
+    return sum(poses.torch_bytes(state) for state in states + [run.optimizer.state_dict(), train_state(run)]) \
+        + len(json.dumps(dataclasses.asdict(cfg), indent=2)) + 1
 
 
 def remove_unfinished_checkpoints(models_dir):
@@ -1725,6 +1789,17 @@ def metrics_table(metrics, baseline_rows=None):
 def run_eval_only(cfg, device):
     """--eval_only: evaluate a weights folder on the test split; print and write metrics_<data>.json and a
     picture of a few test images' depth beside their GT, depth_<data>.png."""
+    out = cfg.out or cfg.load_weights_folder
+    lock = lock_enclosing_run(out)  # refused while a run writes there, before anything is read or written
+    try:
+        return eval_only_locked(cfg, device, out)
+    finally:
+        if lock is not None:
+            lock.close()
+
+
+def eval_only_locked(cfg, device, out):
+    """`run_eval_only` once it holds the run folder it writes into (when it writes into one)."""
     depth_net = load_depth_net(cfg, device)
     render_if_missing(cfg)
     previews = None
@@ -1734,7 +1809,6 @@ def run_eval_only(cfg, device):
         metrics, previews = evaluate(depth_net, eval_samples(cfg, "test", required=True), cfg, device)
         metrics["baselines"] = baselines(cfg, "test", device)
         print(metrics_table(metrics, metrics["baselines"]))
-    out = cfg.out or cfg.load_weights_folder
     os.makedirs(out, exist_ok=True)
     if previews:
         plot_depths(previews, os.path.join(out, eval_metrics_name(cfg, "depth", ".png")))
@@ -1830,9 +1904,11 @@ def run_predict(cfg, device):
         warn_if_stretched(path, rgb.shape[:2], cfg)
         disp = predict_disparity(depth_net, network_input(rgb, cfg).to(device))  # (1,1,H,W)
         depth = depth_at(disp, rgb.shape[:2], cfg).cpu().numpy() * factor  # (H0,W0) metres
-        cv2.imwrite(os.path.join(cfg.out, f"{stems[path]}_depth.png"), data.depth_to_png16(depth))
-        matplotlib.image.imsave(os.path.join(cfg.out, f"{stems[path]}_disp.jpeg"), 1 / depth, cmap="magma",
-                                vmax=np.percentile(1 / depth, PREVIEW_PERCENTILE))
+        data.write_image(os.path.join(cfg.out, f"{stems[path]}_depth.png"), data.depth_to_png16(depth))
+        preview = io.BytesIO()
+        matplotlib.image.imsave(preview, 1 / depth, cmap="magma", vmax=np.percentile(1 / depth, PREVIEW_PERCENTILE),
+                                format="jpeg")
+        poses.atomic_write_bytes(os.path.join(cfg.out, f"{stems[path]}_disp.jpeg"), preview.getvalue())
     print(f"wrote depth of {len(paths) - len(skipped)} of {len(paths)} images to {cfg.out} (16-bit PNG, "
           f"millimetres, scale {factor:.4f})")
     if skipped:
@@ -1893,7 +1969,7 @@ def run_predict_video(cfg, device):
         for index, _, rgb in video:
             disp = predict_disparity(depth_net, network_input(rgb, cfg).to(device))  # (1,1,H,W)
             depth = depth_at(disp, rgb.shape[:2], cfg).cpu().numpy() * factor  # (H0,W0) metres
-            cv2.imwrite(os.path.join(png_dir, f"{index:06d}.png"), data.depth_to_png16(depth))
+            data.write_image(os.path.join(png_dir, f"{index:06d}.png"), data.depth_to_png16(depth))
             writer.write(np.concatenate([rgb, disparity_colours(depth)], axis=1)[..., ::-1])  # (H0,2W0,3) BGR
             count = index + 1
             print_frame_progress(count, max(video.frames, count), start)
@@ -1902,11 +1978,30 @@ def run_predict_video(cfg, device):
         os.remove(tmp)
         raise
     writer.release()
+    check_video_written(tmp, path, count, video)
     os.replace(tmp, path)
     if sys.stderr.isatty():
         sys.stderr.write("\n")  # end the progress line
-    print(f"wrote depth of {count} frames to {png_dir} (16-bit PNG, millimetres, scale {factor:.4f}) and {path}")
+    ended = f"; {video.ended_early()}" if video.damage else ""
+    print(f"wrote depth of {count} frames to {png_dir} (16-bit PNG, millimetres, scale {factor:.4f}) and {path}"
+          f"{ended}")
     return path
+
+
+def check_video_written(tmp, path, count, video):
+    """OpenCV's VideoWriter reports no failed write: read the file back. Fewer frames than written is
+    poses.NoSpace when the disk has less room left than one frame, else an error naming the file."""
+    capture = cv2.VideoCapture(tmp)
+    frames = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) if capture.isOpened() else 0
+    capture.release()
+    if frames == count:
+        return
+    full = poses.free_bytes(tmp) < 2 * video.width * video.height * 3  # not one uncompressed side-by-side frame
+    os.remove(tmp)
+    if full:
+        raise poses.NoSpace(poses.no_space_message(path))
+    raise ConfigError(f"OpenCV wrote {frames} of the {count} frames of {path} (codec {VIDEO_CODEC}); the PNGs in "
+                      f"{os.path.dirname(path)} are complete")
 
 
 # ---------------------------------------------------------------------------
@@ -1985,11 +2080,14 @@ class JsonLog:
         if os.path.isfile(path):
             records = [r for r in read_log(path) if r["epoch"] <= keep_until_epoch]
             poses.atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in records))
-        self.file = open(path, "a")
+        self.file = open(path, "ab", buffering=0)  # unbuffered: a failed write raises here, none is left for exit
 
     def write(self, **record):
-        self.file.write(json.dumps(record) + "\n")
-        self.file.flush()
+        line = (json.dumps(record) + "\n").encode()
+        with poses.no_space_is_an_error(self.path, lambda: len(line)):
+            written = 0
+            while written < len(line):  # a raw write may write part of what it was given
+                written += self.file.write(line[written:])
 
     def close(self):
         self.file.close()
@@ -2022,7 +2120,17 @@ def plot_losses(log_path, out_path):
         ax.set_title(term)
         ax.set_xlabel("optimiser step")
     fig.tight_layout()
-    fig.savefig(out_path, dpi=80)
+    save_figure(fig, out_path)
+
+
+PLOT_DPI = 80  # the plots' resolution: 320 px per 4-inch panel
+
+
+def save_figure(fig, out_path):
+    """A figure as PNG, encoded in memory then written atomically (a full disk: poses.NoSpace with its size)."""
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=PLOT_DPI)
+    poses.atomic_write_bytes(out_path, buffer.getvalue())
 
 
 def plot_depths(samples, out_path):
@@ -2041,8 +2149,7 @@ def plot_depths(samples, out_path):
     axes[1, 0].set_title("predicted disparity", loc="left", fontsize=9)
     axes[2, 0].set_title("GT disparity (1 / depth)", loc="left", fontsize=9)
     fig.tight_layout()
-    os.makedirs(os.path.dirname(out_path) or ".", exist_ok=True)
-    fig.savefig(out_path, dpi=80)
+    save_figure(fig, out_path)  # creates the folder
 
 
 # ---------------------------------------------------------------------------
@@ -2054,6 +2161,13 @@ def video_frames(cfg, root, stem):
     frames than the run needs (frames_needed) is a one-line error with both counts."""
     frames_dir = os.path.join(root, stem)
     need, fix = frames_needed(cfg), more_frames_fix(cfg, root)
+    with contextlib.closing(poses.lock_folder(root, wait=True)):  # one extraction of a video at a time
+        extract_once(cfg, root, frames_dir, need, fix)
+    return frames_dir
+
+
+def extract_once(cfg, root, frames_dir, need, fix):
+    """video_frames' work under the lock of the video's dataset root."""
     if os.path.isfile(os.path.join(frames_dir, data.FRAMES_TXT)):
         kept = len(data.read_frames_txt(os.path.join(frames_dir, data.FRAMES_TXT)))
         if kept < need:
@@ -2062,7 +2176,6 @@ def video_frames(cfg, root, stem):
     else:
         keyframes, dest = data.extract_video(cfg.video, root, min_frames=need, fix=fix)
         print("frames: " + data.keyframes_report(cfg.video, keyframes, dest), flush=True)
-    return frames_dir
 
 
 def frames_needed(cfg):
@@ -2086,13 +2199,14 @@ def video_poses(cfg, root, stem, frames_dir):
     """Coarse poses of the frame folder with the focal estimated (cached in <root>/colmap/<stem>/); a
     sequence COLMAP cannot register is an error naming the video."""
     out_dir = poses.scene_output_dir(root, stem)
-    summary = poses.read_summary(out_dir)
-    if summary is None:
-        options = poses.ColmapOptions(num_threads=os.cpu_count() or 1)
-        try:
-            _, summary = poses.folder_poses(frames_dir, out_dir, None, options)
-        except poses.ColmapFailure as failure:
-            summary = failure.summary
+    with contextlib.closing(poses.lock_folder(out_dir, wait=True)):  # one COLMAP run per sequence (poses.py's lock)
+        summary = poses.read_summary(out_dir)
+        if summary is None:
+            options = poses.ColmapOptions(num_threads=os.cpu_count() or 1)
+            try:
+                _, summary = poses.folder_poses(frames_dir, out_dir, None, options)
+            except poses.ColmapFailure as failure:
+                summary = failure.summary
     if not summary["registered"]:
         raise poses.InputError(f"{cfg.video}: COLMAP could not register its frames ({summary['reason']}); "
                                f"nothing to train on")
@@ -2145,6 +2259,11 @@ def main(argv=None):
                 train(cfg)
     except (ConfigError, FileNotFoundError, poses.InputError, gasmono.CheckpointError, NonFiniteLoss) as error:
         print(f"train.py: error: {one_line(error)}", file=sys.stderr)
+        return 1
+    except poses.NoSpace as error:  # training: the complete checkpoints are intact and --resume continues them
+        resume = "" if cfg.predict or cfg.eval_only else " (with --resume: it continues from the last complete " \
+                                                           "checkpoint)"
+        print(f"train.py: error: {one_line(error)}{resume}", file=sys.stderr)
         return 1
     return 0
 
