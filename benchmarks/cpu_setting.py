@@ -39,6 +39,7 @@ STEP_SECONDS = {(4, 64, 96): 1.89, (8, 64, 96): 2.84, (8, 96, 128): 5.66}
 SCREEN_STEPS = 188  # 2 epochs of the 753 registered training items at batch 8
 NO_ISD = dict(isd_start_epoch=100)  # one iteration per batch (Algorithm 1's second one off)
 COSINE = dict(lr_schedule="cosine", warmup_steps=20)
+EXPONENTIAL = dict(lr_schedule="exponential", warmup_steps=0)  # the paper's per-epoch decay (lr_gamma 0.9)
 
 
 def equal_time(batch_size, height=64, width=96):
@@ -47,9 +48,9 @@ def equal_time(batch_size, height=64, width=96):
     return dict(batch_size=batch_size, height=height, width=width, max_steps=steps, num_epochs=3, **NO_ISD)
 
 
-SCREEN = {  # name: Config fields over the main job's (preset o, mpvit_tiny)
-    "b4-lr1e-4-exp": equal_time(4) | dict(learning_rate=1e-4),  # the old CPU setting's optimiser
-    "b8-lr1e-4-exp": equal_time(8) | dict(learning_rate=1e-4),
+SCREEN = {  # name: Config fields over the main job's (preset o, mpvit_tiny); every field searched is explicit
+    "b4-lr1e-4-exp": equal_time(4) | dict(learning_rate=1e-4, **EXPONENTIAL),  # the old CPU setting's optimiser
+    "b8-lr1e-4-exp": equal_time(8) | dict(learning_rate=1e-4, **EXPONENTIAL),
     "b8-lr3e-4-cos": equal_time(8) | dict(learning_rate=3e-4, **COSINE),
     "b8-lr1e-3-cos": equal_time(8) | dict(learning_rate=1e-3, **COSINE),
     "b4-lr3e-4-cos": equal_time(4) | dict(learning_rate=3e-4, **COSINE),
