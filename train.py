@@ -660,9 +660,8 @@ def train_locked(cfg, rank, world, device, run_dir):
     for run.epoch in range(run.epoch, cfg.num_epochs):
         if budget_spent(run, cfg):
             break
-        loader = train_loader(train_set, cfg, run.epoch, rank, world)
-        run.total_steps = total_steps(cfg, len(loader))
-        result = run_epoch(run, loader, preset, cfg, device, log, rank, progress=not cfg.quiet)
+        result = run_epoch(run, train_loader(train_set, cfg, run.epoch, rank, world), preset, cfg, device, log,
+                           rank, progress=not cfg.quiet)
         if rank == 0:
             end_epoch(run, cfg, run_dir, log, device, result)
         barrier()
@@ -699,7 +698,6 @@ class Run:
     nets: dict
     called: dict
     optimizer: torch.optim.Optimizer
-    total_steps: int = 0  # batches of the whole run (the cosine schedule's length); set by the training loop
     epoch: int = 0
     step: int = 0
     iteration: int = 0
@@ -786,10 +784,11 @@ def learning_rate_factor(schedule, epoch, step, total_steps, gamma, warmup_steps
     return warm * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def set_learning_rates(run, cfg):
-    """Every AdamW group at its initial rate times learning_rate_factor of the run's current batch."""
-    factor = learning_rate_factor(cfg.lr_schedule, run.epoch, run.step, run.total_steps, cfg.lr_gamma,
-                                  cfg.warmup_steps)
+def set_learning_rates(run, cfg, batches_per_epoch):
+    """Every AdamW group at its initial rate times learning_rate_factor of the run's current batch, in a run of
+    epochs of batches_per_epoch (total_steps)."""
+    factor = learning_rate_factor(cfg.lr_schedule, run.epoch, run.step, total_steps(cfg, batches_per_epoch),
+                                  cfg.lr_gamma, cfg.warmup_steps)
     for group in run.optimizer.param_groups:
         group["lr"] = group["initial_lr"] * factor
 
@@ -852,7 +851,7 @@ def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
     bar.later_s = seconds_after_epoch(run, cfg, len(loader), start_step)
     for index, batch in enumerate(loader):
         start = time.time()
-        set_learning_rates(run, cfg)
+        set_learning_rates(run, cfg, len(loader))
         history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device, run.scaler).history
         for k, terms in enumerate(history):
             if terms is None:

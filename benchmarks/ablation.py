@@ -147,9 +147,8 @@ def train_steps(cfg, steps):
     run = train.build_run(cfg, preset, device, 1)
     records = Records()
     while not train.budget_spent(run, cfg):
-        loader = train.train_loader(dataset, cfg, run.epoch, 0, 1)
-        run.total_steps = train.total_steps(cfg, len(loader))
-        train.run_epoch(run, loader, preset, cfg, device, records, 0, progress=False)
+        train.run_epoch(run, train.train_loader(dataset, cfg, run.epoch, 0, 1), preset, cfg, device, records, 0,
+                        progress=False)
         run.epoch += 1
     last = {r["step"]: r for r in records}  # the last iteration of each batch
     return run, list(last.values())

@@ -7,14 +7,14 @@ and cached COLMAP poses, 2 at a time with one torch thread each:
   * screen -- short runs at equal wall time (`SCREEN`): 2 epochs of batch 8 at 64x96, and as many batches of the
     other batch and image sizes as take the same time (the step times measured on this machine, STEP_SECONDS);
     ISD's second iteration off, so that the axes are compared on one iteration per batch;
-  * final -- the best candidates at the main job's full budget, ISD's second iteration in the last epoch, with
-    2 seeds each (`FINAL`): their validation AbsRel picks CPU_SETTING; the held-out test rooms give the final
+  * final -- the best candidates at the main job's full budget (`full_budget`), ISD's second iteration in the last
+    epoch, with 2 seeds each: their validation AbsRel picks CPU_SETTING; the held-out test rooms give the final
     numbers only.
 Each finished run is kept as <log_dir>/<name>_seed<k>.json and reused by the next invocation.
 
 Usage, from the repository root:
-    python -m benchmarks.cpu_setting --stage screen         # writes benchmarks/cpu_setting_results.md, .json
-    python -m benchmarks.cpu_setting --stage final --seeds 0 1
+    python -m benchmarks.cpu_setting --stage screen         # writes its section of benchmarks/cpu_setting_results.md
+    python -m benchmarks.cpu_setting --stage final --candidates b8-lr1e-3-cos b4-lr1e-4-exp --seeds 0 1
 """
 import argparse
 import contextlib

@@ -72,7 +72,7 @@ def train_epoch(run, loader, cfg, device, log):
     total, start = 0.0, time.time()
     for index, batch in enumerate(loader):
         step_start = time.time()
-        train.set_learning_rates(run, cfg)
+        train.set_learning_rates(run, cfg, len(loader))
         loss = train_step(run, batch, cfg, device)
         run.iteration += 1
         log.write(type="step", epoch=run.epoch, step=run.step, iteration=run.iteration,
@@ -136,8 +136,6 @@ def train_supervised(cfg):
     for run.epoch in range(cfg.num_epochs):
         if train.budget_spent(run, cfg):
             break
-        loader = train.train_loader(train_set, cfg, run.epoch, 0, 1)
-        run.total_steps = train.total_steps(cfg, len(loader))
-        result = train_epoch(run, loader, cfg, device, log)
+        result = train_epoch(run, train.train_loader(train_set, cfg, run.epoch, 0, 1), cfg, device, log)
         end_epoch(run, cfg, run_dir, log, device, result)
     return train.finish(run, cfg, preset, run_dir, log, device, rank=0)
