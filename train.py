@@ -660,8 +660,8 @@ def train_locked(cfg, rank, world, device, run_dir):
     for run.epoch in range(run.epoch, cfg.num_epochs):
         if budget_spent(run, cfg):
             break
-        result = run_epoch(run, train_loader(train_set, cfg, run.epoch, rank, world), preset, cfg, device, log,
-                           rank, progress=not cfg.quiet)
+        loader = train_loader(train_set, cfg, run.epoch, rank, world, pin_memory=device.type == "cuda")
+        result = run_epoch(run, loader, preset, cfg, device, log, rank, progress=not cfg.quiet)
         if rank == 0:
             end_epoch(run, cfg, run_dir, log, device, result)
         barrier()
@@ -1659,15 +1659,16 @@ def check_eval_splits(cfg):
     return counts
 
 
-def train_loader(dataset, cfg, epoch, rank, world):
-    """Shuffled loader for one epoch; the order depends only on (seed, epoch), so --resume repeats it."""
+def train_loader(dataset, cfg, epoch, rank, world, pin_memory=False):
+    """Shuffled loader for one epoch; the order depends only on (seed, epoch), so --resume repeats it.
+    pin_memory: page-locked batches, for asynchronous copies to a GPU (train passes device.type == "cuda")."""
     if len(dataset) < cfg.batch_size:
         raise ConfigError(f"only {len(dataset)} training items for --batch_size {cfg.batch_size}; lower it")
     sampler = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed)
     sampler.set_epoch(epoch)
     generator = torch.Generator().manual_seed(cfg.seed * 100003 + epoch)  # worker seeds, per epoch
     return DataLoader(dataset, batch_size=cfg.batch_size // world, sampler=sampler, drop_last=True,
-                      num_workers=cfg.num_workers, generator=generator, pin_memory=False)
+                      num_workers=cfg.num_workers, generator=generator, pin_memory=pin_memory)
 
 
 # ---------------------------------------------------------------------------
