@@ -1,15 +1,18 @@
-"""Does the method learn depth, and do its pose refinements do what the paper says? (Zhao et al., "GasMono",
-ICCV 2023)
+"""Table 1 of the paper (Zhao et al., "GasMono", ICCV 2023), measured: every row a-o trained by the main job's code
+path at one budget, several seeds, scored on held-out rooms, each finished run kept as a small JSON result with what
+it was computed from, so that the benchmark resumes across sessions and says which results no longer hold.
 
 Implements, from the paper:
-  * Table 1's rows (`ROWS`: a Monodepth2, b raw COLMAP, e s t_cp, g s t_cp + dt of Eq. 2, k/l MPViT + CP +
-    Optim_t without/with Optim_R, o full GasMono), each trained by `train.train` (the sup-* yardstick rows
-    below excepted), exactly the main job's code path, with several seeds on the same rendered rooms and cached
-    COLMAP poses, at one budget of epochs; the *-raw rows in COLMAP's raw units (`--coarse_depth 0`, the paper's
-    setting), the *-rot rows with the coarse rotations turned by NOISE_DEG (`--coarse_rotation_noise_deg`, the
-    inaccurate indoor COLMAP poses Optim_R exists for);
+  * Table 1's rows a-o (`TABLE1`, train.PRESETS; row h is Monodepth2 again, served by row a's runs), each trained by
+    `train.train` on the main job's rendered rooms and cached COLMAP poses at the main job's setting (train.py's
+    CPU_SETTING on a CPU), with the paper's NYUv2 AbsRel beside ours (`PAPER_ABS_REL`), and the claims Sec. 4.2
+    draws from the table read as pairs of rows (`PAPER_CLAIMS`): the difference of means against the seed spread;
+  * a second table (`SECOND_TABLE`): rows b, e, g in COLMAP's raw units (`--coarse_depth 0`, the paper's setting)
+    and rows k, l with the coarse rotations turned by NOISE_DEG (`--coarse_rotation_noise_deg`, the inaccurate
+    indoor COLMAP poses Optim_R exists for), and the diagnostics kept from earlier studies (scale oracle, the
+    authors' loss recipe);
   * held-out evaluation after every epoch on rooms never trained on (`train.evaluate`: per-image median
-    scaling), printed beside a constant depth map and the untrained network of the same evaluation;
+    scaling), beside a constant depth map and the untrained network of the same evaluation;
   * Sec. 3.1.1 -- what AlignNet's scale s learns: per training room, the median s of its pairs against the
     true ratio r = |k t_cp| / |t_gt| of the (rescaled) coarse translation to the metric one. Photometric
     consistency needs s r = D_net / D_gt, so if the depth network keeps one scale across rooms, s = c / r:
@@ -18,20 +21,21 @@ Implements, from the paper:
     R_cp and of the composed T_r T*, on every training pair;
   * a supervised yardstick (`SUPERVISED`: sup-resnet18, sup-mpvit_tiny): the same depth network trained on the
     renderer's GT depth by `yardstick.train_supervised` (Eigen et al. 2014's scale-invariant log loss) with the
-    same training items, batches, epochs, learning-rate schedule and input size, and each self-supervised row's
-    "gap closed" = (constant - row) / (constant - yardstick) of held-out AbsRel, against the yardstick of its
-    own depth network.
-The yardstick rows train the same network on the same frames with GT depth in place of photometric consistency,
-so they show how far this data, budget and network can go at all. "Gap closed" reads each self-supervised row as
-the fraction of that distance, from a constant depth map to its supervised yardstick, that it covers.
+    same training items, batches, epochs, schedule and input size, at its own learning rate (YARDSTICK_LR), and each
+    self-supervised row's "gap closed" = (constant - row) / (constant - yardstick) of held-out AbsRel, against the
+    yardstick of its own depth network.
 GT poses are used only for these measurements, never in training; GT depth only in evaluation and the yardstick.
 
+Results: one JSON per (row, seed) in --store (committed, never weights), with its provenance: the commit, the full
+resolved config, the data's fingerprint and the code fingerprint of the job (benchmarks/provenance.py). A result is
+stale when any of them differs from now; the tables mark stale rows and the next invocation retrains them. A row
+whose seeds disagree (SEED_DISAGREEMENT) gets a third seed.
+
 Usage, from the repository root:
-    python -m benchmarks.learning                          # writes benchmarks/learning_results.md, .json, .png
+    python -m benchmarks.learning                   # every row of both tables, 2 seeds: hours on 2 CPU cores
+    python -m benchmarks.learning --cached_only     # the tables from the committed results, training nothing
     python -m benchmarks.learning --rows e-raw g-raw k l k-rot l-rot --results benchmarks/pose_refinement.md
-    python -m benchmarks.learning --rows a b g o sup-resnet18 sup-mpvit_tiny   # with the gap-closed column
-Finished runs are kept in --log_dir and reused by the next invocation. Settings are chosen on the
-validation rooms (train.py's per-epoch `val`), never on the test rooms.
+Settings are chosen on the validation rooms (train.py's per-epoch `val`), never on the test rooms.
 """
 import argparse
 import contextlib
@@ -48,45 +52,87 @@ from matplotlib.figure import Figure
 try:
     import poses
     import train
-    from benchmarks import yardstick
+    from benchmarks import provenance, yardstick
 except ModuleNotFoundError as error:  # `python benchmarks/learning.py` puts benchmarks/, not the repo, on the path
     raise SystemExit(f"benchmarks/learning.py: cannot import the modules ({error}); run it from the repository "
                      f"root as `python -m benchmarks.learning`") from error
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS_FILE = os.path.join(REPO, "benchmarks", "learning_results.md")
+STORE = os.path.join(REPO, "benchmarks", "learning_runs")  # one committed JSON per finished (row, seed)
 RAW = {"coarse_depth": 0.0}  # COLMAP's raw units, as the paper: every sequence at its own arbitrary scale
 NOISE_DEG = 1.0  # --coarse_rotation_noise_deg of the *-rot rows
 NOISY = {"coarse_rotation_noise_deg": NOISE_DEG}
 ORACLE = {"coarse_scale_oracle": True}  # diagnostic: every room's coarse translations at one scale, from GT poses
+# The yardstick's own rate: at the CPU setting's AdamW 1e-3 both yardsticks collapsed to the constant depth map in
+# every epoch (benchmarks/cpu_setting_learning.md); 1e-4 is the rate they learned at under the earlier setting.
+YARDSTICK_LR = 1e-4
+TABLE1 = tuple("abcdefghijklmno")  # the paper's rows, in its order
+SAME_AS = {"h": "a"}  # Table 1 lists Monodepth2 twice (rows a and h): one set of runs serves both
 ROWS = {  # name: (Table 1 preset, Config fields over the main job's, what the fields change)
-    "a": ("a", {}, ""), "b": ("b", {}, ""), "g": ("g", {}, ""), "o": ("o", {}, ""),
+    **{name: (name, {}, "") for name in TABLE1 if name not in SAME_AS},
     "b-raw": ("b", RAW, "COLMAP's raw units"), "e-raw": ("e", RAW, "COLMAP's raw units"),
     "g-raw": ("g", RAW, "COLMAP's raw units"),
+    "k-rot": ("k", NOISY, f"coarse rotations turned by {NOISE_DEG:g} deg"),
+    "l-rot": ("l", NOISY, f"coarse rotations turned by {NOISE_DEG:g} deg"),
     "b-oracle": ("b", ORACLE, "every room's coarse translations at one scale (GT scale oracle)"),
     "b-oracle-m": ("b", {**ORACLE, **RAW}, "coarse translations in metres (GT scale oracle)"),
     "g-authors": ("g", {"recipe": "authors"}, "the authors' loss recipe (--recipe authors)"),
-    "k": ("k", {}, ""), "l": ("l", {}, ""),
-    "k-rot": ("k", NOISY, f"coarse rotations turned by {NOISE_DEG:g} deg"),
-    "l-rot": ("l", NOISY, f"coarse rotations turned by {NOISE_DEG:g} deg"),
     # the supervised yardstick: the depth net alone on GT depth, over the training items of a coarse-pose preset
     # (those of every coarse-pose row: the frames COLMAP registered)
-    "sup-resnet18": ("b", {"depth_net": "resnet18"}, "supervised on GT depth: the items of preset b"),
-    "sup-mpvit_tiny": ("j", {"depth_net": "mpvit_tiny"}, "supervised on GT depth: the items of preset j"),
+    "sup-resnet18": ("b", {"depth_net": "resnet18", "learning_rate": YARDSTICK_LR},
+                     "supervised on GT depth: the items of preset b"),
+    "sup-mpvit_tiny": ("j", {"depth_net": "mpvit_tiny", "learning_rate": YARDSTICK_LR},
+                       "supervised on GT depth: the items of preset j"),
 }
 SUPERVISED = {"sup-resnet18": "resnet18", "sup-mpvit_tiny": "mpvit_tiny"}  # rows of yardstick.train_supervised
-DEFAULT_ROWS = ("a", "b", "g", "o", "b-raw")
+SECOND_TABLE = ("b-raw", "e-raw", "g-raw", "k-rot", "l-rot")
+DEFAULT_ROWS = tuple(n for n in TABLE1 if n not in SAME_AS) + tuple(SUPERVISED) + SECOND_TABLE
 SEEDS = (0, 1)
+THIRD_SEED = 2
+# ours: two seeds of a row disagree when their held-out AbsRel differ by more than this (about 5% of the constant's
+# 0.21 on the main job's rooms, under the smallest effect a claim of Table 1 rests on here) or fall on both sides of
+# the constant depth map; such a row gets THIRD_SEED rather than a pick.
+SEED_DISAGREEMENT = 0.01
+UNCHECKED_FIELDS = ("log_dir",)  # config fields that may differ in a current result: where the run folder lay
 SCALE_PAIRS_PER_ROOM = 8  # training pairs per room whose AlignNet scale is measured
 ROTATION_BATCH = 8  # training items per forward pass when measuring rotation errors
+# Table 1 of the paper (NYUv2, 654 test images), AbsRel per row
+PAPER_ABS_REL = dict(a=0.167, b=0.298, c=0.160, d=0.311, e=0.183, f=0.255, g=0.159, h=0.167, i=0.145, j=0.311,
+                     k=0.124, l=0.114, m=0.137, n=0.122, o=0.113)
+PAPER_SCALE_STD = dict(a=0.259, b=0.597, c=0.215, e=0.237, f=0.501, g=0.240)  # "-" for the other rows
+# The comparisons Sec. 4.2 draws from Table 1: (better row, worse row, metric, what the paper concludes).
+PAPER_CLAIMS = (
+    ("a", "b", "abs_rel", "raw COLMAP poses (b) train worse than a PoseNet (a)"),
+    ("c", "a", "abs_rel", "COLMAP rotation with PoseNet translation (c) beats the baseline (a)"),
+    ("c", "d", "abs_rel", "t_CP is the culprit: R_NN + t_CP (d) is far worse than R_CP + t_NN (c)"),
+    ("e", "b", "scale_std", "AlignNet's scale (e) reduces the scale spread of raw t_CP (b)"),
+    ("e", "b", "abs_rel", "Optim_t's scale (e) improves on raw coarse poses (b)"),
+    ("g", "f", "abs_rel", "a shift alone (f) fails; scale and shift (g) work"),
+    ("g", "a", "abs_rel", "coarse poses with Optim_t (g) beat the PoseNet baseline (a)"),
+    ("i", "h", "abs_rel", "MPViT (i) beats the ResNet-18 encoder (h)"),
+    ("k", "i", "abs_rel", "coarse poses with Optim_t (k) beat PoseNet poses (i)"),
+    ("k", "j", "abs_rel", "Optim_t (k) repairs raw coarse poses (j)"),
+    ("l", "k", "abs_rel", "Optim_R (l) adds to Optim_t (k)"),
+    ("m", "i", "abs_rel", "ISD (m) improves MPViT (i)"),
+    ("n", "k", "abs_rel", "ISD (n) improves MPViT + CP + Optim_t (k)"),
+    ("o", "l", "abs_rel", "ISD (o) improves the full pose pipeline (l)"),
+    ("o", "a", "abs_rel", "the full method (o) beats Monodepth2 (a)"),
+)
+
+
+def job_config(job):
+    """The resolved train.Config of a job (one torch thread: the benchmark runs jobs side by side)."""
+    name, preset, seed, log_dir, fields = job
+    return train.make_config(dict(preset=preset, seed=seed, log_dir=log_dir, model_name=f"{name}_seed{seed}",
+                                  threads=1, quiet=True, **fields))
 
 
 def run_job(job):
     """Worker (module-level, spawn-safe): train.train one (preset, seed) with one torch thread, its output in
     <log_dir>/<name>.out -> result dict with the final metrics, the held-out curve and AlignNet's scales."""
-    name, preset, seed, log_dir, fields = job
-    cfg = train.make_config(dict(preset=preset, seed=seed, log_dir=log_dir, model_name=f"{name}_seed{seed}",
-                                 threads=1, quiet=True, **fields))
+    name, preset, seed, log_dir, _ = job
+    cfg = job_config(job)
     os.makedirs(log_dir, exist_ok=True)
     start = time.time()
     supervised = name in SUPERVISED
@@ -95,7 +141,7 @@ def run_job(job):
         metrics = yardstick.train_supervised(cfg) if supervised else train.train(cfg)
     curve = [(0, metrics["baselines"]["untrained"]["abs_rel"])] + held_out_curve(cfg)  # step 0: untrained
     result = dict(preset=name, seed=seed, metrics=metrics, seconds=time.time() - start, curve=curve,
-                  val=validation_curve(cfg), depth_net=cfg.depth_net, meaning=row_meaning(name, preset, cfg))
+                  val=validation_curve(cfg), depth_net=cfg.depth_net, config=dataclasses.asdict(cfg))
     if train.PRESETS[preset].uses_align and not supervised:
         result["scales"] = learned_scales(cfg)
     if train.PRESETS[preset].rotation == "coarse" and not supervised:
@@ -103,12 +149,12 @@ def run_job(job):
     return result
 
 
-def row_meaning(name, preset, cfg):
+def row_meaning(name):
     """What a row trains: the preset's meaning and the row's note; for a yardstick row its depth net and note."""
-    note = ROWS[name][2] if name in ROWS else ""
+    preset, _, note = ROWS[SAME_AS.get(name, name)]
     if name in SUPERVISED:
-        return f"{cfg.depth_net} {note}"
-    return train.PRESETS[preset].meaning + (f", {note}" if note else "")
+        return f"{SUPERVISED[name]} {note}"
+    return train.PRESETS[name if name in SAME_AS else preset].meaning + (f", {note}" if note else "")
 
 
 def validation_curve(cfg):
@@ -186,17 +232,18 @@ def spread(values):
 
 
 def summary_rows(results):
-    """Per preset: mean and spread (max - min) over seeds of the final held-out AbsRel, and the mean a1 and
-    scale_std."""
+    """Per row: mean and spread (max - min) over seeds of the final held-out AbsRel and scale_std, the mean a1
+    and seconds."""
     rows = {}
     for preset in dict.fromkeys(r["preset"] for r in results):
         runs = [r for r in results if r["preset"] == preset]
         abs_rel = [r["metrics"]["abs_rel"] for r in runs]
+        scale_std = [r["metrics"]["scale_std"] for r in runs]
         rows[preset] = dict(abs_rel=float(np.mean(abs_rel)), spread=float(np.ptp(abs_rel)),
-                            a1=float(np.mean([r["metrics"]["a1"] for r in runs])),
-                            scale_std=float(np.mean([r["metrics"]["scale_std"] for r in runs])),
+                            abs_rel_spread=float(np.ptp(abs_rel)), a1=float(np.mean([r["metrics"]["a1"] for r in runs])),
+                            scale_std=float(np.mean(scale_std)), scale_std_spread=float(np.ptp(scale_std)),
                             seconds=float(np.mean([r["seconds"] for r in runs])), seeds=len(runs),
-                            meaning=runs[0]["meaning"])
+                            meaning=runs[0].get("meaning", ""))
     return rows
 
 
@@ -276,114 +323,245 @@ def gaps_closed(results, rows):
             if name not in SUPERVISED and nets[name] in yardsticks else None for name, row in rows.items()}
 
 
-def write_results(path, results, rows, scales, command, wall):
+def fmt(value, spec=".3f"):
+    """A table cell: None and nan print as "-"."""
+    return "-" if value is None or value != value else format(value, spec)
+
+
+def row_line(name, row, runs, constant, gap, status, paper=None):
+    """One table row: AbsRel mean and seed spread, a1, scale_std, ratio to the constant, gap closed, validation,
+    AlignNet correlation, rotation errors, seconds, and (Table 1) the paper's AbsRel; status marks stale results."""
+    corr = " / ".join(fmt(log_correlation(r["scales"])) for r in runs if "scales" in r) or "-"
+    vals = [r["val"][-1] for r in runs if r.get("val")]
+    rot = rotation_medians(runs)
+    cells = [name, row["meaning"], str(row["seeds"]), f"{row['abs_rel']:.4f}", f"{row['spread']:.4f}",
+             f"{row['a1']:.3f}", f"{row['scale_std']:.3f}", f"{row['abs_rel'] / constant:.3f}", fmt(gap),
+             fmt(float(np.mean(vals)) if vals else None, ".4f"), corr, fmt(rot["coarse"]), fmt(rot["refined"]),
+             f"{row['seconds']:.0f}"] + ([fmt(paper)] if paper is not False else []) + [status]
+    return "| " + " | ".join(cells) + " |"
+
+
+HEADER = ("row | meaning | seeds | AbsRel (mean) | seed spread | a1 | scale_std | / constant | gap closed | "
+          "final val AbsRel | corr log s, log 1/r (per seed) | rot. err. coarse (deg) | after Optim_R | "
+          "seconds per run")
+
+
+def table(names, rows, results, constant, gaps, status, with_paper):
+    """A markdown table of the named rows that have results (row h shown from row a's runs)."""
+    head = HEADER + (" | paper AbsRel (NYUv2)" if with_paper else "") + " | status"
+    lines = ["| " + head + " |", "|" + "---|" * (head.count("|") + 1)]
+    for name in names:
+        source = SAME_AS.get(name, name)
+        if source not in rows:
+            continue
+        runs = [r for r in results if r["preset"] == source]
+        row = dict(rows[source], meaning=row_meaning(name) + (f" (row {source}'s runs)" if source != name else ""))
+        paper = PAPER_ABS_REL.get(name) if with_paper else False
+        lines.append(row_line(name, row, runs, constant, gaps.get(source), status.get(source, "current"), paper))
+    return lines
+
+
+def claim_lines(rows):
+    """Each claim of Sec. 4.2 as a pair of rows: mean difference (worse - better: positive where ours agrees) in
+    the claim's metric against the larger seed spread of the two rows."""
+    lines = ["| claim (paper) | rows | ours: worse - better | larger seed spread | paper: worse - better | "
+             "reading |", "|---|---|---|---|---|---|"]
+    for better, worse, metric, claim in PAPER_CLAIMS:
+        b, w = rows.get(SAME_AS.get(better, better)), rows.get(SAME_AS.get(worse, worse))
+        if b is None or w is None:
+            lines.append(f"| {claim} | {better} vs {worse} | - | - | - | not measured yet |")
+            continue
+        diff = w[metric] - b[metric]
+        noise = max(b[f"{metric}_spread"], w[f"{metric}_spread"])
+        paper_table = PAPER_ABS_REL if metric == "abs_rel" else PAPER_SCALE_STD
+        paper = paper_table[worse] - paper_table[better] if worse in paper_table and better in paper_table else None
+        seeds = min(b["seeds"], w["seeds"])
+        side = "agrees" if diff > 0 else "opposite"
+        reading = (f"{side}, {'beyond' if abs(diff) > noise else 'within'} the seed spread" if seeds > 1
+                   else f"{side}, 1 seed: no spread yet")
+        lines.append(f"| {claim} | {better} vs {worse} ({metric}) | {diff:+.4f} | {fmt(noise if seeds > 1 else None, '.4f')} | "
+                     f"{fmt(paper, '+.3f')} | {reading} |")
+    return lines
+
+
+def write_results(path, results, rows, scales, command, wall, status=None):
+    """The markdown results: Table 1 (rows a-o present), the pairwise claims, the second table (every other row:
+    raw units, injected noise, diagnostics, yardsticks), the baselines, curves and AlignNet's scales.
+    status: {row: "current" or "stale: why"} (default: all current)."""
+    status = status or {}
     base = results[0]["metrics"]["baselines"]
+    constant = base["constant"]["abs_rel"]
     gaps = gaps_closed(results, rows)
-    names = ", ".join(rows)
-    fmt = lambda v, spec=".3f": "-" if v is None or v != v else format(v, spec)  # None and nan print as "-"
-    lines = [f"# Learning benchmark: held-out AbsRel of rows {names}", "",
-             f"Command: `{command}` ({wall / 60:.1f} min wall on this machine, 2 CPU cores, no GPU; runs already in "
-             f"the log folder are reused). Held-out test rooms ({results[0]['metrics']['num_images']} images) never "
-             f"seen in training or validation; per-image median scaling. Validation AbsRel: 8 rooms of their own, "
-             f"what settings are chosen on. Rotation errors: median relative-rotation error against GT over the "
-             f"training pairs. scale_std: Table 1's std of the per-image median-scaling ratios over their median "
-             f"(the depth's scale consistency across test images). corr: Pearson correlation across training "
-             f"rooms of log s (AlignNet) with log(1/r), r the true ratio of the (rescaled) coarse translation to "
-             f"the metric one. gap closed: (constant - row) / (constant - yardstick) of AbsRel, the yardstick "
-             f"being the sup-<net> row of the row's own depth network, trained on GT depth with the same items, "
-             f"batches and schedule (1: as good as supervision, 0: no better than a constant depth map).", "",
-             "| row | meaning | seeds | AbsRel (mean) | seed spread | a1 | scale_std | / constant | gap closed | "
-             "final val AbsRel | corr log s, log 1/r (per seed) | rot. err. coarse (deg) | after Optim_R | "
-             "seconds per run |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for name, row in rows.items():
-        runs = [r for r in results if r["preset"] == name]
-        corr = " / ".join(fmt(log_correlation(r["scales"])) for r in runs if "scales" in r) or "-"
-        val = float(np.mean([r["val"][-1] for r in runs if r.get("val")])) if any(r.get("val") for r in runs) \
-            else None
-        rot = rotation_medians(runs)
-        lines.append(f"| {name} | {row['meaning']} | {row['seeds']} | {row['abs_rel']:.4f} | {row['spread']:.4f} | "
-                     f"{row['a1']:.3f} | {row['scale_std']:.3f} | {row['abs_rel'] / base['constant']['abs_rel']:.3f} | "
-                     f"{fmt(gaps[name])} | "
-                     f"{fmt(val, '.4f')} | {corr} | {fmt(rot['coarse'])} | {fmt(rot['refined'])} | "
-                     f"{row['seconds']:.0f} |")
+    lines = [f"# Learning benchmark: Table 1, measured", "",
+             f"Command: `{command}` ({wall / 60:.1f} min wall; results already current in the store are reused). "
+             f"Each run: the main job's setting and rooms, one torch thread, 2 runs side by side on 2 CPU cores. "
+             f"Held-out test rooms ({results[0]['metrics']['num_images']} images) never seen in training or "
+             f"validation; per-image median scaling. AbsRel: mean over seeds; seed spread: max - min over seeds. "
+             f"Validation AbsRel: 8 rooms of their own, what settings are chosen on. scale_std: Table 1's std of the "
+             f"per-image median-scaling ratios over their median. gap closed: (constant - row) / (constant - "
+             f"yardstick) of AbsRel, the yardstick being the sup-<net> row of the row's own depth network, trained "
+             f"on GT depth with the same items, batches and schedule (1: as good as supervision, 0: no better than "
+             f"a constant depth map). corr: Pearson correlation across training rooms of log s (AlignNet) with "
+             f"log(1/r). Rotation errors: median relative-rotation error against GT over the training pairs. "
+             f"status: stale where the code of the job, the data or the config changed since the run "
+             f"(benchmarks/provenance.py); a stale row's numbers are from the older code.", "",
+             "## Table 1", ""]
+    lines += table(TABLE1, rows, results, constant, gaps, status, with_paper=True)
+    lines += ["", "## The paper's claims as pairs of rows", "",
+              "Positive differences agree with the paper. A difference inside the larger seed spread of its two "
+              "rows is not established by this benchmark.", ""]
+    lines += claim_lines(rows)
+    others = [name for name in rows if name not in TABLE1]
+    if others:
+        lines += ["", "## Raw units, injected rotation noise, diagnostics and the supervised yardsticks", ""]
+        lines += table(others, rows, results, constant, gaps, status, with_paper=False)
+    lines += ["", "## Baselines (the same held-out images)", "", "| baseline | AbsRel | a1 | scale_std |",
+              "|---|---|---|---|"]
     untrained = {r["depth_net"]: r["metrics"]["baselines"]["untrained"] for r in results}
     for label, m in [("constant depth map", base["constant"])] + [(f"untrained {net}, 0 steps", m)
                                                                   for net, m in untrained.items()]:
-        lines.append(f"| - | {label} | - | {m['abs_rel']:.4f} | - | {m['a1']:.3f} | {m['scale_std']:.3f} | "
-                     f"{m['abs_rel'] / base['constant']['abs_rel']:.3f} | - | - | - | - | - | - |")
+        lines.append(f"| {label} | {m['abs_rel']:.4f} | {m['a1']:.3f} | {m['scale_std']:.3f} |")
     lines += ["", "Held-out AbsRel after each epoch (batches: AbsRel); validation AbsRel after each epoch:", ""]
     lines += [f"- {r['preset']} seed {r['seed']}: " + ", ".join(f"{s}: {v:.4f}" for s, v in r["curve"])
               + "; val " + ", ".join(f"{v:.4f}" for v in r.get("val", [])) for r in results]
-    for key, table in scales.items():
-        s_r = [s * r for s, r in table.values()]
+    for key, scale_table in scales.items():
+        s_r = [s * r for s, r in scale_table.values()]
         lines += ["", f"AlignNet scale of {key} per training room (s: learned, r = |k t_cp| / |t_gt|: the true ratio "
                       f"left after the --coarse_depth normalisation, k = 1 in raw units; consistency needs "
                       f"s r = D_net / D_gt):", "", "| room | s | r | s r |", "|---|---|---|---|"]
-        lines += [f"| {room} | {s:.4f} | {r:.4f} | {s * r:.4f} |" for room, (s, r) in table.items()]
-        lines += ["", f"Spread (std/mean) across rooms: r {spread([r for _, r in table.values()]):.3f}, "
-                      f"s {spread([s for s, _ in table.values()]):.3f}, s r {spread(s_r):.3f}; correlation of log s "
-                      f"with log(1/r) {fmt(log_correlation(table))}."]
+        lines += [f"| {room} | {s:.4f} | {r:.4f} | {s * r:.4f} |" for room, (s, r) in scale_table.items()]
+        lines += ["", f"Spread (std/mean) across rooms: r {spread([r for _, r in scale_table.values()]):.3f}, "
+                      f"s {spread([s for s, _ in scale_table.values()]):.3f}, s r {spread(s_r):.3f}; correlation of "
+                      f"log s with log(1/r) {fmt(log_correlation(scale_table))}."]
     with open(path, "w") as f:
         f.write("\n".join(lines) + "\n")
 
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--rows", nargs="+", default=list(DEFAULT_ROWS), choices=tuple(ROWS),
-                        help="rows to train: " + "; ".join(f"{k} = preset {p}{', ' + n if n else ''}"
-                                                           for k, (p, _, n) in ROWS.items()))
+    parser.add_argument("--rows", nargs="+", default=list(DEFAULT_ROWS), choices=tuple(ROWS) + tuple(SAME_AS),
+                        help="rows to train (h: row a's runs): " + "; ".join(
+                            f"{k} = preset {p}{', ' + n if n else ''}" for k, (p, _, n) in ROWS.items()))
     parser.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
-    parser.add_argument("--num_epochs", type=int, default=None, help="default: the main job's")
     parser.add_argument("--workers", type=int, default=2, help="runs trained at once, one torch thread each")
-    parser.add_argument("--log_dir", default=os.path.join(REPO, "runs", "learning"))
+    parser.add_argument("--log_dir", default=os.path.join(REPO, "runs", "learning"), help="the runs' folders")
+    parser.add_argument("--store", default=STORE, help="one result JSON per (row, seed), with its provenance")
     parser.add_argument("--cached_only", action="store_true",
-                        help="train nothing: write the tables from the runs already finished in --log_dir")
-    parser.add_argument("--results", default=RESULTS_FILE, help="Markdown table; the raw results go beside it "
+                        help="train nothing: write the tables from the results in --store (stale ones marked)")
+    parser.add_argument("--results", default=RESULTS_FILE, help="Markdown tables; the raw results go beside it "
                                                                 "(.json), the plots too (.png)")
     return parser.parse_args(argv)
 
 
-def cached_result(job):
-    """A job's result saved by an earlier invocation (run_job writes <log_dir>/<name>_seed<k>.json), or None."""
-    name, _, seed, log_dir, _ = job
-    return train.read_json(os.path.join(log_dir, f"{name}_seed{seed}.json"))
+def current_provenance(data_path):
+    """What a result computed now would record, but its config: the code fingerprint of run_job, the data's."""
+    commit, dirty = provenance.git_commit()
+    return dict(commit=commit, dirty=dirty, code=provenance.code_fingerprint([run_job]),
+                data=provenance.data_fingerprint(data_path))
 
 
-def train_jobs(jobs, workers, cached_only=False):
-    """Results of every job: cached ones read back, the others trained `workers` at a time (each saved when
-    done, so an interrupted benchmark resumes where it stopped); cached_only: train nothing."""
-    cached = [(job, cached_result(job)) for job in jobs]  # each result file read once
-    results = [result for _, result in cached if result is not None]
-    todo = [] if cached_only else [job for job, result in cached if result is None]
-    todo.sort(key=lambda job: (job[2], not train.PRESETS[job[1]].mpvit))  # by seed; the longest (MPViT) first
+def staleness(result, job, now):
+    """Why a stored result no longer holds for `job` under the current provenance `now` ("" when current): the
+    changed functions and constants of its code, its data, or the fields of its config."""
+    recorded = result.get("provenance")
+    if recorded is None:
+        return "no provenance recorded"
+    expected = {k: v for k, v in dataclasses.asdict(job_config(job)).items() if k not in UNCHECKED_FIELDS}
+    config = {k: v for k, v in recorded["config"].items() if k not in UNCHECKED_FIELDS}
+    reasons = []
+    changed = provenance.differences(config, expected)
+    if changed:
+        reasons.append("config " + ", ".join(changed))
+    if recorded["data"] != now["data"]:
+        reasons.append("data")
+    changed = provenance.differences(recorded["code"], now["code"])
+    if changed:
+        reasons.append(f"code ({len(changed)}: " + ", ".join(changed[:3]) + (", ..." if len(changed) > 3 else "") + ")")
+    return "; ".join(reasons)
+
+
+def result_path(store, name, seed):
+    return os.path.join(store, f"{name}_seed{seed}.json")
+
+
+def third_seeds(jobs, store):
+    """Jobs of THIRD_SEED for the rows among `jobs` whose two stored seeds disagree (SEED_DISAGREEMENT)."""
+    extra = []
+    for name, preset, seed, log_dir, fields in jobs:
+        if seed != SEEDS[0]:
+            continue
+        stored = [train.read_json(result_path(store, name, s)) for s in SEEDS]
+        if any(r is None for r in stored):
+            continue
+        values = [r["metrics"]["abs_rel"] for r in stored]
+        constant = stored[0]["metrics"]["baselines"]["constant"]["abs_rel"]
+        if np.ptp(values) > SEED_DISAGREEMENT or min(values) < constant < max(values):
+            extra.append((name, preset, THIRD_SEED, log_dir, fields))
+    return extra
+
+
+def stored_results(jobs, store, now):
+    """[(job, its stored result or None, "" when current else why not)] for every job."""
+    found = []
+    for job in jobs:
+        result = train.read_json(result_path(store, job[0], job[2]))
+        found.append((job, result, "missing" if result is None else staleness(result, job, now)))
+    return found
+
+
+def train_jobs(jobs, workers, store, now):
+    """Train the jobs `workers` at a time (one torch thread each): Table 1 and its yardsticks before the other rows,
+    by seed, the longest (MPViT) first; each result saved to the store with its provenance `now` as soon as it is
+    done, so an interrupted benchmark resumes."""
+    todo = sorted(jobs, key=lambda job: (job[0] not in TABLE1 + tuple(SUPERVISED), job[2],
+                                         not train.PRESETS[job[1]].mpvit))
     if not todo:  # nothing to train: no worker processes to start
-        return results
+        return
+    os.makedirs(store, exist_ok=True)
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
         for result in pool.imap_unordered(run_job, todo):
-            train.write_json(os.path.join(todo[0][3], f"{result['preset']}_seed{result['seed']}.json"), result)
-            results.append(result)
+            result["provenance"] = dict(now, config=result.pop("config"))
+            train.write_json(result_path(store, result["preset"], result["seed"]), result)
             print(f"{result['preset']} seed {result['seed']}: held-out AbsRel {result['metrics']['abs_rel']:.4f} "
                   f"in {result['seconds']:.0f} s", flush=True)
-    return results
 
 
 def main(argv=None):
     args = parse_args(argv)
-    fields = {} if args.num_epochs is None else {"num_epochs": args.num_epochs}
     start = time.time()
-    train.prepare_data(train.make_config(dict(log_dir=args.log_dir, **fields)), train.FULL)  # render, COLMAP: once
-    jobs = [(name, ROWS[name][0], seed, args.log_dir, {**fields, **ROWS[name][1]})
-            for seed in args.seeds for name in args.rows]
-    results = train_jobs(jobs, args.workers, args.cached_only)
+    cfg = train.make_config(dict(log_dir=args.log_dir))
+    train.prepare_data(cfg, train.FULL)  # render, COLMAP: once, before the fingerprints
+    now = current_provenance(cfg.data_path)
+    names = list(dict.fromkeys(SAME_AS.get(name, name) for name in args.rows))
+    jobs = [(name, ROWS[name][0], seed, args.log_dir, ROWS[name][1]) for seed in args.seeds for name in names]
+    while not args.cached_only:
+        found = stored_results(jobs, args.store, now)
+        todo = [job for job, _, why in found if why]
+        for job, _, why in found:
+            if why:
+                print(f"{job[0]} seed {job[2]}: training ({why})", flush=True)
+        train_jobs(todo, args.workers, args.store, now)
+        extra = [job for job in third_seeds(jobs, args.store) if job not in jobs]
+        if not todo and not extra:
+            break
+        jobs += extra
+    jobs += [job for job in third_seeds(jobs, args.store) if job not in jobs]
+    found = stored_results(jobs, args.store, now)
+    results = [result for _, result, _ in found if result is not None]
     if not results:
-        raise SystemExit(f"no finished run of {args.rows} in {args.log_dir}")
-    results.sort(key=lambda r: (args.rows.index(r["preset"]), r["seed"]))
+        raise SystemExit(f"no result of {args.rows} in {args.store}")
+    for result in results:
+        result["meaning"] = row_meaning(result["preset"])
+    status = {}
+    for (name, _, seed, _, _), result, why in found:
+        if result is not None and why:
+            status[name] = "stale: " + "; ".join(filter(None, [status.get(name, "")[7:], f"seed {seed}: {why}"]))
+    results.sort(key=lambda r: (names.index(r["preset"]), r["seed"]))
     scales = {f"{r['preset']} seed {r['seed']}": r["scales"] for r in results
               if "scales" in r and r["seed"] == min(args.seeds)}
     command = "python -m benchmarks.learning " + " ".join(sys.argv[1:] if argv is None else argv)
     stem = os.path.splitext(args.results)[0]
-    write_results(args.results, results, summary_rows(results), scales, command.strip(), time.time() - start)
+    write_results(args.results, results, summary_rows(results), scales, command.strip(), time.time() - start, status)
     train.write_json(stem + ".json", results)
     plot_curves(results, results[0]["metrics"]["baselines"], stem + "_curves.png")
     if scales:

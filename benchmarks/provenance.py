@@ -1,0 +1,151 @@
+"""What a benchmark result was computed from, and whether it still holds: the code of the step it ran, the data it
+ran on, the commit. A result is *stale* when its recorded fingerprints differ from the current ones.
+
+The code fingerprint (`code_fingerprint`) is a static closure: starting from entry functions (a benchmark's job
+runner), every function of this repository that the code can reach by name -- global names, attributes of our
+modules, the methods of our classes, the functions held in registries and `torch.compile` wrappers -- with a digest
+of its syntax tree (docstrings, comments and layout left out, so documentation edits keep results current), and the
+value of every constant those functions read. It over-approximates what one run executes (a reachable function
+that a run never calls still counts), so an edit can make a result stale without touching its path, never the
+reverse. The data fingerprint (`data_fingerprint`) hashes the files of a dataset folder, coarse poses included.
+"""
+import ast
+import dataclasses
+import functools
+import hashlib
+import inspect
+import os
+import subprocess
+import sys
+import textwrap
+import types
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DATA_SKIPPED = ("summary.json",)  # ours: COLMAP's per-sequence summary holds run times; poses.txt holds its result
+CONSTANT_TYPES = (bool, int, float, complex, str, bytes, type(None))
+
+
+def ours(module_name):
+    """Whether a module is this repository's own code (not the standard library or a package in the venv)."""
+    module = sys.modules.get(module_name)
+    path = os.path.abspath(getattr(module, "__file__", None) or "")
+    return path.startswith(REPO + os.sep) and os.sep + ".venv" + os.sep not in path
+
+
+def function_digest(function):
+    """sha1 of a function's syntax tree without docstrings: comments, layout and documentation do not count."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(function)))
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)) and body and \
+                isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) and \
+                isinstance(body[0].value.value, str):
+            node.body = body[1:] or [ast.Pass()]
+    return hashlib.sha1(ast.dump(tree, include_attributes=False).encode()).hexdigest()
+
+
+def stable_repr(value):
+    """A repr without memory addresses: functions and classes by qualified name, containers element-wise."""
+    if isinstance(value, (types.FunctionType, type)):
+        return f"{value.__module__}.{value.__qualname__}"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{stable_repr(k)}: {stable_repr(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, (list, tuple, set, frozenset)):
+        items = sorted(map(stable_repr, value)) if isinstance(value, (set, frozenset)) else map(stable_repr, value)
+        return f"{type(value).__name__}(" + ", ".join(items) + ")"
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return f"{type(value).__qualname__}(" + ", ".join(
+            f"{f.name}={stable_repr(getattr(value, f.name))}" for f in dataclasses.fields(value)) + ")"
+    if isinstance(value, CONSTANT_TYPES):
+        return repr(value)
+    return type(value).__qualname__  # an object (a device, a compiled graph...): only its kind
+
+
+def code_names(code):
+    """Every global or attribute name a code object and its nested functions, lambdas and comprehensions use."""
+    names = set(code.co_names)
+    for const in code.co_consts:
+        if isinstance(const, types.CodeType):
+            names |= code_names(const)
+    return names
+
+
+def referenced(value):
+    """The functions a module-level value leads to: itself, a compiled function's original, a partial's target,
+    the methods of one of our classes (or of an instance's class), the elements of a container."""
+    if isinstance(value, functools.partial):
+        return referenced(value.func)
+    if hasattr(value, "_torchdynamo_orig_callable"):  # torch.compile(f): the function dynamo traces
+        return referenced(value._torchdynamo_orig_callable)
+    if isinstance(value, types.FunctionType):
+        return [value]
+    if isinstance(value, type) and ours(value.__module__):
+        found = []
+        for attr in vars(value).values():
+            attr = attr.fget if isinstance(attr, property) else getattr(attr, "__func__", attr)
+            found += [attr] if isinstance(attr, types.FunctionType) else []
+        return found
+    if isinstance(value, dict):
+        return [f for v in value.values() for f in referenced(v)]
+    if isinstance(value, (list, tuple, set, frozenset)):
+        return [f for v in value for f in referenced(v)]
+    if dataclasses.is_dataclass(value) or ours(type(value).__module__):
+        return referenced(type(value))
+    return []
+
+
+def code_fingerprint(entries):
+    """{"module.qualname": digest} of every function of ours reachable from `entries`, and {"module.NAME": repr} of
+    every module-level constant (or registry) they read."""
+    fingerprint, stack = {}, list(entries)
+    while stack:
+        function = stack.pop()
+        key = f"{function.__module__}.{function.__qualname__}"
+        generated = not function.__code__.co_filename.startswith(REPO)  # a dataclass's __init__, a NamedTuple's
+        if key in fingerprint or not ours(function.__module__) or generated:
+            continue
+        fingerprint[key] = function_digest(function)
+        names = code_names(function.__code__)
+        scope = function.__globals__
+        values = [(f"{function.__module__}.{n}", scope[n]) for n in names if n in scope]
+        values += [(f"{v.__name__}.{n}", getattr(v, n)) for _, v in list(values)
+                   if isinstance(v, types.ModuleType) and ours(v.__name__) for n in names if hasattr(v, n)]
+        for name, value in values:
+            if isinstance(value, types.ModuleType):
+                continue
+            found = referenced(value)
+            stack += found
+            if not (isinstance(value, (types.FunctionType, type)) or found and callable(value)):
+                fingerprint[name] = stable_repr(value)  # a constant or a registry: its value
+    return dict(sorted(fingerprint.items()))
+
+
+def data_fingerprint(root):
+    """sha256 of every file under a dataset folder (relative path and bytes, sorted), hidden files (locks) and
+    DATA_SKIPPED left out."""
+    digest = hashlib.sha256()
+    for folder, dirs, files in sorted(os.walk(root)):
+        dirs.sort()
+        for name in sorted(files):
+            if name.startswith(".") or name in DATA_SKIPPED:
+                continue
+            path = os.path.join(folder, name)
+            digest.update(os.path.relpath(path, root).encode() + b"\0")
+            with open(path, "rb") as f:
+                digest.update(f.read())
+    return digest.hexdigest()
+
+
+def git_commit():
+    """(HEAD's commit, whether tracked files differ from it); (None, None) outside a git checkout."""
+    try:
+        run = functools.partial(subprocess.run, cwd=REPO, capture_output=True, text=True, check=True)
+        return run(["git", "rev-parse", "HEAD"]).stdout.strip(), bool(run(["git", "status", "--porcelain",
+                                                                            "--untracked-files=no"]).stdout.strip())
+    except (OSError, subprocess.CalledProcessError):
+        return None, None
+
+
+def differences(recorded, current):
+    """Keys whose values differ between two fingerprints, or that only one has (sorted)."""
+    return sorted(k for k in recorded.keys() | current.keys() if recorded.get(k) != current.get(k))
