@@ -369,7 +369,7 @@ def claim_lines(rows):
     for better, worse, metric, claim in PAPER_CLAIMS:
         b, w = rows.get(SAME_AS.get(better, better)), rows.get(SAME_AS.get(worse, worse))
         if b is None or w is None:
-            lines.append(f"| {claim} | {better} vs {worse} | - | - | - | not measured yet |")
+            lines.append(f"| {claim} | {better} vs {worse} ({metric}) | - | - | - | not measured yet |")
             continue
         diff = w[metric] - b[metric]
         noise = max(b[f"{metric}_spread"], w[f"{metric}_spread"])

@@ -4,6 +4,7 @@ results file holds every row beside the constant baseline and the gap each row c
 yardstick; benchmarks/yardstick.py's SILog loss against NumPy, a supervised job through learning.run_job and the
 loss falling on one batch; video_end_to_end scores depth PNGs against GT; train_speed --profile profiles one step
 of preset o at 256x320 by default."""
+import dataclasses
 import os
 
 import cv2
@@ -123,7 +124,7 @@ def test_supervised_job_reports_its_run(tiny_root, tmp_path):
     result = learning.run_job(("sup-resnet18", learning.ROWS["sup-resnet18"][0], 0, str(tmp_path),
                                {**fields, **learning.ROWS["sup-resnet18"][1]}))
     assert result["preset"] == "sup-resnet18" and result["depth_net"] == "resnet18"
-    assert "supervised" in result["meaning"] and "scales" not in result and "rotation" not in result
+    assert "supervised" in learning.row_meaning("sup-resnet18") and "scales" not in result and "rotation" not in result
     steps, values = zip(*result["curve"])
     assert steps == (0, 2, 4)  # untrained, then after each epoch of 2 batches
     assert values[0] == pytest.approx(result["metrics"]["baselines"]["untrained"]["abs_rel"])
@@ -161,6 +162,17 @@ def fake_result(name, net, abs_rel, constant=0.22):
                 depth_net=net, meaning=name)
 
 
+def markdown_tables(text):
+    """{section title: [header cells, row cells...]} of the first table under each "## " heading."""
+    tables, title = {}, None
+    for line in text.splitlines():
+        if line.startswith("## "):
+            title = line[3:]
+        elif line.startswith("| ") and title is not None and not line.startswith("|---"):
+            tables.setdefault(title, []).append([cell.strip() for cell in line.strip("|").split("|")])
+    return tables
+
+
 def test_results_read_each_row_against_its_yardstick(tmp_path):
     """gap closed = (constant - row) / (constant - yardstick) of the row's own depth net; '-' for a yardstick
     row and for a row whose depth net has none."""
@@ -168,10 +180,62 @@ def test_results_read_each_row_against_its_yardstick(tmp_path):
                fake_result("sup-resnet18", "resnet18", 0.10)]
     out = tmp_path / "results.md"
     learning.write_results(str(out), results, learning.summary_rows(results), {}, "python -m benchmarks.learning", 1.0)
-    table = [line.split(" | ") for line in out.read_text().splitlines() if line.startswith("| ")]
-    column = table[0].index("gap closed")
-    cells = {row[0].strip("| "): row[column] for row in table[1:] if len(row) == len(table[0])}
+    tables = markdown_tables(out.read_text())
+    cells = {}
+    for rows in tables.values():
+        if "gap closed" in rows[0]:
+            cells |= {row[0]: row[rows[0].index("gap closed")] for row in rows[1:]}
     assert cells["g"] == f"{(0.22 - 0.18) / (0.22 - 0.10):.3f}" == "0.333"
-    assert cells["o"] == "-" and cells["sup-resnet18"] == "-" and cells["-"] == "-"
+    assert cells["o"] == "-" and cells["sup-resnet18"] == "-"
     worse = [results[0], fake_result("sup-resnet18", "resnet18", 0.25)]  # a yardstick above the constant's 0.22
     assert learning.gaps_closed(worse, learning.summary_rows(worse)) == {"g": None, "sup-resnet18": None}
+
+
+def test_table1_serves_row_h_from_row_a_and_reads_each_claim_against_the_seed_spread(tmp_path):
+    """Row h shows row a's runs beside the paper's h; a claim's difference beyond the larger seed spread of its rows
+    reads "beyond", inside it "within", and the wrong sign "opposite"."""
+    results = [fake_result("a", "resnet18", 0.20), {**fake_result("a", "resnet18", 0.21), "seed": 1},
+               fake_result("b", "resnet18", 0.17), {**fake_result("b", "resnet18", 0.175), "seed": 1},
+               fake_result("c", "resnet18", 0.204), {**fake_result("c", "resnet18", 0.206), "seed": 1}]
+    out = tmp_path / "results.md"
+    learning.write_results(str(out), results, learning.summary_rows(results), {}, "python -m benchmarks.learning", 1.0)
+    tables = markdown_tables(out.read_text())
+    table1 = {row[0]: row for row in tables["Table 1"][1:]}
+    assert set(table1) == {"a", "b", "c", "h"} and table1["h"][3] == table1["a"][3] == "0.2050"
+    assert table1["h"][tables["Table 1"][0].index("paper AbsRel (NYUv2)")] == "0.167"
+    claims = {row[1]: row for row in tables["The paper's claims as pairs of rows"][1:]}
+    # a (0.205, spread 0.01) vs b (0.1725): the paper says b is worse; ours is better by 0.0325 > 0.01
+    assert claims["a vs b (abs_rel)"][2] == "-0.0325" and claims["a vs b (abs_rel)"][5] == "opposite, beyond the seed spread"
+    # c (0.205, spread 0.002) vs a (0.205, spread 0.01): a difference of 0.0000 is within
+    assert claims["c vs a (abs_rel)"][5].endswith("within the seed spread")
+    assert claims["i vs h (abs_rel)"][5] == "not measured yet"
+
+
+def stored(name, seed, abs_rel, job, now):
+    return dict(fake_result(name, "resnet18", abs_rel), seed=seed,
+                provenance=dict(now, config=dataclasses.asdict(learning.job_config(job))))
+
+
+def test_a_stored_result_is_stale_when_its_config_data_or_code_changed(tmp_path):
+    job = ("g", "g", 0, str(tmp_path), {})
+    now = dict(commit="x", dirty=False, code={"train.train": "1", "train.SSIM": "0.85"}, data="d0")
+    result = stored("g", 0, 0.18, job, now)
+    assert learning.staleness(result, job, now) == ""
+    assert learning.staleness(result, ("g", "g", 0, str(tmp_path / "elsewhere"), {}), now) == ""  # log_dir only
+    changed = learning.staleness(result, ("g", "g", 0, str(tmp_path), {"learning_rate": 0.5}), now)
+    assert changed.startswith("config ") and "learning_rate" in changed.split(", ")  # and the rates derived from it
+    assert learning.staleness(result, job, dict(now, data="d1")) == "data"
+    assert learning.staleness(result, job, dict(now, code={"train.train": "2", "train.SSIM": "0.85"})) == \
+        "code (1: train.train)"
+    assert learning.staleness({k: v for k, v in result.items() if k != "provenance"}, job, now) == \
+        "no provenance recorded"
+
+
+def test_seeds_that_disagree_get_a_third_seed(tmp_path):
+    now = dict(commit="x", dirty=False, code={}, data="d0")
+    jobs = [(name, name, seed, str(tmp_path), {}) for name in ("b", "g") for seed in learning.SEEDS]
+    values = {"b": (0.18, 0.18 + learning.SEED_DISAGREEMENT / 2), "g": (0.18, 0.18 + 2 * learning.SEED_DISAGREEMENT)}
+    for job in jobs:
+        train.write_json(learning.result_path(str(tmp_path), job[0], job[2]),
+                         stored(job[0], job[2], values[job[0]][job[2]], job, now))
+    assert learning.third_seeds(jobs, str(tmp_path)) == [("g", "g", learning.THIRD_SEED, str(tmp_path), {})]

@@ -1,0 +1,97 @@
+"""benchmarks/provenance.py: the code fingerprint follows a job's functions (by global name, through one of our
+modules' attributes, a registry, a class's methods) and changes with their code and constants but not with
+docstrings or comments; the data fingerprint changes with a file's bytes but not with COLMAP's run summary."""
+import importlib
+import sys
+import textwrap
+
+import pytest
+
+from benchmarks import learning, provenance
+
+HELPER = '''
+"""A helper module."""
+SCALE = 2.0  # a constant the job reads
+
+
+def double(x):
+    """Doubles."""
+    return SCALE * x
+
+
+class Net:
+    def forward(self, x):
+        return double(x)
+
+
+def unused(x):
+    return x
+'''
+JOB = '''
+import helper_mod
+
+REGISTRY = {"net": helper_mod.Net}
+
+
+def job(x):
+    """Runs the job."""
+    return REGISTRY["net"]().forward(x) + helper_mod.double(x)  # a comment
+'''
+
+
+@pytest.fixture
+def modules(tmp_path, monkeypatch):
+    """Write the two modules into a fresh folder treated as the repository; returns a function that (re)writes one
+    module's text and returns the job's fingerprint."""
+    monkeypatch.setattr(provenance, "REPO", str(tmp_path))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    texts = {"helper_mod": HELPER, "job_mod": JOB}
+
+    def fingerprint(**changed):
+        texts.update(changed)
+        for name, text in texts.items():
+            (tmp_path / f"{name}.py").write_text(textwrap.dedent(text))
+            sys.modules.pop(name, None)
+        importlib.invalidate_caches()
+        return provenance.code_fingerprint([importlib.import_module("job_mod").job])
+
+    yield fingerprint
+    for name in texts:
+        sys.modules.pop(name, None)
+
+
+def test_code_fingerprint_follows_the_job_and_ignores_documentation(modules):
+    base = modules()
+    assert {"job_mod.job", "helper_mod.double", "helper_mod.Net.forward", "helper_mod.SCALE",
+            "job_mod.REGISTRY"} <= set(base)
+    assert "helper_mod.unused" not in base  # not reachable from the job
+    documented = modules(helper_mod=HELPER.replace('"""Doubles."""', '"""Doubles x, documented."""')
+                         .replace("# a constant the job reads", "# edited comment"))
+    assert documented == base
+    changed = modules(helper_mod=HELPER.replace("return SCALE * x", "return SCALE * x + 0"))
+    assert provenance.differences(base, changed) == ["helper_mod.double"]
+    constant = modules(helper_mod=HELPER.replace("SCALE = 2.0", "SCALE = 3.0"))
+    assert provenance.differences(base, constant) == ["helper_mod.SCALE"]
+    method = modules(helper_mod=HELPER.replace("return double(x)", "return -double(x)"))
+    assert provenance.differences(base, method) == ["helper_mod.Net.forward"]
+
+
+def test_data_fingerprint_follows_the_files_but_not_colmaps_summary(tmp_path):
+    (tmp_path / "scene").mkdir()
+    (tmp_path / "scene" / "poses.txt").write_text("1 0 0")
+    (tmp_path / "scene" / "summary.json").write_text('{"seconds": 1}')
+    base = provenance.data_fingerprint(str(tmp_path))
+    (tmp_path / "scene" / "summary.json").write_text('{"seconds": 2}')
+    (tmp_path / ".lock").write_text("")
+    assert provenance.data_fingerprint(str(tmp_path)) == base
+    (tmp_path / "scene" / "poses.txt").write_text("1 0 1")
+    assert provenance.data_fingerprint(str(tmp_path)) != base
+
+
+def test_the_learning_benchmarks_fingerprint_covers_the_training_step():
+    """The fingerprint of learning.run_job reaches the training step, the networks and the losses it trains with."""
+    fingerprint = provenance.code_fingerprint([learning.run_job])
+    assert {"train.train_batch", "train.compute_losses", "losses.photometric_error", "train.learning_rate_factor",
+            "benchmarks.yardstick.train_supervised", "train.CPU_SETTING"} <= set(fingerprint)
+    assert any(key.startswith("gasmono.") and key.endswith(".forward") for key in fingerprint)
+    assert "train.main" not in fingerprint  # the command line is not the training step
