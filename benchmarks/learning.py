@@ -484,6 +484,15 @@ def result_path(store, name, seed):
     return os.path.join(store, f"{name}_seed{seed}.json")
 
 
+def load_store(store=STORE):
+    """Every result in a store (sorted by row as in ROWS, then seed), each with its row's meaning."""
+    results = [train.read_json(os.path.join(store, name)) for name in sorted(os.listdir(store))
+               if name.endswith(".json")] if os.path.isdir(store) else []
+    order = list(ROWS)
+    results.sort(key=lambda r: (order.index(r["preset"]) if r["preset"] in order else len(order), r["seed"]))
+    return [dict(r, meaning=row_meaning(r["preset"])) for r in results]
+
+
 def third_seeds(jobs, store):
     """Jobs of THIRD_SEED for the rows among `jobs` whose two stored seeds disagree (SEED_DISAGREEMENT)."""
     extra = []

@@ -15,7 +15,7 @@ import torch
 import data
 import poses
 import train
-from benchmarks import ablation, learning, train_speed, video_end_to_end, yardstick
+from benchmarks import learning, train_speed, tutorial, video_end_to_end, yardstick
 
 SIZE = 64
 
@@ -63,20 +63,45 @@ def test_one_job_reports_its_run(tiny_root, tmp_path):
     assert os.path.getsize(tmp_path / "curves.png") > 0
 
 
-def test_ablation_trains_through_run_epoch_and_scores_through_train(tiny_root, tmp_path):
+def test_tutorial_trains_through_run_epoch_and_scores_through_train(tiny_root, tmp_path):
     """train_steps: the step budget across epochs (1 training room of 4 items: 2 batches an epoch) and one
     record per batch; predict_depth: the same score as train.evaluate on that one image."""
-    cfg = ablation.make_config("g", tiny_root, str(tmp_path), height=SIZE, width=SIZE, batch_size=2)
-    run, records = ablation.train_steps(cfg, 3)
+    cfg = tutorial.make_config("g", tiny_root, str(tmp_path), height=SIZE, width=SIZE, batch_size=2)
+    run, records = tutorial.train_steps(cfg, 3)
     assert (run.step, run.epoch) == (3, 2)
     assert [r["step"] for r in records] == [0, 1, 2] and all(np.isfinite(r["loss"]) for r in records)
     sample = next(iter(train.eval_samples(cfg, "test", required=True)))
-    depth, metrics = ablation.predict_depth(run.nets["depth"], sample, cfg)
+    depth, metrics = tutorial.predict_depth(run.nets["depth"], sample, cfg)
     expected, _ = train.evaluate(run.nets["depth"], [sample], cfg, torch.device("cpu"))
     assert metrics == expected
+    held_out, _ = train.evaluate(run.nets["depth"], train.eval_samples(cfg, "test"), cfg, torch.device("cpu"))
+    assert tutorial.evaluate_run(run, cfg) == held_out
+    untrained = tutorial.untrained_run(cfg)
+    assert untrained.step == 0 and all(torch.equal(a, b) for a, b in zip(
+        untrained.nets["depth"].state_dict().values(), tutorial.untrained_run(cfg).nets["depth"].state_dict().values()))
     gt = torch.from_numpy(sample.depth).double()
     valid = (gt > 0.1) & (gt < 10.0)
     assert np.median(depth[valid.numpy()]) == pytest.approx(gt[valid].median().item(), rel=1e-3)
+
+
+def test_tutorial_dataset_is_rendered_once_and_checked_on_reuse(tmp_path, monkeypatch):
+    settings = dict(scenes=2, frames=4, height=32, width=32, seed=0, test_scenes=1)
+    root = str(tmp_path / "tutorial")
+    assert tutorial.ensure_dataset(root, **settings) == root
+    assert train.read_json(os.path.join(root, tutorial.RENDER_FILE)) == settings
+    monkeypatch.setattr(data, "write_synthetic_dataset", lambda *a, **k: pytest.fail("rendered again"))
+    assert tutorial.ensure_dataset(root, **settings) == root  # reused
+    with pytest.raises(ValueError, match="rendered with"):
+        tutorial.ensure_dataset(root, **dict(settings, frames=5))
+
+
+def test_load_store_reads_every_result_in_row_order(tmp_path):
+    for name, seed in (("o", 0), ("a", 1), ("a", 0)):
+        train.write_json(learning.result_path(str(tmp_path), name, seed), dict(fake_result(name, "resnet18", 0.2), seed=seed))
+    results = learning.load_store(str(tmp_path))
+    assert [(r["preset"], r["seed"]) for r in results] == [("a", 0), ("a", 1), ("o", 0)]
+    assert results[2]["meaning"] == train.PRESETS["o"].meaning
+    assert learning.load_store(str(tmp_path / "none")) == []
 
 
 def test_video_end_to_end_scores_depth_pngs_against_the_renderer(tmp_path):
@@ -133,7 +158,7 @@ def test_supervised_job_reports_its_run(tiny_root, tmp_path):
     records = train.read_log(str(tmp_path / "sup-resnet18_seed0" / "log.jsonl"))
     assert [r["step"] for r in records if r["type"] == "step"] == [0, 1, 2, 3]
     lrs = [r["lr"] for r in records if r["type"] == "step"]
-    cfg = train.make_config(dict(preset="b", **fields))
+    cfg = train.make_config(dict(preset="b", **fields, **learning.ROWS["sup-resnet18"][1]))  # its own rate
     assert lrs == pytest.approx([cfg.learning_rate * train.learning_rate_factor(cfg.lr_schedule, step // 2, step, 4,
                                                                                 cfg.lr_gamma, cfg.warmup_steps)
                                  for step in range(4)])  # train.train's schedule: 2 epochs of 2 batches
