@@ -424,7 +424,8 @@ def fp32_parity(ctx, key, batch):
         ours, _ = train_losses(cfg, ctx.device, parity_batches(cfg, batch), drop_path=False)
         ref, _ = train_losses(step_config(ctx, key, device=CPU), CPU, parity_batches(cfg, batch), drop_path=False)
     first, trained = relative(ours[0], ref[0]), relative(ours[1], ref[1])
-    values = dict(losses=ours, cpu_losses=ref, first_rel=first, trained_rel=trained)
+    values = dict(losses=ours, cpu_losses=ref, first_rel=first, trained_rel=trained, bound=PARITY_RTOL,
+                  trained_bound=PARITY_TRAINED_RTOL)
     if ctx.device.type == "cuda":  # what train.py gets by default: TF32 convolutions
         values["tf32_first_rel"] = relative(train_losses(cfg, ctx.device, [batch], drop_path=False)[0][0], ref[0])
     ok = first <= PARITY_RTOL and trained <= PARITY_TRAINED_RTOL
@@ -538,7 +539,7 @@ def learning_check(ctx, job, label):
     constant = val_abs_rel(train.ConstantDisparity(), job.cfg, ctx.device)
     metrics = train.read_json(os.path.join(job.run_dir, "metrics.json"))
     values = dict(val_abs_rel=curve, untrained=untrained, constant=constant, final_over_untrained=curve[-1] / untrained,
-                  final_over_constant=curve[-1] / constant, batches=steps, wall_s=job.seconds,
+                  final_over_constant=curve[-1] / constant, min_fall=LEARN_MIN_FALL, batches=steps, wall_s=job.seconds,
                   test_abs_rel=metrics["abs_rel"], test_over_constant=metrics["abs_rel"]
                   / metrics["baselines"]["constant"]["abs_rel"])
     name = f"{label}: validation AbsRel falls"
@@ -615,28 +616,31 @@ def resumed_copy(ctx, job, suffix):
 
 def resume_check(ctx, job):
     """--resume before the last epoch trains that epoch to the uninterrupted run's losses and weights, bit-exactly.
-    Where they differ, a second resumed run tells a device whose backward is not deterministic (the two resumed runs
-    differ too; the first resumed loss, a forward pass of the restored state, must still match) from a resume bug."""
+    Where they differ, a second resumed run tells a resume bug (the two resumed runs agree: the device is
+    deterministic) from a device whose backward is not (they differ too); there the first resumed loss, a forward
+    pass of the restored state, must still match within PARITY_RTOL (cuDNN may pick another algorithm)."""
     last = max(job.checkpoints())
     resumed = resumed_copy(ctx, job, "resumed")
     final = checkpoint_weights(resumed.checkpoints()[last])
     difference = max_difference(checkpoint_weights(job.checkpoints()[last]), final)
     ours, theirs = epoch_losses(resumed, last), epoch_losses(job, last)
-    values = dict(epoch=last, max_weight_difference=difference, first_loss=ours[:1],
-                  uninterrupted_first_loss=theirs[:1], steps=len(ours), wall_s=resumed.seconds)
+    first = relative(ours[0], theirs[0]) if ours and theirs else math.inf
+    values = dict(epoch=last, max_weight_difference=difference, first_loss_rel=first, steps=len(ours),
+                  wall_s=resumed.seconds)
     name = "--resume trains the last epoch as the uninterrupted run"
     if difference == 0 and ours == theirs:
         return check(name, True, **values)
-    if ours[:1] != theirs[:1]:
-        return check(name, False, "the first resumed loss differs: the restored state is not the saved one", **values)
     again = resumed_copy(ctx, job, "resumed_again")
     values["rerun_weight_difference"] = noise = max_difference(final, checkpoint_weights(again.checkpoints()[last]))
     if noise == 0:
         return check(name, False, f"two resumed runs agree but differ from the uninterrupted one by {difference:.3g}: "
                                   "--resume changes the training", **values)
+    if first > PARITY_RTOL:
+        return check(name, False, f"the first resumed loss differs by {first:.3g} (bound {PARITY_RTOL}): the restored "
+                                  "state is not the saved one", **values)
     return skip(name, f"not bit-reproducible on {ctx.device.type}: two resumed runs from one checkpoint differ by "
-                      f"{noise:.3g} (backward ops without a deterministic kernel, e.g. grid_sample, ReflectionPad2d, "
-                      "bilinear upsampling); the first resumed loss matched bit-exactly", **values)
+                      f"{noise:.3g} (backward kernels with atomic adds: ReflectionPad2d in the decoder and SSIM, "
+                      f"grid_sample, bilinear upsampling); the first resumed loss matched ({first:.3g})", **values)
 
 
 def first_val_image(cfg):
@@ -671,7 +675,7 @@ def device_checkpoint_on_cpu(ctx, job, batch=None):
     ok = difference <= PREDICTION_ATOL and all(map(math.isfinite, losses))
     return check(f"{job.name}: the {ctx.device.type} checkpoint loads on the CPU", ok, "" if ok else
                  f"disparities differ by {difference:.3g} (bound {PREDICTION_ATOL}) or a CPU step was not finite",
-                 disparity_difference=difference, cpu_losses=losses), run
+                 disparity_difference=difference, bound=PREDICTION_ATOL, cpu_losses=losses), run
 
 
 def cpu_checkpoint_on_device(ctx, job, cpu_run, batch):
@@ -867,6 +871,7 @@ def ddp_section(ctx):
     checks.append(check("the same steps without DDP", same, "" if same else
                         f"losses differ by {first:.3g}, {trained:.3g} (relative), updates by {difference:.3g}",
                         losses=reference["losses"], first_rel=first, trained_rel=trained, update_difference=difference,
+                        update_bound=DDP_UPDATE_RTOL,
                         max_weight_difference=max_difference(worker["weights"], reference["weights"])))
     return checks
 
@@ -904,7 +909,8 @@ def loading_section(ctx):
     with_data, waited = timed_steps(cfg, run, batches, steps)
     cached, _ = timed_steps(cfg, run, iter([on_device(first, ctx.device)] * steps), steps)
     values = dict(s_per_step_with_data=with_data, s_per_step_cached=cached, slowdown=with_data / cached,
-                  wait_s_per_step=waited, num_workers=cfg.num_workers, batch_size=cfg.batch_size, steps=steps)
+                  slowdown_bound=LOADER_MAX_SLOWDOWN, wait_s_per_step=waited, num_workers=cfg.num_workers,
+                  batch_size=cfg.batch_size, steps=steps)
     name = "the loader keeps the device busy"
     if ctx.device.type != "cuda":
         return [skip(name, "on the CPU the loader's workers share the cores with the step", **values),

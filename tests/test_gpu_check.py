@@ -11,6 +11,7 @@ import sys
 import pytest
 import torch
 
+import train
 from benchmarks import gpu_check
 
 ROOT_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -41,6 +42,15 @@ def leaves(value):
     if isinstance(value, list):
         return [leaf for v in value for leaf in leaves(v)]
     return [value]
+
+
+def quick_context(out, device):
+    """A gpu_check.Context of the quick sizes on `device`, its dataset rendered and registered (the data section)."""
+    ctx = gpu_check.make_context(gpu_check.parse_args(["--device", device, "--quick", "--out", str(out)]),
+                                 str(out / "work"))
+    os.makedirs(ctx.work_dir)
+    assert gpu_check.run_section("data", ctx)["status"] == "pass"
+    return ctx
 
 
 @pytest.fixture(scope="module")
@@ -109,6 +119,18 @@ def test_the_time_guard_fails_the_check_and_skips_what_is_left(tmp_path):
     assert "FAIL" in done.stdout
 
 
+@pytest.mark.usefixtures("one_thread")
+def test_the_resume_check_fails_a_resume_that_forgets_the_random_state(tmp_path, monkeypatch):
+    """Preset a (the cheapest) resumed without its random state: other colour jitter, so the two resumed runs agree
+    with each other and not with the uninterrupted run -- a resume bug on a deterministic device."""
+    ctx = quick_context(tmp_path, "cpu")
+    job = gpu_check.run_main_job(ctx, "forgetful", gpu_check.QUICK.cpu_setting | dict(preset="a"))
+    monkeypatch.setattr(train, "set_rng_state", lambda state: None)
+    result = gpu_check.resume_check(ctx, job)
+    assert result["status"] == "fail" and "--resume changes the training" in result["reason"], result
+    assert result["values"]["rerun_weight_difference"] == 0 < result["values"]["max_weight_difference"]
+
+
 # ---------------------------------------------------------------------------
 # On a GPU: every section at the quick sizes on CUDA
 # ---------------------------------------------------------------------------
@@ -116,15 +138,12 @@ def test_the_time_guard_fails_the_check_and_skips_what_is_left(tmp_path):
 @pytest.fixture(scope="module")
 def cuda_report(tmp_path_factory):
     """{section name: report entry} of every section run once on CUDA at the quick sizes."""
-    out = tmp_path_factory.mktemp("gpu_check_cuda")
-    ctx = gpu_check.make_context(gpu_check.parse_args(["--device", "cuda", "--quick", "--out", str(out)]),
-                                 str(out / "work"))
-    os.makedirs(ctx.work_dir)
-    return {name: gpu_check.run_section(name, ctx) for name in gpu_check.SECTION_NAMES}
+    ctx = quick_context(tmp_path_factory.mktemp("gpu_check_cuda"), "cuda")
+    return {name: gpu_check.run_section(name, ctx) for name in gpu_check.SECTION_NAMES if name != "data"}
 
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("name", gpu_check.SECTION_NAMES)
+@pytest.mark.parametrize("name", gpu_check.SECTION_NAMES[1:])  # data: quick_context's
 def test_no_check_fails_on_cuda(cuda_report, name):
     failed = [c for c in cuda_report[name]["checks"] if c["status"] == "fail"]
     assert not failed, failed
