@@ -35,6 +35,7 @@ import math
 import multiprocessing
 import os
 import platform
+import re
 import shutil
 import signal
 import subprocess
@@ -770,10 +771,12 @@ def speed_section(ctx):
     batch = on_device(batch, ctx.device)
     checks, cases = [], []
     for precision in CHECKED_PRECISIONS:
+        reason = unsupported(precision, ctx.device)
         for kind in ("ours", "authors"):
-            reason = unsupported(precision, ctx.device)
-            checks += [skip(f"{precision} {kind}", reason)] if reason else []
-            cases += [] if reason else [(precision, kind, *speed_case(ctx, precision, kind, batch))]
+            if reason:
+                checks.append(skip(f"{precision} {kind}", reason))
+            else:
+                cases.append((precision, kind, *speed_case(ctx, precision, kind, batch)))
     times = gasmono.alternated_times([case[2] for case in cases], ctx.profile.speed_repeats, ctx.device)
     seconds = {(precision, kind): wall for (precision, kind, *_), (wall, _) in zip(cases, times)}
     for (precision, kind, _, losses, peak), (wall, _) in zip(cases, times):
@@ -846,6 +849,14 @@ def torchrun(ctx, result_path):
                           timeout=min(DDP_TIMEOUT_S, ctx.seconds_left()))
 
 
+def first_error(stderr):
+    """The worker's own error in torchrun's stderr: the first `SomeError: message` line (torchrun's ChildFailedError
+    comes after it), else the last line."""
+    lines = stderr.strip().splitlines() or ["no output"]
+    errors = [line for line in lines if re.match(r"[\w.]*(Error|Exception): ", line)]
+    return errors[0] if errors else lines[-1]
+
+
 def ddp_section(ctx):
     """torchrun's DDP steps (ddp_worker, in a subprocess) against the same steps without DDP in this process."""
     result_path = os.path.join(ctx.work_dir, "ddp_result.pt")
@@ -853,8 +864,8 @@ def ddp_section(ctx):
     done = torchrun(ctx, result_path)
     seconds = time.time() - start
     if done.returncode:
-        tail = (done.stderr.strip().splitlines() or ["no output"])[-1]
-        return [check("torchrun --nproc_per_node 1", False, f"exit code {done.returncode}: {tail}", seconds=seconds)]
+        return [check("torchrun --nproc_per_node 1", False, f"exit code {done.returncode}: {first_error(done.stderr)}",
+                      seconds=seconds)]
     worker = torch.load(result_path, weights_only=True)
     reference = ddp_steps(ctx, ctx.device, wrap=False)
     ran = worker["wrapped"] == "DistributedDataParallel" and all(map(math.isfinite, worker["losses"]))

@@ -119,6 +119,24 @@ def test_the_time_guard_fails_the_check_and_skips_what_is_left(tmp_path):
     assert "FAIL" in done.stdout
 
 
+def test_the_full_profile_makes_valid_cuda_configs_with_enough_batches(tmp_path):
+    """The sizes only the GPU run uses, built as it builds them (no CUDA needed to make a Config): the paper's
+    setting where the issue asks for it, and enough training items for every loop over batches."""
+    ctx = gpu_check.make_context(gpu_check.parse_args(["--device", "cuda", "--out", str(tmp_path)]), str(tmp_path))
+    assert ctx.profile is gpu_check.FULL and ctx.budget_s == gpu_check.BUDGET_S[False] == 480
+    paper = train.parse_config(gpu_check.job_argv(ctx, "paper", gpu_check.PAPER_SETTING | ctx.profile.paper))
+    assert (paper.depth_net, paper.height, paper.width, paper.batch_size, paper.learning_rate, paper.num_workers,
+            paper.precision, paper.device) == ("mpvit_small", 256, 320, 12, 1e-4, 4, "fp32", "cuda")
+    speed = gpu_check.step_config(ctx, "o", "fp16", fields=ctx.profile.speed)
+    assert (speed.depth_net, speed.height, speed.width, speed.batch_size) == ("mpvit_small", 256, 320, 12)
+    cpu = train.parse_config(gpu_check.job_argv(ctx, "cpu_setting", ctx.profile.cpu_setting))
+    assert (cpu.depth_net, cpu.height, cpu.width, cpu.batch_size, cpu.num_epochs) == ("mpvit_tiny", 64, 96, 8, 6)
+    assert gpu_check.step_config(ctx, "o").depth_net == "mpvit_small"
+    render = ctx.profile.render
+    items = (render["scenes"] - render["test_scenes"] - render["val_scenes"]) * (render["frames"] - 2)
+    assert items // paper.batch_size > ctx.profile.loader_steps and items // cpu.batch_size * cpu.num_epochs >= 250
+
+
 @pytest.mark.usefixtures("one_thread")
 def test_the_resume_check_fails_a_resume_that_forgets_the_random_state(tmp_path, monkeypatch):
     """Preset a (the cheapest) resumed without its random state: other colour jitter, so the two resumed runs agree
