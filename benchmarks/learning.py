@@ -520,10 +520,11 @@ def stored_results(jobs, store, now):
 
 def train_jobs(jobs, workers, store, now):
     """Train the jobs `workers` at a time (one torch thread each): Table 1 and its yardsticks before the other rows,
-    by seed, the longest (MPViT) first; each result saved to the store with its provenance `now` as soon as it is
-    done, so an interrupted benchmark resumes."""
+    by seed, the ResNet-18 rows (half an MPViT row's time) first, so that a session's budget completes the most
+    rows; each result saved to the store with its provenance `now` as soon as it is done, so an interrupted
+    benchmark resumes."""
     todo = sorted(jobs, key=lambda job: (job[0] not in TABLE1 + tuple(SUPERVISED), job[2],
-                                         not train.PRESETS[job[1]].mpvit))
+                                         train.PRESETS[job[1]].mpvit))
     if not todo:  # nothing to train: no worker processes to start
         return
     os.makedirs(store, exist_ok=True)
