@@ -335,7 +335,8 @@ def row_line(name, row, runs, constant, gap, status, paper=None):
     vals = [r["val"][-1] for r in runs if r.get("val")]
     rot = rotation_medians(runs)
     cells = [name, row["meaning"], str(row["seeds"]), f"{row['abs_rel']:.4f}", f"{row['spread']:.4f}",
-             f"{row['a1']:.3f}", f"{row['scale_std']:.3f}", f"{row['abs_rel'] / constant:.3f}", fmt(gap),
+             f"{row['a1']:.3f}", f"{row['scale_std']:.3f}", f"{row['abs_rel'] / constant:.3f}",
+             fmt(gap) + ("*" if gap is not None and gap > 1 else ""),
              fmt(float(np.mean(vals)) if vals else None, ".4f"), corr, fmt(rot["coarse"]), fmt(rot["refined"]),
              f"{row['seconds']:.0f}"] + ([fmt(paper)] if paper is not False else []) + [status]
     return "| " + " | ".join(cells) + " |"
@@ -401,7 +402,8 @@ def write_results(path, results, rows, scales, command, wall, status=None):
              f"per-image median-scaling ratios over their median. gap closed: (constant - row) / (constant - "
              f"yardstick) of AbsRel, the yardstick being the sup-<net> row of the row's own depth network, trained "
              f"on GT depth with the same items, batches and schedule (1: as good as supervision, 0: no better than "
-             f"a constant depth map). corr: Pearson correlation across training rooms of log s (AlignNet) with "
+             f"a constant depth map; * above 1: the row beats its yardstick, which at this budget is then no ceiling). "
+             f"corr: Pearson correlation across training rooms of log s (AlignNet) with "
              f"log(1/r). Rotation errors: median relative-rotation error against GT over the training pairs. "
              f"status: stale where the code of the job, the data or the config changed since the run "
              f"(benchmarks/provenance.py); a stale row's numbers are from the older code.", "",
