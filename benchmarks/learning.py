@@ -40,6 +40,7 @@ Settings are chosen on the validation rooms (train.py's per-epoch `val`), never 
 import argparse
 import contextlib
 import dataclasses
+import json
 import multiprocessing
 import os
 import sys
@@ -468,7 +469,8 @@ def staleness(result, job, now):
     recorded = result.get("provenance")
     if recorded is None:
         return "no provenance recorded"
-    expected = {k: v for k, v in dataclasses.asdict(job_config(job)).items() if k not in UNCHECKED_FIELDS}
+    as_saved = json.loads(json.dumps(dataclasses.asdict(job_config(job))))  # tuples become lists, as in the file
+    expected = {k: v for k, v in as_saved.items() if k not in UNCHECKED_FIELDS}
     config = {k: v for k, v in recorded["config"].items() if k not in UNCHECKED_FIELDS}
     reasons = []
     changed = provenance.differences(config, expected)

@@ -32,6 +32,12 @@ def ours(module_name):
     return path.startswith(REPO + os.sep) and os.sep + ".venv" + os.sep not in path
 
 
+def module_name(name):
+    """A module's import name, also when it runs as `python -m package.module` (then named "__main__")."""
+    spec = getattr(sys.modules.get(name), "__spec__", None)
+    return spec.name if name == "__main__" and spec is not None else name
+
+
 def function_digest(function):
     """sha1 of a function's syntax tree without docstrings: comments, layout and documentation do not count."""
     tree = ast.parse(textwrap.dedent(inspect.getsource(function)))
@@ -47,7 +53,7 @@ def function_digest(function):
 def stable_repr(value):
     """A repr without memory addresses: functions and classes by qualified name, containers element-wise."""
     if isinstance(value, (types.FunctionType, type)):
-        return f"{value.__module__}.{value.__qualname__}"
+        return f"{module_name(value.__module__)}.{value.__qualname__}"
     if isinstance(value, dict):
         return "{" + ", ".join(f"{stable_repr(k)}: {stable_repr(v)}" for k, v in value.items()) + "}"
     if isinstance(value, (list, tuple, set, frozenset)):
@@ -100,15 +106,15 @@ def code_fingerprint(entries):
     fingerprint, stack = {}, list(entries)
     while stack:
         function = stack.pop()
-        key = f"{function.__module__}.{function.__qualname__}"
+        key = f"{module_name(function.__module__)}.{function.__qualname__}"
         generated = not function.__code__.co_filename.startswith(REPO)  # a dataclass's __init__, a NamedTuple's
         if key in fingerprint or not ours(function.__module__) or generated:
             continue
         fingerprint[key] = function_digest(function)
         names = code_names(function.__code__)
         scope = function.__globals__
-        values = [(f"{function.__module__}.{n}", scope[n]) for n in names if n in scope]
-        values += [(f"{v.__name__}.{n}", getattr(v, n)) for _, v in list(values)
+        values = [(f"{module_name(function.__module__)}.{n}", scope[n]) for n in names if n in scope]
+        values += [(f"{module_name(v.__name__)}.{n}", getattr(v, n)) for _, v in list(values)
                    if isinstance(v, types.ModuleType) and ours(v.__name__) for n in names if hasattr(v, n)]
         for name, value in values:
             if isinstance(value, types.ModuleType):

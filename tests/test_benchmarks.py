@@ -244,7 +244,8 @@ def stored(name, seed, abs_rel, job, now):
 def test_a_stored_result_is_stale_when_its_config_data_or_code_changed(tmp_path):
     job = ("g", "g", 0, str(tmp_path), {})
     now = dict(commit="x", dirty=False, code={"train.train": "1", "train.SSIM": "0.85"}, data="d0")
-    result = stored("g", 0, 0.18, job, now)
+    train.write_json(str(tmp_path / "g.json"), stored("g", 0, 0.18, job, now))
+    result = train.read_json(str(tmp_path / "g.json"))  # as read back from the store: tuples are lists
     assert learning.staleness(result, job, now) == ""
     assert learning.staleness(result, ("g", "g", 0, str(tmp_path / "elsewhere"), {}), now) == ""  # log_dir only
     changed = learning.staleness(result, ("g", "g", 0, str(tmp_path), {"learning_rate": 0.5}), now)
