@@ -4,6 +4,7 @@ docstrings or comments; the data fingerprint changes with a file's bytes but not
 import importlib
 import sys
 import textwrap
+import types
 
 import pytest
 
@@ -95,3 +96,13 @@ def test_the_learning_benchmarks_fingerprint_covers_the_training_step():
             "benchmarks.yardstick.train_supervised", "train.CPU_SETTING"} <= set(fingerprint)
     assert any(key.startswith("gasmono.") and key.endswith(".forward") for key in fingerprint)
     assert "train.main" not in fingerprint  # the command line is not the training step
+
+
+def test_a_module_run_with_python_m_keeps_its_import_name(monkeypatch):
+    """`python -m benchmarks.learning` names the module "__main__"; its fingerprint keys must be those of an import
+    (`from benchmarks import learning`), or every result would be stale for the other."""
+    main = types.ModuleType("__main__")
+    main.__spec__ = types.SimpleNamespace(name="benchmarks.learning")
+    monkeypatch.setitem(sys.modules, "__main__", main)
+    assert provenance.module_name("__main__") == "benchmarks.learning"
+    assert provenance.module_name("train") == "train"
