@@ -1,15 +1,19 @@
 """Small helpers the tutorial notebooks share (Zhao et al., "GasMono", ICCV 2023, Table 1's rows step by step): the
-tutorial dataset rendered once and checked on reuse, a Table 1 row's config, a fixed number of training batches
+tutorial dataset rendered once and checked on reuse (rendered again when data.py's renderer changed), a Table 1 row's config, a fixed number of training batches
 through the main job's own `train.run_epoch`, and held-out scoring through `train.evaluate`. No model, loss or
 measurement of its own: the notebooks teach train.py's code. Table 1 itself, measured: benchmarks/learning.py.
 """
 import dataclasses
+import hashlib
+import json
 import os
+import shutil
 
 
 try:
     import data
     import train
+    from benchmarks import provenance
 except ModuleNotFoundError as error:  # `python benchmarks/tutorial.py` puts benchmarks/, not the repo, on the path
     raise SystemExit(f"benchmarks/tutorial.py: cannot import the modules ({error}); import it from the repository "
                      f"root as `from benchmarks import tutorial`") from error
@@ -20,16 +24,29 @@ RENDER_FILE = "render.json"  # the settings a dataset folder was rendered with (
 TUTORIAL_RENDER = dict(scenes=7, frames=20, height=128, width=160, seed=0, test_scenes=2)
 
 
+def renderer_fingerprint():
+    """sha1 of the code fingerprint of data.write_synthetic_dataset (benchmarks/provenance.py): what a rendered
+    folder depends on besides its settings."""
+    fingerprint = provenance.code_fingerprint([data.write_synthetic_dataset])
+    return hashlib.sha1(json.dumps(fingerprint, sort_keys=True).encode()).hexdigest()
+
+
 def ensure_dataset(root, scenes, frames, height, width, seed, test_scenes=None):
-    """Render the synthetic dataset into `root` unless it is there with the same settings -> root.
-    A folder rendered with other settings is an error (delete it or choose another folder)."""
+    """Render the synthetic dataset into `root` unless it is there with the same settings and renderer -> root.
+    A folder rendered with other settings is an error (delete it or choose another folder); one rendered by
+    another version of the renderer is stale: it is deleted and rendered again, its COLMAP poses with it."""
     settings = dict(scenes=scenes, frames=frames, height=height, width=width, seed=seed, test_scenes=test_scenes)
     saved = train.read_json(os.path.join(root, RENDER_FILE))
-    if saved is not None and saved != settings:
+    if saved is not None and {key: saved.get(key) for key in settings} != settings:
         raise ValueError(f"{root} was rendered with {saved}, not {settings}; delete {root} or use another folder")
+    renderer = renderer_fingerprint()
+    if saved is not None and saved.get("renderer") != renderer:
+        print(f"{root} was rendered by another version of data.py's renderer: rendering it again", flush=True)
+        shutil.rmtree(root)
+        saved = None
     if saved is None:
         data.write_synthetic_dataset(root, **settings)  # refuses a non-empty folder
-        train.write_json(os.path.join(root, RENDER_FILE), settings)
+        train.write_json(os.path.join(root, RENDER_FILE), dict(settings, renderer=renderer))
     return root
 
 

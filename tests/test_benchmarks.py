@@ -88,11 +88,19 @@ def test_tutorial_dataset_is_rendered_once_and_checked_on_reuse(tmp_path, monkey
     settings = dict(scenes=2, frames=4, height=32, width=32, seed=0, test_scenes=1)
     root = str(tmp_path / "tutorial")
     assert tutorial.ensure_dataset(root, **settings) == root
-    assert train.read_json(os.path.join(root, tutorial.RENDER_FILE)) == settings
+    assert train.read_json(os.path.join(root, tutorial.RENDER_FILE)) == dict(settings,
+                                                                          renderer=tutorial.renderer_fingerprint())
+    render, renderer = data.write_synthetic_dataset, tutorial.renderer_fingerprint()
+    monkeypatch.setattr(tutorial, "renderer_fingerprint", lambda: renderer)  # the stand-ins below are other code
     monkeypatch.setattr(data, "write_synthetic_dataset", lambda *a, **k: pytest.fail("rendered again"))
     assert tutorial.ensure_dataset(root, **settings) == root  # reused
     with pytest.raises(ValueError, match="rendered with"):
         tutorial.ensure_dataset(root, **dict(settings, frames=5))
+    renders = []
+    monkeypatch.setattr(data, "write_synthetic_dataset", lambda *a, **k: renders.append(a) or render(*a, **k))
+    monkeypatch.setattr(tutorial, "renderer_fingerprint", lambda: "a newer renderer")
+    assert tutorial.ensure_dataset(root, **settings) == root and len(renders) == 1  # stale: rendered again
+    assert train.read_json(os.path.join(root, tutorial.RENDER_FILE))["renderer"] == "a newer renderer"
 
 
 def test_load_store_reads_every_result_in_row_order(tmp_path):
