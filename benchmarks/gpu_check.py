@@ -585,8 +585,8 @@ def restore_check(ctx, job):
     saved_state = read["adam"]["state"]
     optimizer = all(same_values(state, saved_state[i]) for i, state in run.optimizer.state_dict()["state"].items())
     rng = read["train_state"]["rng"]
-    rngs = torch.equal(torch.get_rng_state(), rng["torch"]) and ("cuda" not in rng or all(
-        torch.equal(a, b) for a, b in zip(torch.cuda.get_rng_state_all(), rng["cuda"])))
+    rngs = torch.equal(torch.get_rng_state(), rng["torch"]) and ("cuda" not in rng or torch.equal(
+        torch.cuda.get_rng_state(), rng["cuda"]))
     ok = nets and optimizer and optimizer_on(run) and rngs
     return check("--resume restores a checkpoint bit-exactly", ok, "" if ok else
                  f"weights {nets}, AdamW state {optimizer} (on the device: {optimizer_on(run)}), random states {rngs}",

@@ -96,6 +96,9 @@ THIRD_SEED = 2
 # the constant depth map; such a row gets THIRD_SEED rather than a pick.
 SEED_DISAGREEMENT = 0.01
 UNCHECKED_FIELDS = ("log_dir",)  # config fields that may differ in a current result: where the run folder lay
+# Functions of the fingerprint that cannot change a stored number: they only read or restore random states for
+# --resume, and a benchmark run starts fresh and is never resumed (run_job); a change to them stales no result.
+RESUME_ONLY = ("train.rng_state", "train.set_rng_state")
 SCALE_PAIRS_PER_ROOM = 8  # training pairs per room whose AlignNet scale is measured
 ROTATION_BATCH = 8  # training items per forward pass when measuring rotation errors
 # Table 1 of the paper (NYUv2, 654 test images), AbsRel per row
@@ -478,7 +481,7 @@ def staleness(result, job, now):
         reasons.append("config " + ", ".join(changed))
     if recorded["data"] != now["data"]:
         reasons.append("data")
-    changed = provenance.differences(recorded["code"], now["code"])
+    changed = [name for name in provenance.differences(recorded["code"], now["code"]) if name not in RESUME_ONLY]
     if changed:
         reasons.append(f"code ({len(changed)}: " + ", ".join(changed[:3]) + (", ..." if len(changed) > 3 else "") + ")")
     return "; ".join(reasons)

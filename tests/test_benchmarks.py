@@ -15,7 +15,7 @@ import torch
 import data
 import poses
 import train
-from benchmarks import learning, train_speed, tutorial, video_end_to_end, yardstick
+from benchmarks import learning, provenance, train_speed, tutorial, video_end_to_end, yardstick
 
 SIZE = 64
 
@@ -263,6 +263,20 @@ def test_a_stored_result_is_stale_when_its_config_data_or_code_changed(tmp_path)
         "code (1: train.train)"
     assert learning.staleness({k: v for k, v in result.items() if k != "provenance"}, job, now) == \
         "no provenance recorded"
+
+
+def test_the_resume_only_functions_stale_no_result(tmp_path):
+    """Random-state saving for --resume is left out of staleness: it is in run_job's fingerprint, and a benchmark
+    run never resumes; any other function's change still stales."""
+    job = ("g", "g", 0, str(tmp_path), {})
+    assert not learning.job_config(job).resume
+    assert set(learning.RESUME_ONLY) <= set(provenance.code_fingerprint([learning.run_job]))
+    code = {"train.train": "1", **{name: "1" for name in learning.RESUME_ONLY}}
+    now = dict(commit="x", dirty=False, code=code, data="d0")
+    train.write_json(str(tmp_path / "g.json"), stored("g", 0, 0.18, job, now))
+    result = train.read_json(str(tmp_path / "g.json"))
+    assert learning.staleness(result, job, dict(now, code={**code, **{n: "2" for n in learning.RESUME_ONLY}})) == ""
+    assert learning.staleness(result, job, dict(now, code={**code, "train.train": "2"})) == "code (1: train.train)"
 
 
 def test_seeds_that_disagree_get_a_third_seed(tmp_path):

@@ -192,3 +192,14 @@ def test_cuda_speed_reports_every_precision_and_its_peak_memory(cuda_report):
         for kind in ("ours", "authors"):
             assert speed[f"{precision} {kind}"]["values"]["peak_gib"] > 0
     assert speed["fp32 ours"]["values"]["s_over_authors"] > 0
+
+
+@pytest.mark.cuda
+def test_a_cuda_random_state_restores_onto_the_current_gpu():
+    """train.rng_state keeps this process's GPU state only, so a checkpoint of a multi-GPU run resumes on one GPU."""
+    torch.manual_seed(0)
+    state = train.rng_state()
+    assert state["cuda"].dtype == torch.uint8 and torch.equal(state["cuda"], torch.cuda.get_rng_state())
+    expected = torch.rand(4, device="cuda")  # (4,)
+    train.set_rng_state(state)
+    torch.testing.assert_close(torch.rand(4, device="cuda"), expected, rtol=0, atol=0)
