@@ -95,6 +95,9 @@ THIRD_SEED = 2
 # 0.21 on the main job's rooms, under the smallest effect a claim of Table 1 rests on here) or fall on both sides of
 # the constant depth map; such a row gets THIRD_SEED rather than a pick.
 SEED_DISAGREEMENT = 0.01
+# ours: every job at one numeric precision on every CPU kind (the main job's `auto` picks bf16 on a CPU with AMX
+# or AVX-512 bf16, fp32 elsewhere), so that results from different machines share one setting
+PINNED = {"precision": "fp32"}
 UNCHECKED_FIELDS = ("log_dir",)  # config fields that may differ in a current result: where the run folder lay
 # Functions of the fingerprint that cannot change a stored number: they only read or restore random states for
 # --resume, and a benchmark run starts fresh and is never resumed (run_job); a change to them stales no result.
@@ -460,10 +463,10 @@ def parse_args(argv=None):
 
 
 def current_provenance(data_path):
-    """What a result computed now would record, but its config: the code fingerprint of run_job, the data's."""
+    """What a result computed now would record, but its config: the code fingerprint of run_job, the data's, the CPU."""
     commit, dirty = provenance.git_commit()
     return dict(commit=commit, dirty=dirty, code=provenance.code_fingerprint([run_job]),
-                data=provenance.data_fingerprint(data_path))
+                data=provenance.data_fingerprint(data_path), machine=provenance.machine())
 
 
 def staleness(result, job, now):
@@ -480,7 +483,9 @@ def staleness(result, job, now):
     if changed:
         reasons.append("config " + ", ".join(changed))
     if recorded["data"] != now["data"]:
-        reasons.append("data")
+        where = recorded.get("machine")  # the rooms' bytes depend on the CPU kind (provenance.machine)
+        reasons.append("data" + ("" if where == now.get("machine") else f" (rendered and registered on "
+                                 f"{where or 'a CPU not recorded'}; this CPU: {now.get('machine')})"))
     changed = [name for name in provenance.differences(recorded["code"], now["code"]) if name not in RESUME_ONLY]
     if changed:
         reasons.append(f"code ({len(changed)}: " + ", ".join(changed[:3]) + (", ..." if len(changed) > 3 else "") + ")")
@@ -550,7 +555,8 @@ def main(argv=None):
     train.prepare_data(cfg, train.FULL)  # render, COLMAP: once, before the fingerprints
     now = current_provenance(cfg.data_path)
     names = list(dict.fromkeys(SAME_AS.get(name, name) for name in args.rows))
-    jobs = [(name, ROWS[name][0], seed, args.log_dir, ROWS[name][1]) for seed in args.seeds for name in names]
+    jobs = [(name, ROWS[name][0], seed, args.log_dir, {**PINNED, **ROWS[name][1]}) for seed in args.seeds
+            for name in names]
     while not args.cached_only:
         found = stored_results(jobs, args.store, now)
         todo = [job for job, _, why in found if why]

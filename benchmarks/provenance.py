@@ -22,6 +22,7 @@ import types
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA_SKIPPED = ("summary.json",)  # ours: COLMAP's per-sequence summary holds run times; poses.txt holds its result
+ISA_UNITS = (("amx_bf16", "AMX"), ("avx512f", "AVX-512"), ("avx2", "AVX2"))  # ours: /proc/cpuinfo flag, widest first
 CONSTANT_TYPES = (bool, int, float, complex, str, bytes, type(None))
 
 
@@ -140,6 +141,21 @@ def data_fingerprint(root):
             with open(path, "rb") as f:
                 digest.update(f.read())
     return digest.hexdigest()
+
+
+def machine(path="/proc/cpuinfo"):
+    """The CPU a result was computed on: its model name and widest vector unit ("AMX", "AVX-512", "AVX2" or
+    "baseline"), e.g. "Intel(R) Xeon(R) Processor, AMX"; "unknown" where /proc/cpuinfo is absent. Recorded beside
+    the data's fingerprint: the rendered rooms and COLMAP's poses differ in bytes between CPU kinds (measured: an
+    AVX2-only AMD EPYC and an AMX Intel Xeon, same code, same seeds)."""
+    if not os.path.isfile(path):
+        return "unknown"
+    with open(path) as f:
+        lines = f.read().splitlines()
+    model = next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "unknown")
+    flags = next((set(line.split(":", 1)[1].split()) for line in lines if line.startswith("flags")), set())
+    unit = next((name for flag, name in ISA_UNITS if flag in flags), "baseline")
+    return f"{model}, {unit}"
 
 
 def git_commit():

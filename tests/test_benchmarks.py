@@ -259,6 +259,9 @@ def test_a_stored_result_is_stale_when_its_config_data_or_code_changed(tmp_path)
     changed = learning.staleness(result, ("g", "g", 0, str(tmp_path), {"learning_rate": 0.5}), now)
     assert changed.startswith("config ") and "learning_rate" in changed.split(", ")  # and the rates derived from it
     assert learning.staleness(result, job, dict(now, data="d1")) == "data"
+    assert learning.staleness(result, job, dict(now, data="d1", machine="Xeon, AMX")) == \
+        "data (rendered and registered on a CPU not recorded; this CPU: Xeon, AMX)"
+    assert learning.staleness(result, job, dict(now, machine="Xeon, AMX")) == ""  # same bytes on another CPU: current
     assert learning.staleness(result, job, dict(now, code={"train.train": "2", "train.SSIM": "0.85"})) == \
         "code (1: train.train)"
     assert learning.staleness({k: v for k, v in result.items() if k != "provenance"}, job, now) == \
@@ -277,6 +280,15 @@ def test_the_resume_only_functions_stale_no_result(tmp_path):
     result = train.read_json(str(tmp_path / "g.json"))
     assert learning.staleness(result, job, dict(now, code={**code, **{n: "2" for n in learning.RESUME_ONLY}})) == ""
     assert learning.staleness(result, job, dict(now, code={**code, "train.train": "2"})) == "code (1: train.train)"
+
+
+def test_every_job_trains_at_the_pinned_precision_on_any_cpu(monkeypatch):
+    """The main job's precision `auto` resolves per CPU (bf16 with AMX, fp32 without); the benchmark pins fp32,
+    so results from different CPU kinds share one config."""
+    for flags in (frozenset(), frozenset({"amx_bf16", "avx512_bf16"})):
+        monkeypatch.setattr(train, "cpu_flags", lambda path="/proc/cpuinfo", flags=flags: flags)
+        assert learning.job_config(("o", "o", 0, "runs", learning.PINNED)).precision == "fp32"
+    assert train.make_config(dict(preset="o", device="cpu")).precision == "bf16"  # unpinned, on the AMX flags
 
 
 def test_seeds_that_disagree_get_a_third_seed(tmp_path):

@@ -106,3 +106,12 @@ def test_a_module_run_with_python_m_keeps_its_import_name(monkeypatch):
     monkeypatch.setitem(sys.modules, "__main__", main)
     assert provenance.module_name("__main__") == "benchmarks.learning"
     assert provenance.module_name("train") == "train"
+
+
+def test_machine_names_the_cpu_and_its_widest_vector_unit(tmp_path):
+    path = tmp_path / "cpuinfo"
+    for flags, unit in (("fpu sse2 avx2 fma", "AVX2"), ("avx2 avx512f", "AVX-512"),
+                        ("avx2 avx512f avx512_bf16 amx_bf16 amx_tile", "AMX"), ("fpu sse2", "baseline")):
+        path.write_text(f"processor\t: 0\nmodel name\t: Some CPU\nflags\t\t: {flags}\n\nprocessor\t: 1\n")
+        assert provenance.machine(str(path)) == f"Some CPU, {unit}"
+    assert provenance.machine(str(tmp_path / "absent")) == "unknown"
