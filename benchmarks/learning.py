@@ -392,10 +392,10 @@ def claim_lines(rows):
     return lines
 
 
-def write_results(path, results, rows, scales, command, wall, status=None):
+def write_results(path, results, rows, scales, command, wall, status=None, judged_on=None):
     """The markdown results: Table 1 (rows a-o present), the pairwise claims, the second table (every other row:
     raw units, injected noise, diagnostics, yardsticks), the baselines, curves and AlignNet's scales.
-    status: {row: "current" or "stale: why"} (default: all current)."""
+    status: {row: "current" or "stale: why"} (default: all current), judged on the CPU `judged_on`."""
     status = status or {}
     base = results[0]["metrics"]["baselines"]
     constant = base["constant"]["abs_rel"]
@@ -413,7 +413,9 @@ def write_results(path, results, rows, scales, command, wall, status=None):
              f"corr: Pearson correlation across training rooms of log s (AlignNet) with "
              f"log(1/r). Rotation errors: median relative-rotation error against GT over the training pairs. "
              f"status: stale where the code of the job, the data or the config changed since the run "
-             f"(benchmarks/provenance.py); a stale row's numbers are from the older code.", "",
+             f"(benchmarks/provenance.py); a stale row's numbers are from the older code or data"
+             + (f"; judged on {judged_on}, against that machine's own render of the rooms and COLMAP's poses of "
+                f"them (their bytes differ between CPU kinds)." if judged_on else "."), "",
              "## Table 1", ""]
     lines += table(TABLE1, rows, results, constant, gaps, status, with_paper=True)
     lines += ["", "## The paper's claims as pairs of rows", "",
@@ -530,6 +532,18 @@ def stored_results(jobs, store, now):
     return found
 
 
+def row_status(found):
+    """{row: "stale: why"} for the rows with a stale stored result (stored_results), a reason shared by all the
+    row's stale seeds said once, others per seed."""
+    reasons = {}
+    for (name, _, seed, _, _), result, why in found:
+        if result is not None and why:
+            reasons.setdefault(name, {})[seed] = why
+    return {name: "stale: " + (next(iter(whys.values())) if len(set(whys.values())) == 1 else
+                               "; ".join(f"seed {seed}: {why}" for seed, why in whys.items()))
+            for name, whys in reasons.items()}
+
+
 def train_jobs(jobs, workers, store, now):
     """Train the jobs `workers` at a time (one torch thread each): Table 1 and its yardsticks before the other rows,
     by seed, the ResNet-18 rows (half an MPViT row's time) first, so that a session's budget completes the most
@@ -575,16 +589,14 @@ def main(argv=None):
         raise SystemExit(f"no result of {args.rows} in {args.store}")
     for result in results:
         result["meaning"] = row_meaning(result["preset"])
-    status = {}
-    for (name, _, seed, _, _), result, why in found:
-        if result is not None and why:
-            status[name] = "stale: " + "; ".join(filter(None, [status.get(name, "")[7:], f"seed {seed}: {why}"]))
+    status = row_status(found)
     results.sort(key=lambda r: (names.index(r["preset"]), r["seed"]))
     scales = {f"{r['preset']} seed {r['seed']}": r["scales"] for r in results
               if "scales" in r and r["seed"] == min(args.seeds)}
     command = "python -m benchmarks.learning " + " ".join(sys.argv[1:] if argv is None else argv)
     stem = os.path.splitext(args.results)[0]
-    write_results(args.results, results, summary_rows(results), scales, command.strip(), time.time() - start, status)
+    write_results(args.results, results, summary_rows(results), scales, command.strip(), time.time() - start, status,
+                  judged_on=now["machine"])
     train.write_json(stem + ".json", results)
     plot_curves(results, results[0]["metrics"]["baselines"], stem + "_curves.png")
     if scales:

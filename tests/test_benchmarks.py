@@ -299,3 +299,10 @@ def test_seeds_that_disagree_get_a_third_seed(tmp_path):
         train.write_json(learning.result_path(str(tmp_path), job[0], job[2]),
                          stored(job[0], job[2], values[job[0]][job[2]], job, now))
     assert learning.third_seeds(jobs, str(tmp_path)) == [("g", "g", learning.THIRD_SEED, str(tmp_path), {})]
+
+
+def test_a_reason_shared_by_every_stale_seed_of_a_row_is_said_once():
+    job = lambda name, seed: (name, name, seed, "runs", {})  # noqa: E731
+    found = [(job("b", 0), {}, "data"), (job("b", 1), {}, "data"), (job("g", 0), {}, "data"),
+             (job("g", 1), {}, "code (1: train.train)"), (job("e", 0), {}, ""), (job("f", 0), None, "missing")]
+    assert learning.row_status(found) == {"b": "stale: data", "g": "stale: seed 0: data; seed 1: code (1: train.train)"}
