@@ -332,7 +332,8 @@ def test_bf16_loss_curve_lies_within_the_seed_noise_of_fp32(root, tmp_path):
     curves = precision.loss_curves(cfg, [("fp32", 0), ("fp32", 1), ("bf16", 0)], steps=3)
     assert all(len(c) == 6 and all(math.isfinite(v) for v in c) for c in curves.values())
     noise = precision.mean_gap(curves[("fp32", 0)], curves[("fp32", 1)])
-    assert precision.mean_gap(curves[("bf16", 0)], curves[("fp32", 0)]) < 0.1 * noise, curves  # measured: 1/80
+    # measured: 1/80 of the noise with bf16 emulated (AVX2-only EPYC), 0.22 with native AMX bf16 (Intel Xeon)
+    assert precision.mean_gap(curves[("bf16", 0)], curves[("fp32", 0)]) < 0.5 * noise, curves
 
 
 # ---------------------------------------------------------------------------
@@ -378,7 +379,8 @@ def test_run_folder_layout(trained):
     for name in ("config.json", "log.jsonl", "metrics.json", "plots/loss.png", "plots/depth_1.png",
                  "plots/depth_test.png"):
         assert os.path.isfile(os.path.join(folder, name)), name
-    assert train.read_json(os.path.join(folder, "config.json"))["precision"] == "fp32"  # --precision's default
+    auto = train.resolve_precision("auto", "cpu", train.native_bf16(train.cpu_flags()))  # fp32, bf16 with AMX
+    assert train.read_json(os.path.join(folder, "config.json"))["precision"] == auto  # --precision's default
     records = train.read_log(os.path.join(folder, "log.jsonl"))
     steps = [r for r in records if r["type"] == "step"]
     assert len(steps) == 2 * 2 * 2  # epochs x batches x ISD iterations
