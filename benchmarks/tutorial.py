@@ -63,20 +63,21 @@ class Records(list):
         self.append(record)
 
 
-def train_steps(cfg, steps):
+def train_steps(cfg, steps=None):
     """`steps` batches of train.run_epoch (train_batch, Algorithm 1 inside, and its non-finite guard), over
-    as many epochs as the data needs, the learning rate decayed per epoch as train.train does, without
-    progress bar; device and torch threads from cfg. COLMAP runs first where coarse poses are missing.
+    as many epochs as the data needs, or with steps=None cfg.num_epochs whole epochs; the learning rate follows
+    cfg's schedule over that many batches as in train.train, without progress bar or validation; device and
+    torch threads from cfg. The synthetic default dataset is rendered and COLMAP run first where missing.
     Returns (train.Run, the logged terms of the last iteration of every batch). Raises train.NonFiniteLoss
     after cfg.max_nonfinite non-finite losses in a row."""
-    cfg = dataclasses.replace(cfg, max_steps=steps)
+    cfg = dataclasses.replace(cfg, max_steps=steps or 0)
     preset = train.PRESETS[cfg.preset]
     device = train.init_distributed(cfg)[2]
     train.prepare_data(cfg, preset)
     dataset = train.training_set(cfg, preset)
     run = train.build_run(cfg, preset, device, 1)
     records = Records()
-    while not train.budget_spent(run, cfg):
+    while not train.budget_spent(run, cfg) if steps else run.epoch < cfg.num_epochs:
         train.run_epoch(run, train.train_loader(dataset, cfg, run.epoch, 0, 1), preset, cfg, device, records, 0,
                         progress=False)
         run.epoch += 1

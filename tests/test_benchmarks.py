@@ -84,6 +84,17 @@ def test_tutorial_trains_through_run_epoch_and_scores_through_train(tiny_root, t
     assert np.median(depth[valid.numpy()]) == pytest.approx(gt[valid].median().item(), rel=1e-3)
 
 
+def test_tutorial_trains_whole_epochs_on_the_configs_schedule(tiny_root, tmp_path):
+    """train_steps without a step budget: cfg.num_epochs epochs of 2 batches, the cosine decay from the full rate
+    at the first batch to 0 at the last (train.learning_rate_factor over the run's 4 batches)."""
+    cfg = tutorial.make_config("g", tiny_root, str(tmp_path), height=SIZE, width=SIZE, batch_size=2, num_epochs=2,
+                               lr_schedule="cosine", warmup_steps=0)
+    run, records = tutorial.train_steps(cfg)
+    assert (run.step, run.epoch) == (4, 2)
+    assert [r["step"] for r in records] == [0, 1, 2, 3]
+    assert records[0]["lr"] == pytest.approx(cfg.learning_rate) and records[-1]["lr"] == pytest.approx(0, abs=1e-12)
+
+
 def test_tutorial_dataset_is_rendered_once_and_checked_on_reuse(tmp_path, monkeypatch):
     settings = dict(scenes=2, frames=4, height=32, width=32, seed=0, test_scenes=1)
     root = str(tmp_path / "tutorial")
