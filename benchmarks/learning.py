@@ -465,10 +465,13 @@ def parse_args(argv=None):
 
 
 def current_provenance(data_path):
-    """What a result computed now would record, but its config: the code fingerprint of run_job, the data's, the CPU."""
+    """What a result computed now would record, but its config: the code fingerprint of run_job, the data's (all of
+    it, and its renders and coarse poses apart, so that a data change says which), the CPU."""
     commit, dirty = provenance.git_commit()
+    parts = {"renders": provenance.data_fingerprint(data_path, skip_dirs=(poses.COLMAP_DIR,)),
+             "coarse poses": provenance.data_fingerprint(os.path.join(data_path, poses.COLMAP_DIR))}
     return dict(commit=commit, dirty=dirty, code=provenance.code_fingerprint([run_job]),
-                data=provenance.data_fingerprint(data_path), machine=provenance.machine())
+                data=provenance.data_fingerprint(data_path), data_parts=parts, machine=provenance.machine())
 
 
 def staleness(result, job, now):
@@ -486,8 +489,12 @@ def staleness(result, job, now):
         reasons.append("config " + ", ".join(changed))
     if recorded["data"] != now["data"]:
         where = recorded.get("machine")  # the rooms' bytes depend on the CPU kind (provenance.machine)
-        reasons.append("data" + ("" if where == now.get("machine") else f" (rendered and registered on "
-                                 f"{where or 'a CPU not recorded'}; this CPU: {now.get('machine')})"))
+        parts = [name for name in provenance.differences(recorded.get("data_parts", {}), now.get("data_parts", {}))
+                 if "data_parts" in recorded]  # which of renders and coarse poses changed, where both were recorded
+        notes = ([f"{' and '.join(parts)} differ"] if parts else []) + (
+            [] if where == now.get("machine") else
+            [f"rendered and registered on {where or 'a CPU not recorded'}; this CPU: {now.get('machine')}"])
+        reasons.append("data" + (f" ({'; '.join(notes)})" if notes else ""))
     changed = [name for name in provenance.differences(recorded["code"], now["code"]) if name not in RESUME_ONLY]
     if changed:
         reasons.append(f"code ({len(changed)}: " + ", ".join(changed[:3]) + (", ..." if len(changed) > 3 else "") + ")")

@@ -127,12 +127,14 @@ def code_fingerprint(entries):
     return dict(sorted(fingerprint.items()))
 
 
-def data_fingerprint(root):
-    """sha256 of every file under a dataset folder (relative path and bytes, sorted), hidden files (locks) and
-    DATA_SKIPPED left out."""
+def data_fingerprint(root, skip_dirs=()):
+    """sha256 of every file under a dataset folder (relative path and bytes, sorted), hidden files (locks),
+    DATA_SKIPPED and the top-level folders named in skip_dirs left out."""
     digest = hashlib.sha256()
     for folder, dirs, files in sorted(os.walk(root)):
         dirs.sort()
+        if os.path.relpath(folder, root).split(os.sep)[0] in skip_dirs:
+            continue
         for name in sorted(files):
             if name.startswith(".") or name in DATA_SKIPPED:
                 continue

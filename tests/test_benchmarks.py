@@ -273,6 +273,11 @@ def test_a_stored_result_is_stale_when_its_config_data_or_code_changed(tmp_path)
     assert learning.staleness(result, job, dict(now, data="d1", machine="Xeon, AMX")) == \
         "data (rendered and registered on a CPU not recorded; this CPU: Xeon, AMX)"
     assert learning.staleness(result, job, dict(now, machine="Xeon, AMX")) == ""  # same bytes on another CPU: current
+    parts = dict(now, data_parts={"renders": "r0", "coarse poses": "c0"})
+    train.write_json(str(tmp_path / "p.json"), stored("g", 0, 0.18, job, parts))
+    with_parts = train.read_json(str(tmp_path / "p.json"))
+    assert learning.staleness(with_parts, job, dict(parts, data="d1", data_parts={"renders": "r0", "coarse poses": "c1"})) \
+        == "data (coarse poses differ)"
     assert learning.staleness(result, job, dict(now, code={"train.train": "2", "train.SSIM": "0.85"})) == \
         "code (1: train.train)"
     assert learning.staleness({k: v for k, v in result.items() if k != "provenance"}, job, now) == \

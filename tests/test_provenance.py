@@ -89,6 +89,21 @@ def test_data_fingerprint_follows_the_files_but_not_colmaps_summary(tmp_path):
     assert provenance.data_fingerprint(str(tmp_path)) != base
 
 
+def test_data_fingerprint_leaves_out_the_named_top_level_folders(tmp_path):
+    (tmp_path / "scene_000").mkdir()
+    (tmp_path / "scene_000" / "000000.jpg").write_bytes(b"jpeg")
+    (tmp_path / "colmap" / "scene_000").mkdir(parents=True)
+    (tmp_path / "colmap" / "scene_000" / "poses.txt").write_text("1 0 0")
+    renders = provenance.data_fingerprint(str(tmp_path), skip_dirs=("colmap",))
+    whole = provenance.data_fingerprint(str(tmp_path))
+    (tmp_path / "colmap" / "scene_000" / "poses.txt").write_text("1 0 1")
+    assert provenance.data_fingerprint(str(tmp_path), skip_dirs=("colmap",)) == renders
+    assert provenance.data_fingerprint(str(tmp_path)) != whole
+    (tmp_path / "scene_000" / "colmap").mkdir()  # only a top-level folder of that name is left out
+    (tmp_path / "scene_000" / "colmap" / "x").write_text("x")
+    assert provenance.data_fingerprint(str(tmp_path), skip_dirs=("colmap",)) != renders
+
+
 def test_the_learning_benchmarks_fingerprint_covers_the_training_step():
     """The fingerprint of learning.run_job reaches the training step, the networks and the losses it trains with."""
     fingerprint = provenance.code_fingerprint([learning.run_job])
