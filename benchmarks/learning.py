@@ -489,8 +489,8 @@ def staleness(result, job, now):
         reasons.append("config " + ", ".join(changed))
     if recorded["data"] != now["data"]:
         where = recorded.get("machine")  # the rooms' bytes depend on the CPU kind (provenance.machine)
-        parts = [name for name in provenance.differences(recorded.get("data_parts", {}), now.get("data_parts", {}))
-                 if "data_parts" in recorded]  # which of renders and coarse poses changed, where both were recorded
+        parts = provenance.differences(recorded["data_parts"], now.get("data_parts", {})) \
+            if "data_parts" in recorded else []  # which of renders and coarse poses changed (recorded from 2026-12-18)
         notes = ([f"{' and '.join(parts)} differ"] if parts else []) + (
             [] if where == now.get("machine") else
             [f"rendered and registered on {where or 'a CPU not recorded'}; this CPU: {now.get('machine')}"])

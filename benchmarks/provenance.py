@@ -20,6 +20,8 @@ import sys
 import textwrap
 import types
 
+import train
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA_SKIPPED = ("summary.json",)  # ours: COLMAP's per-sequence summary holds run times; poses.txt holds its result
 ISA_UNITS = (("amx_bf16", "AMX"), ("avx512f", "AVX-512"), ("avx2", "AVX2"))  # ours: /proc/cpuinfo flag, widest first
@@ -153,9 +155,8 @@ def machine(path="/proc/cpuinfo"):
     if not os.path.isfile(path):
         return "unknown"
     with open(path) as f:
-        lines = f.read().splitlines()
-    model = next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "unknown")
-    flags = next((set(line.split(":", 1)[1].split()) for line in lines if line.startswith("flags")), set())
+        model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "unknown")
+    flags = train.cpu_flags(path)
     unit = next((name for flag, name in ISA_UNITS if flag in flags), "baseline")
     return f"{model}, {unit}"
 

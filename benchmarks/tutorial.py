@@ -77,7 +77,7 @@ def train_steps(cfg, steps=None):
     dataset = train.training_set(cfg, preset)
     run = train.build_run(cfg, preset, device, 1)
     records = Records()
-    while not train.budget_spent(run, cfg) if steps else run.epoch < cfg.num_epochs:
+    while (not train.budget_spent(run, cfg)) if steps else (run.epoch < cfg.num_epochs):
         train.run_epoch(run, train.train_loader(dataset, cfg, run.epoch, 0, 1), preset, cfg, device, records, 0,
                         progress=False)
         run.epoch += 1
