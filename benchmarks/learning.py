@@ -43,6 +43,7 @@ import dataclasses
 import json
 import multiprocessing
 import os
+import shutil
 import sys
 import time
 
@@ -51,6 +52,7 @@ import torch
 from matplotlib.figure import Figure
 
 try:
+    import data
     import poses
     import train
     from benchmarks import provenance, yardstick
@@ -60,6 +62,12 @@ except ModuleNotFoundError as error:  # `python benchmarks/learning.py` puts ben
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS_FILE = os.path.join(REPO, "benchmarks", "learning_results.md")
+# The rooms every job trains on, the same bytes on every CPU kind: the main job's renders (train.SYNTHETIC_RENDER;
+# measured byte-identical on an AVX2 EPYC and an AMX Xeon) beside COLMAP's poses of its training rooms as registered
+# once on an AMD EPYC (AVX2) and committed (COARSE_POSES): COLMAP's own output differs between CPU kinds (measured).
+BENCH_DATA = os.path.join(REPO, "data", "benchmark")
+COARSE_POSES = os.path.join(REPO, "benchmarks", "benchmark_poses")
+COARSE_POSES_FINGERPRINT = "48413193d87c3fe00c53bd96199b79226b5d39c23e60e1ee9a0565fe5903af82"  # provenance.data_fingerprint of COARSE_POSES
 STORE = os.path.join(REPO, "benchmarks", "learning_runs")  # one committed JSON per finished (row, seed)
 RAW = {"coarse_depth": 0.0}  # COLMAP's raw units, as the paper: every sequence at its own arbitrary scale
 NOISE_DEG = 1.0  # --coarse_rotation_noise_deg of the *-rot rows
@@ -98,10 +106,18 @@ SEED_DISAGREEMENT = 0.01
 # ours: every job at one numeric precision on every CPU kind (the main job's `auto` picks bf16 on a CPU with AMX
 # or AVX-512 bf16, fp32 elsewhere), so that results from different machines share one setting
 PINNED = {"precision": "fp32"}
-UNCHECKED_FIELDS = ("log_dir",)  # config fields that may differ in a current result: where the run folder lay
-# Functions of the fingerprint that cannot change a stored number: they only read or restore random states for
-# --resume, and a benchmark run starts fresh and is never resumed (run_job); a change to them stales no result.
-RESUME_ONLY = ("train.rng_state", "train.set_rng_state")
+# config fields that may differ in a current result: where the run folder and the data lay (the data's content is
+# checked by its fingerprint)
+UNCHECKED_FIELDS = ("log_dir", "data_path")
+# What cannot change a stored number, left out of the code fingerprint (provenance.code_fingerprint's `stop`): the
+# time estimates, the progress bar, printed lines and plots (their output is only shown or drawn), and the random
+# states kept for --resume (a benchmark run starts fresh and is never resumed, run_job). Checked by
+# tests/test_provenance.py, which trains a job with every one of them stubbed out and compares the weights.
+NO_EFFECT = ("train.first_estimate", "train.seconds_after_epoch", "train.time_left", "train.epoch_line",
+             "train.format_eta", "train.format_duration", "train.planned_batches", "train.ProgressBar",
+             "train.plot_losses", "train.plot_depths", "train.save_figure", "train.metrics_table",
+             "train.precision_line", "poses.format_report", "poses.progress_bar",
+             "train.rng_state", "train.set_rng_state")
 SCALE_PAIRS_PER_ROOM = 8  # training pairs per room whose AlignNet scale is measured
 ROTATION_BATCH = 8  # training items per forward pass when measuring rotation errors
 # Table 1 of the paper (NYUv2, 654 test images), AbsRel per row
@@ -129,10 +145,27 @@ PAPER_CLAIMS = (
 
 
 def job_config(job):
-    """The resolved train.Config of a job (one torch thread: the benchmark runs jobs side by side)."""
+    """The resolved train.Config of a job on BENCH_DATA (one torch thread: the benchmark runs jobs side by side)."""
     name, preset, seed, log_dir, fields = job
-    return train.make_config(dict(preset=preset, seed=seed, log_dir=log_dir, model_name=f"{name}_seed{seed}",
-                                  threads=1, quiet=True, **fields))
+    values = dict(preset=preset, seed=seed, log_dir=log_dir, model_name=f"{name}_seed{seed}", threads=1, quiet=True,
+                  data_path=BENCH_DATA)
+    return train.make_config({**values, **fields})
+
+
+def benchmark_data(path=BENCH_DATA, coarse_poses=COARSE_POSES):
+    """BENCH_DATA, rendered where missing (into a temporary folder renamed when complete) with the committed
+    COLMAP poses copied in -> path. A folder whose coarse poses are not the committed ones is an error."""
+    if not os.path.isfile(os.path.join(path, "train_files.txt")):
+        train.remove_killed_renders(path)
+        print(f"rendering the benchmark's rooms into {path} (COLMAP's poses: {coarse_poses})", flush=True)
+        tmp = f"{path}.tmp_{os.getpid()}"
+        data.write_synthetic_dataset(tmp, **train.SYNTHETIC_RENDER)
+        shutil.copytree(coarse_poses, os.path.join(tmp, poses.COLMAP_DIR))
+        os.rename(tmp, path)
+    if provenance.data_fingerprint(os.path.join(path, poses.COLMAP_DIR)) != provenance.data_fingerprint(coarse_poses):
+        raise SystemExit(f"{os.path.join(path, poses.COLMAP_DIR)} holds other coarse poses than the committed "
+                         f"{coarse_poses}: delete {path} and rerun to lay it out again")
+    return path
 
 
 def run_job(job):
@@ -470,7 +503,7 @@ def current_provenance(data_path):
     commit, dirty = provenance.git_commit()
     parts = {"renders": provenance.data_fingerprint(data_path, skip_dirs=(poses.COLMAP_DIR,)),
              "coarse poses": provenance.data_fingerprint(os.path.join(data_path, poses.COLMAP_DIR))}
-    return dict(commit=commit, dirty=dirty, code=provenance.code_fingerprint([run_job]),
+    return dict(commit=commit, dirty=dirty, code=provenance.code_fingerprint([run_job], stop=NO_EFFECT),
                 data=provenance.data_fingerprint(data_path), data_parts=parts, machine=provenance.machine())
 
 
@@ -495,7 +528,8 @@ def staleness(result, job, now):
             [] if where == now.get("machine") else
             [f"rendered and registered on {where or 'a CPU not recorded'}; this CPU: {now.get('machine')}"])
         reasons.append("data" + (f" ({'; '.join(notes)})" if notes else ""))
-    changed = [name for name in provenance.differences(recorded["code"], now["code"]) if name not in RESUME_ONLY]
+    changed = [name for name in provenance.differences(recorded["code"], now["code"])
+               if not provenance.stopped(name, NO_EFFECT)]
     if changed:
         reasons.append(f"code ({len(changed)}: " + ", ".join(changed[:3]) + (", ..." if len(changed) > 3 else "") + ")")
     return "; ".join(reasons)
@@ -572,8 +606,7 @@ def train_jobs(jobs, workers, store, now):
 def main(argv=None):
     args = parse_args(argv)
     start = time.time()
-    cfg = train.make_config(dict(log_dir=args.log_dir))
-    train.prepare_data(cfg, train.FULL)  # render, COLMAP: once, before the fingerprints
+    cfg = train.make_config(dict(log_dir=args.log_dir, data_path=benchmark_data()))
     now = current_provenance(cfg.data_path)
     names = list(dict.fromkeys(SAME_AS.get(name, name) for name in args.rows))
     jobs = [(name, ROWS[name][0], seed, args.log_dir, {**PINNED, **ROWS[name][1]}) for seed in args.seeds

@@ -4,8 +4,10 @@ ran on, the commit. A result is *stale* when its recorded fingerprints differ fr
 The code fingerprint (`code_fingerprint`) is a static closure: starting from entry functions (a benchmark's job
 runner), every function of this repository that the code can reach by name -- global names, attributes of our
 modules, the methods of our classes, the functions held in registries and `torch.compile` wrappers -- with a digest
-of its syntax tree (docstrings, comments and layout left out, so documentation edits keep results current), and the
-value of every constant those functions read. It over-approximates what one run executes (a reachable function
+of its syntax tree (docstrings, comments and layout left out and local names replaced by their order, so documentation
+edits and renamed locals keep results current), and the value of every constant those functions read. A benchmark
+names what cannot change its numbers (the ETA, the progress bar, plots: `stop`), which is neither recorded nor
+followed, so that editing it keeps results current; a test runs a job with all of it stubbed out to check the list. It over-approximates what one run executes (a reachable function
 that a run never calls still counts), so an edit can make a result stale without touching its path, never the
 reverse. The data fingerprint (`data_fingerprint`) hashes the files of a dataset folder, coarse poses included.
 """
@@ -41,8 +43,18 @@ def module_name(name):
     return spec.name if name == "__main__" and spec is not None else name
 
 
+def local_names(tree):
+    """The names a function's syntax tree binds itself (its parameters, assignment and loop targets, nested
+    functions'), in order of first appearance, without those it declares global or nonlocal."""
+    outer = {n for node in ast.walk(tree) if isinstance(node, (ast.Global, ast.Nonlocal)) for n in node.names}
+    bound = [node.arg for node in ast.walk(tree) if isinstance(node, ast.arg)]
+    bound += [node.id for node in ast.walk(tree) if isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store)]
+    return [n for n in dict.fromkeys(bound) if n not in outer]
+
+
 def function_digest(function):
-    """sha1 of a function's syntax tree without docstrings: comments, layout and documentation do not count."""
+    """sha1 of a function's syntax tree without docstrings, its own local names replaced by their order of first
+    appearance: comments, layout, documentation and renamed locals do not count."""
     tree = ast.parse(textwrap.dedent(inspect.getsource(function)))
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
@@ -50,6 +62,12 @@ def function_digest(function):
                 isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) and \
                 isinstance(body[0].value.value, str):
             node.body = body[1:] or [ast.Pass()]
+    renamed = {name: f"_{i}" for i, name in enumerate(local_names(tree))}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.arg) and node.arg in renamed:
+            node.arg = renamed[node.arg]
+        elif isinstance(node, ast.Name) and node.id in renamed:
+            node.id = renamed[node.id]
     return hashlib.sha1(ast.dump(tree, include_attributes=False).encode()).hexdigest()
 
 
@@ -103,15 +121,21 @@ def referenced(value):
     return []
 
 
-def code_fingerprint(entries):
+def stopped(key, stop):
+    """Whether a fingerprint key is one of `stop`'s names or a method of one of its classes."""
+    return any(key == name or key.startswith(name + ".") for name in stop)
+
+
+def code_fingerprint(entries, stop=()):
     """{"module.qualname": digest} of every function of ours reachable from `entries`, and {"module.NAME": repr} of
-    every module-level constant (or registry) they read."""
+    every module-level constant (or registry) they read. The functions named in `stop` (and the methods of the
+    classes named there) are neither recorded nor followed: what cannot change a result (a benchmark's list)."""
     fingerprint, stack = {}, list(entries)
     while stack:
         function = stack.pop()
         key = f"{module_name(function.__module__)}.{function.__qualname__}"
         generated = not function.__code__.co_filename.startswith(REPO)  # a dataclass's __init__, a NamedTuple's
-        if key in fingerprint or not ours(function.__module__) or generated:
+        if key in fingerprint or not ours(function.__module__) or generated or stopped(key, stop):
             continue
         fingerprint[key] = function_digest(function)
         names = code_names(function.__code__)
@@ -124,7 +148,8 @@ def code_fingerprint(entries):
                 continue
             found = referenced(value)
             stack += found
-            if not (isinstance(value, (types.FunctionType, type)) or found and callable(value)):
+            function_like = isinstance(value, (types.FunctionType, type)) or found and callable(value)
+            if not (function_like or stopped(name, stop)):
                 fingerprint[name] = stable_repr(value)  # a constant or a registry: its value
     return dict(sorted(fingerprint.items()))
 

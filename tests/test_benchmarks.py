@@ -284,18 +284,22 @@ def test_a_stored_result_is_stale_when_its_config_data_or_code_changed(tmp_path)
         "no provenance recorded"
 
 
-def test_the_resume_only_functions_stale_no_result(tmp_path):
-    """Random-state saving for --resume is left out of staleness: it is in run_job's fingerprint, and a benchmark
-    run never resumes; any other function's change still stales."""
+def test_what_cannot_change_a_result_stales_none_and_the_training_step_does(tmp_path):
+    """learning.NO_EFFECT (the ETA, progress bar, plots, --resume's random states) is left out of run_job's
+    fingerprint, and a stored fingerprint that differs only there is current; a change to the step still stales."""
     job = ("g", "g", 0, str(tmp_path), {})
     assert not learning.job_config(job).resume
-    assert set(learning.RESUME_ONLY) <= set(provenance.code_fingerprint([learning.run_job]))
-    code = {"train.train": "1", **{name: "1" for name in learning.RESUME_ONLY}}
+    fingerprint = provenance.code_fingerprint([learning.run_job], stop=learning.NO_EFFECT)
+    assert not [key for key in fingerprint if provenance.stopped(key, learning.NO_EFFECT)]
+    assert {"train.train_batch", "train.run_epoch", "losses.ssim"} <= set(fingerprint)
+    assert {"train.format_eta", "train.ProgressBar.update"} <= set(provenance.code_fingerprint([learning.run_job]))
+    code = {"train.train": "1", "losses.ssim": "1", "train.format_eta": "1", "train.ProgressBar.update": "1"}
     now = dict(commit="x", dirty=False, code=code, data="d0")
     train.write_json(str(tmp_path / "g.json"), stored("g", 0, 0.18, job, now))
     result = train.read_json(str(tmp_path / "g.json"))
-    assert learning.staleness(result, job, dict(now, code={**code, **{n: "2" for n in learning.RESUME_ONLY}})) == ""
-    assert learning.staleness(result, job, dict(now, code={**code, "train.train": "2"})) == "code (1: train.train)"
+    assert learning.staleness(result, job, dict(now, code={"train.train": "1", "losses.ssim": "1"})) == ""
+    assert learning.staleness(result, job, dict(now, code={**code, "train.format_eta": "2"})) == ""
+    assert learning.staleness(result, job, dict(now, code={**code, "losses.ssim": "2"})) == "code (1: losses.ssim)"
 
 
 def test_every_job_trains_at_the_pinned_precision_on_any_cpu(monkeypatch):
@@ -322,3 +326,44 @@ def test_a_reason_shared_by_every_stale_seed_of_a_row_is_said_once():
     found = [(job("b", 0), {}, "data"), (job("b", 1), {}, "data"), (job("g", 0), {}, "data"),
              (job("g", 1), {}, "code (1: train.train)"), (job("e", 0), {}, ""), (job("f", 0), None, "missing")]
     assert learning.row_status(found) == {"b": "stale: data", "g": "stale: seed 0: data; seed 1: code (1: train.train)"}
+
+
+def test_the_benchmark_rooms_are_the_renders_beside_the_committed_coarse_poses(tiny_root, tmp_path, monkeypatch):
+    """learning.benchmark_data renders the main job's rooms and copies the committed COLMAP poses in, so that every
+    CPU trains on the same bytes; a folder whose poses differ is an error that says what to do."""
+    monkeypatch.setattr(train, "SYNTHETIC_RENDER", dict(scenes=3, frames=6, height=SIZE, width=SIZE, seed=0,
+                                                        test_scenes=1, val_scenes=1))
+    committed = os.path.join(tiny_root, poses.COLMAP_DIR)
+    path = learning.benchmark_data(str(tmp_path / "bench"), committed)
+    assert provenance.data_fingerprint(path) == provenance.data_fingerprint(tiny_root)  # renders and poses alike
+    assert learning.benchmark_data(path, committed) == path  # present: reused
+    with open(os.path.join(path, poses.COLMAP_DIR, "scene_000", poses.POSES_NAME), "a") as f:
+        f.write("# another CPU's COLMAP\n")
+    with pytest.raises(SystemExit, match="other coarse poses than the committed .* delete"):
+        learning.benchmark_data(path, committed)
+
+
+def test_the_committed_coarse_poses_cover_every_training_room_unchanged():
+    """benchmarks/benchmark_poses holds COLMAP's poses of every training room of the main job as registered on an AMD
+    EPYC (AVX2), unchanged (its fingerprint, recorded in learning.COARSE_POSES_FINGERPRINT)."""
+    assert provenance.data_fingerprint(learning.COARSE_POSES) == learning.COARSE_POSES_FINGERPRINT
+    assert len(os.listdir(learning.COARSE_POSES)) == train.SYNTHETIC_RENDER["scenes"] - \
+        train.SYNTHETIC_RENDER["test_scenes"] - train.SYNTHETIC_RENDER["val_scenes"]  # every training room
+
+
+def test_a_rate_search_candidate_sets_each_networks_group(monkeypatch):
+    """benchmarks/lr_search's candidates reach train.optimizer_groups: the depth encoder, the depth decoder and the
+    pose networks (PoseNet, AlignNet, the residual PoseNet) each at their own rate."""
+    from benchmarks import lr_search
+    jobs = {job[0]: job for job, _, candidate in lr_search.jobs_of("final", ["1e-3/3e-4/1e-4"], [0])}
+    assert set(jobs) == set(lr_search.ROWS)
+    cfg = learning.job_config(jobs["o"])
+    assert (cfg.depth_encoder_lr, cfg.learning_rate, cfg.pose_learning_rate, cfg.align_learning_rate) == \
+        (1e-3, 3e-4, 1e-4, 1e-4)
+    nets = train.build_nets(cfg, train.PRESETS["o"])
+    rate_of = {id(p): group["lr"] for group in train.optimizer_groups(nets, cfg) for p in group["params"]}
+    assert {rate_of[id(p)] for p in nets["depth"].encoder.parameters()} == {1e-3}
+    assert {rate_of[id(p)] for p in nets["depth"].decoder.parameters()} == {3e-4}
+    assert {rate_of[id(p)] for name in ("pose", "align") for p in nets[name].parameters()} == {1e-4}
+    screen = learning.job_config(lr_search.jobs_of("screen", ["1e-3/3e-4/1e-4"], [0])[0][0])
+    assert screen.num_epochs == 1 and cfg.num_epochs == train.CPU_SETTING["num_epochs"]

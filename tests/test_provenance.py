@@ -2,6 +2,7 @@
 modules' attributes, a registry, a class's methods) and changes with their code and constants but not with
 docstrings or comments; the data fingerprint changes with a file's bytes but not with COLMAP's run summary."""
 import importlib
+import os
 import sys
 import textwrap
 import types
@@ -130,3 +131,87 @@ def test_machine_names_the_cpu_and_its_widest_vector_unit(tmp_path):
         path.write_text(f"processor\t: 0\nmodel name\t: Some CPU\nflags\t\t: {flags}\n\nprocessor\t: 1\n")
         assert provenance.machine(str(path)) == f"Some CPU, {unit}"
     assert provenance.machine(str(tmp_path / "absent")) == "unknown"
+
+
+def test_renamed_locals_keep_the_fingerprint_and_a_changed_operation_does_not(modules):
+    base = modules()
+    renamed = modules(job_mod=JOB.replace("def job(x):", "def job(value):").replace("forward(x)", "forward(value)")
+                      .replace("double(x)", "double(value)"))
+    assert renamed == base
+    operation = modules(job_mod=JOB.replace(") + helper_mod", ") - helper_mod"))
+    assert provenance.differences(base, operation) == ["job_mod.job"]
+    other_global = modules(job_mod=JOB.replace("helper_mod.double(x)", "helper_mod.Net().forward(x)"))
+    assert "job_mod.job" in provenance.differences(base, other_global)
+
+
+def test_what_a_benchmark_stops_at_is_neither_recorded_nor_followed(modules):
+    base = modules()
+    stopped = provenance.code_fingerprint([sys.modules["job_mod"].job], stop=("helper_mod.Net",))
+    assert "helper_mod.Net.forward" not in stopped and "job_mod.job" in stopped
+    assert "helper_mod.double" in stopped  # still reached from job itself
+    only_double = provenance.code_fingerprint([sys.modules["job_mod"].job], stop=("helper_mod.double",))
+    assert "helper_mod.double" not in only_double and "helper_mod.SCALE" not in only_double  # read by double only
+    assert set(only_double) < set(base)
+
+
+class StubBar:
+    """train.ProgressBar stubbed out: shows nothing."""
+    later_s = None
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def update(self, *args):
+        pass
+
+    def close(self):
+        pass
+
+
+def nothing(*args, **kwargs):
+    return None
+
+
+# learning.NO_EFFECT, each replaced by a stub of its return type that computes nothing
+STUBS = {"train.first_estimate": nothing, "train.seconds_after_epoch": nothing,
+         "train.time_left": lambda *a, **k: ("", {"seconds": 0.0}), "train.epoch_line": lambda *a, **k: "",
+         "train.format_eta": lambda *a, **k: "", "train.format_duration": lambda *a, **k: "",
+         "train.planned_batches": lambda *a, **k: 0, "train.ProgressBar": StubBar, "train.plot_losses": nothing,
+         "train.plot_depths": nothing, "train.save_figure": nothing, "train.metrics_table": lambda *a, **k: "",
+         "train.precision_line": lambda *a, **k: "", "poses.format_report": lambda *a, **k: "",
+         "poses.progress_bar": lambda *a, **k: "", "train.rng_state": lambda: {}, "train.set_rng_state": nothing}
+
+
+def test_a_job_with_everything_that_cannot_change_a_result_stubbed_out_trains_the_same_weights(
+        tmp_path, monkeypatch, one_thread):
+    """The check of learning.NO_EFFECT: a short run (MPViT, ISD's two iterations, 2 epochs) trains bit-identical
+    weights and metrics with every listed function replaced by a stub that computes nothing; stubbing a function of
+    the training step (the learning-rate schedule) changes them."""
+    import torch
+
+    import data
+    import train
+    assert set(STUBS) == set(learning.NO_EFFECT)
+    root = tmp_path / "rooms"
+    data.write_synthetic_dataset(str(root), scenes=2, frames=7, height=64, width=64, seed=0)
+
+    def run(name):
+        cfg = train.make_config(dict(data_path=str(root), preset="m", mpvit="mpvit_tiny", height=64, width=64,
+                                     batch_size=2, num_epochs=2, max_steps=4, isd_start_epoch=0, num_workers=0,
+                                     log_dir=str(tmp_path / "runs"), model_name=name, quiet=True, precision="fp32"))
+        metrics = train.train(cfg)
+        folder = train.last_checkpoint(str(tmp_path / "runs" / name / "models"))
+        weights = torch.load(os.path.join(folder, "depth.pth"), weights_only=True)
+        return metrics, weights
+
+    metrics, weights = run("plain")
+    for name, stub in STUBS.items():
+        module, attribute = name.split(".")
+        monkeypatch.setattr(sys.modules[module], attribute, stub)
+    stub_metrics, stub_weights = run("stubbed")
+    assert stub_metrics == metrics
+    assert weights.keys() == stub_weights.keys()
+    assert all(torch.equal(weights[k], stub_weights[k]) for k in weights if isinstance(weights[k], torch.Tensor))
+    monkeypatch.setattr(train, "set_learning_rates", nothing)  # the control: a stub on the training path shows
+    control = run("control")[1]
+    assert not all(torch.equal(weights[k], control[k]) for k in weights if isinstance(weights[k], torch.Tensor))

@@ -1,0 +1,201 @@
+"""The learning rate of each network group at the CPU setting (train.CPU_SETTING), searched so that every row of
+Table 1 (Zhao et al., "GasMono", ICCV 2023) can learn, not only the full method (preset o) it was chosen on.
+
+The groups keep the authors' optimiser structure (their trainer.py splits the depth encoder from everything else):
+the depth encoder (`--depth_encoder_lr`), the depth decoder (`--learning_rate`), and the pose networks, PoseNet,
+AlignNet and the residual PoseNet (`--pose_learning_rate`, `--align_learning_rate`). Each candidate is trained on
+rows a (PoseNet poses), b (raw coarse poses) and o (the full method) together by the learning benchmark's own job
+(`learning.run_job`: train.train, one torch thread) on the main job's rooms; the supervised yardsticks get their
+rate apart (`YARDSTICK_CANDIDATES`).
+
+Chosen on validation rooms only, and on more of them than the main job's 8 (whose order of two final candidates
+did not predict their test order): `VAL_RENDER`, 40 further rooms rendered from another seed, never trained on and
+never the test rooms. A candidate's score is the mean over rows a, b, o of (validation AbsRel / the constant depth
+map's), and a row "learns" when it ends below the constant on those rooms. The held-out test rooms give the final
+numbers only.
+
+Two stages: `screen` (one epoch, seed 0: cosine over that epoch) and `final` (the CPU setting's full 3 epochs,
+seeds 0 and 1). Each finished run is kept as benchmarks/lr_search_runs/<stage>/<candidate>/<row>_seed<k>.json and
+reused by the next invocation, so that an interrupted search resumes.
+
+Usage, from the repository root:
+    python -m benchmarks.lr_search --stage screen
+    python -m benchmarks.lr_search --stage final --candidates NAME NAME --seeds 0 1
+    python -m benchmarks.lr_search --cached_only      # the tables from the stored runs, training nothing
+"""
+import argparse
+import dataclasses
+import multiprocessing
+import os
+import sys
+
+import numpy as np
+import torch
+
+try:
+    import data
+    import train
+    from benchmarks import learning, provenance
+except ModuleNotFoundError as error:  # `python benchmarks/lr_search.py` puts benchmarks/, not the repo, on the path
+    raise SystemExit(f"benchmarks/lr_search.py: cannot import the modules ({error}); run it from the repository "
+                     f"root as `python -m benchmarks.lr_search`") from error
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+STORE = os.path.join(REPO, "benchmarks", "lr_search_runs")
+RESULTS_FILE = os.path.join(REPO, "benchmarks", "lr_search_results.md")
+LOG_DIR = os.path.join("runs", "lr_search")
+# ours: the validation rooms a candidate is chosen on: 40 rooms of the main job's renderer and size from seed 1 (the
+# main job's rooms are seed 0), written as one training room and 40 "test" rooms so that train.eval_samples reads them
+VAL_RENDER = dict(train.SYNTHETIC_RENDER, scenes=41, seed=1, test_scenes=40, val_scenes=0)
+VAL_PATH = os.path.join(REPO, "data", "lr_search_val")
+ROWS = ("a", "b", "o")  # chosen on together: PoseNet poses, raw coarse poses, the full method
+STAGES = {"screen": dict(num_epochs=1, isd_start_epoch=1), "final": {}}  # screen: one epoch, no ISD 2nd iteration
+
+
+def rates(encoder, decoder, pose):
+    """Config fields of one candidate: the depth encoder, the depth decoder, and every pose network."""
+    return dict(depth_encoder_lr=encoder, learning_rate=decoder, pose_learning_rate=pose, align_learning_rate=pose)
+
+
+CANDIDATES = {  # name: (encoder, decoder, pose networks) AdamW rates
+    "1e-3/1e-3/1e-3": rates(1e-3, 1e-3, 1e-3),  # today's CPU setting
+    "3e-4/3e-4/3e-4": rates(3e-4, 3e-4, 3e-4),
+    "1e-4/1e-4/1e-4": rates(1e-4, 1e-4, 1e-4),  # the authors' rate of every network but the encoder
+    "1e-3/3e-4/3e-4": rates(1e-3, 3e-4, 3e-4),  # the decoder's sigmoid disparity saturated at 1e-3 (yardsticks)
+    "1e-3/3e-4/1e-4": rates(1e-3, 3e-4, 1e-4),
+    "3e-4/3e-4/1e-4": rates(3e-4, 3e-4, 1e-4),
+}
+YARDSTICK_CANDIDATES = {f"sup {lr:g}": dict(learning_rate=lr) for lr in (1e-4, 3e-4)}
+YARDSTICK_ROWS = tuple(learning.SUPERVISED)
+
+
+def val_config(cfg):
+    """The run's config reading VAL_PATH's rooms (its "test" split)."""
+    return dataclasses.replace(cfg, data_path=VAL_PATH)
+
+
+def ensure_val_rooms():
+    """Render VAL_RENDER into VAL_PATH when it is not there (a temporary folder renamed when complete)."""
+    if os.path.isfile(os.path.join(VAL_PATH, "test_files.txt")):
+        return
+    tmp = f"{VAL_PATH}.tmp_{os.getpid()}"
+    data.write_synthetic_dataset(tmp, **VAL_RENDER)
+    os.rename(tmp, VAL_PATH)
+
+
+def search_job(job):
+    """Worker: learning.run_job, then the last checkpoint's depth net and the constant depth map scored on the
+    validation rooms (VAL_RENDER) -> result dict with "val40" and "val40_constant" (metrics)."""
+    result = learning.run_job(job)
+    cfg = learning.job_config(job)
+    device = torch.device("cpu")
+    folder = train.last_checkpoint(os.path.join(cfg.log_dir, cfg.model_name, "models"))
+    net = train.load_depth_net(dataclasses.replace(cfg, load_weights_folder=folder), device)
+    samples = train.eval_samples(val_config(cfg), "test", required=True)
+    result["val40"] = train.evaluate(net, samples, val_config(cfg), device)[0]
+    constant = train.ConstantDisparity()
+    result["val40_constant"] = train.evaluate(constant, train.eval_samples(val_config(cfg), "test", required=True),
+                                              val_config(cfg), device)[0]
+    return result
+
+
+def result_path(stage, candidate, row, seed):
+    return os.path.join(STORE, stage, candidate.replace("/", "_").replace(" ", "_"), f"{row}_seed{seed}.json")
+
+
+def jobs_of(stage, candidates, seeds):
+    """(job, stored path, candidate) for each (candidate, row, seed): the learning benchmark's job tuples, every run
+    at fp32 (learning.PINNED) in a log folder of its own."""
+    out = []
+    for candidate in candidates:
+        yard = candidate in YARDSTICK_CANDIDATES
+        fields = (YARDSTICK_CANDIDATES if yard else CANDIDATES)[candidate]
+        for seed in seeds:
+            for row in YARDSTICK_ROWS if yard else ROWS:
+                preset, row_fields = learning.ROWS[row][:2]
+                log_dir = os.path.join(LOG_DIR, stage, candidate.replace("/", "_").replace(" ", "_"))
+                job = (row, preset, seed, log_dir, {**learning.PINNED, **row_fields, **STAGES[stage], **fields})
+                out.append((job, result_path(stage, candidate, row, seed), candidate))
+    return out
+
+
+def train_missing(jobs, workers, now):
+    """Train the jobs whose result is not stored, `workers` at a time, each saved as soon as it is done."""
+    todo = [(job, path, candidate) for job, path, candidate in jobs if not os.path.isfile(path)]
+    by_job = {id_of(job): (path, candidate) for job, path, candidate in todo}
+    todo.sort(key=lambda item: train.PRESETS[item[0][1]].mpvit)  # the ResNet-18 rows first
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        for result in pool.imap_unordered(search_job, [job for job, _, _ in todo]):
+            path, candidate = by_job[(result["preset"], result["seed"], result["config"]["log_dir"])]
+            result["candidate"] = candidate
+            result["provenance"] = dict(now, config=result.pop("config"))
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            train.write_json(path, result)
+            print(f"{candidate} {result['preset']} seed {result['seed']}: val40 "
+                  f"{ratio(result):.3f}x the constant, test {result['metrics']['abs_rel']:.4f} "
+                  f"in {result['seconds']:.0f} s", flush=True)
+
+
+def id_of(job):
+    return job[0], job[2], job[3]
+
+
+def ratio(result):
+    """Validation AbsRel over the constant depth map's, on VAL_RENDER's rooms."""
+    return result["val40"]["abs_rel"] / result["val40_constant"]["abs_rel"]
+
+
+def test_ratio(result):
+    return result["metrics"]["abs_rel"] / result["metrics"]["baselines"]["constant"]["abs_rel"]
+
+
+def table(stage, jobs):
+    """Markdown: one line per candidate, per row the validation ratio over seeds (and the test ratio)."""
+    stored = {}
+    for job, path, candidate in jobs:
+        if os.path.isfile(path):
+            stored.setdefault(candidate, {}).setdefault(job[0], []).append(train.read_json(path))
+    rows = sorted({job[0] for job, _, _ in jobs}, key=lambda r: (r.startswith("sup"), r))
+    lines = [f"### {stage}", "", "| candidate (enc/dec/pose) | " + " | ".join(
+        f"{r} val40 | {r} test" for r in rows) + " | score (mean val40) | every row learns |",
+        "|---|" + "---|" * (2 * len(rows) + 2)]
+    for candidate, by_row in stored.items():
+        cells, vals = [], []
+        for r in rows:
+            runs = by_row.get(r, [])
+            vals += [np.mean([ratio(x) for x in runs])] if runs else []
+            cells += [" / ".join(f"{ratio(x):.3f}" for x in runs) or "-",
+                      " / ".join(f"{test_ratio(x):.3f}" for x in runs) or "-"]
+        learns = all(ratio(x) < 1 and test_ratio(x) < 1 for runs in by_row.values() for x in runs)
+        complete = len(vals) == len(rows)
+        lines.append(f"| {candidate} | " + " | ".join(cells) +
+                     f" | {np.mean(vals):.3f}{'' if complete else ' (partial)'} | {'yes' if learns else 'no'} |")
+    return "\n".join(lines)
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--stage", choices=tuple(STAGES), default="screen")
+    parser.add_argument("--candidates", nargs="+", default=None,
+                        choices=tuple(CANDIDATES) + tuple(YARDSTICK_CANDIDATES))
+    parser.add_argument("--seeds", nargs="+", type=int, default=None)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--cached_only", action="store_true")
+    return parser.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    candidates = args.candidates or tuple(CANDIDATES) + tuple(YARDSTICK_CANDIDATES)
+    seeds = args.seeds or ((0,) if args.stage == "screen" else (0, 1))
+    data_path = learning.benchmark_data()
+    ensure_val_rooms()
+    jobs = jobs_of(args.stage, candidates, seeds)
+    if not args.cached_only:
+        train_missing(jobs, args.workers, learning.current_provenance(data_path) | dict(
+            val_rooms=provenance.data_fingerprint(VAL_PATH)))
+    print(table(args.stage, jobs))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
