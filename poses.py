@@ -27,7 +27,6 @@ import argparse
 import contextlib
 import dataclasses
 import errno
-import fcntl
 import json
 import math
 import multiprocessing
@@ -399,6 +398,7 @@ def lock_folder(folder, wait=False, elsewhere="write elsewhere (another --model_
     """Take the exclusive lock of `folder` (created when missing) -> the open lock file: the lock lasts until it
     is closed or the process ends. Held by another process: FolderInUse naming the folder, the holder and the
     fix `elsewhere`, or with `wait`, a line saying so and a wait for it."""
+    import fcntl  # POSIX only, imported here: the geometry and the pose files copy out to any platform
     os.makedirs(folder, exist_ok=True)
     lock_file = open(os.path.join(folder, LOCK_NAME), "a+")
     HELD_LOCKS.add(lock_file)

@@ -65,7 +65,7 @@ RESULTS_FILE = os.path.join(REPO, "benchmarks", "learning_results.md")
 # The rooms every job trains on, the same bytes on every CPU kind: the main job's renders (train.SYNTHETIC_RENDER;
 # measured byte-identical on an AVX2 EPYC and an AMX Xeon) beside COLMAP's poses of its training rooms as registered
 # once on an AMD EPYC (AVX2) and committed (COARSE_POSES): COLMAP's own output differs between CPU kinds (measured).
-BENCH_DATA = os.path.join(REPO, "data", "benchmark")
+BENCH_DATA = os.path.join("data", "benchmark")  # from the repository root, where `python -m benchmarks...` runs
 COARSE_POSES = os.path.join(REPO, "benchmarks", "benchmark_poses")
 COARSE_POSES_FINGERPRINT = "48413193d87c3fe00c53bd96199b79226b5d39c23e60e1ee9a0565fe5903af82"  # provenance.data_fingerprint of COARSE_POSES
 STORE = os.path.join(REPO, "benchmarks", "learning_runs")  # one committed JSON per finished (row, seed)
@@ -378,13 +378,18 @@ def row_line(name, row, runs, constant, gap, status, paper=None):
              f"{row['a1']:.3f}", f"{row['scale_std']:.3f}", f"{row['abs_rel'] / constant:.3f}",
              fmt(gap) + ("*" if gap is not None and gap > 1 else ""),
              fmt(float(np.mean(vals)) if vals else None, ".4f"), corr, fmt(rot["coarse"]), fmt(rot["refined"]),
-             f"{row['seconds']:.0f}"] + ([fmt(paper)] if paper is not False else []) + [status]
+             f"{row['seconds']:.0f}", machines(runs)] + ([fmt(paper)] if paper is not False else []) + [status]
     return "| " + " | ".join(cells) + " |"
+
+
+def machines(runs):
+    """The CPUs a row's runs were trained on (provenance.machine), each once; "not recorded" before 2026-12-18."""
+    return "; ".join(dict.fromkeys(r.get("provenance", {}).get("machine") or "not recorded" for r in runs))
 
 
 HEADER = ("row | meaning | seeds | AbsRel (mean) | seed spread | a1 | scale_std | / constant | gap closed | "
           "final val AbsRel | corr log s, log 1/r (per seed) | rot. err. coarse (deg) | after Optim_R | "
-          "seconds per run")
+          "seconds per run | CPU")
 
 
 def table(names, rows, results, constant, gaps, status, with_paper):
