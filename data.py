@@ -661,10 +661,30 @@ def read_image(path):
     with decoder_messages() as messages:
         bgr = None if truncated else cv2.imdecode(raw, cv2.IMREAD_COLOR)
     if bgr is None or messages:
-        why = f" (decoder: {messages[0]})" if messages else ""
-        raise poses.InputError(f"image {path} is corrupt or truncated{why}; replace it from its source, or remove "
-                               f"the split-file lines that use it")
+        raise corrupt_image(path, f" (decoder: {messages[0]})" if messages else "")
     return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def corrupt_image(path, why=""):
+    """The one-line error of a corrupt frame: the file, why, and the fix."""
+    return poses.InputError(f"image {path} is corrupt or truncated{why}; replace it from its source, or remove the "
+                            f"split-file lines that use it")
+
+
+JPEG_START, JPEG_END = b"\xff\xd8", b"\xff\xd9"  # JPEG's SOI and EOI markers (ITU-T T.81, B.2.1)
+
+
+def check_frames(root, lines, frame_ids):
+    """Every frame the split lines use (targets and their frame_ids neighbours, `image_name`'s JPEGs) starts and
+    ends with JPEG's markers, as read_image requires: 4 bytes read per file, so that an empty or cut-off frame stops
+    the run before its first step (a frame damaged inside still fails when read_image decodes it)."""
+    for path in sorted({Path(root) / scene / image_name(frame + i) for scene, frame, _ in lines for i in frame_ids}):
+        with open(path, "rb") as f:
+            start = f.read(len(JPEG_START))
+            f.seek(max(f.seek(0, os.SEEK_END) - len(JPEG_END), len(start)))
+            end = f.read(len(JPEG_END))
+        if start != JPEG_START or end != JPEG_END:
+            raise corrupt_image(path, " (an empty file)" if not start else " (no JPEG start or end marker)")
 
 
 @contextlib.contextmanager

@@ -13,7 +13,9 @@ Implements, from the paper (Zhao et al., "GasMono", ICCV 2023):
     accuracy of coarse poses against ground truth (`evaluate_poses`);
   * for every writer of the project: atomic writes (`atomic_write`), a full disk as one error naming the file and
     the bytes it needed (`no_space_is_an_error`, `NoSpace`), and one process per folder (`lock_folder`: a run
-    folder, a COLMAP sequence of the cache).
+    folder, a COLMAP sequence of the cache; a folder that cannot be written is one error, `NotWritable`);
+  * for the command lines: warnings as one line each (`one_line_warnings`), COLMAP's own log lines in the
+    cache's colmap.log instead of the console (`colmap_log`).
 
 Command line (see `python poses.py --help`):
   python poses.py --data folder --data_path DIR --intrinsics FX FY CX CY --out OUT_DIR
@@ -24,6 +26,7 @@ x_cam = R x_world + t); intrinsics K, inv_K are (B,4,4) in pixels. All tensor
 functions are pure, batched and device-agnostic.
 """
 import argparse
+import collections
 import contextlib
 import dataclasses
 import errno
@@ -32,6 +35,7 @@ import json
 import math
 import multiprocessing
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -365,6 +369,25 @@ def torch_bytes(obj):
     return counter.count
 
 
+# --- the command lines' warnings ---
+
+def warning_line(message, category, filename, lineno, line=None):
+    """warnings.formatwarning of the command lines (train.py, poses.py): `warning: MESSAGE`, one line, without
+    Python's source path and code line (the notebooks replace formatwarning the same way)."""
+    return f"warning: {message}\n"
+
+
+@contextlib.contextmanager
+def one_line_warnings():
+    """Warnings printed as `warning_line` while the block runs; as a decorator, while the function runs (a
+    command's `main`)."""
+    saved, warnings.formatwarning = warnings.formatwarning, warning_line
+    try:
+        yield
+    finally:
+        warnings.formatwarning = saved
+
+
 # --- one process per folder: an OS lock on <folder>/.lock ---
 
 LOCK_NAME = ".lock"  # ours: <folder>/.lock, held with fcntl.flock (the OS drops it when its process dies, even
@@ -395,12 +418,28 @@ def lock_holder(lock_file):
     return f"process {pid}" if pid else "a process that has just started"
 
 
-def lock_folder(folder, wait=False, elsewhere="write elsewhere (another --model_name or --log_dir)"):
+UNWRITABLE = (errno.EROFS, errno.EACCES, errno.EPERM, errno.ENOTDIR)  # a read-only disk, no permission, a file
+# where a folder of the path should be: what os.makedirs and open raise for a folder nobody can write here
+
+
+class NotWritable(InputError):
+    """A folder that cannot be created or written (read-only disk, no permission)."""
+
+
+def lock_folder(folder, wait=False, elsewhere="write elsewhere (another --model_name or --log_dir)",
+                unwritable="pass a --log_dir on a writable disk"):
     """Take the exclusive lock of `folder` (created when missing) -> the open lock file: the lock lasts until it
     is closed or the process ends. Held by another process: FolderInUse naming the folder, the holder and the
-    fix `elsewhere`, or with `wait`, a line saying so and a wait for it."""
-    os.makedirs(folder, exist_ok=True)
-    lock_file = open(os.path.join(folder, LOCK_NAME), "a+")
+    fix `elsewhere`, or with `wait`, a line saying so and a wait for it. A folder that cannot be created or
+    written: NotWritable naming it, the reason and the fix `unwritable`."""
+    try:
+        os.makedirs(folder, exist_ok=True)
+        lock_file = open(os.path.join(folder, LOCK_NAME), "a+")
+    except OSError as error:
+        if error.errno not in UNWRITABLE:
+            raise
+        raise NotWritable(f"{folder} cannot be written ({os.strerror(error.errno).lower()}): {unwritable}") \
+            from None
     HELD_LOCKS.add(lock_file)
     try:
         fcntl.flock(lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -486,6 +525,8 @@ COLMAP_SEED = 0  # fixed seed of COLMAP's RANSAC and mappers (multi-threaded rer
 COLMAP_ATTEMPTS = 2  # ours: a failed sequence is retried once with the next seed (one scene failed 2 of 6 reruns)
 COLMAP_PIXEL_OFFSET = 0.5  # COLMAP puts the top-left pixel's centre at (0.5, 0.5); our K (pixel_grid) at (0, 0)
 GLOG_WARNING = 1  # glog minloglevel: 0 info, 1 warning, 2 error
+COLMAP_LOG_NAME = "colmap.log"  # ours: <root>/colmap/<scene>/colmap.log, COLMAP's own log lines of the sequence's
+# last computation, kept off the console (the summary's reason says the same in words)
 AUTHORS_FRAME_IDS = (-1, 1)  # authors' cpose/<scene>/<frame:04d>.npy holds E_{t->t-1}, E_{t->t+1}
 
 
@@ -510,6 +551,32 @@ class ColmapFailure(RuntimeError):
     def __init__(self, summary):
         super().__init__(f"{summary['image_dir']}: {summary['reason']}")
         self.summary = summary
+
+
+@contextlib.contextmanager
+def redirected_fd(fd, target):
+    """File descriptor `fd` pointed at the open file `target` while the block runs: what C++ code writes there
+    (glog, COLMAP's logger, writes to fd 2) bypasses sys.stderr, so only the descriptor can move it."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(fd)
+    os.dup2(target.fileno(), fd)
+    try:
+        yield
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved, fd)
+        os.close(saved)
+
+
+@contextlib.contextmanager
+def colmap_log(out_dir):
+    """COLMAP's log lines (and anything else written to stderr) into out_dir/colmap.log, not the console, while
+    the block runs -> the log's path."""
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, COLMAP_LOG_NAME)
+    with open(path, "w") as log, redirected_fd(2, log):
+        yield path
 
 
 def import_pycolmap():
@@ -800,10 +867,9 @@ def write_intrinsics_txt(path, intrinsics):
     atomic_write_text(path, " ".join(f"{v:.6f}" for v in intrinsics) + "\n")
 
 
-def folder_poses(image_dir, out_dir, intrinsics, options):
-    """`--data folder`: coarse poses of one folder of frames -> out_dir/intrinsics.txt, poses.txt and
-    summary.json (last) -> (poses, summary). intrinsics None: estimated (`estimate_focal`). Raises
-    ColmapFailure after saving the excluded-sequence summary."""
+def focal_record(image_dir, out_dir, intrinsics, options):
+    """folder_poses' intrinsics: given, or estimated (`estimate_focal`; its failure saved as the excluded-sequence
+    summary) -> (intrinsics, the summary's focal_estimate record)."""
     workdir = os.path.join(out_dir, WORKDIR_NAME)
     start = time.time()
     if intrinsics is None:
@@ -817,7 +883,16 @@ def folder_poses(image_dir, out_dir, intrinsics, options):
     else:
         record = {"source": "given", "focal": float(intrinsics[0])}
     record["seconds"] = time.time() - start
-    poses, summary = colmap_with_retry(image_dir, intrinsics, workdir, options)
+    return intrinsics, record
+
+
+def folder_poses(image_dir, out_dir, intrinsics, options):
+    """`--data folder`: coarse poses of one folder of frames -> out_dir/intrinsics.txt, poses.txt and
+    summary.json (last) -> (poses, summary). intrinsics None: estimated (`estimate_focal`). Raises
+    ColmapFailure after saving the excluded-sequence summary."""
+    with colmap_log(out_dir):
+        intrinsics, record = focal_record(image_dir, out_dir, intrinsics, options)
+        poses, summary = colmap_with_retry(image_dir, intrinsics, os.path.join(out_dir, WORKDIR_NAME), options)
     summary["focal_estimate"] = record
     if not summary["registered"]:
         save_sequence(out_dir, {}, summary)
@@ -963,7 +1038,8 @@ def process_scene(job):
     cached = None if overwrite else read_summary(out_dir)
     if cached is not None:  # no lock needed to read a finished cache (which may lie on a read-only disk)
         return {**cached, "cached": True}
-    with contextlib.closing(lock_folder(out_dir, wait=True)):  # one process per sequence
+    cache_fix = "the COLMAP cache is written into the dataset: copy it to a writable disk and pass that --data_path"
+    with contextlib.closing(lock_folder(out_dir, wait=True, unwritable=cache_fix)):  # one process per sequence
         cached = None if overwrite else read_summary(out_dir)  # maybe written by the process we waited for
         if cached is not None:
             return {**cached, "cached": True}
@@ -976,7 +1052,8 @@ def compute_scene(data, root, scene, options, out_dir):
     scene_dir = os.path.join(root, scene)
     try:
         intrinsics = scene_intrinsics(data, scene_dir, list_frames(scene_dir))
-        poses, summary = colmap_with_retry(scene_dir, intrinsics, os.path.join(out_dir, WORKDIR_NAME), options)
+        with colmap_log(out_dir):
+            poses, summary = colmap_with_retry(scene_dir, intrinsics, os.path.join(out_dir, WORKDIR_NAME), options)
     except Exception as error:  # reported in the final report, never cached
         return {"scene": scene, "registered": False, "error": True, "reason": f"{type(error).__name__}: {error}",
                 "frames": 0, "frames_registered": 0, "seconds": 0.0}
@@ -1036,8 +1113,9 @@ def run_dataset(data, root, options=None, workers=1, overwrite=False):
     return sorted(summaries, key=lambda summary: summary["scene"])
 
 
-def format_report(summaries):
-    """Final report: sequences registered and failed (with reasons), frames registered, seconds per frame."""
+def format_report(summaries, excluded=None):
+    """Final report: sequences registered and failed (with reasons, one line each, or the lines `excluded`, such
+    as `excluded_summary`'s), frames registered, seconds per frame."""
     ok = [s for s in summaries if s["registered"]]
     failed = [s for s in summaries if not s["registered"]]
     frames = sum(s["frames"] for s in summaries)
@@ -1045,10 +1123,27 @@ def format_report(summaries):
     lines = [f"sequences registered: {len(ok)}/{len(summaries)} "
              f"({sum(bool(s.get('cached')) for s in summaries)} taken from the cache; --overwrite redoes them)",
              f"sequences failed (excluded from training): {len(failed)}"]
-    lines += [f"  {s['scene']}: {s['reason']}" for s in failed]
+    lines += [f"  {s['scene']}: {s['reason']}" for s in failed] if excluded is None else excluded
     lines += [f"frames registered in registered sequences: {sum(s['frames_registered'] for s in ok)}/{frames}",
               f"COLMAP time: {seconds / max(frames, 1):.3f} s per frame ({seconds:.1f} s in all)"]
     return "\n".join(lines)
+
+
+def reason_kind(reason):
+    """A failure reason without its counts, to group sequences by cause: `only 5/12 frames registered ... (42% <
+    70%; ...): too little texture?` -> `only k/n frames registered ...: too little texture?`."""
+    return re.sub(r"\d+/\d+", "k/n", re.sub(r" \([^()]*\)", "", reason))
+
+
+def excluded_summary(summaries, data, root):
+    """The failed sequences in two lines: the most common reason and where every reason is ([] when none)."""
+    kinds = collections.Counter(reason_kind(s["reason"]) for s in summaries if not s["registered"])
+    if not kinds:
+        return []
+    kind, count = kinds.most_common(1)[0]
+    return [f"  most often ({count} of {sum(kinds.values())}): {kind}",
+            f"  every reason: `python poses.py --data {data} --data_path {root}` (from the cache), or "
+            f"{os.path.join(root, COLMAP_DIR, '<scene>', SUMMARY_NAME)} and {COLMAP_LOG_NAME} beside it"]
 
 
 # --- accuracy against ground truth ---
@@ -1155,7 +1250,7 @@ def parse_args(argv=None):
 def main_folder(args, options):
     """`--data folder`: poses of one folder of frames -> OUT_DIR/poses.txt + summary.json; exit status."""
     try:
-        with contextlib.closing(lock_folder(args.out, wait=True)):  # one process per sequence
+        with contextlib.closing(lock_folder(args.out, wait=True, unwritable="pass an --out on a writable disk")):
             poses, summary = folder_poses(args.data_path, args.out, args.intrinsics, options)
     except ColmapFailure as failure:
         print(f"error: COLMAP could not register {failure}; no poses written", file=sys.stderr)
@@ -1169,6 +1264,7 @@ def main_folder(args, options):
     return 0
 
 
+@one_line_warnings()  # warnings print as one line each
 def main(argv=None):
     """Entry point of `python poses.py`; returns the exit status."""
     args = parse_args(argv)

@@ -893,20 +893,28 @@ def first_estimate(run, cfg, bar, done, epoch_start, first_done, start_step):
     max_batches = cfg.max_steps - start_step if cfg.max_steps else 0
     start = datetime.datetime.fromtimestamp(epoch_start)
     bar.close()  # ends the bar's line on a terminal; its next update starts a new one
-    print("training time: " + format_eta(cfg.num_epochs - run.epoch, bar.total, run.seconds_per_batch, start,
-                                         max_batches), flush=True)
+    epochs = cfg.num_epochs - run.epoch
+    iterations = planned_iterations(cfg, run.epoch, epochs, bar.total, max_batches)
+    print("training time: " + format_eta(epochs, bar.total, seconds_per_iteration(run, cfg), start, max_batches,
+                                         iterations), flush=True)
     bar.later_s = seconds_after_epoch(run, cfg, bar.total, start_step)
 
 
 def seconds_after_epoch(run, cfg, batches, start_step):
     """Seconds the epochs after run.epoch (begun at start_step, `batches` each) take at the last measured rate,
-    --max_steps included; None before the first estimate."""
+    each at its iterations per batch, --max_steps included; None before the first estimate."""
     if run.seconds_per_batch is None:
         return None
     max_batches = cfg.max_steps - start_step - batches if cfg.max_steps else 0
     if cfg.max_steps and max_batches <= 0:
         return 0.0
-    return planned_batches(cfg.num_epochs - run.epoch - 1, batches, max_batches) * run.seconds_per_batch
+    epochs = cfg.num_epochs - run.epoch - 1
+    return planned_iterations(cfg, run.epoch + 1, epochs, batches, max_batches) * seconds_per_iteration(run, cfg)
+
+
+def seconds_per_iteration(run, cfg):
+    """The last measured seconds per batch (in epoch run.epoch) per iteration of that epoch's batches."""
+    return run.seconds_per_batch / isd_schedule(cfg, PRESETS[cfg.preset], run.epoch)[0]
 
 
 def budget_spent(run, cfg):
@@ -940,9 +948,10 @@ def time_left(run, cfg, batches):
     now = datetime.datetime.now()
     epochs = 0 if budget_spent(run, cfg) else cfg.num_epochs - run.epoch - 1
     max_batches = cfg.max_steps - run.step if cfg.max_steps else 0
-    seconds = planned_batches(epochs, batches, max_batches) * run.seconds_per_batch
+    iterations = planned_iterations(cfg, run.epoch + 1, epochs, batches, max_batches)
+    seconds = iterations * seconds_per_iteration(run, cfg)
     finishes = (now + datetime.timedelta(seconds=seconds)).isoformat(timespec="seconds")
-    line = format_eta(epochs, batches, run.seconds_per_batch, now, max_batches)
+    line = format_eta(epochs, batches, seconds_per_iteration(run, cfg), now, max_batches, iterations)
     return line, {"seconds_per_batch": run.seconds_per_batch, "seconds": seconds, "finishes": finishes}
 
 
@@ -976,7 +985,8 @@ def lock_enclosing_run(path):
     folder = os.path.abspath(path)
     for _ in range(RUN_FOLDER_LEVELS + 1):
         if os.path.isfile(os.path.join(folder, poses.LOCK_NAME)):
-            return poses.lock_folder(folder, elsewhere="write elsewhere with --out")
+            return poses.lock_folder(folder, elsewhere="write elsewhere with --out",
+                                     unwritable="pass an --out on a writable disk")
         folder = os.path.dirname(folder)
     return None
 
@@ -1491,7 +1501,9 @@ def prepare_data(cfg, preset):
         options = poses.ColmapOptions(num_threads=max(1, (os.cpu_count() or 1) // cfg.colmap_workers))
         jobs = [(cfg.data, cfg.data_path, scene, options, False) for scene in missing]
         summaries = list(poses.map_jobs(jobs, cfg.colmap_workers))
-        print(poses.format_report(sorted(summaries, key=lambda summary: summary["scene"])), flush=True)
+        summaries = sorted(summaries, key=lambda summary: summary["scene"])
+        excluded = poses.excluded_summary(summaries, cfg.data, cfg.data_path)
+        print(poses.format_report(summaries, excluded), flush=True)
 
 
 def coarse_scales(cfg, scenes):
@@ -1599,12 +1611,15 @@ def training_set(cfg, preset):
     if preset.uses_coarse:
         kept = registered_lines(cfg, lines)
         if len(kept) < len(lines):
-            missing = sorted({scene for scene, _, _ in set(lines) - set(kept)})
+            missing = {scene for scene, _, _ in set(lines) - set(kept)}
+            whole = [s for s in missing if not os.path.isfile(os.path.join(coarse_pose_dir(cfg), s, poses.POSES_NAME))]
             print(f"train: {len(lines) - len(kept)} of {len(lines)} items lack coarse poses and are skipped (in "
-                  f"{len(missing)} scenes: {', '.join(missing)}; COLMAP's report says why)", flush=True)
+                  f"{len(missing)} scenes, {len(whole)} of them excluded whole; "
+                  f"{os.path.join(coarse_pose_dir(cfg), '<scene>', poses.SUMMARY_NAME)} says why)", flush=True)
         lines = kept
     if not lines:
         raise ConfigError(f"{path}: no usable items" + (" with coarse poses" if preset.uses_coarse else ""))
+    data.check_frames(cfg.data_path, lines, cfg.frame_ids)  # an empty or cut-off frame: an error before training
     dataset = data.MonoDataset(cfg.data_path, lines, cfg.height, cfg.width, frame_ids=cfg.frame_ids,
                                coarse_pose_dir=coarse_pose_dir(cfg) if preset.uses_coarse else None,
                                is_train=True, intrinsics_fn=DATASET_INTRINSICS[cfg.data], aug_hue=cfg.aug_hue,
@@ -2016,6 +2031,18 @@ def planned_batches(epochs, batches, max_batches=0):
     return min(epochs * batches, max_batches) if max_batches > 0 else epochs * batches
 
 
+def planned_iterations(cfg, first_epoch, epochs, batches, max_batches=0):
+    """The batch iterations of `epochs` epochs from first_epoch, `batches` each, capped by max_batches > 0
+    (--max_steps counts batches): each batch counts its epoch's iterations (isd_schedule: ISD's n from
+    --isd_start_epoch on, each costing about one batch)."""
+    left, iterations = planned_batches(epochs, batches, max_batches), 0
+    for epoch in range(first_epoch, first_epoch + epochs):
+        done = min(batches, left)
+        iterations += done * isd_schedule(cfg, PRESETS[cfg.preset], epoch)[0]
+        left -= done
+    return iterations
+
+
 def format_duration(seconds):
     """Seconds -> `40 s`, `12 min` or `2 h 44 min`."""
     if seconds < 60:
@@ -2024,17 +2051,22 @@ def format_duration(seconds):
     return f"{minutes} min" if minutes < 60 else f"{minutes // 60} h {minutes % 60} min"
 
 
-def format_eta(epochs, batches, seconds_per_batch, now, max_batches=0):
+def format_eta(epochs, batches, seconds_per_batch, now, max_batches=0, iterations=None):
     """The time of `epochs` x `batches` batches (capped by max_batches > 0, --max_steps) from `now`, a datetime
     -> `40 epochs x 6 batches at 41 s/batch: about 2 h 44 min (finishes ~17:40)`; the day is named when the
-    finish is not today."""
+    finish is not today. With `iterations` (planned_iterations: ISD's batches count n times) other than the
+    batches, the time is that many iterations at seconds_per_batch each: `... x 6 batches, 360 iterations with
+    ISD's, at 41 s/iteration: ...`."""
     count = planned_batches(epochs, batches, max_batches)
-    seconds = count * seconds_per_batch
+    iterations = count if iterations is None else iterations
+    seconds = iterations * seconds_per_batch
     finish = now + datetime.timedelta(seconds=seconds)
     when = f"{finish:%H:%M}" if finish.date() == now.date() else f"{finish:%a %d %b %H:%M}"
     rate = f"{seconds_per_batch:.0f}" if seconds_per_batch >= 10 else f"{seconds_per_batch:.2g}"
     capped = f" (--max_steps: {count})" if count < epochs * batches else ""
-    return (f"{epochs} epoch{'s' * (epochs != 1)} x {batches} batches{capped} at {rate} s/batch: about "
+    isd = f", {iterations} iterations with ISD's," if iterations != count else ""
+    unit = "iteration" if isd else "batch"
+    return (f"{epochs} epoch{'s' * (epochs != 1)} x {batches} batches{capped}{isd} at {rate} s/{unit}: about "
             f"{format_duration(seconds)} (finishes ~{when})")
 
 
@@ -2156,12 +2188,15 @@ def plot_depths(samples, out_path):
 # One command: your video -> frames -> COLMAP -> training -> depth video
 # ---------------------------------------------------------------------------
 
+VIDEO_UNWRITABLE = "pass a --data_path on a writable disk (it receives the video's frames and coarse poses)"
+
+
 def video_frames(cfg, root, stem):
     """Keyframes of --video into <root>/<stem>/, unless extracted there before -> the frame folder. Fewer
     frames than the run needs (frames_needed) is a one-line error with both counts."""
     frames_dir = os.path.join(root, stem)
     need, fix = frames_needed(cfg), more_frames_fix(cfg, root)
-    with contextlib.closing(poses.lock_folder(root, wait=True)):  # one extraction of a video at a time
+    with contextlib.closing(poses.lock_folder(root, wait=True, unwritable=VIDEO_UNWRITABLE)):  # one extraction
         extract_once(cfg, root, frames_dir, need, fix)
     return frames_dir
 
@@ -2199,7 +2234,7 @@ def video_poses(cfg, root, stem, frames_dir):
     """Coarse poses of the frame folder with the focal estimated (cached in <root>/colmap/<stem>/); a
     sequence COLMAP cannot register is an error naming the video."""
     out_dir = poses.scene_output_dir(root, stem)
-    with contextlib.closing(poses.lock_folder(out_dir, wait=True)):  # one COLMAP run per sequence (poses.py's lock)
+    with contextlib.closing(poses.lock_folder(out_dir, wait=True, unwritable=VIDEO_UNWRITABLE)):  # poses.py's lock
         summary = poses.read_summary(out_dir)
         if summary is None:
             options = poses.ColmapOptions(num_threads=os.cpu_count() or 1)
@@ -2241,6 +2276,7 @@ def run_video(cfg):
     return path
 
 
+@poses.one_line_warnings()  # warnings print as one line each
 def main(argv=None):
     """Command-line entry: train (default), --eval_only or --predict; one-line errors with the fix."""
     try:

@@ -1,6 +1,7 @@
 """Reliability: nothing a run wrote is lost, no input crashes the process, and every error is one line that
 names the file and the fix. One test (or more) per case of the reliability issue, each checking the exit code,
 the message and the files on disk; the killed-at-random-points check is benchmarks/fault_injection.py."""
+import datetime
 import errno
 import os
 import re
@@ -623,3 +624,182 @@ def test_15_a_full_disk_writing_the_colmap_cache_names_the_file(tmp_path, monkey
                                             f"needs 100 B"):  # the header and one pose line
         poses.save_sequence(str(out_dir), {"000000.jpg": np.eye(4)}, {"registered": True})
     assert os.listdir(out_dir) == []  # no summary: the sequence counts as not done, and is redone
+
+
+# Reliability, part 3 ----------------------------------------------------------------------------------------
+# 16. A --log_dir that cannot be written (a read-only disk: root ignores chmod, so the error is raised as the
+#     kernel raises it; a file where a folder should be is real)
+
+def read_only_below(monkeypatch, folder):
+    """os.makedirs and open of anything under `folder` fail as on a read-only file system."""
+    makedirs, real_open = os.makedirs, open
+
+    def check(path):
+        if os.path.abspath(path).startswith(str(folder)):
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(path))
+
+    def read_only_makedirs(path, *args, **kwargs):
+        check(path)
+        return makedirs(path, *args, **kwargs)
+
+    def read_only_open(path, mode="r", *args, **kwargs):
+        if set(mode) & set("wax+"):
+            check(path)
+        return real_open(path, mode, *args, **kwargs)
+    monkeypatch.setattr(os, "makedirs", read_only_makedirs)
+    monkeypatch.setattr(poses, "open", read_only_open, raising=False)
+
+
+@pytest.mark.parametrize("fault, reason", [("read-only", "read-only file system"), ("under a file", "not a directory")])
+def test_16_an_unwritable_log_dir_is_a_one_line_error_before_anything_runs(root, tmp_path, capsys, monkeypatch,
+                                                                           fault, reason):
+    if fault == "read-only":
+        log_dir = tmp_path / "ro"
+        read_only_below(monkeypatch, log_dir)
+    else:
+        (tmp_path / "file").write_text("")
+        log_dir = tmp_path / "file" / "runs"
+    monkeypatch.setattr(train, "prepare_data", lambda *args: pytest.fail("data prepared before the lock"))
+    code, errors, out = run_main(train_argv(root, log_dir, "--num_epochs", "1"), capsys)
+    assert code == 1 and errors == [f"train.py: error: {log_dir / 'r'} cannot be written ({reason}): pass a "
+                                    f"--log_dir on a writable disk"]
+    assert sorted(os.listdir(tmp_path)) == (["file"] if fault == "under a file" else [])
+
+
+def test_16_a_read_only_dataset_without_its_colmap_cache_names_the_fix(root, tmp_path, monkeypatch):
+    shutil.copytree(os.path.join(root, "scene_000"), tmp_path / "scene_000")  # frames, no COLMAP cache
+    read_only_below(monkeypatch, tmp_path)
+    monkeypatch.setattr(poses, "run_colmap", lambda *args: pytest.fail("COLMAP ran"))
+    out_dir = poses.scene_output_dir(str(tmp_path), "scene_000")
+    with pytest.raises(poses.NotWritable, match=f"^{out_dir} cannot be written \\(read-only file system\\): the "
+                                                f"COLMAP cache is written into the dataset: copy it"):
+        poses.process_scene(("synthetic", str(tmp_path), "scene_000", poses.ColmapOptions(), False))
+
+
+# 17. Warnings of the command lines: one line each, without Python's source path and code line
+
+def command(*args):
+    """A command line run as a user runs it -> (exit code, stdout, stderr)."""
+    result = subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=ROOT_DIR,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"))
+    return result.returncode, result.stdout, result.stderr
+
+
+def test_17_resume_past_a_truncated_checkpoint_warns_in_one_line(root, tmp_path, capsys):
+    assert run_main(train_argv(root, tmp_path, "--num_epochs", "2"), capsys)[0] == 0
+    depth = tmp_path / "r" / "models" / "weights_1" / "depth.pth"
+    depth.write_bytes(depth.read_bytes()[:len(depth.read_bytes()) // 2])  # the issue's fault: half its bytes
+    code, out, err = command("train.py", *train_argv(root, tmp_path, "--num_epochs", "2", "--resume"))
+    assert code == 0, err
+    warned = [line for line in err.splitlines() if "damaged checkpoint" in line]
+    assert len(warned) == 1 and warned[0].startswith(f"warning: --resume: skipping a damaged checkpoint: {depth}")
+    assert "warnings.warn" not in err and "UserWarning" not in err and not re.search(r"\.py:\d+: ", err)
+    assert f"resuming from {tmp_path / 'r' / 'models' / 'weights_0'} at epoch 1" in out
+
+
+def test_17_poses_py_warns_in_one_line(root):
+    code = (f"import sys, warnings, poses; poses.format_report = lambda *a: warnings.warn('a note') or 'report'; "
+            f"sys.exit(poses.main(['--data', 'synthetic', '--data_path', {root!r}]))")  # every scene cached
+    exit_code, out, err = command("-c", code)
+    assert exit_code == 0 and out == "report\n" and err.splitlines()[-1] == "warning: a note", err
+
+
+# 18. An empty or cut-off frame stops the run before its first step
+
+@pytest.mark.parametrize("cut, why", [(0, "an empty file"), (0.5, "no JPEG start or end marker")])
+def test_18_an_empty_or_cut_frame_is_an_error_before_the_first_step(own_root, tmp_path, capsys, monkeypatch, cut,
+                                                                    why):
+    path = os.path.join(own_root, "scene_000", "000002.jpg")  # a training frame, in no other split
+    raw = open(path, "rb").read()
+    open(path, "wb").write(raw[:int(cut * len(raw))])
+    monkeypatch.setattr(train, "train_batch", lambda *args, **kwargs: pytest.fail("a training step ran"))
+    code, errors, _ = run_main(train_argv(own_root, tmp_path, "--num_epochs", "1"), capsys)
+    assert code == 1 and errors == [f"train.py: error: image {path} is corrupt or truncated ({why}); replace it "
+                                    f"from its source, or remove the split-file lines that use it"]
+
+
+def test_18_the_frame_check_reads_every_listed_frame_and_only_those(own_root, monkeypatch):
+    opened, real_open = [], open
+    monkeypatch.setattr(data, "open", lambda path, *args: opened.append(path) or real_open(path, *args),
+                        raising=False)
+    lines = [("scene_000", 1, "l"), ("scene_000", 2, "l"), ("scene_001", 4, "l")]
+    data.check_frames(own_root, lines, (0, -1, 1))  # intact frames: no error
+    expected = [("scene_000", f) for f in (0, 1, 2, 3)] + [("scene_001", f) for f in (3, 4, 5)]
+    assert opened == [data.Path(own_root) / scene / data.image_name(f) for scene, f in expected]
+
+
+# 19 and 20. COLMAP's own log lines stay off the console; the excluded rooms in at most 3 lines
+
+def blank_frames(scene_dir):
+    """Every frame of a scene a uniform grey: SIFT finds nothing, COLMAP builds no model and logs why."""
+    for name in poses.list_frames(scene_dir):
+        path = os.path.join(scene_dir, name)
+        cv2.imwrite(path, np.full_like(cv2.imread(path), 128))
+
+
+def test_19_colmap_log_lines_go_to_its_log_file_and_the_run_says_why_in_few_lines(tmp_path, capfd):
+    root = tmp_path / "data"
+    data.write_synthetic_dataset(str(root), scenes=3, frames=7, height=SIZE, width=SIZE, seed=0)  # 2 train rooms
+    write_fake_colmap(root, "scene_000", 1.0)
+    blank_frames(str(root / "scene_001"))  # COLMAP runs on this training room only, and fails
+    code = train.main(train_argv(str(root), tmp_path / "runs", "--num_epochs", "1", "--max_steps", "1",
+                                 "--colmap_workers", "1"))
+    out, err = capfd.readouterr()  # file descriptors 1 and 2: what C++ writes there too
+    assert code == 0, err
+    assert not re.search(r"^[IWEF]\d{8} ", out + err, re.MULTILINE), err  # glog's line prefix
+    log = (root / poses.COLMAP_DIR / "scene_001" / poses.COLMAP_LOG_NAME).read_text()
+    assert "Failed to create sparse model" in log  # COLMAP's own line, kept
+    reason = poses.read_summary(str(root / poses.COLMAP_DIR / "scene_001"))["reason"]
+    assert reason.startswith("COLMAP built no model (0/7 frames have SIFT features")  # the room's reason, kept
+    lines = out.splitlines()
+    start = lines.index("sequences failed (excluded from training): 1")
+    assert lines[start + 1:start + 3] == [
+        "  most often (1 of 1): COLMAP built no model: blank, textureless or unrelated frames?",
+        f"  every reason: `python poses.py --data synthetic --data_path {root}` (from the cache), or "
+        f"{root / poses.COLMAP_DIR / '<scene>' / poses.SUMMARY_NAME} and {poses.COLMAP_LOG_NAME} beside it"]
+    assert lines[start + 3].startswith("frames registered in registered sequences: 0/7")
+    assert ("train: 4 of 8 items lack coarse poses and are skipped (in 1 scenes, 1 of them excluded whole; "
+            f"{root / poses.COLMAP_DIR / '<scene>' / poses.SUMMARY_NAME} says why)") in lines
+
+
+def test_20_excluded_rooms_are_summarised_by_their_most_common_reason():
+    reasons = ["only 5/12 frames registered with >= 50 triangulated points (42% < 70%; COLMAP posed 9; 12/12 "
+               "frames have SIFT features, 30 frame pairs were verified): too little texture?",
+               "COLMAP built no model (0/12 frames have SIFT features, 0 frame pairs were verified): blank?",
+               "only 2/12 frames registered with >= 50 triangulated points (17% < 70%; COLMAP posed 4; 12/12 "
+               "frames have SIFT features, 11 frame pairs were verified): too little texture?"]
+    summaries = [{"scene": f"s{k}", "registered": False, "reason": r} for k, r in enumerate(reasons)]
+    summaries.append({"scene": "s3", "registered": True})
+    lines = poses.excluded_summary(summaries, "synthetic", "data/synthetic")
+    assert lines[0] == ("  most often (2 of 3): only k/n frames registered with >= 50 triangulated points: too "
+                        "little texture?")
+    assert len(lines) == 2 and "`python poses.py --data synthetic --data_path data/synthetic`" in lines[1]
+    assert poses.excluded_summary(summaries[3:], "synthetic", "data/synthetic") == []
+
+
+# 21. The time estimate counts ISD's epochs at their cost: n iterations per batch from --isd_start_epoch on
+
+def test_21_the_estimate_weighs_each_epoch_by_its_iterations_per_batch(tmp_path):
+    """Hand values: 5 epochs x 10 batches, ISD's 2 iterations from epoch 2: 10 + 10 + 20 + 20 + 20 = 80
+    iterations; --max_steps 25 stops in epoch 2: 10 + 10 + 5 x 2 = 30."""
+    cfg = train.make_config(dict(preset="o", num_epochs=5, isd_iters=2, isd_start_epoch=2, log_dir=str(tmp_path)))
+    assert train.planned_iterations(cfg, 0, 5, 10) == 80
+    assert train.planned_iterations(cfg, 0, 5, 10, max_batches=25) == 30
+    assert train.planned_iterations(cfg, 3, 2, 10) == 40
+    no_isd = train.make_config(dict(preset="b", num_epochs=5, isd_iters=2, isd_start_epoch=2, log_dir=str(tmp_path)))
+    assert train.planned_iterations(no_isd, 0, 5, 10) == 50
+    # after epoch 0, measured at 6 s per batch of one iteration: 10 x 6 + 3 x 20 x 6 = 420 s = 7 min
+    run = train.Run(nets={}, called={}, optimizer=None, epoch=0, step=10, seconds_per_batch=6.0)
+    line, record = train.time_left(run, cfg, 10)
+    assert record["seconds"] == 420.0 and record["seconds_per_batch"] == 6.0
+    assert re.fullmatch(r"4 epochs x 10 batches, 70 iterations with ISD's, at 6 s/iteration: about 7 min "
+                        r"\(finishes ~.*\)", line), line
+    assert train.seconds_after_epoch(run, cfg, 10, start_step=0) == 420.0  # the bar's, during epoch 0
+    # in epoch 3, measured at 8 s per batch of ISD's 2 iterations: epoch 4 left, 20 iterations at 4 s
+    run.epoch, run.step, run.seconds_per_batch = 3, 40, 8.0
+    assert train.time_left(run, cfg, 10)[1]["seconds"] == 80.0
+    start = datetime.datetime(2024, 5, 6, 14, 56)
+    assert train.format_eta(4, 10, 6.0, start, iterations=70) == \
+        "4 epochs x 10 batches, 70 iterations with ISD's, at 6 s/iteration: about 7 min (finishes ~15:03)"
+    assert train.format_eta(4, 10, 6.0, start, iterations=40) == \
+        "4 epochs x 10 batches at 6 s/batch: about 4 min (finishes ~15:00)"
