@@ -15,8 +15,19 @@
           checkpoint must load, no temporary file), then the filler deleted and --resume, compared bit for bit
           with an uninterrupted run.
 
+Reliability, part 3 (issue 35), the faults that did not hold and the console of a run:
+
+  * user:    --log_dir on a read-only tmpfs (mounted read-only in a user namespace, `unshare -rm`: root ignores
+             chmod, a read-only mount it does not); the newest checkpoint's depth.pth cut to half its bytes, then
+             --resume, compared bit for bit with the uninterrupted run; one training frame cut to 0 bytes and to
+             half its bytes: exit code, the lines printed, whether a training step ran.
+  * console: train.py running COLMAP itself on rendered rooms, some of them blank (COLMAP fails on those), then
+             `poses.py` on them from the cache and with --overwrite: COLMAP's own log lines (glog's `E2026...`)
+             on the console, in colmap.log, and the lines the excluded rooms take; and the time estimate of a
+             run whose second epoch runs ISD's second iteration, against the epoch's measured time.
+
 Usage, from the repository root (a table per case; exit code 1 if any check failed):
-    python -m benchmarks.fault_cases                  # all three cases
+    python -m benchmarks.fault_cases                  # every case
     python -m benchmarks.fault_cases --cases cut lock
 """
 import argparse
@@ -28,6 +39,7 @@ import signal
 import subprocess
 import sys
 import re
+import shlex
 import tempfile
 import time
 
@@ -39,16 +51,20 @@ import gasmono
 import poses
 import train
 from benchmarks import mp4
-from benchmarks.fault_injection import NUM_EPOCHS, SIZE, check_folder, compare, train_argv
+from benchmarks.fault_injection import NUM_EPOCHS, PRESET, SIZE, check_folder, compare, train_argv
 from benchmarks.video_focal import write_room_video
 
 ROOT_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CASES = ("cut", "lock", "disk")
+CASES = ("cut", "lock", "disk", "user", "console")
 VIDEO_FRAMES, VIDEO_SIZE = 40, (128, 192)  # the rendered clip: 4 s at 10 fps
 CUT_FRACTIONS = tuple(k / 20 for k in range(1, 20))  # of the streamable file's bytes kept: 5%, 10%, ... 95%
 LOCK_WAIT_S = 120  # a run's start and first checkpoint take ~10-20 s on 2 shared cores
 TMPFS_SIZE = "2g"  # the tmpfs' limit: room for the run (3 checkpoints of ~0.2 GB); the filler takes the rest
 FILL_CHUNKS = (1 << 20, 1 << 12, 1)  # filler writes: MiB blocks, then pages, then bytes, each until ENOSPC
+CONSOLE_ROOMS, CONSOLE_BLANK = 5, ("scene_001", "scene_003")  # 4 training rooms (1 test), 2 of them blanked
+CONSOLE_FRAMES, CONSOLE_SIZE = 12, (96, 128)  # the issue's rooms: 12 frames; COLMAP registers rooms this size
+GLOG_LINE = re.compile(r"^[IWEF]\d{8} \d\d:\d\d:\d\d\.\d+ +\d+ [\w.]+:\d+\] ", re.MULTILINE)  # glog's prefix
+ETA_ROOMS = 3  # 2 training rooms of CONSOLE_FRAMES: 18 items, 9 batches of 2 per epoch
 DISK_TRIALS = (("checkpoint", 1), ("checkpoint", 3), ("log", 6), ("plot", 2), ("metrics", 1), ("png", 5),
                ("video", 1))  # (write filled before, its index among the run's writes of that kind)
 
@@ -374,6 +390,196 @@ def run_disk(work):
     return result.returncode == 0
 
 
+# ---------------------------------------------------------------------------
+# user: a read-only --log_dir, a truncated newest checkpoint, an empty or cut training frame
+
+def warning_lines(output):
+    return [line for line in output.splitlines() if line.startswith("warning: ")]
+
+
+def raw_warnings(output):
+    """Python's own warning form: `path.py:123: UserWarning: ...` and the code line under it."""
+    return re.findall(r"^.*\.py:\d+: \w*Warning: .*$", output, re.MULTILINE) + \
+        [line for line in output.splitlines() if line.strip().startswith("warnings.warn(")]
+
+
+def read_only_log_dir(root, work):
+    """train.py with --log_dir on a tmpfs mounted read-only (in a user namespace of its own) -> (row, ok)."""
+    if shutil.which("unshare") is None:
+        return "| --log_dir on a read-only disk | not measured: `unshare` (util-linux) is not installed | | |", False
+    mount = os.path.join(work, "read_only")
+    os.makedirs(mount)
+    argv = [sys.executable, "train.py", *train_argv(root, os.path.join(mount, "runs"), resume=False)]
+    script = f"mount -t tmpfs -o ro none {shlex.quote(mount)} && exec {shlex.join(argv)}"
+    start_time = time.time()
+    result = subprocess.run(["unshare", "-rm", "sh", "-c", script], capture_output=True, text=True, cwd=ROOT_DIR,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"))
+    output, seconds = result.stdout + result.stderr, time.time() - start_time
+    lines = error_lines(output)
+    ok = result.returncode == 1 and len(lines) == 1 and "cannot be written (read-only file system)" in lines[0]
+    ok = ok and "--log_dir" in lines[0] and "Traceback" not in output and "training time" not in output
+    return (f"| --log_dir on a read-only disk | {result.returncode} ({seconds:.1f} s) | no training step | "
+            f"{cell(' / '.join(lines) or output[-150:], 1000)} |"), ok
+
+
+def truncated_checkpoint(root, work):
+    """The newest checkpoint's depth.pth cut to half its bytes, then --resume -> (row, ok)."""
+    log_dir = os.path.join(work, "truncated")
+    code, output, _ = python(*run_argv(root, log_dir))
+    run_dir = os.path.join(log_dir, "run")
+    reference = os.path.join(work, "truncated_reference")
+    shutil.copytree(run_dir, reference)
+    depth = os.path.join(run_dir, "models", f"weights_{NUM_EPOCHS - 1}", "depth.pth")
+    raw = open(depth, "rb").read()
+    open(depth, "wb").write(raw[:len(raw) // 2])
+    code2, output2, seconds = python(*run_argv(root, log_dir, "--resume"))
+    warned, raw_form = warning_lines(output2), raw_warnings(output2)
+    final = compare(reference, run_dir) or ["bit-identical"] if code2 == 0 else error_lines(output2)
+    resumed = next((line for line in output2.splitlines() if "resuming from" in line), "")
+    ok = code == 0 and code2 == 0 and len(warned) == 1 and "skipping a damaged checkpoint" in warned[0]
+    ok = ok and not raw_form and f"weights_{NUM_EPOCHS - 2} at epoch {NUM_EPOCHS - 1}" in resumed
+    ok = ok and final == ["bit-identical"]
+    return (f"| newest depth.pth cut to half, --resume | {code2} ({seconds:.1f} s) | {'; '.join(final)} | "
+            f"{cell(' / '.join(warned + raw_form + [resumed]), 1000)} |"), ok
+
+
+def damaged_frame(root, work, fraction):
+    """One training frame cut to `fraction` of its bytes -> (row, ok): an error before the first step."""
+    dataset = os.path.join(work, f"frame_{fraction}")
+    shutil.copytree(root, dataset)
+    frame = os.path.join(dataset, "scene_000", "000002.jpg")  # a training frame, in no other split
+    raw = open(frame, "rb").read()
+    open(frame, "wb").write(raw[:int(fraction * len(raw))])
+    log_dir = os.path.join(work, f"frame_runs_{fraction}")
+    code, output, seconds = python(*run_argv(dataset, log_dir))
+    lines = error_lines(output)
+    stepped = os.path.isfile(os.path.join(log_dir, "run", "log.jsonl")) or "training time" in output
+    ok = code == 1 and len(lines) == 1 and f"image {frame} is corrupt or truncated" in lines[0] and not stepped
+    ok = ok and "Traceback" not in output
+    said = cell(" / ".join(lines) or output[-150:], 1000)
+    return (f"| a training frame cut to {fraction:.0%} of its bytes | {code} ({seconds:.1f} s) | "
+            f"{'a step ran' if stepped else 'no training step'} | {said} |"), ok
+
+
+def run_user(root, work):
+    rows, passed = [], []
+    for row, ok in [read_only_log_dir(root, work), truncated_checkpoint(root, work),
+                    damaged_frame(root, work, 0.0), damaged_frame(root, work, 0.5)]:
+        rows.append(row)
+        passed.append(ok)
+    print(f"faults met on a user's machine (fault_injection's small run: preset {PRESET}, {SIZE}x{SIZE}, "
+          f"{NUM_EPOCHS} epochs):\n"
+          "| fault | exit (seconds) | what it left | what it said |\n|---|---|---|---|\n" + "\n".join(rows))
+    return all(passed)
+
+
+# ---------------------------------------------------------------------------
+# console: COLMAP's own lines, the excluded rooms, the time estimate with ISD
+
+def blank_room(scene_dir):
+    """Every frame a uniform grey: SIFT finds nothing, and COLMAP fails on the room (and logs it)."""
+    for name in poses.list_frames(scene_dir):
+        path = os.path.join(scene_dir, name)
+        cv2.imwrite(path, np.full_like(cv2.imread(path), 128))
+
+
+def excluded_lines(output):
+    """The lines between the report's `sequences failed` line and its `frames registered` line, both included."""
+    lines = output.splitlines()
+    start = next((k for k, line in enumerate(lines) if line.startswith("sequences failed")), None)
+    end = next((k for k, line in enumerate(lines) if line.startswith("frames registered")), None)
+    return lines[start:end] if start is not None and end is not None else []
+
+
+def console_row(name, code, output, seconds, dataset, full_list):
+    """One command of the console case -> (row, ok): no glog line, the excluded rooms in <= 3 lines (or listed)."""
+    glog = GLOG_LINE.findall(output)
+    excluded = excluded_lines(output)
+    logged = sum(len(GLOG_LINE.findall(open(os.path.join(poses.scene_output_dir(dataset, room),
+                                                          poses.COLMAP_LOG_NAME)).read()))
+                 for room in CONSOLE_BLANK)
+    ok = code == 0 and not glog and logged > 0 and (len(excluded) == 1 + len(CONSOLE_BLANK) if full_list
+                                                    else len(excluded) <= 3)
+    ok = ok and all(room in output for room in CONSOLE_BLANK) == full_list
+    skipped = [line for line in output.splitlines() if line.startswith("train: ") and "coarse poses" in line]
+    return (f"| {name} | {code} ({seconds:.0f} s) | {len(glog)} | {logged} | {len(excluded)} | "
+            f"{cell(' / '.join(excluded + skipped), 1000)} |"), ok
+
+
+def colmap_console(work):
+    dataset = os.path.join(work, "console_data")
+    data.write_synthetic_dataset(dataset, scenes=CONSOLE_ROOMS, frames=CONSOLE_FRAMES, height=CONSOLE_SIZE[0],
+                                 width=CONSOLE_SIZE[1], seed=0)
+    for room in CONSOLE_BLANK:
+        blank_room(os.path.join(dataset, room))
+    argv = ["train.py", "--data", "synthetic", "--data_path", dataset, "--preset", "b", "--height", str(SIZE),
+            "--width", str(SIZE), "--batch_size", "2", "--num_epochs", "1", "--max_steps", "2", "--num_workers", "0",
+            "--threads", "1", "--log_dir", os.path.join(work, "console_runs"), "--device", "cpu"]
+    rows, passed = [], []
+    poses_argv = ["poses.py", "--data", "synthetic", "--data_path", dataset]
+    for name, args, full_list in [("train.py, COLMAP run by it (2 workers)", argv, False),
+                                  ("poses.py, from the cache", poses_argv, True),
+                                  ("poses.py --overwrite --workers 2", poses_argv + ["--overwrite", "--workers", "2"],
+                                   True)]:
+        row, ok = console_row(name, *python(*args), dataset, full_list)
+        rows.append(row)
+        passed.append(ok)
+    print(f"COLMAP's console ({CONSOLE_ROOMS} rendered rooms of {CONSOLE_FRAMES} frames at {CONSOLE_SIZE[1]}x"
+          f"{CONSOLE_SIZE[0]}, training rooms {', '.join(CONSOLE_BLANK)} blank):\n"
+          "| command | exit (seconds) | glog lines on the console | glog lines in the blank rooms' colmap.log | "
+          "excluded-room lines | those lines, and train's skipped-items line |\n|---|---|---|---|---|---|\n"
+          + "\n".join(rows))
+    return all(passed)
+
+
+def timed_lines(args):
+    """Run `python ARGS`, noting when each stdout line arrived -> (exit code, [(seconds, line)])."""
+    start_time = time.time()
+    process = subprocess.Popen([sys.executable, *args], cwd=ROOT_DIR, env=dict(os.environ, OMP_NUM_THREADS="1"),
+                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    lines = [(time.time() - start_time, line.rstrip("\n")) for line in process.stdout]
+    return process.wait(), lines
+
+
+def estimated_seconds(line):
+    """format_duration's `about 40 s` / `about 12 min` / `about 2 h 44 min` in a line -> seconds."""
+    found = re.search(r"about (?:(\d+) h )?(\d+) (s|min)", line)
+    hours, value, unit = int(found.group(1) or 0), int(found.group(2)), found.group(3)
+    return 3600 * hours + (value if unit == "s" else 60 * value)
+
+
+def isd_estimate(work):
+    """A 2-epoch run of preset m (ISD) whose second epoch runs ISD's 2 iterations (--isd_start_epoch 1): the
+    estimate after epoch 1 against epoch 2's measured time -> (row, ok)."""
+    dataset = os.path.join(work, "eta_data")
+    data.write_synthetic_dataset(dataset, scenes=ETA_ROOMS, frames=CONSOLE_FRAMES, height=SIZE, width=SIZE, seed=0)
+    argv = ["train.py", "--data_path", dataset, "--preset", "m", "--height", str(SIZE), "--width", str(SIZE),
+            "--batch_size", "2", "--num_epochs", "2", "--isd_start_epoch", "1", "--isd_iters", "2", "--num_workers",
+            "0", "--threads", "1", "--log_dir", os.path.join(work, "eta_runs"), "--device", "cpu"]
+    code, lines = timed_lines(argv)
+    epochs = [(t, line) for t, line in lines if re.match(r"epoch \d+: ", line)]
+    first = next((line for _, line in lines if line.startswith("training time: ")), "")
+    if code != 0 or len(epochs) != 2 or "; left: " not in epochs[0][1]:
+        return f"| ISD from epoch 2 | exit {code} | | | {cell(' / '.join(line for _, line in lines[-3:]))} |", False
+    predicted, measured = estimated_seconds(epochs[0][1]), epochs[1][0] - epochs[0][0]
+    rate = float(re.search(r"at ([0-9.]+) s/", epochs[0][1]).group(1))
+    batches = int(re.search(r"x (\d+) batches", epochs[0][1]).group(1))
+    ok = abs(predicted - measured) <= 0.25 * measured  # ours: within 25%; the formula before counted one iteration
+    return (f"| ISD's 2 iterations from epoch 2 | {predicted} s | {measured:.1f} s | {batches * rate:.0f} s | "
+            f"{cell(first + ' / ' + epochs[0][1], 1000)} |"), ok
+
+
+def run_console(work):
+    passed = [colmap_console(work)]
+    row, ok = isd_estimate(work)
+    passed.append(ok)
+    print(f"\ntime estimate (preset m, {SIZE}x{SIZE}, {ETA_ROOMS} rooms of {CONSOLE_FRAMES} frames, batch 2, "
+          f"2 epochs):\n"
+          "| run | epoch 2 estimated after epoch 1 | epoch 2 measured (between the epoch lines) | the old estimate "
+          "(batches x rate) | what it printed |\n|---|---|---|---|---|\n" + row)
+    return all(passed)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
@@ -387,7 +593,8 @@ def main(argv=None):
         data.write_synthetic_dataset(root, scenes=2, frames=7, height=SIZE, width=SIZE, seed=0)
         for case in args.cases:
             start_time = time.time()
-            passed.append({"cut": run_cut, "lock": lambda w: run_lock(root, w), "disk": run_disk}[case](work))
+            passed.append({"cut": run_cut, "lock": lambda w: run_lock(root, w), "disk": run_disk,
+                           "user": lambda w: run_user(root, w), "console": run_console}[case](work))
             print(f"{case}: {'passed' if passed[-1] else 'FAILED'} in {time.time() - start_time:.0f} s\n", flush=True)
     return 0 if all(passed) else 1
 
