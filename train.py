@@ -36,6 +36,7 @@ import collections
 import contextlib
 import dataclasses
 import datetime
+import errno
 import io
 import itertools
 import json
@@ -2300,6 +2301,12 @@ def main(argv=None):
         resume = "" if cfg.predict or cfg.eval_only else " (with --resume: it continues from the last complete " \
                                                            "checkpoint)"
         print(f"train.py: error: {one_line(error)}{resume}", file=sys.stderr)
+        return 1
+    except OSError as error:  # any other writer (--out of --predict, --eval_only) on a read-only disk
+        if error.errno != errno.EROFS:
+            raise
+        print(f"train.py: error: {error.filename} is on a read-only disk: write elsewhere (--out, --log_dir)",
+              file=sys.stderr)
         return 1
     return 0
 

@@ -676,6 +676,15 @@ def test_16_a_read_only_dataset_without_its_colmap_cache_names_the_fix(root, tmp
         poses.process_scene(("synthetic", str(tmp_path), "scene_000", poses.ColmapOptions(), False))
 
 
+def test_16_predict_into_a_read_only_out_is_a_one_line_error(weights, root, tmp_path, capsys, monkeypatch):
+    read_only_below(monkeypatch, tmp_path / "ro")
+    image = os.path.join(root, "scene_001", "000003.jpg")
+    code, errors, _ = run_main(["--predict", image, "--load_weights_folder", weights, "--out",
+                                str(tmp_path / "ro" / "out")], capsys)
+    assert code == 1 and errors == [f"train.py: error: {tmp_path / 'ro' / 'out'} is on a read-only disk: write "
+                                    f"elsewhere (--out, --log_dir)"]
+
+
 # 17. Warnings of the command lines: one line each, without Python's source path and code line
 
 def command(*args):
@@ -803,3 +812,4 @@ def test_21_the_estimate_weighs_each_epoch_by_its_iterations_per_batch(tmp_path)
         "4 epochs x 10 batches, 70 iterations with ISD's, at 6 s/iteration: about 7 min (finishes ~15:03)"
     assert train.format_eta(4, 10, 6.0, start, iterations=40) == \
         "4 epochs x 10 batches at 6 s/batch: about 4 min (finishes ~15:00)"
+
