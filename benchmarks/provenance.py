@@ -23,7 +23,8 @@ import types
 import train
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-DATA_SKIPPED = ("summary.json",)  # ours: COLMAP's per-sequence summary holds run times; poses.txt holds its result
+DATA_SKIPPED = ("summary.json", "colmap.log")  # ours: COLMAP's per-sequence summary and its log (poses.COLMAP_LOG_NAME)
+# hold run times and clock readings; poses.txt holds its result
 ISA_UNITS = (("amx_bf16", "AMX"), ("avx512f", "AVX-512"), ("avx2", "AVX2"))  # ours: /proc/cpuinfo flag, widest first
 CONSTANT_TYPES = (bool, int, float, complex, str, bytes, type(None))
 

@@ -8,6 +8,7 @@ import types
 
 import pytest
 
+import poses
 from benchmarks import learning, provenance
 
 HELPER = '''
@@ -83,6 +84,7 @@ def test_data_fingerprint_follows_the_files_but_not_colmaps_summary(tmp_path):
     (tmp_path / "scene" / "summary.json").write_text('{"seconds": 1}')
     base = provenance.data_fingerprint(str(tmp_path))
     (tmp_path / "scene" / "summary.json").write_text('{"seconds": 2}')
+    (tmp_path / "scene" / poses.COLMAP_LOG_NAME).write_text("E20261222 04:04:09.832329 1 sfm.cc:409] Failed")
     (tmp_path / ".lock").write_text("")
     assert provenance.data_fingerprint(str(tmp_path)) == base
     (tmp_path / "scene" / "poses.txt").write_text("1 0 1")
