@@ -572,11 +572,10 @@ def redirected_fd(fd, target):
 @contextlib.contextmanager
 def colmap_log(out_dir):
     """COLMAP's log lines (and anything else written to stderr) into out_dir/colmap.log, not the console, while
-    the block runs -> the log's path."""
+    the block runs."""
     os.makedirs(out_dir, exist_ok=True)
-    path = os.path.join(out_dir, COLMAP_LOG_NAME)
-    with open(path, "w") as log, redirected_fd(2, log):
-        yield path
+    with open(os.path.join(out_dir, COLMAP_LOG_NAME), "w") as log, redirected_fd(2, log):
+        yield
 
 
 def import_pycolmap():
