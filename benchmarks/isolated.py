@@ -32,8 +32,8 @@ import losses
 import poses
 import train
 
-ALIGN_STEPS = 150  # ours: AlignNet batches per seed in notebook 05 (about a minute on one core)
-RESIDUAL_STEPS = 150  # ours: residual-PoseNet batches per run in notebook 06
+ALIGN_STEPS = 120  # ours: AlignNet batches per seed in notebook 05 (2-3 min on one shared core)
+RESIDUAL_STEPS = 80  # ours: residual-PoseNet batches per run in notebook 06 (about 1.5 min on one shared core)
 EVAL_BATCH = 8  # training items per forward pass when measuring
 
 
@@ -183,8 +183,8 @@ def train_residual(cfg, steps=RESIDUAL_STEPS):
 def rotation_errors(cfg, pose_net=None, max_batches=None):
     """Relative-rotation error against GT (deg) of the training pairs (the first max_batches x EVAL_BATCH items,
     default all), source-major as benchmarks.learning.rotation_errors: {"coarse": R_cp (noise included),
-    "refined": T_r T*'s}."""
-    out = {"coarse": [], "refined": []}
+    "refined": T_r T*'s, "residual": T_r's own rotation angle}."""
+    out = {"coarse": [], "refined": [], "residual": []}
     for index, batch in enumerate(measured_batches(cfg)):
         if index == max_batches:
             break
@@ -194,6 +194,7 @@ def rotation_errors(cfg, pose_net=None, max_batches=None):
         if pose_net is not None:
             T_R = refined_pose(pose_net.eval(), pairs, batch)  # (S*B,4,4)
             out["refined"].append(poses.rotation_error_deg(T_R[:, :3, :3].double(), R_gt))
+            out["residual"].append(poses.rotation_error_deg(T_R[:, :3, :3].double(), pairs.T_cp[:, :3, :3].double()))
     return {key: torch.cat(values).numpy() for key, values in out.items() if values}
 
 
@@ -203,7 +204,7 @@ def rotation_errors(cfg, pose_net=None, max_batches=None):
 
 MASK_SCALE_INDEX = 3  # ours: the decoder's coarsest scale, factor 2^3 = 8 (its largest upsampling)
 MASK_SIZE = (128, 192)  # ours: the renderer's stored size, so that image and GT depth align pixel for pixel
-MASK_STEPS = 300  # ours: mask-head batches per seed in notebook 07
+MASK_STEPS = 1000  # ours: mask-head batches per seed in notebook 07 (at 300 it was worse than bilinear off edges: measured)
 MASK_LR = 1e-3  # ours: AdamW rate of the mask head (the CPU setting's --learning_rate)
 EDGE_LOG_STEP = 0.1  # ours: a depth discontinuity is a |log depth| step above 0.1 (10%) between adjacent pixels
 EDGE_BAND_PX = 4  # ours: the band is the discontinuities dilated by f/2 = 4 px, the reach of a coarse cell
