@@ -14,7 +14,8 @@ experiments of tutorial notebooks 05-08, on the main job's rooms (train.py's def
     image and the image itself, trained to upsample it (`MaskNet`, `train_mask`), against bilinear upsampling, in a
     band around depth discontinuities and away from them (`upsampling_errors`, `mask_entropy`);
   * Algorithm 1 (ISD) -- on a briefly trained depth network, the label d_best (`losses.isd_select`) against GT on
-    the pixels where a coarser scale wins (`isd_label_errors`), and L_ISD (Eq. 7) steps towards it (`distil`).
+    the pixels where a coarser scale wins (`isd_label`, `label_errors`), and L_ISD (Eq. 7) steps towards it
+    (`distil`).
 
 GT depth and GT poses train nothing in train.py; here they hold the other parts fixed, and measure.
 """
@@ -251,6 +252,7 @@ def convex(mask_net, image, coarse):
 
 
 def bilinear(coarse, size):
+    """The baseline: bilinear upsampling of the coarse disparity (B,1,h,w) to `size` -> (B,1,H,W)."""
     return F.interpolate(coarse, size, mode="bilinear", align_corners=False)
 
 
