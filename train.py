@@ -18,8 +18,11 @@ with the Monodepth2 conventions around them: checkpoint folders, evaluation with
 prediction to 16-bit PNG, and DistributedDataParallel under `torchrun`; and one process per run folder
 (`claim_run_dir`), a full disk as one line (`poses.NoSpace`).
 
-Reading order: presets and Config, then the main job `train` and its loop, then what it calls (networks
-and checkpoints, one training step, data, evaluation and prediction, logging, the video command) and `main`.
+Reading order: the method first, top-down as the paper: Table 1's presets (`PRESETS`), then one training
+step -- a batch as (target, source) pairs, the pose estimate, reprojection, the loss terms and Algorithm 1
+(`train_batch`) -- and the loop that calls it (`run_epoch`). Run management follows: configuration and the
+command line, the main job `train`, networks and checkpoints, data, evaluation and prediction, logging and the
+time estimate, the video command and `main`.
 
 Pose convention: every network sees the pair (target, source) in that order and its output is read as
 T_{t->s} directly, for both source frames. Monodepth2 instead feeds frames in temporal order and inverts
@@ -64,55 +67,6 @@ import data
 import gasmono
 import losses
 import poses
-
-
-SIZE_MULTIPLE = 32  # Monodepth2: the encoders downsample by 2^5
-NUM_SCALES = 4  # decoder outputs, scales 0-3 (Sec. 3.2.1)
-MIN_SIZE = 64  # the 1/32 feature map must exceed the decoders' reflection padding of 1
-DATASET_INTRINSICS = {"synthetic": data.scene_K_from_txt, "nyu": data.scene_K_nyu,  # MonoDataset intrinsics_fn
-                      "7scenes": data.scene_K_from_txt}  # 7-Scenes: sequences exported by `python data.py 7scenes`
-DATASET_INTRINSICS["folder"] = data.scene_K_colmap  # your own frames: the K COLMAP used (poses.py intrinsics.txt)
-DATASET_INTRINSICS["video"] = data.scene_K_colmap  # --data video trains on the folder it extracts
-EVAL_ONLY_DATA = ("scannet",)  # zero-shot test sets (Sec. 4.1): no training split
-SCENE_CHOICES = ("all",) + data.SEVEN_SCENES  # --scene of --data 7scenes
-DATASET_SETUP = {  # how to put a training set at --data_path, in the error that finds none there
-    "synthetic": "render one with `python data.py synthetic --out DIR`",
-    "nyu": "put the raw NYUv2 sequences there as <scene>/<frame:06d>.jpg with the authors' train_files.txt and "
-           "val_files.txt (README, Datasets: NYUv2)",
-    "7scenes": "export a scene with `python data.py 7scenes --data_path 7SCENES_ROOT --scene SCENE --out DIR`",
-    "scannet": "ScanNet is a test set only: evaluate with --eval_only",
-    "folder": "extract a video's frames with `python data.py video --video FILE --out DIR`",
-    "video": "pass --video FILE: its frames are extracted there",
-}
-NYU_TEST_DIR = "nyu_test"  # default --test_path under --data_path: `python data.py nyu_test --out` writes it
-CHECKPOINT_PREFIX = "weights_"  # Monodepth2: <log_dir>/<model_name>/models/weights_<epoch>/
-OPTIMIZER_FILE = "adam.pth"  # Monodepth2 name of the optimiser state
-TRAIN_STATE_FILE = "train_state.pth"  # ours: epoch, step and RNG states for --resume
-PREVIEW_PERCENTILE = 95  # Monodepth2: colour map of disparity clipped at its 95th percentile
-MAX_ASPECT_CHANGE = 1.25  # ours: --predict warns when resizing to the network size stretches an image more
-NUM_PLOTTED_DEPTHS = 4  # depth maps drawn per epoch in plots/depth_<epoch>.png
-PLOTTED_STRIDE = 10  # ours: the plotted images are 10 apart in their split (synthetic rooms: 10 test frames each)
-# --coarse_depth default: a sequence's median COLMAP point depth goes to 3 x min_depth (0.3 m indoors), so that
-# points at a third of the median still lie above min_depth, near the untrained depth net's output (sigmoid 0.5:
-# 0.2 m) where the photometric loss starts inside its basin. Chosen on validation rooms: at 1 m the loss stayed
-# at its initial level for epochs and one run collapsed to a constant; COLMAP's raw units (3-13x metric here)
-# put the consistent depth beyond max_depth.
-COARSE_DEPTH_FACTOR = 3.0
-MIN_PARALLAX_PX = 1.0  # measured: below ~1 px of parallax between target and sources nothing was learned
-# --align_init_scale in COLMAP's raw units (--coarse_depth 0): one constant for every sequence, so that s_0 x a
-# typical median COLMAP point depth (~37 units on the default rooms) lands near the untrained depth net's 0.2-0.4 m.
-# Each sequence's own scale is left to AlignNet. At s_0 = 1 the raw-unit parallax is hundreds of pixels and the
-# photometric loss has no usable gradient (row b in raw units collapses, measured).
-RAW_UNITS_ALIGN_INIT_SCALE = 0.01
-# --align_learning_rate / --learning_rate. Measured on validation rooms (row g in raw units, 2 epochs): AlignNet at
-# 1e-4, 3e-4, 5e-4, 1e-3 gave validation AbsRel 0.153, 0.165, 0.179, 0.190 (constant 0.161); above 1e-4 its s
-# froze at one value for every room.
-ALIGN_LR_FACTOR = 1.0
-# --pose_learning_rate / --learning_rate. Measured on validation rooms (row l, ResNet-18 depth, 1 deg of rotation
-# noise, 2 epochs): 1e-4 and 1e-3 gave validation AbsRel 0.190 and 0.190 and median rotation errors 1.480 and
-# 1.489 deg after Optim_R (1.489 before).
-POSE_LR_FACTOR = 1.0
-NOISE_SEED = 0  # ours: --coarse_rotation_noise_deg draws, the same noisy poses for every training --seed
 
 
 # ---------------------------------------------------------------------------
@@ -186,9 +140,404 @@ def presets_help():
 
 
 # ---------------------------------------------------------------------------
-# Configuration and command line
+# The step, 1: a batch as (target, source) pairs
 # ---------------------------------------------------------------------------
 
+class Frames(NamedTuple):
+    """Target and source frames, sources stacked source-major: row k*B + b is source k of item b."""
+    target: torch.Tensor  # (B,3,H,W) I_t
+    target_rep: torch.Tensor  # (S*B,3,H,W) I_t repeated for every source
+    source: torch.Tensor  # (S*B,3,H,W) I_s
+
+
+class Pairs(NamedTuple):
+    """A batch as (target, source) pairs, sources stacked source-major: row k*B + b is source k of item b."""
+    target: torch.Tensor  # (B,3,H,W) I_t
+    target_rep: torch.Tensor  # (S*B,3,H,W) I_t repeated for every source
+    source: torch.Tensor  # (S*B,3,H,W) I_s
+    K: torch.Tensor  # (S*B,4,4) pixels at (H,W)
+    inv_K: torch.Tensor  # (S*B,4,4)
+    T_cp: torch.Tensor  # (S*B,4,4) coarse T_{t->s}, or None
+    identity: torch.Tensor  # (B,S,H,W) F(I_s, I_t) of the unwarped sources (auto-mask)
+    raw: Frames = None  # the un-augmented frames the losses compare (--unaugmented_loss); None: the ones above
+
+
+def loss_frames(pairs):
+    """The frames that every loss compares and every warp samples: un-augmented under --unaugmented_loss
+    (Monodepth2, the authors), else the networks' inputs."""
+    return pairs.raw if pairs.raw is not None else Frames(pairs.target, pairs.target_rep, pairs.source)
+
+
+def per_source(err, num_sources):
+    """(S*B,1,H,W) source-major errors -> (B,S,H,W), one channel per source as min_reprojection wants."""
+    return err.reshape(num_sources, -1, *err.shape[-2:]).transpose(0, 1)
+
+
+def as_frames(images):
+    """(B,F,3,H,W) frames of a batch, the target first -> Frames."""
+    target = images[:, 0]  # (B,3,H,W)
+    source = images[:, 1:].transpose(0, 1).reshape(-1, *images.shape[2:])  # (S*B,3,H,W)
+    return Frames(target, target.repeat(images.shape[1] - 1, 1, 1, 1), source)
+
+
+def make_pairs(batch, device, relative_l1=False):
+    """Move a MonoDataset batch to `device` and arrange it as (target, source) pairs; with "raw_images"
+    (--unaugmented_loss) the losses compare those. relative_l1: the identity errors of the authors' code."""
+    frames = as_frames(batch["images"].to(device))
+    raw = as_frames(batch["raw_images"].to(device)) if "raw_images" in batch else None
+    compared = raw if raw is not None else frames
+    num_sources = batch["images"].shape[1] - 1
+    T_cp = batch["T_cp"].to(device).transpose(0, 1).reshape(-1, 4, 4) if "T_cp" in batch else None  # (S*B,4,4)
+    identity = per_source(losses.photometric_error(compared.source, compared.target_rep, relative=relative_l1),
+                          num_sources)  # (B,S,H,W)
+    return Pairs(*frames, batch["K"].to(device).repeat(num_sources, 1, 1),
+                 batch["inv_K"].to(device).repeat(num_sources, 1, 1), T_cp, identity, raw)
+
+
+# ---------------------------------------------------------------------------
+# The step, 2: the pose estimate (Sec. 3.1.1 Optim_t, Sec. 3.1.2 Optim_R)
+# ---------------------------------------------------------------------------
+
+def estimate_pose(nets, preset, pairs):
+    """T_{t->s} (S*B,4,4) as the preset composes it: PoseNet, coarse COLMAP, or Eq. 2 with AlignNet.
+    Also returns AlignNet's mean scale (1 when unused), for the log."""
+    R = pairs.T_cp[:, :3, :3] if preset.rotation == "coarse" else None  # (S*B,3,3)
+    t = pairs.T_cp[:, :3, 3] if preset.translation != "posenet" else None  # (S*B,3)
+    if preset.rotation == "posenet" or preset.translation == "posenet":
+        axisangle, translation = nets["pose"](pairs.target_rep, pairs.source)  # (S*B,3) x2
+        R = poses.axis_angle_to_matrix(axisangle) if R is None else R
+        t = translation if t is None else t
+    T = poses.rigid(R, t)  # (S*B,4,4)
+    if not preset.uses_align:
+        return T, 1.0
+    scale, dt = nets["align"](pairs.target_rep, pairs.source)  # (S*B,1), (S*B,3)
+    scale = scale if "scale" in preset.translation else torch.ones_like(scale)
+    dt = dt if "shift" in preset.translation else torch.zeros_like(dt)
+    # Eq. 2: t* = s * t_cp + dt, R_cp kept
+    return poses.refine_translation(T, scale, dt), scale.detach().mean().item()
+
+
+def residual_pose(pose_net, warped, target_rep, T_star):
+    """Optim_R (Sec. 3.1.2): T_r = PoseNet(I~_t, I_t), T = T_r (x) T*. (S*B,3,H,W) x2, (S*B,4,4) -> (S*B,4,4).
+    The warped image keeps its gradient, as in the authors' code."""
+    axisangle, translation = pose_net(warped, target_rep)  # (S*B,3) x2
+    return poses.compose_residual(poses.pose_from_axis_angle(axisangle, translation), T_star)
+
+
+# ---------------------------------------------------------------------------
+# The step, 3: reprojection (Eq. 1, Eq. 4) and the forward pass
+# ---------------------------------------------------------------------------
+
+def to_depth(disp, cfg):
+    """Monodepth2's disp_to_depth: sigmoid disparity -> depth in [min_depth, max_depth] metres."""
+    return gasmono.disp_to_depth(disp, cfg.min_depth, cfg.max_depth)[1]
+
+
+def full_resolution(disp, size):
+    """Coarse Monodepth2 disparities bilinearly upsampled to the input size (v1_multiscale=False);
+    convex-upsampled ones already have it."""
+    return disp if disp.shape[-2:] == size else F.interpolate(disp, size, mode="bilinear", align_corners=False)
+
+
+COMPILED_PHOTOMETRIC_ERROR = torch.compile(losses.photometric_error, dynamic=False)  # compiles at its first call
+
+
+def uses_relative_l1(cfg):
+    """--recipe authors: Eq. 4's L1 term relative to the target, as the authors' trainer.py:397."""
+    return cfg.recipe == "authors"
+
+
+def warp_sources(pairs, depth, T, source=None):
+    """Eq. 1 for every source: warp(I_s, D_t, T_{t->s}) -> (S*B,3,H,W). depth (B,1,H,W); `source` (S*B,3,H,W)
+    replaces the loss frames' sources (the authors' Optim_R samples I~_t again)."""
+    source = loss_frames(pairs).source if source is None else source
+    depth = depth.repeat(source.shape[0] // depth.shape[0], 1, 1, 1)  # (S*B,1,H,W)
+    return poses.warp(source, depth, T, pairs.K, pairs.inv_K)
+
+
+def photometric_errors(pairs, warped, cfg):
+    """Eq. 4 of every warped source against the target: (S*B,3,H,W) -> (B,S,H,W).
+    --compile_loss: Eq. 4 by COMPILED_PHOTOMETRIC_ERROR."""
+    photometric_error = COMPILED_PHOTOMETRIC_ERROR if cfg.compile_loss else losses.photometric_error
+    err = photometric_error(warped, loss_frames(pairs).target_rep, relative=uses_relative_l1(cfg))  # (S*B,1,H,W)
+    return per_source(err, warped.shape[0] // pairs.target.shape[0])
+
+
+def reprojection_errors(pairs, depth, T, cfg, source=None):
+    """Eq. 1 then Eq. 4: F(warp(I_s, D_t, T_{t->s}), I_t) for every source. depth (B,1,H,W) -> (B,S,H,W)."""
+    return photometric_errors(pairs, warp_sources(pairs, depth, T, source), cfg)
+
+
+class Outputs(NamedTuple):
+    """What `forward` computes for a batch of pairs."""
+    native: list  # 4 x (B,1,h_s,w_s) disparities at each decoder scale's own size
+    full: list  # 4 x (B,1,H,W) the same at the input size
+    T: torch.Tensor  # (S*B,4,4) T_{t->s} as the preset composes it (T* under Optim_t)
+    T_R: torch.Tensor  # (S*B,4,4) T_r (x) T* of Optim_R, or None
+    mean_scale: float  # AlignNet's mean scale s (1 when unused), for the log
+
+
+def forward(nets, preset, pairs, cfg):
+    """DepthNet, pose composition and Optim_R: disparities (native and full size), T* and T_r (x) T*."""
+    native = nets["depth"](pairs.target)  # 4 x (B,1,h_s,w_s)
+    full = [full_resolution(d, pairs.target.shape[-2:]) for d in native]  # 4 x (B,1,H,W)
+    T, mean_scale = estimate_pose(nets, preset, pairs)  # (S*B,4,4)
+    T_R = None
+    if preset.optim_R:
+        warped = warp_sources(pairs, to_depth(full[0], cfg), T)  # (S*B,3,H,W) I~_t with T*
+        T_R = residual_pose(nets["pose"], warped, pairs.target_rep, T)  # (S*B,4,4)
+    return Outputs(native, full, T, T_R, mean_scale)
+
+
+# ---------------------------------------------------------------------------
+# The step, 4: the loss terms (Eqs. 5-8; --recipe authors)
+# ---------------------------------------------------------------------------
+
+class ScaleTerms(NamedTuple):
+    """The loss terms of one decoder scale (`scale_terms`, `authors_terms`)."""
+    rec_t: torch.Tensor  # () L_rec with T (Eq. 5), auto-masked
+    rec_r: torch.Tensor  # () L_rec with T_r (x) T* (Optim_R), 0 without it
+    smooth: torch.Tensor  # () L_smooth (Eq. 6) weighted 1/2^s
+    isd_error: torch.Tensor  # (B,1,H,W) per-pixel error that picks the ISD label (Algorithm 1)
+    automask: torch.Tensor  # () share of pixels where a warped source beats the identity
+
+
+def scale_terms(pairs, disp_native, disp_full, T, T_R, cfg, scale):
+    """Loss terms at one scale: L_rec with T (Eq. 5, auto-masked), L_rec with T_r (x) T*, smoothness of this
+    scale's own disparity against the image at its size weighted 1/2^s (Monodepth2), and the ISD error map
+    (per-pixel minimum over sources of the Optim_t reconstruction error, no identity)."""
+    depth = to_depth(disp_full, cfg)  # (B,1,H,W)
+    err_t = reprojection_errors(pairs, depth, T, cfg)  # (B,S,H,W)
+    rec_t, mask = losses.min_reprojection(err_t, pairs.identity)  # (B,1,H,W) x2
+    rec_r = losses.min_reprojection(reprojection_errors(pairs, depth, T_R, cfg), pairs.identity)[0].mean() \
+        if T_R is not None else rec_t.new_zeros(())
+    image = F.interpolate(loss_frames(pairs).target, disp_native.shape[-2:], mode="area")  # (B,3,h_s,w_s)
+    smooth = losses.smoothness(disp_native, image) / 2 ** scale
+    return ScaleTerms(rec_t.mean(), rec_r, smooth, err_t.min(1, keepdim=True)[0], mask.mean())
+
+
+def authors_optim_t(pairs, outputs, cfg):
+    """The authors' Optim_t term (trainer.py:272-302, 462-464, 489-493): I~_t warped once, with scale 0's depth
+    and T*, auto-masked, the same at every scale. Returns I~_t (S*B,3,H,W) and its L_rec ()."""
+    warped = warp_sources(pairs, to_depth(outputs.full[0], cfg), outputs.T)  # (S*B,3,H,W)
+    return warped, losses.min_reprojection(photometric_errors(pairs, warped, cfg), pairs.identity)[0].mean()
+
+
+def authors_scale(pairs, disp_full, T, cfg, scale, source=None):
+    """The reconstruction the authors' code optimises at weight 1 at one scale (trainer.py:442-512): the
+    sources, or `source` (I~_t under Optim_R, trainer.py:383-389), warped with T, auto-masked; and smoothness
+    of the full-size disparity against the full-size image (trainer.py:508-512). Returns the (B,1,H,W) error
+    map, which also picks the ISD label (trainer.py:502), L_smooth / 2^s and the auto-mask's share."""
+    err, mask = losses.min_reprojection(reprojection_errors(pairs, to_depth(disp_full, cfg), T, cfg, source),
+                                        pairs.identity)  # (B,1,H,W) x2
+    smooth = losses.smoothness(disp_full, loss_frames(pairs).target) / 2 ** scale
+    return err, smooth, mask.mean()
+
+
+def authors_terms(outputs, pairs, cfg, preset):
+    """ScaleTerms of every scale as the authors' code computes them (--recipe authors). Under Optim_R their
+    Optim_R warps I~_t a second time, with T_r alone ((T_r T*) T*^-1), and their Optim_t term is scale 0's at
+    every scale; without Optim_R (their code without --use_posegt) the one reconstruction warps the sources."""
+    source, T, rec_t = None, outputs.T, None
+    if preset.optim_R:
+        source, rec_t = authors_optim_t(pairs, outputs, cfg)
+        T = poses.compose(outputs.T_R, poses.invert_pose(outputs.T))  # (S*B,4,4) T_r
+    per_scale = []
+    for s in cfg.scales:
+        err, smooth, automask = authors_scale(pairs, outputs.full[s], T, cfg, s, source)
+        rec = err.mean()
+        per_scale.append(ScaleTerms(rec_t, rec, smooth, err, automask) if preset.optim_R else
+                         ScaleTerms(rec, rec.new_zeros(()), smooth, err, automask))
+    return per_scale
+
+
+def isd_start(disps, cfg):
+    """The (disp_best, error_min) an ISD label starts from: None (Algorithm 1: scale 0's own error), or under
+    --recipe authors scale 0's disparity at AUTHORS_ISD_INIT_ERROR (trainer.py:435-437)."""
+    return (disps[0], torch.full_like(disps[0], losses.AUTHORS_ISD_INIT_ERROR)) if cfg.recipe == "authors" else None
+
+
+def compute_losses(outputs, pairs, cfg, preset, best=None, isd_weight=1.0):
+    """Eq. 8 on scale-averaged terms (--recipe authors: their code's terms and weights). Returns the loss, a
+    dict of logged floats, and the ISD pair (disp_best, error_min) carried to the next iteration
+    (Algorithm 1), or None without ISD."""
+    per_scale = authors_terms(outputs, pairs, cfg, preset) if cfg.recipe == "authors" else \
+        [scale_terms(pairs, outputs.native[s], outputs.full[s], outputs.T, outputs.T_R, cfg, s) for s in cfg.scales]
+    rec_t, rec_r, smooth = (sum(getattr(terms, name) for terms in per_scale) / len(cfg.scales)
+                            for name in ("rec_t", "rec_r", "smooth"))
+    isd = rec_t.new_zeros(())
+    if preset.isd:
+        disps = [outputs.full[s] for s in cfg.scales]
+        best = losses.isd_select(disps, [terms.isd_error for terms in per_scale],
+                                 isd_start(disps, cfg) if best is None else best)  # Algorithm 1, rows 6-14
+        isd = sum(losses.isd_loss(d, best[0]) for d in disps) / len(disps)  # Eq. 7, averaged over scales
+    # Eq. 8: L = L_rec^t + beta L_rec^R + lambda L_smooth + mu L_ISD (rec_t_weight on L_rec^t under Optim_R)
+    loss = losses.total_loss(rec_t, rec_r, smooth, isd, cfg.beta, cfg.disparity_smoothness,
+                             cfg.isd_weight * isd_weight, cfg.rec_t_weight if preset.optim_R else 1.0)
+    terms = {"loss": loss.item(), "rec_t": rec_t.item(), "rec_r": rec_r.item(), "smooth": smooth.item(),
+             "isd": isd.item(), "automask": per_scale[0].automask.item(), "align_scale": outputs.mean_scale}
+    return loss, terms, best if preset.isd else None
+
+
+# ---------------------------------------------------------------------------
+# The step, 5: Algorithm 1 (iterative self-distillation)
+# ---------------------------------------------------------------------------
+
+def isd_schedule(cfg, preset, epoch):
+    """(iterations per batch, weight multiplying mu) at this epoch: Algorithm 1's n, and the authors'
+    optional delayed start and linear ramp."""
+    if not preset.isd:
+        return 1, 0.0
+    iterations = cfg.isd_iters if epoch >= cfg.isd_start_epoch else 1
+    ramp = min(1.0, epoch / cfg.isd_ramp_epochs) if cfg.isd_ramp_epochs > 0 else 1.0
+    return iterations, ramp
+
+
+class BatchResult(NamedTuple):
+    """What `train_batch` did, one entry per iteration."""
+    history: list  # logged terms of each iteration, None for one whose loss was not finite (step skipped)
+    labels: list  # ISD (disp_best, error_min) after each iteration (Algorithm 1); empty without ISD
+
+
+def train_batch(nets, optimizer, preset, batch, cfg, epoch, device, scaler=None):
+    """Algorithm 1: `iterations` times forward, losses (ISD against the best so far), backward, step, under
+    --precision's autocast; `scaler` keeps fp16's loss scale across batches (default: a fresh grad_scaler).
+    Returns a BatchResult."""
+    iterations, isd_weight = isd_schedule(cfg, preset, epoch)
+    scaler = scaler or grad_scaler(cfg, device)
+    pairs = make_pairs(batch, device, uses_relative_l1(cfg))
+    best, history, labels = None, [], []
+    for _ in range(iterations):
+        with gasmono.autocast(device, cfg.precision):  # poses.warp keeps its geometry in fp32
+            loss, terms, best = compute_losses(forward(nets, preset, pairs, cfg), pairs, cfg, preset, best,
+                                               isd_weight)
+        labels += [best] if best is not None else []
+        optimizer.zero_grad(set_to_none=True)
+        if not all_finite(loss):
+            history.append(None)
+            break
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)  # fp16: skipped when a scaled gradient overflowed
+        scaler.update()
+        history.append(terms)
+    return BatchResult(history, labels)
+
+
+class NonFiniteLoss(RuntimeError):
+    """Too many non-finite losses in a row."""
+
+
+def all_finite(loss):
+    """Whether the loss is finite on every process (all must skip together under DDP)."""
+    flag = torch.isfinite(loss.detach()).to(torch.float32)
+    if dist.is_initialized():
+        dist.all_reduce(flag, op=dist.ReduceOp.MIN)
+    return bool(flag.item())
+
+
+def grad_scaler(cfg, device):
+    """fp16's dynamic loss scaling (torch.amp.GradScaler); for fp32 and bf16 a disabled one, a pass-through."""
+    return torch.amp.GradScaler(device.type, enabled=cfg.precision == "fp16")
+
+
+# ---------------------------------------------------------------------------
+# The loop that calls the step
+# ---------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class Run:
+    """What a training run holds: networks (raw and as called, maybe DDP-wrapped), optimiser, progress."""
+    nets: dict
+    called: dict
+    optimizer: torch.optim.Optimizer
+    epoch: int = 0
+    step: int = 0
+    iteration: int = 0
+    nonfinite: int = 0  # non-finite losses in a row
+    scaler: torch.amp.GradScaler = None  # --precision fp16's loss scale (grad_scaler)
+    seconds_per_batch: float = None  # last measured (the first estimate, then each epoch's end); None before
+
+
+class EpochResult(NamedTuple):
+    loss: float  # mean loss over the finite steps
+    batches: int  # batches trained (fewer than the loader's when --max_steps ran out)
+    seconds: float  # wall time of the epoch, data loading included
+
+
+def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
+    """One epoch of train_batch over the loader, with the progress bar (rank 0, unless not `progress`),
+    the step log (when `log`, anything with JsonLog's write), the non-finite guard and, in the first epoch
+    of a run, the total-time estimate (rank 0); stops early when cfg.max_steps is spent -> EpochResult."""
+    bar = ProgressBar(len(loader), f"epoch {run.epoch + 1}/{cfg.num_epochs}", enabled=rank == 0 and progress)
+    for net in run.nets.values():
+        net.train()
+    total, count, epoch_start, first_done, start_step = 0.0, 0, time.time(), None, run.step
+    bar.later_s = seconds_after_epoch(run, cfg, len(loader), start_step)
+    for index, batch in enumerate(loader):
+        start = time.time()
+        set_learning_rates(run, cfg, len(loader))
+        history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device, run.scaler).history
+        for k, terms in enumerate(history):
+            if terms is None:
+                continue
+            run.iteration += 1
+            if log is not None:
+                log.write(type="step", epoch=run.epoch, step=run.step, iteration=run.iteration, isd_iter=k,
+                          lr=run.optimizer.param_groups[0]["lr"], seconds=time.time() - start, **terms)
+        run.nonfinite = run.nonfinite + 1 if history[-1] is None else 0  # in a row, across epochs
+        if run.nonfinite:
+            where = ", ".join(f"{s}/{f}" for s, f in zip(batch["scene"], batch["frame"].tolist()))
+            warnings.warn(f"non-finite loss at epoch {run.epoch} batch {index} ({where}); step skipped")
+            if run.nonfinite >= cfg.max_nonfinite:
+                raise NonFiniteLoss(f"{run.nonfinite} non-finite losses in a row, the last at batch {index} "
+                                    f"({where}); lower --learning_rate or check these frames")
+        else:
+            total, count = total + history[-1]["loss"], count + 1
+            bar.update(index + 1, history[-1]["loss"])
+        run.step += 1
+        first_done = first_done or time.time()
+        if rank == 0:
+            first_estimate(run, cfg, bar, index + 1, epoch_start, first_done, start_step)
+        if budget_spent(run, cfg):
+            break
+    bar.close()
+    if not count:
+        raise NonFiniteLoss(f"every step of epoch {run.epoch} had a non-finite loss; lower --learning_rate")
+    return EpochResult(total / count, index + 1, time.time() - epoch_start)
+
+
+def budget_spent(run, cfg):
+    return 0 < cfg.max_steps <= run.step
+
+
+# ---------------------------------------------------------------------------
+# Run management, 1: configuration and command line
+# ---------------------------------------------------------------------------
+
+SIZE_MULTIPLE = 32  # Monodepth2: the encoders downsample by 2^5
+NUM_SCALES = 4  # decoder outputs, scales 0-3 (Sec. 3.2.1)
+MIN_SIZE = 64  # the 1/32 feature map must exceed the decoders' reflection padding of 1
+EVAL_ONLY_DATA = ("scannet",)  # zero-shot test sets (Sec. 4.1): no training split
+SCENE_CHOICES = ("all",) + data.SEVEN_SCENES  # --scene of --data 7scenes
+# --coarse_depth default: a sequence's median COLMAP point depth goes to 3 x min_depth (0.3 m indoors), so that
+# points at a third of the median still lie above min_depth, near the untrained depth net's output (sigmoid 0.5:
+# 0.2 m) where the photometric loss starts inside its basin. Chosen on validation rooms: at 1 m the loss stayed
+# at its initial level for epochs and one run collapsed to a constant; COLMAP's raw units (3-13x metric here)
+# put the consistent depth beyond max_depth.
+COARSE_DEPTH_FACTOR = 3.0
+# --align_init_scale in COLMAP's raw units (--coarse_depth 0): one constant for every sequence, so that s_0 x a
+# typical median COLMAP point depth (~37 units on the default rooms) lands near the untrained depth net's 0.2-0.4 m.
+# Each sequence's own scale is left to AlignNet. At s_0 = 1 the raw-unit parallax is hundreds of pixels and the
+# photometric loss has no usable gradient (row b in raw units collapses, measured).
+RAW_UNITS_ALIGN_INIT_SCALE = 0.01
+# --align_learning_rate / --learning_rate. Measured on validation rooms (row g in raw units, 2 epochs): AlignNet at
+# 1e-4, 3e-4, 5e-4, 1e-3 gave validation AbsRel 0.153, 0.165, 0.179, 0.190 (constant 0.161); above 1e-4 its s
+# froze at one value for every room.
+ALIGN_LR_FACTOR = 1.0
+# --pose_learning_rate / --learning_rate. Measured on validation rooms (row l, ResNet-18 depth, 1 deg of rotation
+# noise, 2 epochs): 1e-4 and 1e-3 gave validation AbsRel 0.190 and 0.190 and median rotation errors 1.480 and
+# 1.489 deg after Optim_R (1.489 before).
+POSE_LR_FACTOR = 1.0
 LR_SCHEDULES = ("exponential", "cosine")  # --lr_schedule: the paper's per-epoch decay, or a short run's cosine
 RECIPES = ("paper", "authors")  # --recipe: the loss of the paper's text, or of the authors' code
 MAX_LOADER_WORKERS = 4  # ours: the earlier fixed default; never more than the CPUs this process may use
@@ -214,8 +563,6 @@ GPU_SETTING_DATA = ("nyu", "7scenes", "folder", "video")  # defaults: the paper'
 CPU_BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of native bf16 matrix products. Without them
 # bf16 is emulated: on an AVX2-only EPYC a 2048 GEMM ran at 1.3 GFLOP/s against fp32's 175, and a 3x3 convolution
 # under bf16 autocast 17x slower than fp32 (measured); with AMX the depth net trained in 0.65x fp32's time.
-
-
 def cpu_flags(path="/proc/cpuinfo"):
     """The CPU's feature flags from Linux's /proc/cpuinfo; empty where the file is absent (then no native bf16 is
     assumed)."""
@@ -619,7 +966,7 @@ def write_json(path, obj):
 
 
 # ---------------------------------------------------------------------------
-# Training
+# Run management, 2: the main job, its run folder and learning rates
 # ---------------------------------------------------------------------------
 
 def train(cfg):
@@ -691,20 +1038,6 @@ def finish(run, cfg, preset, run_dir, log, device, rank):
     if dist.is_initialized():
         dist.destroy_process_group()
     return metrics
-
-
-@dataclasses.dataclass
-class Run:
-    """What a training run holds: networks (raw and as called, maybe DDP-wrapped), optimiser, progress."""
-    nets: dict
-    called: dict
-    optimizer: torch.optim.Optimizer
-    epoch: int = 0
-    step: int = 0
-    iteration: int = 0
-    nonfinite: int = 0  # non-finite losses in a row
-    scaler: torch.amp.GradScaler = None  # --precision fp16's loss scale (grad_scaler)
-    seconds_per_batch: float = None  # last measured (the first estimate, then each epoch's end); None before
 
 
 def init_distributed(cfg):
@@ -835,93 +1168,6 @@ def load_checkpoint(run, folder):
     set_rng_state(state["rng"])
 
 
-class EpochResult(NamedTuple):
-    loss: float  # mean loss over the finite steps
-    batches: int  # batches trained (fewer than the loader's when --max_steps ran out)
-    seconds: float  # wall time of the epoch, data loading included
-
-
-def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
-    """One epoch of train_batch over the loader, with the progress bar (rank 0, unless not `progress`),
-    the step log (when `log`, anything with JsonLog's write), the non-finite guard and, in the first epoch
-    of a run, the total-time estimate (rank 0); stops early when cfg.max_steps is spent -> EpochResult."""
-    bar = ProgressBar(len(loader), f"epoch {run.epoch + 1}/{cfg.num_epochs}", enabled=rank == 0 and progress)
-    for net in run.nets.values():
-        net.train()
-    total, count, epoch_start, first_done, start_step = 0.0, 0, time.time(), None, run.step
-    bar.later_s = seconds_after_epoch(run, cfg, len(loader), start_step)
-    for index, batch in enumerate(loader):
-        start = time.time()
-        set_learning_rates(run, cfg, len(loader))
-        history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device, run.scaler).history
-        for k, terms in enumerate(history):
-            if terms is None:
-                continue
-            run.iteration += 1
-            if log is not None:
-                log.write(type="step", epoch=run.epoch, step=run.step, iteration=run.iteration, isd_iter=k,
-                          lr=run.optimizer.param_groups[0]["lr"], seconds=time.time() - start, **terms)
-        run.nonfinite = run.nonfinite + 1 if history[-1] is None else 0  # in a row, across epochs
-        if run.nonfinite:
-            where = ", ".join(f"{s}/{f}" for s, f in zip(batch["scene"], batch["frame"].tolist()))
-            warnings.warn(f"non-finite loss at epoch {run.epoch} batch {index} ({where}); step skipped")
-            if run.nonfinite >= cfg.max_nonfinite:
-                raise NonFiniteLoss(f"{run.nonfinite} non-finite losses in a row, the last at batch {index} "
-                                    f"({where}); lower --learning_rate or check these frames")
-        else:
-            total, count = total + history[-1]["loss"], count + 1
-            bar.update(index + 1, history[-1]["loss"])
-        run.step += 1
-        first_done = first_done or time.time()
-        if rank == 0:
-            first_estimate(run, cfg, bar, index + 1, epoch_start, first_done, start_step)
-        if budget_spent(run, cfg):
-            break
-    bar.close()
-    if not count:
-        raise NonFiniteLoss(f"every step of epoch {run.epoch} had a non-finite loss; lower --learning_rate")
-    return EpochResult(total / count, index + 1, time.time() - epoch_start)
-
-
-def first_estimate(run, cfg, bar, done, epoch_start, first_done, start_step):
-    """Once per run, after ETA_WARMUP_BATCHES batches (or fewer when the epoch or --max_steps ends first): print
-    the run's total training time, timed from the end of the first batch (which pays one-off costs) or from the
-    epoch start when only one was done, and show the run's time left on the bar."""
-    if run.seconds_per_batch is not None or done < min(ETA_WARMUP_BATCHES, bar.total) and not budget_spent(run, cfg):
-        return
-    now = time.time()
-    run.seconds_per_batch = (now - first_done) / (done - 1) if done > 1 else now - epoch_start
-    max_batches = cfg.max_steps - start_step if cfg.max_steps else 0
-    start = datetime.datetime.fromtimestamp(epoch_start)
-    bar.close()  # ends the bar's line on a terminal; its next update starts a new one
-    epochs = cfg.num_epochs - run.epoch
-    iterations = planned_iterations(cfg, run.epoch, epochs, bar.total, max_batches)
-    print("training time: " + format_eta(epochs, bar.total, seconds_per_iteration(run, cfg), start, max_batches,
-                                         iterations), flush=True)
-    bar.later_s = seconds_after_epoch(run, cfg, bar.total, start_step)
-
-
-def seconds_after_epoch(run, cfg, batches, start_step):
-    """Seconds the epochs after run.epoch (begun at start_step, `batches` each) take at the last measured rate,
-    each at its iterations per batch, --max_steps included; None before the first estimate."""
-    if run.seconds_per_batch is None:
-        return None
-    max_batches = cfg.max_steps - start_step - batches if cfg.max_steps else 0
-    if cfg.max_steps and max_batches <= 0:
-        return 0.0
-    epochs = cfg.num_epochs - run.epoch - 1
-    return planned_iterations(cfg, run.epoch + 1, epochs, batches, max_batches) * seconds_per_iteration(run, cfg)
-
-
-def seconds_per_iteration(run, cfg):
-    """The last measured seconds per batch (in epoch run.epoch) per iteration of that epoch's batches."""
-    return run.seconds_per_batch / isd_schedule(cfg, PRESETS[cfg.preset], run.epoch)[0]
-
-
-def budget_spent(run, cfg):
-    return 0 < cfg.max_steps <= run.step
-
-
 def end_epoch(run, cfg, run_dir, log, device, result):
     """Rank 0: validation metrics (when the val split has GT depth), the time left, the epoch line and record,
     checkpoint, plots."""
@@ -941,19 +1187,6 @@ def end_epoch(run, cfg, run_dir, log, device, result):
     log.write(type="epoch", epoch=run.epoch, step=run.step, **record)
     save_checkpoint(os.path.join(run_dir, "models", f"{CHECKPOINT_PREFIX}{run.epoch}"), run, cfg)
     plot_losses(log.path, os.path.join(run_dir, "plots", "loss.png"))
-
-
-def time_left(run, cfg, batches):
-    """After epoch run.epoch, at run.seconds_per_batch: (format_eta's line, the log's {seconds_per_batch,
-    seconds, finishes}) of the epochs left, `batches` each, capped by --max_steps."""
-    now = datetime.datetime.now()
-    epochs = 0 if budget_spent(run, cfg) else cfg.num_epochs - run.epoch - 1
-    max_batches = cfg.max_steps - run.step if cfg.max_steps else 0
-    iterations = planned_iterations(cfg, run.epoch + 1, epochs, batches, max_batches)
-    seconds = iterations * seconds_per_iteration(run, cfg)
-    finishes = (now + datetime.timedelta(seconds=seconds)).isoformat(timespec="seconds")
-    line = format_eta(epochs, batches, seconds_per_iteration(run, cfg), now, max_batches, iterations)
-    return line, {"seconds_per_batch": run.seconds_per_batch, "seconds": seconds, "finishes": finishes}
 
 
 def epoch_line(run, record):
@@ -1008,8 +1241,13 @@ def move_old_run(run_dir):
 
 
 # ---------------------------------------------------------------------------
-# Networks and checkpoints
+# Run management, 3: networks and checkpoints
 # ---------------------------------------------------------------------------
+
+CHECKPOINT_PREFIX = "weights_"  # Monodepth2: <log_dir>/<model_name>/models/weights_<epoch>/
+OPTIMIZER_FILE = "adam.pth"  # Monodepth2 name of the optimiser state
+TRAIN_STATE_FILE = "train_state.pth"  # ours: epoch, step and RNG states for --resume
+
 
 def build_nets(cfg, preset, depth_only=False):
     """Only the networks the preset uses: depth always, AlignNet for Optim_t, PoseNet for (residual) pose."""
@@ -1139,293 +1377,26 @@ def seed_everything(seed):
 
 
 # ---------------------------------------------------------------------------
-# One training step (README "The method, and where each part lives")
+# Run management, 4: data
 # ---------------------------------------------------------------------------
 
-class Frames(NamedTuple):
-    """Target and source frames, sources stacked source-major: row k*B + b is source k of item b."""
-    target: torch.Tensor  # (B,3,H,W) I_t
-    target_rep: torch.Tensor  # (S*B,3,H,W) I_t repeated for every source
-    source: torch.Tensor  # (S*B,3,H,W) I_s
+DATASET_INTRINSICS = {"synthetic": data.scene_K_from_txt, "nyu": data.scene_K_nyu,  # MonoDataset intrinsics_fn
+                      "7scenes": data.scene_K_from_txt}  # 7-Scenes: sequences exported by `python data.py 7scenes`
+DATASET_INTRINSICS["folder"] = data.scene_K_colmap  # your own frames: the K COLMAP used (poses.py intrinsics.txt)
+DATASET_INTRINSICS["video"] = data.scene_K_colmap  # --data video trains on the folder it extracts
+DATASET_SETUP = {  # how to put a training set at --data_path, in the error that finds none there
+    "synthetic": "render one with `python data.py synthetic --out DIR`",
+    "nyu": "put the raw NYUv2 sequences there as <scene>/<frame:06d>.jpg with the authors' train_files.txt and "
+           "val_files.txt (README, Datasets: NYUv2)",
+    "7scenes": "export a scene with `python data.py 7scenes --data_path 7SCENES_ROOT --scene SCENE --out DIR`",
+    "scannet": "ScanNet is a test set only: evaluate with --eval_only",
+    "folder": "extract a video's frames with `python data.py video --video FILE --out DIR`",
+    "video": "pass --video FILE: its frames are extracted there",
+}
+NYU_TEST_DIR = "nyu_test"  # default --test_path under --data_path: `python data.py nyu_test --out` writes it
+MIN_PARALLAX_PX = 1.0  # measured: below ~1 px of parallax between target and sources nothing was learned
+NOISE_SEED = 0  # ours: --coarse_rotation_noise_deg draws, the same noisy poses for every training --seed
 
-
-class Pairs(NamedTuple):
-    """A batch as (target, source) pairs, sources stacked source-major: row k*B + b is source k of item b."""
-    target: torch.Tensor  # (B,3,H,W) I_t
-    target_rep: torch.Tensor  # (S*B,3,H,W) I_t repeated for every source
-    source: torch.Tensor  # (S*B,3,H,W) I_s
-    K: torch.Tensor  # (S*B,4,4) pixels at (H,W)
-    inv_K: torch.Tensor  # (S*B,4,4)
-    T_cp: torch.Tensor  # (S*B,4,4) coarse T_{t->s}, or None
-    identity: torch.Tensor  # (B,S,H,W) F(I_s, I_t) of the unwarped sources (auto-mask)
-    raw: Frames = None  # the un-augmented frames the losses compare (--unaugmented_loss); None: the ones above
-
-
-def loss_frames(pairs):
-    """The frames that every loss compares and every warp samples: un-augmented under --unaugmented_loss
-    (Monodepth2, the authors), else the networks' inputs."""
-    return pairs.raw if pairs.raw is not None else Frames(pairs.target, pairs.target_rep, pairs.source)
-
-
-def per_source(err, num_sources):
-    """(S*B,1,H,W) source-major errors -> (B,S,H,W), one channel per source as min_reprojection wants."""
-    return err.reshape(num_sources, -1, *err.shape[-2:]).transpose(0, 1)
-
-
-def as_frames(images):
-    """(B,F,3,H,W) frames of a batch, the target first -> Frames."""
-    target = images[:, 0]  # (B,3,H,W)
-    source = images[:, 1:].transpose(0, 1).reshape(-1, *images.shape[2:])  # (S*B,3,H,W)
-    return Frames(target, target.repeat(images.shape[1] - 1, 1, 1, 1), source)
-
-
-def make_pairs(batch, device, relative_l1=False):
-    """Move a MonoDataset batch to `device` and arrange it as (target, source) pairs; with "raw_images"
-    (--unaugmented_loss) the losses compare those. relative_l1: the identity errors of the authors' code."""
-    frames = as_frames(batch["images"].to(device))
-    raw = as_frames(batch["raw_images"].to(device)) if "raw_images" in batch else None
-    compared = raw if raw is not None else frames
-    num_sources = batch["images"].shape[1] - 1
-    T_cp = batch["T_cp"].to(device).transpose(0, 1).reshape(-1, 4, 4) if "T_cp" in batch else None  # (S*B,4,4)
-    identity = per_source(losses.photometric_error(compared.source, compared.target_rep, relative=relative_l1),
-                          num_sources)  # (B,S,H,W)
-    return Pairs(*frames, batch["K"].to(device).repeat(num_sources, 1, 1),
-                 batch["inv_K"].to(device).repeat(num_sources, 1, 1), T_cp, identity, raw)
-
-
-def estimate_pose(nets, preset, pairs):
-    """T_{t->s} (S*B,4,4) as the preset composes it: PoseNet, coarse COLMAP, or Eq. 2 with AlignNet.
-    Also returns AlignNet's mean scale (1 when unused), for the log."""
-    R = pairs.T_cp[:, :3, :3] if preset.rotation == "coarse" else None  # (S*B,3,3)
-    t = pairs.T_cp[:, :3, 3] if preset.translation != "posenet" else None  # (S*B,3)
-    if preset.rotation == "posenet" or preset.translation == "posenet":
-        axisangle, translation = nets["pose"](pairs.target_rep, pairs.source)  # (S*B,3) x2
-        R = poses.axis_angle_to_matrix(axisangle) if R is None else R
-        t = translation if t is None else t
-    T = poses.rigid(R, t)  # (S*B,4,4)
-    if not preset.uses_align:
-        return T, 1.0
-    scale, dt = nets["align"](pairs.target_rep, pairs.source)  # (S*B,1), (S*B,3)
-    scale = scale if "scale" in preset.translation else torch.ones_like(scale)
-    dt = dt if "shift" in preset.translation else torch.zeros_like(dt)
-    # Eq. 2: t* = s * t_cp + dt, R_cp kept
-    return poses.refine_translation(T, scale, dt), scale.detach().mean().item()
-
-
-def residual_pose(pose_net, warped, target_rep, T_star):
-    """Optim_R (Sec. 3.1.2): T_r = PoseNet(I~_t, I_t), T = T_r (x) T*. (S*B,3,H,W) x2, (S*B,4,4) -> (S*B,4,4).
-    The warped image keeps its gradient, as in the authors' code."""
-    axisangle, translation = pose_net(warped, target_rep)  # (S*B,3) x2
-    return poses.compose_residual(poses.pose_from_axis_angle(axisangle, translation), T_star)
-
-
-def to_depth(disp, cfg):
-    """Monodepth2's disp_to_depth: sigmoid disparity -> depth in [min_depth, max_depth] metres."""
-    return gasmono.disp_to_depth(disp, cfg.min_depth, cfg.max_depth)[1]
-
-
-def full_resolution(disp, size):
-    """Coarse Monodepth2 disparities bilinearly upsampled to the input size (v1_multiscale=False);
-    convex-upsampled ones already have it."""
-    return disp if disp.shape[-2:] == size else F.interpolate(disp, size, mode="bilinear", align_corners=False)
-
-
-COMPILED_PHOTOMETRIC_ERROR = torch.compile(losses.photometric_error, dynamic=False)  # compiles at its first call
-
-
-def uses_relative_l1(cfg):
-    """--recipe authors: Eq. 4's L1 term relative to the target, as the authors' trainer.py:397."""
-    return cfg.recipe == "authors"
-
-
-def warp_sources(pairs, depth, T, source=None):
-    """Eq. 1 for every source: warp(I_s, D_t, T_{t->s}) -> (S*B,3,H,W). depth (B,1,H,W); `source` (S*B,3,H,W)
-    replaces the loss frames' sources (the authors' Optim_R samples I~_t again)."""
-    source = loss_frames(pairs).source if source is None else source
-    depth = depth.repeat(source.shape[0] // depth.shape[0], 1, 1, 1)  # (S*B,1,H,W)
-    return poses.warp(source, depth, T, pairs.K, pairs.inv_K)
-
-
-def photometric_errors(pairs, warped, cfg):
-    """Eq. 4 of every warped source against the target: (S*B,3,H,W) -> (B,S,H,W).
-    --compile_loss: Eq. 4 by COMPILED_PHOTOMETRIC_ERROR."""
-    photometric_error = COMPILED_PHOTOMETRIC_ERROR if cfg.compile_loss else losses.photometric_error
-    err = photometric_error(warped, loss_frames(pairs).target_rep, relative=uses_relative_l1(cfg))  # (S*B,1,H,W)
-    return per_source(err, warped.shape[0] // pairs.target.shape[0])
-
-
-def reprojection_errors(pairs, depth, T, cfg, source=None):
-    """Eq. 1 then Eq. 4: F(warp(I_s, D_t, T_{t->s}), I_t) for every source. depth (B,1,H,W) -> (B,S,H,W)."""
-    return photometric_errors(pairs, warp_sources(pairs, depth, T, source), cfg)
-
-
-class Outputs(NamedTuple):
-    """What `forward` computes for a batch of pairs."""
-    native: list  # 4 x (B,1,h_s,w_s) disparities at each decoder scale's own size
-    full: list  # 4 x (B,1,H,W) the same at the input size
-    T: torch.Tensor  # (S*B,4,4) T_{t->s} as the preset composes it (T* under Optim_t)
-    T_R: torch.Tensor  # (S*B,4,4) T_r (x) T* of Optim_R, or None
-    mean_scale: float  # AlignNet's mean scale s (1 when unused), for the log
-
-
-def forward(nets, preset, pairs, cfg):
-    """DepthNet, pose composition and Optim_R: disparities (native and full size), T* and T_r (x) T*."""
-    native = nets["depth"](pairs.target)  # 4 x (B,1,h_s,w_s)
-    full = [full_resolution(d, pairs.target.shape[-2:]) for d in native]  # 4 x (B,1,H,W)
-    T, mean_scale = estimate_pose(nets, preset, pairs)  # (S*B,4,4)
-    T_R = None
-    if preset.optim_R:
-        warped = warp_sources(pairs, to_depth(full[0], cfg), T)  # (S*B,3,H,W) I~_t with T*
-        T_R = residual_pose(nets["pose"], warped, pairs.target_rep, T)  # (S*B,4,4)
-    return Outputs(native, full, T, T_R, mean_scale)
-
-
-class ScaleTerms(NamedTuple):
-    """The loss terms of one decoder scale (`scale_terms`, `authors_terms`)."""
-    rec_t: torch.Tensor  # () L_rec with T (Eq. 5), auto-masked
-    rec_r: torch.Tensor  # () L_rec with T_r (x) T* (Optim_R), 0 without it
-    smooth: torch.Tensor  # () L_smooth (Eq. 6) weighted 1/2^s
-    isd_error: torch.Tensor  # (B,1,H,W) per-pixel error that picks the ISD label (Algorithm 1)
-    automask: torch.Tensor  # () share of pixels where a warped source beats the identity
-
-
-def scale_terms(pairs, disp_native, disp_full, T, T_R, cfg, scale):
-    """Loss terms at one scale: L_rec with T (Eq. 5, auto-masked), L_rec with T_r (x) T*, smoothness of this
-    scale's own disparity against the image at its size weighted 1/2^s (Monodepth2), and the ISD error map
-    (per-pixel minimum over sources of the Optim_t reconstruction error, no identity)."""
-    depth = to_depth(disp_full, cfg)  # (B,1,H,W)
-    err_t = reprojection_errors(pairs, depth, T, cfg)  # (B,S,H,W)
-    rec_t, mask = losses.min_reprojection(err_t, pairs.identity)  # (B,1,H,W) x2
-    rec_r = losses.min_reprojection(reprojection_errors(pairs, depth, T_R, cfg), pairs.identity)[0].mean() \
-        if T_R is not None else rec_t.new_zeros(())
-    image = F.interpolate(loss_frames(pairs).target, disp_native.shape[-2:], mode="area")  # (B,3,h_s,w_s)
-    smooth = losses.smoothness(disp_native, image) / 2 ** scale
-    return ScaleTerms(rec_t.mean(), rec_r, smooth, err_t.min(1, keepdim=True)[0], mask.mean())
-
-
-def authors_optim_t(pairs, outputs, cfg):
-    """The authors' Optim_t term (trainer.py:272-302, 462-464, 489-493): I~_t warped once, with scale 0's depth
-    and T*, auto-masked, the same at every scale. Returns I~_t (S*B,3,H,W) and its L_rec ()."""
-    warped = warp_sources(pairs, to_depth(outputs.full[0], cfg), outputs.T)  # (S*B,3,H,W)
-    return warped, losses.min_reprojection(photometric_errors(pairs, warped, cfg), pairs.identity)[0].mean()
-
-
-def authors_scale(pairs, disp_full, T, cfg, scale, source=None):
-    """The reconstruction the authors' code optimises at weight 1 at one scale (trainer.py:442-512): the
-    sources, or `source` (I~_t under Optim_R, trainer.py:383-389), warped with T, auto-masked; and smoothness
-    of the full-size disparity against the full-size image (trainer.py:508-512). Returns the (B,1,H,W) error
-    map, which also picks the ISD label (trainer.py:502), L_smooth / 2^s and the auto-mask's share."""
-    err, mask = losses.min_reprojection(reprojection_errors(pairs, to_depth(disp_full, cfg), T, cfg, source),
-                                        pairs.identity)  # (B,1,H,W) x2
-    smooth = losses.smoothness(disp_full, loss_frames(pairs).target) / 2 ** scale
-    return err, smooth, mask.mean()
-
-
-def authors_terms(outputs, pairs, cfg, preset):
-    """ScaleTerms of every scale as the authors' code computes them (--recipe authors). Under Optim_R their
-    Optim_R warps I~_t a second time, with T_r alone ((T_r T*) T*^-1), and their Optim_t term is scale 0's at
-    every scale; without Optim_R (their code without --use_posegt) the one reconstruction warps the sources."""
-    source, T, rec_t = None, outputs.T, None
-    if preset.optim_R:
-        source, rec_t = authors_optim_t(pairs, outputs, cfg)
-        T = poses.compose(outputs.T_R, poses.invert_pose(outputs.T))  # (S*B,4,4) T_r
-    per_scale = []
-    for s in cfg.scales:
-        err, smooth, automask = authors_scale(pairs, outputs.full[s], T, cfg, s, source)
-        rec = err.mean()
-        per_scale.append(ScaleTerms(rec_t, rec, smooth, err, automask) if preset.optim_R else
-                         ScaleTerms(rec, rec.new_zeros(()), smooth, err, automask))
-    return per_scale
-
-
-def isd_start(disps, cfg):
-    """The (disp_best, error_min) an ISD label starts from: None (Algorithm 1: scale 0's own error), or under
-    --recipe authors scale 0's disparity at AUTHORS_ISD_INIT_ERROR (trainer.py:435-437)."""
-    return (disps[0], torch.full_like(disps[0], losses.AUTHORS_ISD_INIT_ERROR)) if cfg.recipe == "authors" else None
-
-
-def compute_losses(outputs, pairs, cfg, preset, best=None, isd_weight=1.0):
-    """Eq. 8 on scale-averaged terms (--recipe authors: their code's terms and weights). Returns the loss, a
-    dict of logged floats, and the ISD pair (disp_best, error_min) carried to the next iteration
-    (Algorithm 1), or None without ISD."""
-    per_scale = authors_terms(outputs, pairs, cfg, preset) if cfg.recipe == "authors" else \
-        [scale_terms(pairs, outputs.native[s], outputs.full[s], outputs.T, outputs.T_R, cfg, s) for s in cfg.scales]
-    rec_t, rec_r, smooth = (sum(getattr(terms, name) for terms in per_scale) / len(cfg.scales)
-                            for name in ("rec_t", "rec_r", "smooth"))
-    isd = rec_t.new_zeros(())
-    if preset.isd:
-        disps = [outputs.full[s] for s in cfg.scales]
-        best = losses.isd_select(disps, [terms.isd_error for terms in per_scale],
-                                 isd_start(disps, cfg) if best is None else best)  # Algorithm 1, rows 6-14
-        isd = sum(losses.isd_loss(d, best[0]) for d in disps) / len(disps)  # Eq. 7, averaged over scales
-    # Eq. 8: L = L_rec^t + beta L_rec^R + lambda L_smooth + mu L_ISD (rec_t_weight on L_rec^t under Optim_R)
-    loss = losses.total_loss(rec_t, rec_r, smooth, isd, cfg.beta, cfg.disparity_smoothness,
-                             cfg.isd_weight * isd_weight, cfg.rec_t_weight if preset.optim_R else 1.0)
-    terms = {"loss": loss.item(), "rec_t": rec_t.item(), "rec_r": rec_r.item(), "smooth": smooth.item(),
-             "isd": isd.item(), "automask": per_scale[0].automask.item(), "align_scale": outputs.mean_scale}
-    return loss, terms, best if preset.isd else None
-
-
-def isd_schedule(cfg, preset, epoch):
-    """(iterations per batch, weight multiplying mu) at this epoch: Algorithm 1's n, and the authors'
-    optional delayed start and linear ramp."""
-    if not preset.isd:
-        return 1, 0.0
-    iterations = cfg.isd_iters if epoch >= cfg.isd_start_epoch else 1
-    ramp = min(1.0, epoch / cfg.isd_ramp_epochs) if cfg.isd_ramp_epochs > 0 else 1.0
-    return iterations, ramp
-
-
-class NonFiniteLoss(RuntimeError):
-    """Too many non-finite losses in a row."""
-
-
-def all_finite(loss):
-    """Whether the loss is finite on every process (all must skip together under DDP)."""
-    flag = torch.isfinite(loss.detach()).to(torch.float32)
-    if dist.is_initialized():
-        dist.all_reduce(flag, op=dist.ReduceOp.MIN)
-    return bool(flag.item())
-
-
-class BatchResult(NamedTuple):
-    """What `train_batch` did, one entry per iteration."""
-    history: list  # logged terms of each iteration, None for one whose loss was not finite (step skipped)
-    labels: list  # ISD (disp_best, error_min) after each iteration (Algorithm 1); empty without ISD
-
-
-def grad_scaler(cfg, device):
-    """fp16's dynamic loss scaling (torch.amp.GradScaler); for fp32 and bf16 a disabled one, a pass-through."""
-    return torch.amp.GradScaler(device.type, enabled=cfg.precision == "fp16")
-
-
-def train_batch(nets, optimizer, preset, batch, cfg, epoch, device, scaler=None):
-    """Algorithm 1: `iterations` times forward, losses (ISD against the best so far), backward, step, under
-    --precision's autocast; `scaler` keeps fp16's loss scale across batches (default: a fresh grad_scaler).
-    Returns a BatchResult."""
-    iterations, isd_weight = isd_schedule(cfg, preset, epoch)
-    scaler = scaler or grad_scaler(cfg, device)
-    pairs = make_pairs(batch, device, uses_relative_l1(cfg))
-    best, history, labels = None, [], []
-    for _ in range(iterations):
-        with gasmono.autocast(device, cfg.precision):  # poses.warp keeps its geometry in fp32
-            loss, terms, best = compute_losses(forward(nets, preset, pairs, cfg), pairs, cfg, preset, best,
-                                               isd_weight)
-        labels += [best] if best is not None else []
-        optimizer.zero_grad(set_to_none=True)
-        if not all_finite(loss):
-            history.append(None)
-            break
-        scaler.scale(loss).backward()
-        scaler.step(optimizer)  # fp16: skipped when a scaled gradient overflowed
-        scaler.update()
-        history.append(terms)
-    return BatchResult(history, labels)
-
-
-# ---------------------------------------------------------------------------
-# Data
-# ---------------------------------------------------------------------------
 
 def coarse_pose_dir(cfg):
     return os.path.join(cfg.data_path, poses.COLMAP_DIR)
@@ -1688,9 +1659,13 @@ def train_loader(dataset, cfg, epoch, rank, world, pin_memory=False):
 
 
 # ---------------------------------------------------------------------------
-# Evaluation and prediction
+# Run management, 5: evaluation and prediction
 # ---------------------------------------------------------------------------
 
+PREVIEW_PERCENTILE = 95  # Monodepth2: colour map of disparity clipped at its 95th percentile
+MAX_ASPECT_CHANGE = 1.25  # ours: --predict warns when resizing to the network size stretches an image more
+NUM_PLOTTED_DEPTHS = 4  # depth maps drawn per epoch in plots/depth_<epoch>.png
+PLOTTED_STRIDE = 10  # ours: the plotted images are 10 apart in their split (synthetic rooms: 10 test frames each)
 METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
@@ -1849,8 +1824,6 @@ def evaluate_7scenes(depth_net, cfg, device):
     print("average over scenes:\n" + " | ".join(f"{n:>8}" for n in METRIC_NAMES) + "\n"
           + " | ".join(f"{average[n]:8.4f}" for n in METRIC_NAMES))
     return {**average, "num_images": sum(m["num_images"] for m in per_scene.values()), "scenes": per_scene}
-
-
 
 
 def load_depth_net(cfg, device):
@@ -2021,10 +1994,58 @@ def check_video_written(tmp, path, count, video):
 
 
 # ---------------------------------------------------------------------------
-# Logging
+# Run management, 6: logging, the time estimate and plots
 # ---------------------------------------------------------------------------
 
 ETA_WARMUP_BATCHES = 3  # ours: the total-time estimate is printed after 3 batches, timed from the end of the first
+
+
+def first_estimate(run, cfg, bar, done, epoch_start, first_done, start_step):
+    """Once per run, after ETA_WARMUP_BATCHES batches (or fewer when the epoch or --max_steps ends first): print
+    the run's total training time, timed from the end of the first batch (which pays one-off costs) or from the
+    epoch start when only one was done, and show the run's time left on the bar."""
+    if run.seconds_per_batch is not None or done < min(ETA_WARMUP_BATCHES, bar.total) and not budget_spent(run, cfg):
+        return
+    now = time.time()
+    run.seconds_per_batch = (now - first_done) / (done - 1) if done > 1 else now - epoch_start
+    max_batches = cfg.max_steps - start_step if cfg.max_steps else 0
+    start = datetime.datetime.fromtimestamp(epoch_start)
+    bar.close()  # ends the bar's line on a terminal; its next update starts a new one
+    epochs = cfg.num_epochs - run.epoch
+    iterations = planned_iterations(cfg, run.epoch, epochs, bar.total, max_batches)
+    print("training time: " + format_eta(epochs, bar.total, seconds_per_iteration(run, cfg), start, max_batches,
+                                         iterations), flush=True)
+    bar.later_s = seconds_after_epoch(run, cfg, bar.total, start_step)
+
+
+def seconds_after_epoch(run, cfg, batches, start_step):
+    """Seconds the epochs after run.epoch (begun at start_step, `batches` each) take at the last measured rate,
+    each at its iterations per batch, --max_steps included; None before the first estimate."""
+    if run.seconds_per_batch is None:
+        return None
+    max_batches = cfg.max_steps - start_step - batches if cfg.max_steps else 0
+    if cfg.max_steps and max_batches <= 0:
+        return 0.0
+    epochs = cfg.num_epochs - run.epoch - 1
+    return planned_iterations(cfg, run.epoch + 1, epochs, batches, max_batches) * seconds_per_iteration(run, cfg)
+
+
+def seconds_per_iteration(run, cfg):
+    """The last measured seconds per batch (in epoch run.epoch) per iteration of that epoch's batches."""
+    return run.seconds_per_batch / isd_schedule(cfg, PRESETS[cfg.preset], run.epoch)[0]
+
+
+def time_left(run, cfg, batches):
+    """After epoch run.epoch, at run.seconds_per_batch: (format_eta's line, the log's {seconds_per_batch,
+    seconds, finishes}) of the epochs left, `batches` each, capped by --max_steps."""
+    now = datetime.datetime.now()
+    epochs = 0 if budget_spent(run, cfg) else cfg.num_epochs - run.epoch - 1
+    max_batches = cfg.max_steps - run.step if cfg.max_steps else 0
+    iterations = planned_iterations(cfg, run.epoch + 1, epochs, batches, max_batches)
+    seconds = iterations * seconds_per_iteration(run, cfg)
+    finishes = (now + datetime.timedelta(seconds=seconds)).isoformat(timespec="seconds")
+    line = format_eta(epochs, batches, seconds_per_iteration(run, cfg), now, max_batches, iterations)
+    return line, {"seconds_per_batch": run.seconds_per_batch, "seconds": seconds, "finishes": finishes}
 
 
 def planned_batches(epochs, batches, max_batches=0):
@@ -2186,7 +2207,7 @@ def plot_depths(samples, out_path):
 
 
 # ---------------------------------------------------------------------------
-# One command: your video -> frames -> COLMAP -> training -> depth video
+# Run management, 7: one command: your video -> frames -> COLMAP -> training -> depth video
 # ---------------------------------------------------------------------------
 
 VIDEO_UNWRITABLE = "pass a --data_path on a writable disk (it receives the video's frames and coarse poses)"
