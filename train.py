@@ -51,7 +51,7 @@ import sys
 import time
 import warnings
 import zlib
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import cv2
 import matplotlib.image
@@ -294,12 +294,13 @@ def forward(nets, preset, pairs, cfg):
 # ---------------------------------------------------------------------------
 
 class ScaleTerms(NamedTuple):
-    """The loss terms of one decoder scale (`scale_terms`, `authors_terms`)."""
-    rec_t: torch.Tensor  # () L_rec with T (Eq. 5), auto-masked
-    rec_r: torch.Tensor  # () L_rec with T_r (x) T* (Optim_R), 0 without it
+    """The loss terms of one decoder scale (`scale_terms`, `authors_terms`); each field means the same in both
+    recipes and every preset, only how the recipe computes it differs."""
+    rec_t: torch.Tensor  # () L_rec^t (Eq. 5): the sources warped with T, the pose before any Optim_R (T* under Optim_t)
+    rec_r: torch.Tensor  # () L_rec^R: the reconstruction after Optim_R's residual T_r; 0 without Optim_R
     smooth: torch.Tensor  # () L_smooth (Eq. 6) weighted 1/2^s
     isd_error: torch.Tensor  # (B,1,H,W) per-pixel error that picks the ISD label (Algorithm 1)
-    automask: torch.Tensor  # () share of pixels where a warped source beats the identity
+    automask: torch.Tensor  # () share of pixels where a warped source beats the identity, in isd_error's reconstruction
 
 
 def scale_terms(pairs, disp_native, disp_full, T, T_R, cfg, scale):
@@ -313,7 +314,8 @@ def scale_terms(pairs, disp_native, disp_full, T, T_R, cfg, scale):
         if T_R is not None else rec_t.new_zeros(())
     image = F.interpolate(loss_frames(pairs).target, disp_native.shape[-2:], mode="area")  # (B,3,h_s,w_s)
     smooth = losses.smoothness(disp_native, image) / 2 ** scale
-    return ScaleTerms(rec_t.mean(), rec_r, smooth, err_t.min(1, keepdim=True)[0], mask.mean())
+    return ScaleTerms(rec_t=rec_t.mean(), rec_r=rec_r, smooth=smooth, isd_error=err_t.min(1, keepdim=True)[0],
+                      automask=mask.mean())
 
 
 def authors_optim_t(pairs, outputs, cfg):
@@ -335,20 +337,21 @@ def authors_scale(pairs, disp_full, T, cfg, scale, source=None):
 
 
 def authors_terms(outputs, pairs, cfg, preset):
-    """ScaleTerms of every scale as the authors' code computes them (--recipe authors). Under Optim_R their
-    Optim_R warps I~_t a second time, with T_r alone ((T_r T*) T*^-1), and their Optim_t term is scale 0's at
-    every scale; without Optim_R (their code without --use_posegt) the one reconstruction warps the sources."""
-    source, T, rec_t = None, outputs.T, None
-    if preset.optim_R:
-        source, rec_t = authors_optim_t(pairs, outputs, cfg)
-        T = poses.compose(outputs.T_R, poses.invert_pose(outputs.T))  # (S*B,4,4) T_r
-    per_scale = []
-    for s in cfg.scales:
-        err, smooth, automask = authors_scale(pairs, outputs.full[s], T, cfg, s, source)
-        rec = err.mean()
-        per_scale.append(ScaleTerms(rec_t, rec, smooth, err, automask) if preset.optim_R else
-                         ScaleTerms(rec, rec.new_zeros(()), smooth, err, automask))
-    return per_scale
+    """ScaleTerms of every scale as the authors' code computes them (--recipe authors), the fields as in
+    scale_terms. Without Optim_R (their code without --use_posegt) their one reconstruction warps the sources
+    with T: L_rec^t, at each scale's depth. Under Optim_R, L_rec^t is their Optim_t term, scale 0's at every
+    scale, and L_rec^R warps I~_t a second time, with T_r alone ((T_r T*) T*^-1). The ISD error and auto-mask
+    are those of the reconstruction their code weights 1 (authors_scale's): L_rec^R's under Optim_R, else
+    L_rec^t's."""
+    if not preset.optim_R:
+        per_scale = [authors_scale(pairs, outputs.full[s], outputs.T, cfg, s) for s in cfg.scales]
+        return [ScaleTerms(rec_t=err.mean(), rec_r=err.new_zeros(()), smooth=smooth, isd_error=err,
+                           automask=automask) for err, smooth, automask in per_scale]
+    warped, rec_t = authors_optim_t(pairs, outputs, cfg)  # I~_t (S*B,3,H,W) and L_rec^t ()
+    T_r = poses.compose(outputs.T_R, poses.invert_pose(outputs.T))  # (S*B,4,4)
+    per_scale = [authors_scale(pairs, outputs.full[s], T_r, cfg, s, warped) for s in cfg.scales]
+    return [ScaleTerms(rec_t=rec_t, rec_r=err.mean(), smooth=smooth, isd_error=err, automask=automask)
+            for err, smooth, automask in per_scale]
 
 
 def isd_start(disps, cfg):
@@ -372,8 +375,9 @@ def compute_losses(outputs, pairs, cfg, preset, best=None, isd_weight=1.0):
                                  isd_start(disps, cfg) if best is None else best)  # Algorithm 1, rows 6-14
         isd = sum(losses.isd_loss(d, best[0]) for d in disps) / len(disps)  # Eq. 7, averaged over scales
     # Eq. 8: L = L_rec^t + beta L_rec^R + lambda L_smooth + mu L_ISD (rec_t_weight on L_rec^t under Optim_R)
-    loss = losses.total_loss(rec_t, rec_r, smooth, isd, cfg.beta, cfg.disparity_smoothness,
-                             cfg.isd_weight * isd_weight, cfg.rec_t_weight if preset.optim_R else 1.0)
+    loss = losses.total_loss(rec_t=rec_t, rec_r=rec_r, smooth=smooth, isd=isd, beta=cfg.beta,
+                             lam=cfg.disparity_smoothness, mu=cfg.isd_weight * isd_weight,
+                             rec_t_weight=cfg.rec_t_weight if preset.optim_R else 1.0)
     terms = {"loss": loss.item(), "rec_t": rec_t.item(), "rec_r": rec_r.item(), "smooth": smooth.item(),
              "isd": isd.item(), "automask": per_scale[0].automask.item(), "align_scale": outputs.mean_scale}
     return loss, terms, best if preset.isd else None
@@ -399,18 +403,39 @@ class BatchResult(NamedTuple):
     labels: list  # ISD (disp_best, error_min) after each iteration (Algorithm 1); empty without ISD
 
 
-def train_batch(nets, optimizer, preset, batch, cfg, epoch, device, scaler=None):
+class Loss(NamedTuple):
+    """A training loss as train_batch calls it: `inputs` once per batch, outside autocast, then `compute` at each
+    of Algorithm 1's iterations under autocast. SELF_SUPERVISED is the method's; benchmarks/yardstick.py has
+    a supervised one."""
+    inputs: Callable  # (batch, device, cfg) -> what `compute` reads
+    compute: Callable  # (nets, preset, inputs, cfg, best, isd_weight) -> (loss (), logged floats, ISD label or None)
+
+
+def batch_pairs(batch, device, cfg):
+    """The self-supervised loss's inputs: make_pairs with the recipe's identity errors."""
+    return make_pairs(batch, device, uses_relative_l1(cfg))
+
+
+def self_supervised_loss(nets, preset, pairs, cfg, best=None, isd_weight=1.0):
+    """One iteration of the method's loss: the forward pass (disparities, T*, T_r (x) T*), then Eqs. 4-8."""
+    return compute_losses(forward(nets, preset, pairs, cfg), pairs, cfg, preset, best, isd_weight)
+
+
+SELF_SUPERVISED = Loss(batch_pairs, self_supervised_loss)
+
+
+def train_batch(nets, optimizer, preset, batch, cfg, epoch, device, scaler=None, loss_fn=None):
     """Algorithm 1: `iterations` times forward, losses (ISD against the best so far), backward, step, under
-    --precision's autocast; `scaler` keeps fp16's loss scale across batches (default: a fresh grad_scaler).
-    Returns a BatchResult."""
+    --precision's autocast; `scaler` keeps fp16's loss scale across batches (default: a fresh grad_scaler);
+    `loss_fn` a Loss (default: SELF_SUPERVISED, the method's). Returns a BatchResult."""
     iterations, isd_weight = isd_schedule(cfg, preset, epoch)
     scaler = scaler or grad_scaler(cfg, device)
-    pairs = make_pairs(batch, device, uses_relative_l1(cfg))
+    loss_fn = loss_fn or SELF_SUPERVISED  # named in the body: benchmarks/provenance.py follows it from here
+    inputs = loss_fn.inputs(batch, device, cfg)  # Pairs for the method's loss
     best, history, labels = None, [], []
     for _ in range(iterations):
         with gasmono.autocast(device, cfg.precision):  # poses.warp keeps its geometry in fp32
-            loss, terms, best = compute_losses(forward(nets, preset, pairs, cfg), pairs, cfg, preset, best,
-                                               isd_weight)
+            loss, terms, best = loss_fn.compute(nets, preset, inputs, cfg, best, isd_weight)
         labels += [best] if best is not None else []
         optimizer.zero_grad(set_to_none=True)
         if not all_finite(loss):
@@ -464,10 +489,11 @@ class EpochResult(NamedTuple):
     seconds: float  # wall time of the epoch, data loading included
 
 
-def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
-    """One epoch of train_batch over the loader, with the progress bar (rank 0, unless not `progress`),
-    the step log (when `log`, anything with JsonLog's write), the non-finite guard and, in the first epoch
-    of a run, the total-time estimate (rank 0); stops early when cfg.max_steps is spent -> EpochResult."""
+def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True, loss_fn=None):
+    """One epoch of train_batch (of `loss_fn`, a Loss; default the method's) over the loader, with the progress
+    bar (rank 0, unless not `progress`), the step log (when `log`, anything with JsonLog's write), the
+    non-finite guard and, in the first epoch of a run, the total-time estimate (rank 0); stops early when
+    cfg.max_steps is spent -> EpochResult."""
     bar = ProgressBar(len(loader), f"epoch {run.epoch + 1}/{cfg.num_epochs}", enabled=rank == 0 and progress)
     for net in run.nets.values():
         net.train()
@@ -476,22 +502,10 @@ def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
     for index, batch in enumerate(loader):
         start = time.time()
         set_learning_rates(run, cfg, len(loader))
-        history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device, run.scaler).history
-        for k, terms in enumerate(history):
-            if terms is None:
-                continue
-            run.iteration += 1
-            if log is not None:
-                log.write(type="step", epoch=run.epoch, step=run.step, iteration=run.iteration, isd_iter=k,
-                          lr=run.optimizer.param_groups[0]["lr"], seconds=time.time() - start, **terms)
-        run.nonfinite = run.nonfinite + 1 if history[-1] is None else 0  # in a row, across epochs
-        if run.nonfinite:
-            where = ", ".join(f"{s}/{f}" for s, f in zip(batch["scene"], batch["frame"].tolist()))
-            warnings.warn(f"non-finite loss at epoch {run.epoch} batch {index} ({where}); step skipped")
-            if run.nonfinite >= cfg.max_nonfinite:
-                raise NonFiniteLoss(f"{run.nonfinite} non-finite losses in a row, the last at batch {index} "
-                                    f"({where}); lower --learning_rate or check these frames")
-        else:
+        history = train_batch(run.called, run.optimizer, preset, batch, cfg, run.epoch, device, run.scaler,
+                              loss_fn).history
+        log_iterations(run, log, history, start)
+        if guard_nonfinite(run, cfg, batch, index, finite=history[-1] is not None):
             total, count = total + history[-1]["loss"], count + 1
             bar.update(index + 1, history[-1]["loss"])
         run.step += 1
@@ -504,6 +518,31 @@ def run_epoch(run, loader, preset, cfg, device, log, rank, progress=True):
     if not count:
         raise NonFiniteLoss(f"every step of epoch {run.epoch} had a non-finite loss; lower --learning_rate")
     return EpochResult(total / count, index + 1, time.time() - epoch_start)
+
+
+def log_iterations(run, log, history, start):
+    """One "step" record per finite iteration of the batch begun at time `start` (when `log`); counts them."""
+    for k, terms in enumerate(history):
+        if terms is None:
+            continue
+        run.iteration += 1
+        if log is not None:
+            log.write(type="step", epoch=run.epoch, step=run.step, iteration=run.iteration, isd_iter=k,
+                      lr=run.optimizer.param_groups[0]["lr"], seconds=time.time() - start, **terms)
+
+
+def guard_nonfinite(run, cfg, batch, index, finite):
+    """The non-finite guard: counts non-finite losses in a row (across epochs), warns that batch `index`'s step
+    was skipped and raises NonFiniteLoss at cfg.max_nonfinite in a row -> whether the loss was finite."""
+    run.nonfinite = 0 if finite else run.nonfinite + 1
+    if finite:
+        return True
+    where = ", ".join(f"{s}/{f}" for s, f in zip(batch["scene"], batch["frame"].tolist()))
+    warnings.warn(f"non-finite loss at epoch {run.epoch} batch {index} ({where}); step skipped")
+    if run.nonfinite >= cfg.max_nonfinite:
+        raise NonFiniteLoss(f"{run.nonfinite} non-finite losses in a row, the last at batch {index} "
+                            f"({where}); lower --learning_rate or check these frames")
+    return False
 
 
 def budget_spent(run, cfg):

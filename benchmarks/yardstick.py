@@ -1,6 +1,7 @@
 """A supervised yardstick for the learning benchmark: the depth network of a Table 1 row trained on the renderer's
 GT depth instead of photometric consistency, with everything else of train.train (training items, batches,
-epochs, AdamW and its learning-rate schedule, input size, checkpoints, validation and held-out evaluation).
+epochs, the loop train.run_epoch with its step train.train_batch, AdamW and its learning-rate schedule, input
+size, checkpoints, validation and held-out evaluation): only the loss differs (`SUPERVISED_LOSS`, a train.Loss).
 
 Implements the scale-invariant log loss of Eigen, Puhrsch & Fergus, "Depth Map Prediction from a Single Image
 using a Multi-Scale Deep Network", NeurIPS 2014, Eq. 4, on the valid GT pixels of each training target frame.
@@ -9,11 +10,9 @@ the self-supervised rows.
 """
 import dataclasses
 import os
-import time
 
 import torch
 
-import gasmono
 import train
 
 SILOG_LAMBDA = 0.5  # Eigen et al. 2014, Eq. 4: their training value, the mean of the log-L2 and scale-invariant errors
@@ -48,40 +47,21 @@ def supervised_loss(disps, depth_gt, cfg):
     return sum(silog_loss(depth_at_gt(disps[s], gt.shape[-2:], cfg), gt, valid) for s in cfg.scales) / len(cfg.scales)
 
 
-def train_step(run, batch, cfg, device):
-    """One AdamW step of supervised_loss on a batch's target frames (the depth net's input in train.train)
-    under --precision's autocast -> the loss (float)."""
-    images = batch["images"][:, 0].to(device)  # (B,3,H,W) target frames
-    depth_gt = batch["depth_gt"].to(device)  # (B,1,H0,W0)
-    with gasmono.autocast(device, cfg.precision):
-        loss = supervised_loss(run.called["depth"](images), depth_gt, cfg)
-    run.optimizer.zero_grad(set_to_none=True)
-    if not train.all_finite(loss):
-        where = ", ".join(f"{s}/{f}" for s, f in zip(batch["scene"], batch["frame"].tolist()))
-        raise train.NonFiniteLoss(f"supervised loss not finite at step {run.step} ({where})")
-    run.scaler.scale(loss).backward()
-    run.scaler.step(run.optimizer)
-    run.scaler.update()
-    return loss.item()
+def target_and_gt(batch, device, cfg):
+    """SUPERVISED_LOSS's inputs: a batch's target frames (B,3,H,W), the depth net's input in train.train, and
+    their GT depth (B,1,H0,W0)."""
+    return batch["images"][:, 0].to(device), batch["depth_gt"].to(device)
 
 
-def train_epoch(run, loader, cfg, device, log):
-    """train_step over one epoch's loader, one "step" record each (train.run_epoch's fields) -> EpochResult;
-    stops early when --max_steps is spent."""
-    run.nets["depth"].train()
-    total, start = 0.0, time.time()
-    for index, batch in enumerate(loader):
-        step_start = time.time()
-        train.set_learning_rates(run, cfg, len(loader))
-        loss = train_step(run, batch, cfg, device)
-        run.iteration += 1
-        log.write(type="step", epoch=run.epoch, step=run.step, iteration=run.iteration,
-                  lr=run.optimizer.param_groups[0]["lr"], seconds=time.time() - step_start, loss=loss)
-        total += loss
-        run.step += 1
-        if train.budget_spent(run, cfg):
-            break
-    return train.EpochResult(total / (index + 1), index + 1, time.time() - start)
+def supervised_terms(nets, preset, inputs, cfg, best=None, isd_weight=1.0):
+    """SUPERVISED_LOSS's compute: supervised_loss of the depth net on the target frames -> (loss, its logged
+    value, no ISD label)."""
+    images, depth_gt = inputs
+    loss = supervised_loss(nets["depth"](images), depth_gt, cfg)
+    return loss, {"loss": loss.item()}, None
+
+
+SUPERVISED_LOSS = train.Loss(target_and_gt, supervised_terms)  # train.train_batch / run_epoch's loss_fn
 
 
 def end_epoch(run, cfg, run_dir, log, device, result):
@@ -136,6 +116,8 @@ def train_supervised(cfg):
     for run.epoch in range(cfg.num_epochs):
         if train.budget_spent(run, cfg):
             break
-        result = train_epoch(run, train.train_loader(train_set, cfg, run.epoch, 0, 1), cfg, device, log)
+        loader = train.train_loader(train_set, cfg, run.epoch, 0, 1)
+        result = train.run_epoch(run, loader, preset, cfg, device, log, 0, progress=False,
+                                 loss_fn=SUPERVISED_LOSS)
         end_epoch(run, cfg, run_dir, log, device, result)
     return train.finish(run, cfg, preset, run_dir, log, device, rank=0)

@@ -194,8 +194,34 @@ def test_supervised_loss_falls_on_one_batch(tiny_root):
     assert batch["depth_gt"].shape == (2, 1, SIZE, SIZE)  # stored size of the tiny rooms
     run = yardstick.supervised_run(cfg, preset, torch.device("cpu"))
     assert set(run.nets) == {"depth"}
-    losses = [yardstick.train_step(run, batch, cfg, torch.device("cpu")) for _ in range(20)]
+    losses = [train.train_batch(run.called, run.optimizer, preset, batch, cfg, 0, torch.device("cpu"), run.scaler,
+                                yardstick.SUPERVISED_LOSS).history[0]["loss"] for _ in range(20)]
     assert losses[-1] < 0.5 * losses[0], losses
+
+
+def test_the_yardstick_trains_through_run_epoch_as_a_plain_adamw_loop(tiny_root):
+    """train.run_epoch with yardstick.SUPERVISED_LOSS gives bit for bit the weights and losses of the loop written
+    out by hand: per batch the scheduled rate, supervised_loss of the depth net on the target frames, one AdamW
+    step."""
+    cfg = train.make_config(dict(preset="b", depth_net="resnet18", data_path=tiny_root, height=SIZE, width=SIZE,
+                                 batch_size=2, precision="fp32"))
+    preset, cpu = train.PRESETS["b"], torch.device("cpu")
+    dataset = yardstick.supervised_set(cfg, preset)
+    batches = [torch.utils.data.default_collate([dataset[i], dataset[i + 1]]) for i in (0, 2)]
+    looped, by_hand = yardstick.supervised_run(cfg, preset, cpu), yardstick.supervised_run(cfg, preset, cpu)
+    records = tutorial.Records()
+    train.run_epoch(looped, batches, preset, cfg, cpu, records, 0, progress=False, loss_fn=yardstick.SUPERVISED_LOSS)
+    expected = []
+    for batch in batches:
+        train.set_learning_rates(by_hand, cfg, len(batches))
+        loss = yardstick.supervised_loss(by_hand.nets["depth"](batch["images"][:, 0]), batch["depth_gt"], cfg)
+        by_hand.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        by_hand.optimizer.step()
+        by_hand.step += 1
+        expected.append(loss.item())
+    assert [r["loss"] for r in records] == expected
+    assert all(torch.equal(p, q) for p, q in zip(looped.nets["depth"].parameters(), by_hand.nets["depth"].parameters()))
 
 
 def fake_result(name, net, abs_rel, constant=0.22):
