@@ -45,11 +45,17 @@ CHECKPOINT_FILES = NETWORK_FILES + (train.OPTIMIZER_FILE, train.TRAIN_STATE_FILE
 WALL_TIME_KEYS = ("seconds", "time_left")  # log record fields that are clock readings, different in every run
 
 
+def train_flags(fields):
+    """`python train.py` flags that set these Config fields: `--key value`, a bare `--key` for True. The one
+    builder of train.py's argument list in benchmarks/ (fault_injection, fault_cases, gpu_check)."""
+    return [word for key, value in fields.items()
+            for word in ([f"--{key}"] if value is True else [f"--{key}", str(value)])]
+
+
 def train_argv(root, log_dir, resume):
-    return ["--data_path", root, "--height", str(SIZE), "--width", str(SIZE), "--batch_size", "2",
-            "--num_epochs", str(NUM_EPOCHS), "--num_workers", "0", "--preset", PRESET, "--threads", "1",
-            "--isd_start_epoch", "0", "--log_dir", log_dir, "--model_name", "run", "--device", "cpu"] + \
-        (["--resume"] if resume else [])
+    flags = dict(data_path=root, height=SIZE, width=SIZE, batch_size=2, num_epochs=NUM_EPOCHS, num_workers=0,
+                 preset=PRESET, threads=1, isd_start_epoch=0, log_dir=log_dir, model_name="run", device="cpu")
+    return train_flags(flags) + (["--resume"] if resume else [])
 
 
 # ---------------------------------------------------------------------------

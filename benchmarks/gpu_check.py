@@ -54,6 +54,7 @@ import gasmono
 import poses
 import train
 from benchmarks import train_speed
+from benchmarks.fault_injection import train_flags
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REPORT_NAME = "gpu_check"  # <out>/gpu_check.json and <out>/gpu_check.md
@@ -515,8 +516,7 @@ def job_argv(ctx, model_name, fields):
     flags = dict(data="synthetic", data_path=ctx.data_dir, preset="o", log_dir=ctx.runs_dir, model_name=model_name,
                  device=ctx.device.type, colmap_workers=colmap_workers(), quiet=True) \
         | ({"threads": ctx.threads} if ctx.threads else {}) | fields
-    return [word for key, value in flags.items()
-            for word in ([f"--{key}"] if value is True else [f"--{key}", str(value)])]
+    return train_flags(flags)
 
 
 def run_main_job(ctx, name, fields, resume=False):
