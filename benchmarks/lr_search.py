@@ -194,7 +194,14 @@ def main(argv=None):
     if not args.cached_only:
         train_missing(jobs, args.workers, learning.current_provenance(data_path) | dict(
             val_rooms=provenance.data_fingerprint(VAL_PATH)))
-    print(table(args.stage, jobs))
+    text = table(args.stage, jobs)
+    command = "python -m benchmarks.lr_search " + " ".join(sys.argv[1:] if argv is None else argv)
+    with open(RESULTS_FILE, "w") as f:
+        f.write(f"# Learning rate per network group ({args.stage} stage)\n\nCommand: `{command.strip()}`, from the "
+                f"runs stored in benchmarks/lr_search_runs/ (each records its CPU). val40: AbsRel over the constant "
+                f"depth map's on the 40 validation rooms (VAL_RENDER), what candidates are chosen on; test: the same "
+                f"on the 16 held-out test rooms.\n\n{text}\n")
+    print(text)
 
 
 if __name__ == "__main__":
