@@ -452,8 +452,9 @@ def write_results(path, results, rows, scales, command, wall, status=None, judge
              f"log(1/r). Rotation errors: median relative-rotation error against GT over the training pairs. "
              f"status: stale where the code of the job, the data or the config changed since the run "
              f"(benchmarks/provenance.py); a stale row's numbers are from the older code or data"
-             + (f"; judged on {judged_on}, against that machine's own render of the rooms and COLMAP's poses of "
-                f"them (their bytes differ between CPU kinds)." if judged_on else "."), "",
+             + (f"; judged on {judged_on}." if judged_on else ".") + " Every job trains on data/benchmark/ (the main "
+             f"job's renders beside COLMAP's committed poses, benchmarks/benchmark_poses/): the same bytes on every "
+             f"CPU; the CPU column names where each row's runs were trained.", "",
              "## Table 1", ""]
     lines += table(TABLE1, rows, results, constant, gaps, status, with_paper=True)
     lines += ["", "## The paper's claims as pairs of rows", "",
