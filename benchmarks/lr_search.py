@@ -99,8 +99,13 @@ def search_job(job):
     return result
 
 
+def folder_name(candidate):
+    """A candidate's name as a folder name: `1e-3/3e-4/1e-4` -> `1e-3_3e-4_1e-4`."""
+    return candidate.replace("/", "_").replace(" ", "_")
+
+
 def result_path(stage, candidate, row, seed):
-    return os.path.join(STORE, stage, candidate.replace("/", "_").replace(" ", "_"), f"{row}_seed{seed}.json")
+    return os.path.join(STORE, stage, folder_name(candidate), f"{row}_seed{seed}.json")
 
 
 def jobs_of(stage, candidates, seeds):
@@ -113,7 +118,7 @@ def jobs_of(stage, candidates, seeds):
         for seed in seeds:
             for row in YARDSTICK_ROWS if yard else ROWS:
                 preset, row_fields = learning.ROWS[row][:2]
-                log_dir = os.path.join(LOG_DIR, stage, candidate.replace("/", "_").replace(" ", "_"))
+                log_dir = os.path.join(LOG_DIR, stage, folder_name(candidate))
                 job = (row, preset, seed, log_dir, {**learning.PINNED, **row_fields, **STAGES[stage], **fields})
                 out.append((job, result_path(stage, candidate, row, seed), candidate))
     return out
