@@ -1611,22 +1611,33 @@ def registered_lines(cfg, lines):
     return kept
 
 
+SAID = set()  # the lines say_once has printed in this process
+
+
+def say_once(line):
+    """Print a line the first time this process says it: a notebook or benchmark that builds the same training set
+    many times reads its skipped-items note once."""
+    if line not in SAID:
+        SAID.add(line)
+        print(line, flush=True)
+
+
 def training_set(cfg, preset):
     """The training MonoDataset: split lines whose neighbours exist (data.drop_unusable) and, when the preset
     uses coarse poses, whose frames COLMAP all registered, their translations rescaled by --coarse_depth."""
     path = os.path.join(cfg.data_path, "train_files.txt")
     lines, dropped = data.drop_unusable(cfg.data_path, data.read_split(path), cfg.frame_ids)
     if dropped:
-        print(f"train: {sum(dropped.values())} items skipped, a frame or neighbour {cfg.frame_ids} missing: "
-              + ", ".join(f"{scene} ({count})" for scene, count in sorted(dropped.items())), flush=True)
+        say_once(f"train: {sum(dropped.values())} items skipped, a frame or neighbour {cfg.frame_ids} missing: "
+                 + ", ".join(f"{scene} ({count})" for scene, count in sorted(dropped.items())))
     if preset.uses_coarse:
         kept = registered_lines(cfg, lines)
         if len(kept) < len(lines):
             missing = {scene for scene, _, _ in set(lines) - set(kept)}
             whole = [s for s in missing if not os.path.isfile(os.path.join(coarse_pose_dir(cfg), s, poses.POSES_NAME))]
-            print(f"train: {len(lines) - len(kept)} of {len(lines)} items lack coarse poses and are skipped (in "
-                  f"{len(missing)} scenes, {len(whole)} of them excluded whole; "
-                  f"{os.path.join(coarse_pose_dir(cfg), '<scene>', poses.SUMMARY_NAME)} says why)", flush=True)
+            say_once(f"train: {len(lines) - len(kept)} of {len(lines)} items lack coarse poses and are skipped (in "
+                     f"{len(missing)} scenes, {len(whole)} of them excluded whole; "
+                     f"{os.path.join(coarse_pose_dir(cfg), '<scene>', poses.SUMMARY_NAME)} says why)")
         lines = kept
     if not lines:
         raise ConfigError(f"{path}: no usable items" + (" with coarse poses" if preset.uses_coarse else ""))
@@ -1797,22 +1808,60 @@ def untrained_depth_net(cfg, device):
     return net
 
 
+def average_room(data_path):
+    """The baseline with no network: the mean over the training frames (<data_path>/train_files.txt) of their GT
+    depth divided by its median, one fixed map (H0,W0) float64, the same for every image (the layout every room
+    shares: floor near at the bottom, far wall in the middle); pixels invalid in every frame are 1. None when the
+    training frames have no GT depth (<scene>/depth/ PNGs: synthetic rooms only)."""
+    lines = data.read_split(os.path.join(data_path, "train_files.txt"))
+    if not lines or not os.path.isdir(os.path.join(data_path, lines[0][0], "depth")):
+        return None
+    total = count = None
+    for scene, frame in sorted({(scene, frame) for scene, frame, _ in lines}):
+        depth = data.read_depth_png(os.path.join(data_path, scene, "depth", f"{frame:06d}.png")).astype(np.float64)
+        valid = depth > 0  # (H0,W0)
+        normalised = np.where(valid, depth / np.median(depth[valid]), 0.0)  # (H0,W0), median 1
+        total = normalised if total is None else total + normalised
+        count = valid.astype(np.float64) if count is None else count + valid
+    return np.where(count > 0, total / np.maximum(count, 1), 1.0)  # (H0,W0)
+
+
+def score_fixed_map(depth_map, samples, cfg):
+    """`score` of one fixed depth map (H,W) used as the prediction of every sample (resized bilinearly to each GT
+    size), median-scaled per image like any prediction."""
+    def pairs():
+        for sample in samples:
+            h, w = sample.depth.shape
+            fixed = depth_map if depth_map.shape == (h, w) else cv2.resize(depth_map, (w, h),
+                                                                          interpolation=cv2.INTER_LINEAR)
+            yield torch.from_numpy(sample.depth), torch.from_numpy(fixed)  # (H0,W0), (H0,W0)
+    return score(pairs(), cfg)
+
+
 def baselines(cfg, split, device):
-    """{name: metrics} of the constant depth map and of the untrained network on a split, by `evaluate`."""
-    return {name: evaluate(net, eval_samples(cfg, split, required=True), cfg, device)[0]
-            for name, net in (("constant", ConstantDisparity()), ("untrained", untrained_depth_net(cfg, device)))}
+    """{name: metrics} on a split of the constant depth map, of the average training room (`average_room`, where
+    the training frames have GT depth) and of the untrained network, each scored as the trained network."""
+    result = {"constant": evaluate(ConstantDisparity(), eval_samples(cfg, split, required=True), cfg, device)[0]}
+    room = average_room(cfg.data_path) if cfg.data_path and os.path.isfile(
+        os.path.join(cfg.data_path, "train_files.txt")) else None
+    if room is not None:
+        result["average_room"] = score_fixed_map(room, eval_samples(cfg, split, required=True), cfg)
+    result["untrained"] = evaluate(untrained_depth_net(cfg, device), eval_samples(cfg, split, required=True), cfg,
+                                   device)[0]
+    return result
 
 
 def metrics_table(metrics, baseline_rows=None):
     """Monodepth2's metrics table, plus the count and the scale statistics; with baseline_rows ({name:
     metrics}) one row each beside the result and the AbsRel ratio to the constant depth map."""
     rows = {"trained": metrics, **(baseline_rows or {})}
-    lines = [f"{'':>10} " + " | ".join(f"{n:>8}" for n in METRIC_NAMES)]
-    lines += [f"{name:>10} " + " | ".join(f"{m[n]:8.4f}" for n in METRIC_NAMES) for name, m in rows.items()]
+    lines = [f"{'':>12} " + " | ".join(f"{n:>8}" for n in METRIC_NAMES)]
+    lines += [f"{name:>12} " + " | ".join(f"{m[n]:8.4f}" for n in METRIC_NAMES) for name, m in rows.items()]
     lines.append(f"{metrics['num_images']} images, median-scaling ratio median {metrics['median']:.4f}, "
                  f"scale_std {metrics['scale_std']:.4f}")
-    if baseline_rows and "constant" in baseline_rows:
-        lines.append(f"abs_rel / constant depth map's: {metrics['abs_rel'] / baseline_rows['constant']['abs_rel']:.3f}")
+    for name, label in (("constant", "constant depth map's"), ("average_room", "average training room's")):
+        if baseline_rows and name in baseline_rows:
+            lines.append(f"abs_rel / {label}: {metrics['abs_rel'] / baseline_rows[name]['abs_rel']:.3f}")
     return "\n".join(lines)
 
 

@@ -117,7 +117,7 @@ NO_EFFECT = ("train.first_estimate", "train.seconds_after_epoch", "train.time_le
              "train.format_eta", "train.format_duration", "train.planned_batches", "train.ProgressBar",
              "train.plot_losses", "train.plot_depths", "train.save_figure", "train.metrics_table",
              "train.precision_line", "poses.format_report", "poses.progress_bar",
-             "train.rng_state", "train.set_rng_state")
+             "train.rng_state", "train.set_rng_state", "train.say_once")
 SCALE_PAIRS_PER_ROOM = 8  # training pairs per room whose AlignNet scale is measured
 ROTATION_BATCH = 8  # training items per forward pass when measuring rotation errors
 # Table 1 of the paper (NYUv2, 654 test images), AbsRel per row
@@ -142,6 +142,17 @@ PAPER_CLAIMS = (
     ("o", "l", "abs_rel", "ISD (o) improves the full pose pipeline (l)"),
     ("o", "a", "abs_rel", "the full method (o) beats Monodepth2 (a)"),
 )
+# The paper's AlignNet claim in its own setting, COLMAP's raw units (its Table 1 rows b, e, g), read from the second
+# table: (better row, worse row, metric, claim); the paper's difference is that of the rows' presets.
+RAW_CLAIMS = (
+    ("g-raw", "b-raw", "abs_rel", "in raw units, Optim_t (g-raw: s*t_cp+dt) repairs raw coarse poses (b-raw)"),
+    ("e-raw", "b-raw", "abs_rel", "in raw units, AlignNet's scale (e-raw) improves on raw coarse poses (b-raw)"),
+)
+# Rows whose PoseNet predicts R or t: PoseNet alone, given the renderer's GT depth, does not learn these rooms' poses
+# at this budget (benchmarks/posenet_alone_results.md), so they are marked and no claim is read from them.
+POSENET_ROWS = tuple(name for name in TABLE1 if "posenet" in (train.PRESETS[name].rotation,
+                                                              train.PRESETS[name].translation))
+POSENET_MARK = "PoseNet not learned at this budget ([PoseNet alone](posenet_alone_results.md))"
 
 
 def job_config(job):
@@ -368,15 +379,25 @@ def fmt(value, spec=".3f"):
     return "-" if value is None or value != value else format(value, spec)
 
 
-def row_line(name, row, runs, constant, gap, status, paper=None):
-    """One table row: AbsRel mean and seed spread, a1, scale_std, ratio to the constant, gap closed, validation,
-    AlignNet correlation, rotation errors, seconds, and (Table 1) the paper's AbsRel; status marks stale results."""
+def learns(name, runs):
+    """A row's reading: marked for the PoseNet rows, else whether every seed ends below the constant depth map."""
+    if name in POSENET_ROWS:
+        return POSENET_MARK
+    below = all(r["metrics"]["abs_rel"] < r["metrics"]["baselines"]["constant"]["abs_rel"] for r in runs)
+    return "yes" if below else "no: a seed ends at or above the constant"
+
+
+def row_line(name, row, runs, constant, gap, status, paper=None, room=None):
+    """One table row: AbsRel mean and seed spread, a1, scale_std, ratio to the constant and to the average training
+    room (`room`: its AbsRel), gap closed, whether it learns, validation, AlignNet correlation, rotation errors,
+    seconds, and (Table 1) the paper's AbsRel; status marks stale results."""
     corr = " / ".join(fmt(log_correlation(r["scales"])) for r in runs if "scales" in r) or "-"
     vals = [r["val"][-1] for r in runs if r.get("val")]
     rot = rotation_medians(runs)
     cells = [name, row["meaning"], str(row["seeds"]), f"{row['abs_rel']:.4f}", f"{row['spread']:.4f}",
              f"{row['a1']:.3f}", f"{row['scale_std']:.3f}", f"{row['abs_rel'] / constant:.3f}",
-             fmt(gap) + ("*" if gap is not None and gap > 1 else ""),
+             fmt(row["abs_rel"] / room if room else None), fmt(gap) + ("*" if gap is not None and gap > 1 else ""),
+             learns(name, runs),
              fmt(float(np.mean(vals)) if vals else None, ".4f"), corr, fmt(rot["coarse"]), fmt(rot["refined"]),
              f"{row['seconds']:.0f}", machines(runs)] + ([fmt(paper)] if paper is not False else []) + [status]
     return "| " + " | ".join(cells) + " |"
@@ -387,13 +408,15 @@ def machines(runs):
     return "; ".join(dict.fromkeys(r.get("provenance", {}).get("machine") or "not recorded" for r in runs))
 
 
-HEADER = ("row | meaning | seeds | AbsRel (mean) | seed spread | a1 | scale_std | / constant | gap closed | "
+HEADER = ("row | meaning | seeds | AbsRel (mean) | seed spread | a1 | scale_std | / constant | / average room | "
+          "gap closed | learns (every seed below the constant) | "
           "final val AbsRel | corr log s, log 1/r (per seed) | rot. err. coarse (deg) | after Optim_R | "
           "seconds per run | CPU")
 
 
-def table(names, rows, results, constant, gaps, status, with_paper):
-    """A markdown table of the named rows that have results (row h shown from row a's runs)."""
+def table(names, rows, results, constant, gaps, status, with_paper, room=None):
+    """A markdown table of the named rows that have results (row h shown from row a's runs); room: the average
+    training room's AbsRel."""
     head = HEADER + (" | paper AbsRel (NYUv2)" if with_paper else "") + " | status"
     lines = ["| " + head + " |", "|" + "---|" * (head.count("|") + 1)]
     for name in names:
@@ -403,16 +426,17 @@ def table(names, rows, results, constant, gaps, status, with_paper):
         runs = [r for r in results if r["preset"] == source]
         row = dict(rows[source], meaning=row_meaning(name) + (f" (row {source}'s runs)" if source != name else ""))
         paper = PAPER_ABS_REL.get(name) if with_paper else False
-        lines.append(row_line(name, row, runs, constant, gaps.get(source), status.get(source, "current"), paper))
+        lines.append(row_line(name, row, runs, constant, gaps.get(source), status.get(source, "current"), paper,
+                              room))
     return lines
 
 
-def claim_lines(rows):
-    """Each claim of Sec. 4.2 as a pair of rows: mean difference (worse - better: positive where ours agrees) in
-    the claim's metric against the larger seed spread of the two rows."""
+def claim_lines(rows, claims=PAPER_CLAIMS):
+    """Each claim (of Sec. 4.2) as a pair of rows: mean difference (worse - better: positive where ours agrees) in
+    the claim's metric against the larger seed spread of the two rows; a pair with a PoseNet row is not read."""
     lines = ["| claim (paper) | rows | ours: worse - better | larger seed spread | paper: worse - better | "
              "reading |", "|---|---|---|---|---|---|"]
-    for better, worse, metric, claim in PAPER_CLAIMS:
+    for better, worse, metric, claim in claims:
         b, w = rows.get(SAME_AS.get(better, better)), rows.get(SAME_AS.get(worse, worse))
         if b is None or w is None:
             lines.append(f"| {claim} | {better} vs {worse} ({metric}) | - | - | - | not measured yet |")
@@ -420,13 +444,34 @@ def claim_lines(rows):
         diff = w[metric] - b[metric]
         noise = max(b[f"{metric}_spread"], w[f"{metric}_spread"])
         paper_table = PAPER_ABS_REL if metric == "abs_rel" else PAPER_SCALE_STD
-        paper = paper_table[worse] - paper_table[better] if worse in paper_table and better in paper_table else None
+        pb, pw = (ROWS[name][0] if name in ROWS else name for name in (better, worse))  # the rows' presets
+        paper = paper_table[pw] - paper_table[pb] if pw in paper_table and pb in paper_table else None
+        if better in POSENET_ROWS or worse in POSENET_ROWS:
+            lines.append(f"| {claim} | {better} vs {worse} ({metric}) | {diff:+.4f} | {fmt(noise, '.4f')} | "
+                         f"{fmt(paper, '+.3f')} | not read: PoseNet not learned at this budget |")
+            continue
         seeds = min(b["seeds"], w["seeds"])
         side = "agrees" if diff > 0 else "opposite"
         reading = (f"{side}, {'beyond' if abs(diff) > noise else 'within'} the seed spread" if seeds > 1
                    else f"{side}, 1 seed: no spread yet")
         lines.append(f"| {claim} | {better} vs {worse} ({metric}) | {diff:+.4f} | {fmt(noise if seeds > 1 else None, '.4f')} | "
                      f"{fmt(paper, '+.3f')} | {reading} |")
+    return lines
+
+
+def ceiling_lines(rows, results):
+    """Whether each supervised yardstick is a ceiling: above (lower AbsRel than) every self-supervised row with its
+    depth network; the rows that beat it named."""
+    nets = {r["preset"]: r["depth_net"] for r in results}
+    lines = []
+    for name, net in SUPERVISED.items():
+        if name not in rows:
+            continue
+        beaten = [row for row in rows if row not in SUPERVISED and nets[row] == net
+                  and rows[row]["abs_rel"] <= rows[name]["abs_rel"]]
+        lines.append(f"- Yardstick {name} (AbsRel {rows[name]['abs_rel']:.4f}): " + (
+            "above every self-supervised row with its depth network." if not beaten else
+            f"no ceiling: {', '.join(beaten)} reach it or beat it."))
     return lines
 
 
@@ -437,6 +482,9 @@ def write_results(path, results, rows, scales, command, wall, status=None, judge
     status = status or {}
     base = results[0]["metrics"]["baselines"]
     constant = base["constant"]["abs_rel"]
+    rooms = [r["metrics"]["baselines"]["average_room"]["abs_rel"] for r in results
+             if "average_room" in r["metrics"]["baselines"]]  # the same map and rooms for every run
+    room = rooms[0] if rooms else None
     gaps = gaps_closed(results, rows)
     lines = [f"# Learning benchmark: Table 1, measured", "",
              f"Command: `{command}` ({wall / 60:.1f} min wall; results already current in the store are reused). "
@@ -448,6 +496,10 @@ def write_results(path, results, rows, scales, command, wall, status=None, judge
              f"yardstick) of AbsRel, the yardstick being the sup-<net> row of the row's own depth network, trained "
              f"on GT depth with the same items, batches and schedule (1: as good as supervision, 0: no better than "
              f"a constant depth map; * above 1: the row beats its yardstick, which at this budget is then no ceiling). "
+             f"/ average room: AbsRel over that of the average training room, one fixed map with no network (the "
+             f"mean median-normalised GT depth of the training frames): below 1, the row reads more from the image "
+             f"than the layout every room shares. learns: every seed ends below the constant depth map; the rows "
+             f"whose PoseNet predicts R or t are marked instead. "
              f"corr: Pearson correlation across training rooms of log s (AlignNet) with "
              f"log(1/r). Rotation errors: median relative-rotation error against GT over the training pairs. "
              f"status: stale where the code of the job, the data or the config changed since the run "
@@ -456,20 +508,27 @@ def write_results(path, results, rows, scales, command, wall, status=None, judge
              f"job's renders beside COLMAP's committed poses, benchmarks/benchmark_poses/): the same bytes on every "
              f"CPU; the CPU column names where each row's runs were trained.", "",
              "## Table 1", ""]
-    lines += table(TABLE1, rows, results, constant, gaps, status, with_paper=True)
+    lines += table(TABLE1, rows, results, constant, gaps, status, with_paper=True, room=room)
     lines += ["", "## The paper's claims as pairs of rows", "",
               "Positive differences agree with the paper. A difference inside the larger seed spread of its two "
-              "rows is not established by this benchmark.", ""]
+              "rows is not established by this benchmark. Pairs with a PoseNet row (" + ", ".join(POSENET_ROWS)
+              + ") are not read: PoseNet alone, given GT depth, does not learn these rooms' poses at this budget.",
+              ""]
     lines += claim_lines(rows)
     others = [name for name in rows if name not in TABLE1]
     if others:
         lines += ["", "## Raw units, injected rotation noise, diagnostics and the supervised yardsticks", ""]
-        lines += table(others, rows, results, constant, gaps, status, with_paper=False)
+        lines += table(others, rows, results, constant, gaps, status, with_paper=False, room=room)
+        lines += ["", "In COLMAP's raw units (the paper's own setting of Table 1):", ""] + claim_lines(rows, RAW_CLAIMS)
+        lines += [""] + ceiling_lines(rows, results)
     lines += ["", "## Baselines (the same held-out images)", "", "| baseline | AbsRel | a1 | scale_std |",
               "|---|---|---|---|"]
     untrained = {r["depth_net"]: r["metrics"]["baselines"]["untrained"] for r in results}
-    for label, m in [("constant depth map", base["constant"])] + [(f"untrained {net}, 0 steps", m)
-                                                                  for net, m in untrained.items()]:
+    fixed = [("average training room (no network: the mean median-normalised GT depth of the training frames)",
+              next(r["metrics"]["baselines"]["average_room"] for r in results
+                   if "average_room" in r["metrics"]["baselines"]))] if room else []
+    for label, m in [("constant depth map", base["constant"])] + fixed + [(f"untrained {net}, 0 steps", m)
+                                                                          for net, m in untrained.items()]:
         lines.append(f"| {label} | {m['abs_rel']:.4f} | {m['a1']:.3f} | {m['scale_std']:.3f} |")
     lines += ["", "Held-out AbsRel after each epoch (batches: AbsRel); validation AbsRel after each epoch:", ""]
     lines += [f"- {r['preset']} seed {r['seed']}: " + ", ".join(f"{s}: {v:.4f}" for s, v in r["curve"])
@@ -520,7 +579,10 @@ def staleness(result, job, now):
     if recorded is None:
         return "no provenance recorded"
     as_saved = json.loads(json.dumps(dataclasses.asdict(job_config(job))))  # tuples become lists, as in the file
-    expected = {k: v for k, v in as_saved.items() if k not in UNCHECKED_FIELDS}
+    defaults = json.loads(json.dumps({f.name: f.default for f in dataclasses.fields(train.Config)}))
+    # a field added to Config since the run is no difference while the job keeps its default (the run trained so)
+    expected = {k: v for k, v in as_saved.items() if k not in UNCHECKED_FIELDS
+                and (k in recorded["config"] or v != defaults.get(k))}
     config = {k: v for k, v in recorded["config"].items() if k not in UNCHECKED_FIELDS}
     reasons = []
     changed = provenance.differences(config, expected)

@@ -5,6 +5,7 @@ import datetime
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import warnings
@@ -527,6 +528,35 @@ def test_final_metrics_match_a_numpy_reference(trained):
     reference = numpy_scores([s.depth for s in samples], depths, 0.1, 10.0)
     for key, value in reference.items():
         assert metrics[key] == pytest.approx(value, rel=1e-5), key
+
+
+def test_average_room_is_the_mean_median_normalised_training_depth_scored_as_a_prediction(trained):
+    """Reference in NumPy: the average training room is, per pixel, the mean over the training frames (where
+    valid) of GT depth over its median; train.train's metrics hold it scored like any prediction of every test
+    image (numpy_scores, per-image median scaling)."""
+    cfg, metrics = trained
+    root = cfg.data_path
+    frames = sorted({(scene, frame) for scene, frame, _ in data.read_split(os.path.join(root, "train_files.txt"))})
+    depths = [data.read_depth_png(os.path.join(root, scene, "depth", f"{frame:06d}.png")).astype(np.float64)
+              for scene, frame in frames]  # each (H,W)
+    normalised = [np.where(d > 0, d / np.median(d[d > 0]), np.nan)
+                  for d in depths]
+    expected_map = np.nan_to_num(np.nanmean(np.stack(normalised), axis=0), nan=1.0)  # (H,W)
+    room = train.average_room(root)
+    np.testing.assert_allclose(room, expected_map, rtol=1e-12)
+    assert np.median(room) == pytest.approx(1.0, abs=0.1)  # a map near its median, not a constant
+    samples = list(data.synthetic_test_set(root))
+    reference = numpy_scores([s.depth for s in samples], [expected_map] * len(samples), 0.1, 10.0)
+    for key, value in reference.items():
+        assert metrics["baselines"]["average_room"][key] == pytest.approx(value, rel=1e-6), key
+    assert "average training room's" in train.metrics_table(metrics, metrics["baselines"])
+
+
+def test_no_average_room_where_the_training_frames_have_no_gt_depth(root, tmp_path):
+    shutil.copytree(root, tmp_path / "copy")
+    for scene, _, _ in data.read_split(os.path.join(root, "train_files.txt")):
+        shutil.rmtree(tmp_path / "copy" / scene / "depth", ignore_errors=True)
+    assert train.average_room(str(tmp_path / "copy")) is None
 
 
 def test_depth_at_resizes_disparity_bilinearly_before_inverting():
