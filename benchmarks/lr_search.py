@@ -64,6 +64,7 @@ CANDIDATES = {  # name: (encoder, decoder, pose networks) AdamW rates
     "1e-3/3e-4/3e-4": rates(1e-3, 3e-4, 3e-4),  # the decoder's sigmoid disparity saturated at 1e-3 (yardsticks)
     "1e-3/3e-4/1e-4": rates(1e-3, 3e-4, 1e-4),
     "3e-4/3e-4/1e-4": rates(3e-4, 3e-4, 1e-4),
+    "1e-3/1e-3/1e-4": rates(1e-3, 1e-3, 1e-4),  # the authors' structure: the pose networks at a rate of their own
 }
 YARDSTICK_CANDIDATES = {f"sup {lr:g}": dict(learning_rate=lr) for lr in (1e-4, 3e-4)}
 YARDSTICK_ROWS = tuple(learning.SUPERVISED)
@@ -108,7 +109,7 @@ def result_path(stage, candidate, row, seed):
     return os.path.join(STORE, stage, folder_name(candidate), f"{row}_seed{seed}.json")
 
 
-def jobs_of(stage, candidates, seeds):
+def jobs_of(stage, candidates, seeds, rows=ROWS):
     """(job, stored path, candidate) for each (candidate, row, seed): the learning benchmark's job tuples, every run
     at fp32 (learning.PINNED) in a log folder of its own."""
     out = []
@@ -116,7 +117,7 @@ def jobs_of(stage, candidates, seeds):
         yard = candidate in YARDSTICK_CANDIDATES
         fields = (YARDSTICK_CANDIDATES if yard else CANDIDATES)[candidate]
         for seed in seeds:
-            for row in YARDSTICK_ROWS if yard else ROWS:
+            for row in YARDSTICK_ROWS if yard else rows:
                 preset, row_fields = learning.ROWS[row][:2]
                 log_dir = os.path.join(LOG_DIR, stage, folder_name(candidate))
                 job = (row, preset, seed, log_dir, {**learning.PINNED, **row_fields, **STAGES[stage], **fields})
@@ -184,6 +185,9 @@ def parse_args(argv=None):
     parser.add_argument("--candidates", nargs="+", default=None,
                         choices=tuple(CANDIDATES) + tuple(YARDSTICK_CANDIDATES))
     parser.add_argument("--seeds", nargs="+", type=int, default=None)
+    parser.add_argument("--rows", nargs="+", default=list(ROWS),
+                        choices=[name for name in learning.ROWS if name not in learning.SUPERVISED],
+                        help=f"the learning benchmark's rows each candidate trains (default: {' '.join(ROWS)})")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--cached_only", action="store_true")
     return parser.parse_args(argv)
@@ -195,7 +199,7 @@ def main(argv=None):
     seeds = args.seeds or ((0,) if args.stage == "screen" else (0, 1))
     data_path = learning.benchmark_data()
     ensure_val_rooms()
-    jobs = jobs_of(args.stage, candidates, seeds)
+    jobs = jobs_of(args.stage, candidates, seeds, args.rows)
     if not args.cached_only:
         train_missing(jobs, args.workers, learning.current_provenance(data_path) | dict(
             val_rooms=provenance.data_fingerprint(VAL_PATH)))
