@@ -633,11 +633,12 @@ def scene_K_from_txt(scene_dir, image_size):
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-def scene_K_colmap(scene_dir, image_size):
+def scene_K_colmap(scene_dir, image_size, colmap_dir=None):
     """Your own sequences (`python data.py video`): the intrinsics COLMAP used, given or estimated, from
-    <root>/colmap/<scene>/intrinsics.txt `fx fy cx cy` in stored pixels -> K (3,3). `image_size` is unused."""
+    <root>/colmap/<scene>/intrinsics.txt (<colmap_dir>/<scene>/ when given) `fx fy cx cy` in stored pixels ->
+    K (3,3). `image_size` is unused."""
     scene_dir = Path(scene_dir)
-    path = scene_dir.parent / poses.COLMAP_DIR / scene_dir.name / poses.INTRINSICS_NAME
+    path = Path(poses.scene_output_dir(str(scene_dir.parent), scene_dir.name, colmap_dir)) / poses.INTRINSICS_NAME
     fx, fy, cx, cy = poses.read_intrinsics_txt(str(path))
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
@@ -692,15 +693,11 @@ def decoder_messages():
     """The lines C libraries (libjpeg) write to file descriptor 2 while the block runs, as a list filled on
     exit; Python cannot catch those warnings otherwise."""
     messages = []
-    sys.stderr.flush()
-    saved = os.dup(2)
     with tempfile.TemporaryFile() as capture:
-        os.dup2(capture.fileno(), 2)
         try:
-            yield messages
+            with poses.redirected_fd(2, capture):
+                yield messages
         finally:
-            os.dup2(saved, 2)
-            os.close(saved)
             capture.seek(0)
             messages.extend(line for line in capture.read().decode(errors="replace").splitlines() if line.strip())
 
@@ -865,6 +862,44 @@ def scene_K_nyu(scene_dir, image_size):
     """NYUv2 raw frames: the authors' normalised K times the stored size (H0, W0) -> K (3,3) in pixels."""
     fx, fy, cx, cy = poses.nyu_intrinsics(image_size[1], image_size[0])
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def link_target(link):
+    """Where a symbolic link points, as written, and resolved when written relative to its folder."""
+    target = os.readlink(link)
+    resolved = os.path.normpath(os.path.join(os.path.dirname(link), target))
+    return target if os.path.isabs(target) else f"{target} (= {resolved})"
+
+
+def unreadable_frames(root, lines, frame_ids):
+    """The frames split lines use that should be there and cannot be read -> one description each (sorted by
+    path): a frame, target or neighbour, that is a broken link or lies in a scene folder that is one (the link's
+    target does not exist), and a target (frame id 0) that does not exist. A missing neighbour that is no link is
+    absent by design (the first and last frames of a sequence lack neighbours): drop_unusable skips its lines."""
+    root = Path(root)
+    targets = {root / scene / image_name(frame) for scene, frame, _ in lines}
+    used = sorted({root / scene / image_name(frame + i) for scene, frame, _ in lines for i in frame_ids})
+    faults = []
+    for path in used:
+        if path.is_file():
+            continue
+        link = next((p for p in (path.parent, path) if p.is_symlink() and not p.exists()), None)
+        if link == path:
+            faults.append(f"{path}, a broken link to {link_target(link)}, which does not exist")
+        elif link is not None:
+            faults.append(f"{path}, in {link}, a broken link to {link_target(link)}, which does not exist")
+        elif path in targets:
+            faults.append(f"{path}, which " + ("is not a file" if path.exists() else "does not exist"))
+    return faults
+
+
+def check_listed_frames(split, root, lines, frame_ids):
+    """Raise naming the first of the unreadable_frames of a split file's lines, and their count."""
+    faults = unreadable_frames(root, lines, frame_ids)
+    if faults:
+        count = f" ({len(faults)} such frames, the first named)" if len(faults) > 1 else ""
+        raise poses.InputError(f"{split} uses {faults[0]}{count}: restore the frames (relink them to where the "
+                               f"files are now), or remove the split-file lines that use them")
 
 
 def drop_unusable(root, lines, frame_ids):

@@ -19,7 +19,7 @@ Implements, from the paper (Zhao et al., "GasMono", ICCV 2023):
 
 Command line (see `python poses.py --help`):
   python poses.py --data folder --data_path DIR --intrinsics FX FY CX CY --out OUT_DIR
-  python poses.py --data nyu|synthetic --data_path ROOT [--workers N] [--evaluate]
+  python poses.py --data nyu|synthetic --data_path ROOT [--colmap_dir DIR] [--workers N] [--evaluate]
 
 Conventions: absolute poses are 4x4 cam_from_world matrices (COLMAP's convention,
 x_cam = R x_world + t); intrinsics K, inv_K are (B,4,4) in pixels. All tensor
@@ -973,11 +973,22 @@ def read_authors_cpose(folder):
     return result
 
 
-# --- datasets: <root>/<scene>/ frames -> <root>/colmap/<scene>/ ---
+# --- datasets: <root>/<scene>/ frames -> <root>/colmap/<scene>/ (or <colmap_dir>/<scene>/) ---
 
-def scene_output_dir(root, scene):
-    """Where a dataset scene's coarse poses live: <root>/colmap/<scene>."""
-    return os.path.join(root, COLMAP_DIR, scene)
+def cache_dir(root, colmap_dir=None):
+    """The COLMAP cache of a dataset: `colmap_dir` when given (a dataset on a read-only disk keeps its frames where
+    they are and its coarse poses go there), <root>/colmap otherwise."""
+    return os.path.join(root, COLMAP_DIR) if colmap_dir is None else colmap_dir
+
+
+def scene_output_dir(root, scene, colmap_dir=None):
+    """Where a dataset scene's coarse poses live: <root>/colmap/<scene>, or <colmap_dir>/<scene>."""
+    return os.path.join(cache_dir(root, colmap_dir), scene)
+
+
+def colmap_dir_flag(colmap_dir):
+    """The ` --colmap_dir DIR` of a command line that must find the same cache ("" for the default)."""
+    return "" if colmap_dir is None else f" --colmap_dir {colmap_dir}"
 
 
 def dataset_scenes(root):
@@ -988,27 +999,29 @@ def dataset_scenes(root):
                   and os.path.isdir(os.path.join(root, name)) and list_frames(os.path.join(root, name)))
 
 
-def load_coarse_poses(root, scene):
+def load_coarse_poses(root, scene, colmap_dir=None):
     """Coarse cam_from_world poses {image name: (4,4)} of a dataset scene, with clear errors when unusable."""
-    out_dir = scene_output_dir(root, scene)
+    out_dir = scene_output_dir(root, scene, colmap_dir)
     summary = read_summary(out_dir)
     if summary is None:
         raise FileNotFoundError(f"no coarse poses for scene {scene!r} ({out_dir}/{SUMMARY_NAME} is missing); "
-                                f"run `python poses.py --data nyu|synthetic --data_path {root}` first")
+                                f"run `python poses.py --data nyu|synthetic --data_path {root}"
+                                f"{colmap_dir_flag(colmap_dir)}` first")
     if not summary["registered"]:
         raise ValueError(f"scene {scene!r} is excluded from training: {summary['reason']} "
                          f"(use registered_scenes({root!r}) to pick the scenes with poses)")
     return read_poses_txt(os.path.join(out_dir, POSES_NAME))
 
 
-def registered_scenes(root):
+def registered_scenes(root, colmap_dir=None):
     """Scenes with coarse poses, warning about the excluded ones; an error if a scene was never processed."""
     scenes = dataset_scenes(root)
-    summaries = {scene: read_summary(scene_output_dir(root, scene)) for scene in scenes}
+    summaries = {scene: read_summary(scene_output_dir(root, scene, colmap_dir)) for scene in scenes}
     missing = [scene for scene in scenes if summaries[scene] is None]
     if missing:
         raise FileNotFoundError(f"{len(missing)} of {len(scenes)} scenes in {root} have no coarse poses (first: "
-                                f"{missing[0]}); run `python poses.py --data nyu|synthetic --data_path {root}`")
+                                f"{missing[0]}); run `python poses.py --data nyu|synthetic --data_path {root}"
+                                f"{colmap_dir_flag(colmap_dir)}`")
     excluded = [scene for scene in scenes if not summaries[scene]["registered"]]
     if excluded:
         warnings.warn(f"{len(excluded)} of {len(scenes)} scenes in {root} are excluded from training because COLMAP "
@@ -1032,17 +1045,23 @@ def process_scene(job):
     "error": true and not saved, so that the next run retries the scene. The sequence's lock (`lock_folder`)
     makes a second process (another poses.py, another run on the same data) wait, then take the cache.
     """
-    data, root, scene, options, overwrite = job
-    out_dir = scene_output_dir(root, scene)
+    data, root, scene, options, overwrite, colmap_dir = job
+    out_dir = scene_output_dir(root, scene, colmap_dir)
     cached = None if overwrite else read_summary(out_dir)
     if cached is not None:  # no lock needed to read a finished cache (which may lie on a read-only disk)
         return {**cached, "cached": True}
-    cache_fix = "the COLMAP cache is written into the dataset: copy it to a writable disk and pass that --data_path"
-    with contextlib.closing(lock_folder(out_dir, wait=True, unwritable=cache_fix)):  # one process per sequence
+    with contextlib.closing(lock_folder(out_dir, wait=True, unwritable=cache_fix(colmap_dir))):  # one process per sequence
         cached = None if overwrite else read_summary(out_dir)  # maybe written by the process we waited for
         if cached is not None:
             return {**cached, "cached": True}
         return compute_scene(data, root, scene, options, out_dir)
+
+
+def cache_fix(colmap_dir):
+    """The fix of a COLMAP cache that cannot be written."""
+    if colmap_dir is None:
+        return "the COLMAP cache is written into the dataset: pass --colmap_dir DIR on a writable disk"
+    return "pass a --colmap_dir on a writable disk"
 
 
 def compute_scene(data, root, scene, options, out_dir):
@@ -1098,12 +1117,13 @@ def progress_bar(done, total, start, unit="scenes", width=30):
     return f"[{bar}] {done}/{total} {unit}, {elapsed:.0f} s elapsed, ~{left:.0f} s left"
 
 
-def run_dataset(data, root, options=None, workers=1, overwrite=False):
-    """Coarse poses for every scene of a dataset, cached and resumable -> summaries sorted by scene."""
+def run_dataset(data, root, options=None, workers=1, overwrite=False, colmap_dir=None):
+    """Coarse poses for every scene of a dataset, cached (in cache_dir(root, colmap_dir)) and resumable ->
+    summaries sorted by scene."""
     scenes = dataset_scenes(root)
     if not scenes:
         raise FileNotFoundError(f"no scene folders with frames in {root}; expected <root>/<scene>/<frame:06d>.jpg")
-    jobs = [(data, root, scene, options or ColmapOptions(), overwrite) for scene in scenes]
+    jobs = [(data, root, scene, options or ColmapOptions(), overwrite, colmap_dir) for scene in scenes]
     start, summaries = time.time(), []
     for summary in map_jobs(jobs, workers):
         summaries.append(summary)
@@ -1134,15 +1154,16 @@ def reason_kind(reason):
     return re.sub(r"\d+/\d+", "k/n", re.sub(r" \([^()]*\)", "", reason))
 
 
-def excluded_summary(summaries, data, root):
+def excluded_summary(summaries, data, root, colmap_dir=None):
     """The failed sequences in two lines: the most common reason and where every reason is ([] when none)."""
     kinds = collections.Counter(reason_kind(s["reason"]) for s in summaries if not s["registered"])
     if not kinds:
         return []
     kind, count = kinds.most_common(1)[0]
     return [f"  most often ({count} of {sum(kinds.values())}): {kind}",
-            f"  every reason: `python poses.py --data {data} --data_path {root}` (from the cache), or "
-            f"{os.path.join(root, COLMAP_DIR, '<scene>', SUMMARY_NAME)} and {COLMAP_LOG_NAME} beside it"]
+            f"  every reason: `python poses.py --data {data} --data_path {root}{colmap_dir_flag(colmap_dir)}` (from "
+            f"the cache), or {os.path.join(cache_dir(root, colmap_dir), '<scene>', SUMMARY_NAME)} and "
+            f"{COLMAP_LOG_NAME} beside it"]
 
 
 # --- accuracy against ground truth ---
@@ -1169,7 +1190,7 @@ def evaluate_poses(estimated, ground_truth):
             "scale": (T_est[:, :3, 3].norm(dim=-1) / T_gt[:, :3, 3].norm(dim=-1)).numpy()}  # (P,)
 
 
-def evaluate_dataset(root, summaries):
+def evaluate_dataset(root, summaries, colmap_dir=None):
     """Per-scene accuracy of the coarse poses against <root>/<scene>/poses_gt.txt -> list of row dicts."""
     rows = []
     for s in summaries:
@@ -1181,7 +1202,7 @@ def evaluate_dataset(root, summaries):
             raise FileNotFoundError(f"--evaluate needs ground-truth poses, and {gt_path} is missing "
                                     f"(synthetic data from `python data.py synthetic` has them)")
         if s["registered"]:
-            row.update(evaluate_poses(load_coarse_poses(root, s["scene"]), read_poses_txt(gt_path)))
+            row.update(evaluate_poses(load_coarse_poses(root, s["scene"], colmap_dir), read_poses_txt(gt_path)))
         rows.append(row)
     return rows
 
@@ -1224,7 +1245,10 @@ def parse_args(argv=None):
                         help="pixel intrinsics of the frames (--data folder; default: estimated, one shared "
                              "focal by a sweep, written to OUT/intrinsics.txt)")
     parser.add_argument("--out", help="output folder for poses.txt + summary.json (--data folder; default "
-                                      "DATA_PATH/../colmap/<sequence>, where train.py --data folder looks)")
+                                      "DATA_PATH/../colmap/<sequence>, where train.py --data folder looks, or "
+                                      "COLMAP_DIR/<sequence> with --colmap_dir)")
+    parser.add_argument("--colmap_dir", help="the COLMAP cache, COLMAP_DIR/<scene>/ (default DATA_PATH/colmap; "
+                                             "for a dataset on a read-only disk; pass the same to train.py)")
     parser.add_argument("--workers", type=int, default=1, help="sequences processed in parallel")
     parser.add_argument("--overwrite", action="store_true", help="redo sequences that are already done")
     parser.add_argument("--keep_workdir", action="store_true", help="keep COLMAP's database and model (colmap_work/)")
@@ -1240,7 +1264,7 @@ def parse_args(argv=None):
     args = parser.parse_args(argv)
     if args.data == "folder" and args.out is None:  # beside the other sequences: <root>/colmap/<sequence>
         folder = os.path.normpath(args.data_path)
-        args.out = scene_output_dir(os.path.dirname(folder), os.path.basename(folder))
+        args.out = scene_output_dir(os.path.dirname(folder), os.path.basename(folder), args.colmap_dir)
     if args.data == "folder" and args.evaluate:
         parser.error("--evaluate compares a dataset with its poses_gt.txt files: use --data synthetic")
     return args
@@ -1271,13 +1295,14 @@ def main(argv=None):
                             overlap=args.overlap, num_threads=args.num_threads, keep_workdir=args.keep_workdir)
     if args.data == "folder":
         return main_folder(args, options)
-    summaries = run_dataset(args.data, args.data_path, options, args.workers, args.overwrite)
+    summaries = run_dataset(args.data, args.data_path, options, args.workers, args.overwrite, args.colmap_dir)
     print(format_report(summaries))
     for s in summaries:
         if args.cpose and s["registered"]:
-            export_authors_cpose(load_coarse_poses(args.data_path, s["scene"]), os.path.join(args.cpose, s["scene"]))
+            export_authors_cpose(load_coarse_poses(args.data_path, s["scene"], args.colmap_dir),
+                                 os.path.join(args.cpose, s["scene"]))
     if args.evaluate:
-        print(format_evaluation(evaluate_dataset(args.data_path, summaries)))
+        print(format_evaluation(evaluate_dataset(args.data_path, summaries, args.colmap_dir)))
     return 1 if any(s.get("error") for s in summaries) else 0
 
 

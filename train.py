@@ -40,6 +40,7 @@ import contextlib
 import dataclasses
 import datetime
 import errno
+import functools
 import io
 import itertools
 import json
@@ -654,6 +655,8 @@ class Config:
     # data
     data: str = option("synthetic", "dataset", choices=("synthetic", "nyu", "7scenes", "scannet", "folder", "video"))
     data_path: str = option(None, "dataset root (synthetic: rendered there when missing)", type=str)
+    colmap_dir: str = option(None, "the COLMAP cache of coarse poses, COLMAP_DIR/<scene>/ (default: "
+                                   "<data_path>/colmap); for a dataset on a read-only disk", type=str)
     video: str = option(None, "--data video: your video; frames -> COLMAP -> training -> depth video", type=str)
     height: int = option(256, "input height, a multiple of 32 (Sec. 4.1: 320x256)")
     width: int = option(320, "input width, a multiple of 32")
@@ -1438,7 +1441,8 @@ NOISE_SEED = 0  # ours: --coarse_rotation_noise_deg draws, the same noisy poses 
 
 
 def coarse_pose_dir(cfg):
-    return os.path.join(cfg.data_path, poses.COLMAP_DIR)
+    """The COLMAP cache: --colmap_dir, or <data_path>/colmap."""
+    return poses.cache_dir(cfg.data_path, cfg.colmap_dir)
 
 
 def render_if_missing(cfg):
@@ -1496,24 +1500,26 @@ def prepare_data(cfg, preset):
     if not preset.uses_coarse:
         return
     scenes = sorted({scene for scene, _, _ in data.read_split(split)})
-    missing = [s for s in scenes if poses.read_summary(poses.scene_output_dir(cfg.data_path, s)) is None
-               and not os.path.isfile(os.path.join(poses.scene_output_dir(cfg.data_path, s), poses.POSES_NAME))]
+    cache = coarse_pose_dir(cfg)
+    missing = [s for s in scenes if poses.read_summary(os.path.join(cache, s)) is None
+               and not os.path.isfile(os.path.join(cache, s, poses.POSES_NAME))]
+    flag = poses.colmap_dir_flag(cfg.colmap_dir)
     if missing and cfg.data in ("folder", "video"):  # one COLMAP run per sequence folder
-        raise ConfigError(f"no coarse poses for {len(missing)} of {len(scenes)} sequences in {coarse_pose_dir(cfg)} "
+        raise ConfigError(f"no coarse poses for {len(missing)} of {len(scenes)} sequences in {cache} "
                           f"(first: {missing[0]}): run `python poses.py --data folder --data_path "
-                          f"{os.path.join(cfg.data_path, missing[0])}` for each")
+                          f"{os.path.join(cfg.data_path, missing[0])}{flag}` for each")
     if missing and cfg.data != "synthetic":
         raise ConfigError(f"no coarse poses for {len(missing)} of {len(scenes)} training scenes in "
-                          f"{coarse_pose_dir(cfg)}: run `python poses.py --data {cfg.data} --data_path "
-                          f"{cfg.data_path}` first")
+                          f"{cache}: run `python poses.py --data {cfg.data} --data_path "
+                          f"{cfg.data_path}{flag}` first")
     if missing:  # the training scenes only: validation and test scenes need no poses
         print(f"running COLMAP on {len(missing)} synthetic training sequences ({cfg.colmap_workers} in parallel; "
               f"cached in {coarse_pose_dir(cfg)})", flush=True)
         options = poses.ColmapOptions(num_threads=max(1, (os.cpu_count() or 1) // cfg.colmap_workers))
-        jobs = [(cfg.data, cfg.data_path, scene, options, False) for scene in missing]
+        jobs = [(cfg.data, cfg.data_path, scene, options, False, cfg.colmap_dir) for scene in missing]
         summaries = list(poses.map_jobs(jobs, cfg.colmap_workers))
         summaries = sorted(summaries, key=lambda summary: summary["scene"])
-        excluded = poses.excluded_summary(summaries, cfg.data, cfg.data_path)
+        excluded = poses.excluded_summary(summaries, cfg.data, cfg.data_path, cfg.colmap_dir)
         print(poses.format_report(summaries, excluded), flush=True)
 
 
@@ -1528,7 +1534,8 @@ def coarse_scales(cfg, scenes):
         if not depth or not math.isfinite(depth) or depth <= 0:
             raise ConfigError(f"{os.path.join(folder, poses.SUMMARY_NAME)} has no median_point_depth (an older "
                               f"poses.py wrote it): rerun `python poses.py --data {cfg.data} --data_path "
-                              f"{cfg.data_path} --overwrite`, or pass --coarse_depth 0 for COLMAP's raw units")
+                              f"{cfg.data_path}{poses.colmap_dir_flag(cfg.colmap_dir)} --overwrite`, or pass "
+                              f"--coarse_depth 0 for COLMAP's raw units")
         factors[scene] = cfg.coarse_depth / depth
     return factors
 
@@ -1544,7 +1551,7 @@ def oracle_scales(cfg, scenes):
         if not os.path.isfile(path):
             raise ConfigError(f"--coarse_scale_oracle needs ground-truth poses and {path} is missing (synthetic "
                               f"data from `python data.py synthetic` has them); drop the flag for real data")
-        colmap_scale = poses.evaluate_poses(poses.load_coarse_poses(cfg.data_path, scene),
+        colmap_scale = poses.evaluate_poses(poses.load_coarse_poses(cfg.data_path, scene, cfg.colmap_dir),
                                             poses.read_poses_txt(path))["scale"]  # (P,) |t_cp| / |t_gt|
         metric[scene] = 1.0 / float(np.median(colmap_scale))
     if not cfg.coarse_depth:
@@ -1611,13 +1618,24 @@ def registered_lines(cfg, lines):
     return kept
 
 
+def dataset_intrinsics(cfg):
+    """MonoDataset's intrinsics_fn of the dataset: DATASET_INTRINSICS, the COLMAP cache's for your own frames."""
+    if DATASET_INTRINSICS[cfg.data] is data.scene_K_colmap:
+        return functools.partial(data.scene_K_colmap, colmap_dir=cfg.colmap_dir)
+    return DATASET_INTRINSICS[cfg.data]
+
+
 def training_set(cfg, preset):
-    """The training MonoDataset: split lines whose neighbours exist (data.drop_unusable) and, when the preset
-    uses coarse poses, whose frames COLMAP all registered, their translations rescaled by --coarse_depth."""
+    """The training MonoDataset: split lines whose frames are all there (a broken link or a missing target is an
+    error, data.check_listed_frames), whose neighbours exist (data.drop_unusable) and, when the preset uses coarse
+    poses, whose frames COLMAP all registered, their translations rescaled by --coarse_depth."""
     path = os.path.join(cfg.data_path, "train_files.txt")
-    lines, dropped = data.drop_unusable(cfg.data_path, data.read_split(path), cfg.frame_ids)
+    listed = data.read_split(path)
+    data.check_listed_frames(path, cfg.data_path, listed, cfg.frame_ids)  # no silent skip of a lost frame
+    lines, dropped = data.drop_unusable(cfg.data_path, listed, cfg.frame_ids)
     if dropped:
-        print(f"train: {sum(dropped.values())} items skipped, a frame or neighbour {cfg.frame_ids} missing: "
+        print(f"train: {sum(dropped.values())} items skipped, a neighbour frame {tuple(cfg.frame_ids[1:])} absent "
+              f"(the first and last frames of a sequence lack one): "
               + ", ".join(f"{scene} ({count})" for scene, count in sorted(dropped.items())), flush=True)
     if preset.uses_coarse:
         kept = registered_lines(cfg, lines)
@@ -1633,7 +1651,7 @@ def training_set(cfg, preset):
     data.check_frames(cfg.data_path, lines, cfg.frame_ids)  # an empty or cut-off frame: an error before training
     dataset = data.MonoDataset(cfg.data_path, lines, cfg.height, cfg.width, frame_ids=cfg.frame_ids,
                                coarse_pose_dir=coarse_pose_dir(cfg) if preset.uses_coarse else None,
-                               is_train=True, intrinsics_fn=DATASET_INTRINSICS[cfg.data], aug_hue=cfg.aug_hue,
+                               is_train=True, intrinsics_fn=dataset_intrinsics(cfg), aug_hue=cfg.aug_hue,
                                aug_per_frame=cfg.aug_per_frame, keep_raw=cfg.unaugmented_loss)
     if preset.uses_coarse and cfg.coarse_rotation_noise_deg:  # diagnostic: inaccurate coarse rotations
         dataset.coarse_poses = {scene: poses.perturb_rotations(table, cfg.coarse_rotation_noise_deg,
@@ -2292,9 +2310,9 @@ def more_frames_fix(cfg, root):
 
 
 def video_poses(cfg, root, stem, frames_dir):
-    """Coarse poses of the frame folder with the focal estimated (cached in <root>/colmap/<stem>/); a
-    sequence COLMAP cannot register is an error naming the video."""
-    out_dir = poses.scene_output_dir(root, stem)
+    """Coarse poses of the frame folder with the focal estimated (cached in <root>/colmap/<stem>/, or
+    <colmap_dir>/<stem>/); a sequence COLMAP cannot register is an error naming the video."""
+    out_dir = poses.scene_output_dir(root, stem, cfg.colmap_dir)
     with contextlib.closing(poses.lock_folder(out_dir, wait=True, unwritable=VIDEO_UNWRITABLE)):  # poses.py's lock
         summary = poses.read_summary(out_dir)
         if summary is None:

@@ -276,7 +276,8 @@ def test_7_bad_val_or_test_split_stops_before_training(own_root, tmp_path, capsy
 def test_7_training_lines_without_frames_are_counted_per_scene(own_root, tmp_path, capsys):
     os.remove(os.path.join(own_root, "scene_000", "000000.jpg"))  # the neighbour -1 of training frame 1
     code, _, out = run_main(train_argv(own_root, tmp_path, "--num_epochs", "1", "--max_steps", "1"), capsys)
-    assert code == 0 and "train: 1 items skipped, a frame or neighbour (0, -1, 1) missing: scene_000 (1)" in out
+    assert code == 0 and ("train: 1 items skipped, a neighbour frame (-1, 1) absent (the first and last frames of a sequence "
+                             "lack one): scene_000 (1)") in out
 
 
 # 8. A mistyped --data_path: test_train's test_a_mistyped_data_path_is_an_error_not_a_new_render. Here: a render
@@ -432,7 +433,7 @@ def test_12_colmap_failure_is_retried_with_the_next_seed_and_recorded(tmp_path, 
         fake = poses.read_poses_txt(os.path.join(image_dir, "poses_gt.txt"))
         return fake, {**summary, "registered": True, "frames_registered": 4, "reason": None}
     monkeypatch.setattr(poses, "run_colmap", flaky)
-    summary = poses.process_scene(("synthetic", str(tmp_path), "scene_000", poses.ColmapOptions(), False))
+    summary = poses.process_scene(("synthetic", str(tmp_path), "scene_000", poses.ColmapOptions(), False, None))
     assert seeds == [poses.COLMAP_SEED, poses.COLMAP_SEED + 1] and summary["registered"]
     saved = poses.read_summary(poses.scene_output_dir(str(tmp_path), "scene_000"))
     assert [(a["seed"], a["registered"], a["reason"]) for a in saved["attempts"]] == [
@@ -513,7 +514,7 @@ def test_14_two_colmap_processes_on_one_sequence_compute_it_once(root, tmp_path,
         gt = poses.read_poses_txt(os.path.join(image_dir, "poses_gt.txt"))
         return gt, {"registered": True, "frames": len(gt), "frames_registered": len(gt), "seconds": 1.0}
     monkeypatch.setattr(poses, "run_colmap", slow_colmap)
-    job = ("synthetic", str(tmp_path), "scene_000", poses.ColmapOptions(), False)
+    job = ("synthetic", str(tmp_path), "scene_000", poses.ColmapOptions(), False, None)
     results = [None, None]
     workers = [threading.Thread(target=lambda k=k: results.__setitem__(k, poses.process_scene(job))) for k in (0, 1)]
     for worker in workers:
@@ -672,8 +673,9 @@ def test_16_a_read_only_dataset_without_its_colmap_cache_names_the_fix(root, tmp
     monkeypatch.setattr(poses, "run_colmap", lambda *args: pytest.fail("COLMAP ran"))
     out_dir = poses.scene_output_dir(str(tmp_path), "scene_000")
     with pytest.raises(poses.NotWritable, match=f"^{out_dir} cannot be written \\(read-only file system\\): the "
-                                                f"COLMAP cache is written into the dataset: copy it"):
-        poses.process_scene(("synthetic", str(tmp_path), "scene_000", poses.ColmapOptions(), False))
+                                                f"COLMAP cache is written into the dataset: pass --colmap_dir DIR on a "
+                                                f"writable disk$"):
+        poses.process_scene(("synthetic", str(tmp_path), "scene_000", poses.ColmapOptions(), False, None))
 
 
 def test_16_predict_into_a_read_only_out_is_a_one_line_error(weights, root, tmp_path, capsys, monkeypatch):
@@ -813,3 +815,140 @@ def test_21_the_estimate_weighs_each_epoch_by_its_iterations_per_batch(tmp_path)
     assert train.format_eta(4, 10, 6.0, start, iterations=40) == \
         "4 epochs x 10 batches at 6 s/batch: about 4 min (finishes ~15:00)"
 
+
+
+# Reliability, part 4 ----------------------------------------------------------------------------------------
+# 22. A listed frame that is a broken link (its target moved or deleted) is named before the first step
+
+def old_rule(root, lines, frame_ids):
+    """The items a healthy dataset trains on, by the rule from before the link check: every frame is a file."""
+    return [(s, f, side) for s, f, side in lines
+            if all(os.path.isfile(os.path.join(root, s, data.image_name(f + i))) for i in frame_ids)]
+
+
+def test_22_a_broken_link_frame_stops_the_run_naming_the_link_and_its_target(own_root, tmp_path, capsys,
+                                                                              monkeypatch):
+    path = os.path.join(own_root, "scene_000", "000004.jpg")  # a training target, and a neighbour of 3 and 5
+    gone = str(tmp_path / "moved disk" / "000004.jpg")
+    os.remove(path)
+    os.symlink(gone, path)
+    monkeypatch.setattr(train, "train_batch", lambda *args, **kwargs: pytest.fail("a training step ran"))
+    code, errors, _ = run_main(train_argv(own_root, tmp_path / "runs", "--num_epochs", "1"), capsys)
+    assert code == 1 and errors == [f"train.py: error: {os.path.join(own_root, 'train_files.txt')} uses {path}, a "
+                                    f"broken link to {gone}, which does not exist: restore the frames (relink them "
+                                    f"to where the files are now), or remove the split-file lines that use them"]
+
+
+def test_22_several_lost_frames_name_the_first_and_count_them(own_root, tmp_path):
+    scene = os.path.join(own_root, "scene_001")
+    moved = str(tmp_path / "scene_001")
+    shutil.move(scene, moved)
+    os.symlink(os.path.relpath(moved + "_gone", own_root), scene)  # the whole scene folder: a relative, broken link
+    os.remove(os.path.join(own_root, "scene_000", "000002.jpg"))  # a target that is simply missing
+    lines = data.read_split(os.path.join(own_root, "train_files.txt")) + \
+        data.read_split(os.path.join(own_root, "test_files.txt"))  # scene_001's lines are its test split's
+    faults = data.unreadable_frames(own_root, lines, (0, -1, 1))
+    used = {(s, f + i) for s, f, _ in lines for i in (0, -1, 1) if s == "scene_001"}
+    assert len(faults) == 1 + len(used)  # every frame of the linked scene, target or neighbour, and the target
+    assert faults[0] == f"{os.path.join(own_root, 'scene_000', '000002.jpg')}, which does not exist"
+    target = os.path.relpath(moved + "_gone", own_root)
+    assert faults[1] == (f"{os.path.join(scene, '000000.jpg')}, in {scene}, a broken link to {target} (= "
+                         f"{os.path.normpath(os.path.join(own_root, target))}), which does not exist")
+    with pytest.raises(poses.InputError, match=f"uses {re.escape(faults[0])} \\({len(faults)} such frames, the first "
+                                               f"named\\): restore"):
+        data.check_listed_frames(os.path.join(own_root, "train_files.txt"), own_root, lines, (0, -1, 1))
+
+
+def test_22_neighbours_absent_by_design_are_no_fault_and_a_healthy_dataset_keeps_its_items(own_root, tmp_path):
+    lines = data.read_split(os.path.join(own_root, "train_files.txt"))
+    wide = (0, -2, 2)  # the first and last targets lack a neighbour: absent by design
+    assert data.unreadable_frames(own_root, lines, wide) == []
+    cfg = tiny_config(own_root, tmp_path, preset="b", frame_ids=wide)
+    assert train.training_set(cfg, train.PRESETS["b"]).lines == old_rule(own_root, lines, wide)
+    assert 0 < len(old_rule(own_root, lines, wide)) < len(lines)
+    linked = tmp_path / "linked"  # every frame a (working) link into the original folder
+    shutil.copytree(own_root, linked, ignore=shutil.ignore_patterns("*.jpg"))
+    for frame in glob_frames(own_root):
+        os.symlink(frame, linked / os.path.relpath(frame, own_root))
+    cfg = tiny_config(str(linked), tmp_path, preset="b")
+    assert train.training_set(cfg, train.PRESETS["b"]).lines == old_rule(own_root, lines, cfg.frame_ids)
+
+
+def glob_frames(root):
+    return sorted(os.path.join(d, f) for d, _, fs in os.walk(root) for f in fs if f.endswith(".jpg"))
+
+
+# 23. A COLMAP cache outside a read-only dataset: --colmap_dir, the same flag in train.py and poses.py
+
+def as_writer():
+    """The command prefix that runs a command as a user whom a folder's mode bits can refuse: none for an ordinary
+    user; for root, who ignores them, a user namespace of its own (`unshare`) where it is uid 1000 without
+    capabilities and still owns its files, so that a mode-555 folder refuses it and its own writable folders do not."""
+    return [] if os.geteuid() else ["unshare", "--user", "--map-user=1000", "--map-group=1000"]
+
+
+def refuses_writes(folder):
+    """Whether the writer of as_writer() is refused a new file in `folder`: tried, not inferred from the mode."""
+    probe = [sys.executable, "-c", f"open({os.path.join(folder, 'probe')!r}, 'w')"]
+    try:
+        result = subprocess.run(as_writer() + probe, capture_output=True, text=True)
+    except FileNotFoundError:  # no `unshare` (util-linux)
+        return False
+    return result.returncode != 0 and "PermissionError" in result.stderr
+
+
+def test_23_a_read_only_dataset_trains_with_its_colmap_cache_elsewhere(tmp_path):
+    root, cache, runs = (str(tmp_path / name) for name in ("data", "cache", "runs"))
+    data.write_synthetic_dataset(root, 2, 16, 128, 160, 1)  # COLMAP registers scene_000, the training room
+    before = files_under(root)
+    folders = [d for d, _, _ in os.walk(root)]
+    for folder in folders:
+        os.chmod(folder, 0o555)  # the dataset's folders: read and list, no writes
+    try:
+        if not refuses_writes(root):
+            pytest.skip(f"{root} (mode 555) accepts a new file from this user, and no user namespace could run "
+                        f"the command as another: no read-only folder to test on")
+        env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONDONTWRITEBYTECODE="1")
+        run = subprocess.run(as_writer() + [
+            sys.executable, "train.py", "--data", "synthetic", "--data_path", root, "--colmap_dir", cache,
+            "--preset", "b", "--height", "64", "--width", "64", "--batch_size", "2", "--num_workers", "0",
+            "--threads", "1", "--num_epochs", "1", "--max_steps", "1", "--colmap_workers", "1", "--log_dir", runs,
+            "--model_name", "r"], capture_output=True, text=True, cwd=ROOT_DIR, env=env)
+        assert run.returncode == 0, run.stderr
+        assert f"cached in {cache})" in run.stdout
+        assert poses.read_summary(os.path.join(cache, "scene_000"))["registered"]
+        assert os.path.isfile(os.path.join(runs, "r", "metrics.json"))
+        assert files_under(root) == before  # nothing written into the dataset
+        listed = subprocess.run(as_writer() + [sys.executable, "poses.py", "--data", "synthetic", "--data_path",
+                                               root, "--colmap_dir", cache],
+                                capture_output=True, text=True, cwd=ROOT_DIR, env=env)
+        assert listed.returncode == 0, listed.stderr
+        assert "(1 taken from the cache" in listed.stdout  # poses.py finds train.py's cache by the same flag
+    finally:
+        for folder in folders:
+            os.chmod(folder, 0o755)
+
+
+def test_23_colmap_dir_moves_every_cache_path_and_defaults_to_inside_the_dataset(tmp_path):
+    root, cache = str(tmp_path / "frames"), str(tmp_path / "cache")
+    inside = train.make_config(dict(data="folder", data_path=root, log_dir=str(tmp_path)))
+    assert inside.colmap_dir is None and train.coarse_pose_dir(inside) == os.path.join(root, poses.COLMAP_DIR)
+    moved = train.make_config(dict(data="folder", data_path=root, colmap_dir=cache, log_dir=str(tmp_path)))
+    assert train.coarse_pose_dir(moved) == cache == poses.cache_dir(root, cache)
+    assert poses.scene_output_dir(root, "clip", cache) == os.path.join(cache, "clip")
+    assert poses.parse_args(["--data", "folder", "--data_path", os.path.join(root, "clip"), "--colmap_dir",
+                             cache]).out == os.path.join(cache, "clip")  # where train.py --colmap_dir looks
+    os.makedirs(os.path.join(cache, "clip"))
+    poses.write_intrinsics_txt(os.path.join(cache, "clip", poses.INTRINSICS_NAME), (50.0, 51.0, 31.5, 23.5))
+    K = train.dataset_intrinsics(moved)(os.path.join(root, "clip"), (48, 64))  # --data folder: the K COLMAP used
+    assert K.tolist() == [[50.0, 0.0, 31.5], [0.0, 51.0, 23.5], [0.0, 0.0, 1.0]]
+
+
+# 24. The lines C code writes to file descriptor 2: one helper (poses.redirected_fd) moves the descriptor
+
+def test_24_decoder_messages_catch_fd_2_and_give_it_back(capfd):
+    with data.decoder_messages() as messages:
+        os.write(2, b"Corrupt JPEG data: 12 extraneous bytes\n\n")
+        assert messages == []  # filled on exit
+    os.write(2, b"after\n")
+    assert messages == ["Corrupt JPEG data: 12 extraneous bytes"] and capfd.readouterr().err == "after\n"
