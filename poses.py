@@ -1270,10 +1270,45 @@ def parse_args(argv=None):
     return args
 
 
+def check_writable(folder, fix):
+    """Raise NotWritable (the folder, the reason and `fix`) unless a file can be created in `folder`, tried in the
+    folder or, while it is missing, in its nearest existing parent (nothing is left behind), so that a writer
+    that runs after COLMAP is refused before COLMAP starts."""
+    existing = os.path.abspath(folder)
+    while not os.path.lexists(existing):
+        existing = os.path.dirname(existing)
+    try:
+        if not os.path.isdir(existing):  # a file where a folder of the path should be
+            raise OSError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), existing)
+        probe, path = tempfile.mkstemp(dir=existing, prefix=".write_test_")
+        os.close(probe)
+        os.remove(path)
+    except OSError as error:
+        if error.errno not in UNWRITABLE:
+            raise
+        raise NotWritable(f"{folder} cannot be written ({os.strerror(error.errno).lower()}): {fix}") from None
+
+
+def check_writers(args):
+    """Every folder `python poses.py` will write, checked before any COLMAP work: --out (--data folder), the
+    dataset's COLMAP cache where a sequence is still to compute (a finished cache is only read, and may lie on a
+    read-only disk), and --cpose."""
+    if args.data == "folder":
+        check_writable(args.out, "pass an --out (or a --colmap_dir) on a writable disk")
+    else:
+        todo = [scene for scene in dataset_scenes(args.data_path)
+                if args.overwrite or read_summary(scene_output_dir(args.data_path, scene, args.colmap_dir)) is None]
+        if todo:
+            check_writable(cache_dir(args.data_path, args.colmap_dir), cache_fix(args.colmap_dir))
+    if args.cpose:
+        check_writable(args.cpose, "pass a --cpose on a writable disk")
+
+
 def main_folder(args, options):
     """`--data folder`: poses of one folder of frames -> OUT_DIR/poses.txt + summary.json; exit status."""
     try:
-        with contextlib.closing(lock_folder(args.out, wait=True, unwritable="pass an --out on a writable disk")):
+        with contextlib.closing(lock_folder(args.out, wait=True,
+                                            unwritable="pass an --out (or a --colmap_dir) on a writable disk")):
             poses, summary = folder_poses(args.data_path, args.out, args.intrinsics, options)
     except ColmapFailure as failure:
         print(f"error: COLMAP could not register {failure}; no poses written", file=sys.stderr)
@@ -1291,6 +1326,7 @@ def main_folder(args, options):
 def main(argv=None):
     """Entry point of `python poses.py`; returns the exit status."""
     args = parse_args(argv)
+    check_writers(args)
     options = ColmapOptions(mapper=args.mapper, max_features=args.max_features, peak_threshold=args.peak_threshold,
                             overlap=args.overlap, num_threads=args.num_threads, keep_workdir=args.keep_workdir)
     if args.data == "folder":

@@ -1,6 +1,7 @@
 """Reliability: nothing a run wrote is lost, no input crashes the process, and every error is one line that
 names the file and the fix. One test (or more) per case of the reliability issue, each checking the exit code,
 the message and the files on disk; the killed-at-random-points check is benchmarks/fault_injection.py."""
+import contextlib
 import datetime
 import errno
 import os
@@ -897,36 +898,47 @@ def refuses_writes(folder):
     return result.returncode != 0 and "PermissionError" in result.stderr
 
 
-def test_23_a_read_only_dataset_trains_with_its_colmap_cache_elsewhere(tmp_path):
-    root, cache, runs = (str(tmp_path / name) for name in ("data", "cache", "runs"))
-    data.write_synthetic_dataset(root, 2, 16, 128, 160, 1)  # COLMAP registers scene_000, the training room
-    before = files_under(root)
+@contextlib.contextmanager
+def read_only(root):
+    """Every folder under `root` mode 555 while the block runs (then 755 again), checked to refuse as_writer()'s
+    writes; skips the test where nothing can be refused."""
     folders = [d for d, _, _ in os.walk(root)]
     for folder in folders:
-        os.chmod(folder, 0o555)  # the dataset's folders: read and list, no writes
+        os.chmod(folder, 0o555)  # read and list, no writes
     try:
         if not refuses_writes(root):
             pytest.skip(f"{root} (mode 555) accepts a new file from this user, and no user namespace could run "
                         f"the command as another: no read-only folder to test on")
-        env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONDONTWRITEBYTECODE="1")
-        run = subprocess.run(as_writer() + [
-            sys.executable, "train.py", "--data", "synthetic", "--data_path", root, "--colmap_dir", cache,
-            "--preset", "b", "--height", "64", "--width", "64", "--batch_size", "2", "--num_workers", "0",
-            "--threads", "1", "--num_epochs", "1", "--max_steps", "1", "--colmap_workers", "1", "--log_dir", runs,
-            "--model_name", "r"], capture_output=True, text=True, cwd=ROOT_DIR, env=env)
+        yield
+    finally:
+        for folder in folders:
+            os.chmod(folder, 0o755)
+
+
+def writer_command(*args):
+    """`python *args` in the repository, run as as_writer()'s user -> CompletedProcess."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONDONTWRITEBYTECODE="1")
+    return subprocess.run(as_writer() + [sys.executable, *args], capture_output=True, text=True, cwd=ROOT_DIR,
+                          env=env)
+
+
+def test_23_a_read_only_dataset_trains_with_its_colmap_cache_elsewhere(tmp_path):
+    root, cache, runs = (str(tmp_path / name) for name in ("data", "cache", "runs"))
+    data.write_synthetic_dataset(root, 2, 16, 128, 160, 1)  # COLMAP registers scene_000, the training room
+    before = files_under(root)
+    with read_only(root):
+        run = writer_command("train.py", "--data", "synthetic", "--data_path", root, "--colmap_dir", cache,
+                             "--preset", "b", "--height", "64", "--width", "64", "--batch_size", "2",
+                             "--num_workers", "0", "--threads", "1", "--num_epochs", "1", "--max_steps", "1",
+                             "--colmap_workers", "1", "--log_dir", runs, "--model_name", "r")
         assert run.returncode == 0, run.stderr
         assert f"cached in {cache})" in run.stdout
         assert poses.read_summary(os.path.join(cache, "scene_000"))["registered"]
         assert os.path.isfile(os.path.join(runs, "r", "metrics.json"))
         assert files_under(root) == before  # nothing written into the dataset
-        listed = subprocess.run(as_writer() + [sys.executable, "poses.py", "--data", "synthetic", "--data_path",
-                                               root, "--colmap_dir", cache],
-                                capture_output=True, text=True, cwd=ROOT_DIR, env=env)
+        listed = writer_command("poses.py", "--data", "synthetic", "--data_path", root, "--colmap_dir", cache)
         assert listed.returncode == 0, listed.stderr
         assert "(1 taken from the cache" in listed.stdout  # poses.py finds train.py's cache by the same flag
-    finally:
-        for folder in folders:
-            os.chmod(folder, 0o755)
 
 
 def test_23_colmap_dir_moves_every_cache_path_and_defaults_to_inside_the_dataset(tmp_path):
@@ -952,3 +964,35 @@ def test_24_decoder_messages_catch_fd_2_and_give_it_back(capfd):
         assert messages == []  # filled on exit
     os.write(2, b"after\n")
     assert messages == ["Corrupt JPEG data: 12 extraneous bytes"] and capfd.readouterr().err == "after\n"
+
+
+# 25. Every writer of poses.py on a read-only disk: one line naming the folder and the fix, before COLMAP runs
+
+@pytest.mark.parametrize("writer", ["--cpose", "--out", "the dataset's cache"])
+def test_25_a_read_only_writer_of_poses_py_is_one_line_before_colmap(tmp_path, writer):
+    root, elsewhere = tmp_path / "data", tmp_path / "elsewhere"
+    data.write_synthetic_dataset(str(root), 1, 7, SIZE, SIZE, 0)
+    sequence = ["--data", "folder", "--data_path", str(root / "scene_000"), "--intrinsics", "50", "50", "31.5",
+                "31.5"]
+    argv, folder, fix = {
+        "--cpose": (sequence + ["--out", str(elsewhere / "out"), "--cpose", str(root / "cpose")], root / "cpose",
+                    "pass a --cpose on a writable disk"),
+        "--out": (sequence + ["--out", str(root / "out")], root / "out",
+                  "pass an --out (or a --colmap_dir) on a writable disk"),
+        "the dataset's cache": (["--data", "synthetic", "--data_path", str(root)], root / poses.COLMAP_DIR,
+                                "the COLMAP cache is written into the dataset: pass --colmap_dir DIR on a writable "
+                                "disk")}[writer]
+    with read_only(root):
+        result = writer_command("poses.py", *argv)
+    assert result.returncode == 1
+    assert result.stderr.splitlines() == [f"poses.py: error: {folder} cannot be written (permission denied): {fix}"]
+    assert not elsewhere.exists() and not folder.exists()  # COLMAP never started: no --out, no cache
+
+
+def test_25_the_write_check_leaves_nothing_and_names_a_file_in_the_way(tmp_path):
+    poses.check_writable(str(tmp_path / "new" / "folder"), "fix")  # a writable parent: fine, nothing created
+    assert os.listdir(tmp_path) == []
+    (tmp_path / "file").write_text("")
+    with pytest.raises(poses.NotWritable, match=f"^{tmp_path / 'file' / 'cpose'} cannot be written \\(not a "
+                                                f"directory\\): fix$"):
+        poses.check_writable(str(tmp_path / "file" / "cpose"), "fix")
