@@ -14,8 +14,9 @@ never the test rooms. A candidate's score is the mean over rows a, b, o of (vali
 map's), and a row "learns" when it ends below the constant on those rooms. The held-out test rooms give the final
 numbers only.
 
-Two stages: `screen` (one epoch, seed 0: cosine over that epoch) and `final` (the CPU setting's full 3 epochs,
-seeds 0 and 1). Each finished run is kept as benchmarks/lr_search_runs/<stage>/<candidate>/<row>_seed<k>.json and
+Stages: `screen` (one epoch, seed 0: cosine over that epoch), `final` (the CPU setting's full 3 epochs, seeds 0
+and 1), and two other ways to spend the main job's budget (`epochs4`: a fourth epoch; `isd_last2`: ISD's second
+iteration in the last two of 3 epochs), run on row o with `--rows o`. Each finished run is kept as benchmarks/lr_search_runs/<stage>/<candidate>/<row>_seed<k>.json and
 reused by the next invocation, so that an interrupted search resumes.
 
 Usage, from the repository root:
@@ -49,7 +50,11 @@ LOG_DIR = os.path.join("runs", "lr_search")
 VAL_RENDER = dict(train.SYNTHETIC_RENDER, scenes=41, seed=1, test_scenes=40, val_scenes=0)
 VAL_PATH = os.path.join(REPO, "data", "lr_search_val")
 ROWS = ("a", "b", "o")  # chosen on together: PoseNet poses, raw coarse poses, the full method
-STAGES = {"screen": dict(num_epochs=1, isd_start_epoch=1), "final": {}}  # screen: one epoch, no ISD 2nd iteration
+STAGES = {"screen": dict(num_epochs=1, isd_start_epoch=1),  # one epoch, no ISD 2nd iteration
+          "final": {},  # the CPU setting's own epochs
+          # the main job's budget spent otherwise (it has ~4 minutes of headroom in 15): a fourth epoch, ISD's
+          # second iteration in the last one; or 3 epochs with ISD's second iteration in the last two
+          "epochs4": dict(num_epochs=4, isd_start_epoch=3), "isd_last2": dict(num_epochs=3, isd_start_epoch=1)}
 
 
 def rates(encoder, decoder, pose):
