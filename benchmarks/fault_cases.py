@@ -26,6 +26,16 @@ Reliability, part 3 (issue 35), the faults that did not hold and the console of 
              on the console, in colmap.log, and the lines the excluded rooms take; and the time estimate of a
              run whose second epoch runs ISD's second iteration, against the epoch's measured time.
 
+Reliability, part 4, a user's own files:
+
+  * files:   a training frame replaced by a link to a file that is gone, and a whole room's folder a relative link
+             to a folder that is gone: train.py's exit code and line, whether a step ran; then a dataset whose
+             folders are mode 555 (checked to refuse a new file first; as root, who ignores the mode, every command
+             runs in a user namespace as uid 1000 without capabilities, `unshare --map-user`): poses.py's three
+             writers there (the dataset's COLMAP cache, --out, --cpose) and train.py needing the cache there, each
+             one line before COLMAP starts; then `train.py --colmap_dir` elsewhere: COLMAP runs there, training
+             ends, and the dataset's files are unchanged.
+
 Usage, from the repository root (a table per case; exit code 1 if any check failed):
     python -m benchmarks.fault_cases                  # every case
     python -m benchmarks.fault_cases --cases cut lock
@@ -55,7 +65,7 @@ from benchmarks.fault_injection import NUM_EPOCHS, PRESET, SIZE, check_folder, c
 from benchmarks.video_focal import write_room_video
 
 ROOT_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CASES = ("cut", "lock", "disk", "user", "console")
+CASES = ("cut", "lock", "disk", "user", "console", "files")
 VIDEO_FRAMES, VIDEO_SIZE = 40, (128, 192)  # the rendered clip: 4 s at 10 fps
 CUT_FRACTIONS = tuple(k / 20 for k in range(1, 20))  # of the streamable file's bytes kept: 5%, 10%, ... 95%
 LOCK_WAIT_S = 120  # a run's start and first checkpoint take ~10-20 s on 2 shared cores
@@ -63,6 +73,8 @@ TMPFS_SIZE = "2g"  # the tmpfs' limit: room for the run (3 checkpoints of ~0.2 G
 FILL_CHUNKS = (1 << 20, 1 << 12, 1)  # filler writes: MiB blocks, then pages, then bytes, each until ENOSPC
 CONSOLE_ROOMS, CONSOLE_BLANK = 5, ("scene_001", "scene_003")  # 4 training rooms (1 test), 2 of them blanked
 CONSOLE_FRAMES, CONSOLE_SIZE = 12, (96, 128)  # the issue's rooms: 12 frames; COLMAP registers rooms this size
+FILES_ROOMS, FILES_FRAMES, FILES_SIZE, FILES_SEED = 2, 16, (128, 160), 1  # COLMAP registers the training room
+WRITER_UID = 1000  # ours: the uid root's commands take in their user namespace (any but 0: the mode then applies)
 GLOG_LINE = re.compile(r"^[IWEF]\d{8} \d\d:\d\d:\d\d\.\d+ +\d+ [\w.]+:\d+\] ", re.MULTILINE)  # glog's prefix
 ETA_ROOMS = 3  # 2 training rooms of CONSOLE_FRAMES: 18 items, 9 batches of 2 per epoch
 DISK_TRIALS = (("checkpoint", 1), ("checkpoint", 3), ("log", 6), ("plot", 2), ("metrics", 1), ("png", 5),
@@ -580,6 +592,126 @@ def run_console(work):
     return all(passed)
 
 
+# ---------------------------------------------------------------------------
+# files: frames behind broken links, a dataset on a folder that refuses writes
+
+def broken_link_row(root, work, name, damage):
+    """A copy of the dataset damaged by `damage(copy)` -> the frame or folder it broke; train.py on it -> (row, ok)."""
+    dataset = os.path.join(work, f"links_{len(os.listdir(work))}")
+    shutil.copytree(root, dataset)
+    broken = damage(dataset)
+    log_dir = os.path.join(work, f"links_runs_{len(os.listdir(work))}")
+    code, output, seconds = python(*run_argv(dataset, log_dir))
+    lines = error_lines(output)
+    stepped = os.path.isfile(os.path.join(log_dir, "run", "log.jsonl")) or "training time" in output
+    ok = code == 1 and len(lines) == 1 and broken in lines[0] and "broken link to" in lines[0] and not stepped
+    ok = ok and "Traceback" not in output
+    return (f"| {name} | {code} ({seconds:.1f} s) | {'a step ran' if stepped else 'no training step'} | "
+            f"{cell(' / '.join(lines) or output[-150:], 1000)} |"), ok
+
+
+def link_to_a_gone_file(dataset):
+    frame = os.path.join(dataset, "scene_000", "000002.jpg")  # a training frame
+    os.remove(frame)
+    os.symlink(os.path.join(os.path.dirname(dataset), "moved_disk", "000002.jpg"), frame)
+    return f"{frame}, a broken link to"
+
+
+def room_linked_to_a_gone_folder(dataset):
+    room = os.path.join(dataset, "scene_000")
+    shutil.rmtree(room)
+    os.symlink(os.path.join("..", "moved_disk", "scene_000"), room)  # relative, as `ln -s ../x` writes it
+    return f"in {room}, a broken link to ../moved_disk/scene_000"
+
+
+def writer_prefix():
+    """The command prefix under which a mode-555 folder refuses writes: none for a user; for root (who ignores
+    the mode) a user namespace where it is WRITER_UID without capabilities and still owns its files."""
+    if os.geteuid() != 0:
+        return []
+    return ["unshare", "--user", f"--map-user={WRITER_UID}", f"--map-group={WRITER_UID}"]
+
+
+def as_writer(*args):
+    """`python ARGS` under writer_prefix() -> (exit code, output, seconds)."""
+    start_time = time.time()
+    result = subprocess.run(writer_prefix() + [sys.executable, *args], capture_output=True, text=True, cwd=ROOT_DIR,
+                            env=dict(os.environ, OMP_NUM_THREADS="1", PYTHONDONTWRITEBYTECODE="1"))
+    return result.returncode, result.stdout + result.stderr, time.time() - start_time
+
+
+def tree(folder):
+    return sorted(os.path.relpath(os.path.join(d, f), folder) for d, _, fs in os.walk(folder) for f in fs)
+
+
+def read_only_rows(work):
+    """The read-only dataset's commands -> (rows, oks), or one row saying why nothing was measured."""
+    dataset, elsewhere = os.path.join(work, "read_only_data"), os.path.join(work, "writable")
+    data.write_synthetic_dataset(dataset, scenes=FILES_ROOMS, frames=FILES_FRAMES, height=FILES_SIZE[0],
+                                 width=FILES_SIZE[1], seed=FILES_SEED)
+    before = tree(dataset)
+    folders = [d for d, _, _ in os.walk(dataset)]
+    for folder in folders:
+        os.chmod(folder, 0o555)
+    try:
+        code, output, _ = as_writer("-c", f"open({os.path.join(dataset, 'probe')!r}, 'w')")
+        if code == 0 or "PermissionError" not in output:
+            return [f"| mode 555 | not measured: {dataset} accepted a new file from this user | | |"], [False]
+        room = os.path.join(dataset, "scene_000")
+        fixed = ["--intrinsics", "50", "50", "79.5", "63.5"]
+        train_args = ["train.py", "--data", "synthetic", "--data_path", dataset, "--preset", "b", "--height",
+                      str(SIZE), "--width", str(SIZE), "--batch_size", "2", "--num_epochs", "1", "--max_steps", "2",
+                      "--num_workers", "0", "--threads", "1", "--colmap_workers", "1", "--device", "cpu",
+                      "--log_dir", os.path.join(elsewhere, "runs")]
+        refusals = [
+            ("poses.py, the dataset's cache", ["poses.py", "--data", "synthetic", "--data_path", dataset],
+             os.path.join(dataset, poses.COLMAP_DIR)),
+            ("poses.py --data folder --out", ["poses.py", "--data", "folder", "--data_path", room, *fixed, "--out",
+                                              os.path.join(dataset, "out")], os.path.join(dataset, "out")),
+            ("poses.py --data folder --cpose", ["poses.py", "--data", "folder", "--data_path", room, *fixed, "--out",
+                                                os.path.join(elsewhere, "out"), "--cpose",
+                                                os.path.join(dataset, "cpose")], os.path.join(dataset, "cpose")),
+            ("train.py, the cache in the dataset", train_args, os.path.join(dataset, poses.COLMAP_DIR, "scene_000"))]
+        rows, oks = [], []
+        for name, argv, folder in refusals:
+            code, output, seconds = as_writer(*argv)
+            lines = error_lines(output)
+            ok = code == 1 and len(lines) == 1 and f"{folder} cannot be written (permission denied)" in lines[0]
+            ok = ok and "Traceback" not in output and not os.path.exists(os.path.join(elsewhere, "out"))
+            rows.append(f"| {name} | {code} ({seconds:.1f} s) | COLMAP not started: "
+                        f"{not os.path.exists(os.path.join(elsewhere, 'out'))} | "
+                        f"{cell(' / '.join(lines) or output[-150:], 1000)} |")
+            oks.append(ok)
+        cache = os.path.join(elsewhere, "colmap")
+        code, output, seconds = as_writer(*train_args, "--colmap_dir", cache)
+        registered = (poses.read_summary(os.path.join(cache, "scene_000")) or {}).get("registered")
+        trained = os.path.isfile(os.path.join(elsewhere, "runs", "synthetic_b", "metrics.json"))
+        unchanged = tree(dataset) == before
+        oks.append(code == 0 and bool(registered) and trained and unchanged and f"cached in {cache})" in output)
+        said = next((line for line in output.splitlines() if line.startswith("running COLMAP")), output[-150:])
+        rows.append(f"| train.py --colmap_dir elsewhere | {code} ({seconds:.1f} s) | room registered in the cache "
+                    f"elsewhere: {bool(registered)}, trained: {trained}, dataset unchanged: {unchanged} | "
+                    f"{cell(said, 1000)} |")
+        return rows, oks
+    finally:
+        for folder in folders:
+            os.chmod(folder, 0o755)
+
+
+def run_files(root, work):
+    rows, passed = [], []
+    for row, ok in [broken_link_row(root, work, "a training frame linked to a gone file", link_to_a_gone_file),
+                    broken_link_row(root, work, "a room's folder a relative link to a gone folder",
+                                    room_linked_to_a_gone_folder)]:
+        rows.append(row)
+        passed.append(ok)
+    read_only, oks = read_only_rows(work)
+    print(f"a user's own files (fault_injection's small run: preset {PRESET}, {SIZE}x{SIZE}; the read-only dataset: "
+          f"{FILES_ROOMS} rooms of {FILES_FRAMES} frames at {FILES_SIZE[1]}x{FILES_SIZE[0]}, preset b):\n"
+          "| case | exit (seconds) | what it left | what it said |\n|---|---|---|---|\n" + "\n".join(rows + read_only))
+    return all(passed + oks)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
@@ -594,7 +726,8 @@ def main(argv=None):
         for case in args.cases:
             start_time = time.time()
             passed.append({"cut": run_cut, "lock": lambda w: run_lock(root, w), "disk": run_disk,
-                           "user": lambda w: run_user(root, w), "console": run_console}[case](work))
+                           "user": lambda w: run_user(root, w), "console": run_console,
+                           "files": lambda w: run_files(root, w)}[case](work))
             print(f"{case}: {'passed' if passed[-1] else 'FAILED'} in {time.time() - start_time:.0f} s\n", flush=True)
     return 0 if all(passed) else 1
 

@@ -277,8 +277,8 @@ def test_7_bad_val_or_test_split_stops_before_training(own_root, tmp_path, capsy
 def test_7_training_lines_without_frames_are_counted_per_scene(own_root, tmp_path, capsys):
     os.remove(os.path.join(own_root, "scene_000", "000000.jpg"))  # the neighbour -1 of training frame 1
     code, _, out = run_main(train_argv(own_root, tmp_path, "--num_epochs", "1", "--max_steps", "1"), capsys)
-    assert code == 0 and ("train: 1 items skipped, a neighbour frame (-1, 1) absent (the first and last frames of a sequence "
-                             "lack one): scene_000 (1)") in out
+    assert code == 0 and ("train: 1 items skipped, a neighbour frame (-1, 1) absent (the first and last frames of "
+                          "a sequence lack one): scene_000 (1)") in out
 
 
 # 8. A mistyped --data_path: test_train's test_a_mistyped_data_path_is_an_error_not_a_new_render. Here: a render
@@ -815,7 +815,6 @@ def test_21_the_estimate_weighs_each_epoch_by_its_iterations_per_batch(tmp_path)
         "4 epochs x 10 batches, 70 iterations with ISD's, at 6 s/iteration: about 7 min (finishes ~15:03)"
     assert train.format_eta(4, 10, 6.0, start, iterations=40) == \
         "4 epochs x 10 batches at 6 s/batch: about 4 min (finishes ~15:00)"
-
 
 
 # Reliability, part 4 ----------------------------------------------------------------------------------------
