@@ -1490,9 +1490,12 @@ def process_running(pid):
     return True
 
 
+COLMAP_BY_TRAIN = ("synthetic", "nyu", "7scenes")  # datasets whose missing coarse poses train.py computes itself
+
+
 def prepare_data(cfg, preset):
-    """Synthetic: render when missing. Coarse poses: run COLMAP (poses.py) where missing on synthetic data;
-    on real data say how to produce them."""
+    """Synthetic: render when missing. Coarse poses: run COLMAP (poses.py) into the cache (--colmap_dir, or the
+    dataset's colmap/) where missing on COLMAP_BY_TRAIN's datasets; for your own frames say how to produce them."""
     render_if_missing(cfg)
     split = os.path.join(cfg.data_path, "train_files.txt")
     if not os.path.isfile(split):
@@ -1508,13 +1511,14 @@ def prepare_data(cfg, preset):
         raise ConfigError(f"no coarse poses for {len(missing)} of {len(scenes)} sequences in {cache} "
                           f"(first: {missing[0]}): run `python poses.py --data folder --data_path "
                           f"{os.path.join(cfg.data_path, missing[0])}{flag}` for each")
-    if missing and cfg.data != "synthetic":
+    if missing and cfg.data not in COLMAP_BY_TRAIN:
         raise ConfigError(f"no coarse poses for {len(missing)} of {len(scenes)} training scenes in "
                           f"{cache}: run `python poses.py --data {cfg.data} --data_path "
                           f"{cfg.data_path}{flag}` first")
     if missing:  # the training scenes only: validation and test scenes need no poses
-        print(f"running COLMAP on {len(missing)} synthetic training sequences ({cfg.colmap_workers} in parallel; "
-              f"cached in {coarse_pose_dir(cfg)})", flush=True)
+        print(f"running COLMAP on {len(missing)} training sequences ({cfg.colmap_workers} in parallel; cached in "
+              f"{cache}; `python poses.py --data {cfg.data} --data_path {cfg.data_path}{flag}` does the same "
+              f"alone)", flush=True)
         options = poses.ColmapOptions(num_threads=max(1, (os.cpu_count() or 1) // cfg.colmap_workers))
         jobs = [(cfg.data, cfg.data_path, scene, options, False, cfg.colmap_dir) for scene in missing]
         summaries = list(poses.map_jobs(jobs, cfg.colmap_workers))

@@ -931,7 +931,7 @@ def test_23_a_read_only_dataset_trains_with_its_colmap_cache_elsewhere(tmp_path)
                              "--num_workers", "0", "--threads", "1", "--num_epochs", "1", "--max_steps", "1",
                              "--colmap_workers", "1", "--log_dir", runs, "--model_name", "r")
         assert run.returncode == 0, run.stderr
-        assert f"cached in {cache})" in run.stdout
+        assert f"cached in {cache};" in run.stdout
         assert poses.read_summary(os.path.join(cache, "scene_000"))["registered"]
         assert os.path.isfile(os.path.join(runs, "r", "metrics.json"))
         assert files_under(root) == before  # nothing written into the dataset
@@ -953,6 +953,27 @@ def test_23_colmap_dir_moves_every_cache_path_and_defaults_to_inside_the_dataset
     poses.write_intrinsics_txt(os.path.join(cache, "clip", poses.INTRINSICS_NAME), (50.0, 51.0, 31.5, 23.5))
     K = train.dataset_intrinsics(moved)(os.path.join(root, "clip"), (48, 64))  # --data folder: the K COLMAP used
     assert K.tolist() == [[50.0, 0.0, 31.5], [0.0, 51.0, 23.5], [0.0, 0.0, 1.0]]
+
+
+@pytest.mark.parametrize("dataset", ["nyu", "7scenes"])
+def test_23_train_py_runs_colmap_of_a_real_dataset_into_its_colmap_dir(tmp_path, monkeypatch, dataset):
+    """train.py --data nyu (or 7scenes) --colmap_dir W with poses missing runs poses.py's per-scene COLMAP job on
+    every training scene, each job writing into W (the jobs are captured, COLMAP itself is test 23's above)."""
+    root, cache = str(tmp_path / "data"), str(tmp_path / "cache")
+    data.write_synthetic_dataset(root, 2, 7, SIZE, SIZE, 0)  # the layout of data.py's readers
+    captured = []
+
+    def capture(jobs, workers):
+        captured.extend(jobs)
+        raise StopIteration  # COLMAP not run here
+
+    monkeypatch.setattr(poses, "map_jobs", capture)
+    cfg = train.make_config(dict(data=dataset, data_path=root, colmap_dir=cache, log_dir=str(tmp_path)))
+    with pytest.raises(StopIteration):
+        train.prepare_data(cfg, train.PRESETS["b"])
+    scenes = sorted({scene for scene, _, _ in data.read_split(os.path.join(root, "train_files.txt"))})
+    assert [(job[0], job[1], job[2], job[5]) for job in captured] == [(dataset, root, s, cache) for s in scenes]
+    assert poses.scene_output_dir(root, scenes[0], cache) == os.path.join(cache, scenes[0])
 
 
 # 24. The lines C code writes to file descriptor 2: one helper (poses.redirected_fd) moves the descriptor
