@@ -481,6 +481,7 @@ class Run:
     nonfinite: int = 0  # non-finite losses in a row
     scaler: torch.amp.GradScaler = None  # --precision fp16's loss scale (grad_scaler)
     seconds_per_batch: float = None  # last measured (the first estimate, then each epoch's end); None before
+    started: float = None  # time.time() the command began (--data video: before its frames and COLMAP)
 
 
 class EpochResult(NamedTuple):
@@ -596,6 +597,18 @@ def usable_cpus():
 # it to any dataset; fine-tuning (--load_weights_folder) keeps --mpvit, the network of the weights.
 CPU_SETTING = dict(height=64, width=96, mpvit="mpvit_tiny", batch_size=8, learning_rate=1e-3, lr_schedule="cosine",
                    warmup_steps=20, num_epochs=3, isd_start_epoch=2, num_workers=0)
+# --cpu trains a number of optimiser steps, not CPU_SETTING's 3 epochs, on any dataset; the epochs follow from the
+# batches (epochs_for_steps), and ISD's second iteration starts at CPU_SETTING's fraction of them (epoch 2 of 3). A real
+# 15 s clip of 12 batches an epoch learnt nothing at the 36 steps of 3 epochs (0.85x the constant's AbsRel) and
+# scored 0.34x at 288 steps (measured). The main job's steps: its 96 training rooms give 94 batches of 8 an epoch
+# (benchmarks/README.md, "Main job"), x CPU_SETTING's 3 epochs = 282.
+MAIN_JOB_BATCHES = 94
+MAIN_JOB_STEPS = MAIN_JOB_BATCHES * CPU_SETTING["num_epochs"]
+# The steps that keep a 15 s clip within 15 minutes end to end on 2 AVX2 cores: at 288 steps that clip took 287 s
+# (frames, COLMAP) + 603 s (training, 2.1 s a step with ISD's last third) + 51 s (the depth video) = 941 s; 15 minutes
+# leave ~560 s, ~268 steps, and rounding up to whole epochs adds up to one epoch (12-15 batches).
+CLIP_STEP_LIMIT = 240
+CPU_STEPS = min(MAIN_JOB_STEPS, CLIP_STEP_LIMIT)
 GPU_SETTING_DATA = ("nyu", "7scenes", "folder", "video")  # defaults: the paper's GPU setting (Sec. 4.1, Config)
 
 
@@ -705,6 +718,11 @@ class Config:
     warmup_steps: int = option(0, "batches of linear learning-rate warm-up from 0, before either schedule")
     num_epochs: int = option(40, "epochs (Sec. 4.1: 40 on NYUv2)")
     max_steps: int = option(0, "stop after this many batches, ending that epoch early (0: no limit)")
+    steps: int = option(0, "optimiser steps of the run: its epochs are ceil(steps / the batches of an epoch), "
+                           "chosen when training starts and printed, and ISD's second iteration starts at "
+                           f"{CPU_SETTING['isd_start_epoch']}/{CPU_SETTING['num_epochs']} of them (the main job's) "
+                           f"unless --isd_start_epoch is given (0: --num_epochs; --cpu: {CPU_STEPS}, unless "
+                           "--num_epochs is given)")
     recipe: str = option("paper", "loss of the paper's text or of the authors' code; authors also changes the "
                                   "defaults listed at the end (README: Where we differ)", choices=RECIPES)
     depth_encoder_lr: float = option(None, "AdamW learning rate of the depth encoder, in a group of its own "
@@ -722,8 +740,9 @@ class Config:
     # system
     device: str = option("auto", "device", choices=("auto", "cpu", "cuda"))
     cpu: bool = option(False, "the small-image CPU setting for the flags not given: "
-                              f"{setting_flags(CPU_SETTING)} (--data synthetic's; with --load_weights_folder "
-                              "--mpvit stays the weights' network)")
+                              f"{setting_flags(CPU_SETTING)} (--data synthetic's), with --steps {CPU_STEPS} in "
+                              "place of its epochs unless --num_epochs is given; with --load_weights_folder "
+                              "--mpvit stays the weights' network")
     precision: str = option("auto", "autocast of the networks and losses: bf16 (CPUs with native bf16, CUDA) or "
                                     "fp16 (CUDA only, with a gradient scaler); the warp's geometry stays fp32. auto: "
                                     "bf16 on a CPU with native bf16 (amx_bf16 or avx512_bf16), fp32 on other CPUs "
@@ -850,6 +869,9 @@ def make_config(given=None, weights_config=None, run_config=None):
     values.update(given)
     for key in ("frame_ids", "scales"):
         values[key] = tuple(values.get(key, getattr(Config, key)))
+    if values.get("steps") and "num_epochs" not in given:  # chosen when training starts: epochs_for_steps
+        values["num_epochs"] = None
+        values["isd_start_epoch"] = given.get("isd_start_epoch")
     cfg = Config(**values)
     preset = PRESETS[cfg.preset]
     if cfg.depth_net is None:
@@ -882,9 +904,41 @@ def resumed_values(run_config):
     return defaults | {k: v for k, v in run_config.items() if k in CONFIG_FIELDS}
 
 
+EPOCH_FIELDS = ("num_epochs", "isd_start_epoch")  # what a --steps budget chooses (epochs_for_steps)
+
+
 def cpu_setting(given):
-    """The CPU_SETTING fields --cpu sets: all, but --mpvit when fine-tuning (the weights hold its network)."""
-    return {k: v for k, v in CPU_SETTING.items() if not (k == "mpvit" and given.get("load_weights_folder"))}
+    """The fields --cpu sets: CPU_SETTING's, but --mpvit when fine-tuning (the weights hold its network), and
+    CPU_STEPS optimiser steps (--steps) in place of its EPOCH_FIELDS unless --num_epochs is given."""
+    values = {k: v for k, v in CPU_SETTING.items() if not (k == "mpvit" and given.get("load_weights_folder"))}
+    if "num_epochs" in given:
+        return values
+    return {k: v for k, v in values.items() if k not in EPOCH_FIELDS} | dict(steps=CPU_STEPS)
+
+
+def epochs_for_steps(cfg, batches):
+    """cfg with the epochs of its --steps budget, for epochs of `batches` batches: ceil(steps / batches) of them,
+    ISD's second iteration from CPU_SETTING's fraction of them on (2 of 3: floor(2 n / 3)) unless
+    --isd_start_epoch was given. A cfg whose epochs are set (--num_epochs given, or a resumed run's) is returned
+    as it is."""
+    if cfg.num_epochs is not None:
+        return cfg
+    epochs = math.ceil(cfg.steps / batches)
+    isd_start = cfg.isd_start_epoch
+    if isd_start is None:
+        isd_start = epochs * CPU_SETTING["isd_start_epoch"] // CPU_SETTING["num_epochs"]
+    return dataclasses.replace(cfg, num_epochs=epochs, isd_start_epoch=isd_start)
+
+
+def steps_line(cfg, batches):
+    """The line a run with a --steps budget prints once its epochs are chosen (epochs_for_steps): `--steps 240:
+    20 epochs x 12 batches = 240 steps, ISD's 2 iterations from epoch 14 of 20 (--num_epochs N to choose the
+    epochs)`."""
+    isd = PRESETS[cfg.preset].isd and cfg.isd_iters > 1 and cfg.isd_start_epoch < cfg.num_epochs
+    return (f"--steps {cfg.steps}: {cfg.num_epochs} epoch{'s' * (cfg.num_epochs != 1)} x {batches} batches = "
+            f"{cfg.num_epochs * batches} steps" + (f", ISD's {cfg.isd_iters} iterations from epoch "
+                                                    f"{cfg.isd_start_epoch + 1} of {cfg.num_epochs}" if isd else "")
+            + " (--num_epochs N to choose the epochs)")
 
 
 def cpu_hint(cfg, cuda):
@@ -893,11 +947,13 @@ def cpu_hint(cfg, cuda):
     change."""
     if cuda or cfg.cpu or cfg.data not in GPU_SETTING_DATA or cfg.eval_only or cfg.predict:
         return None
-    changes = {k: v for k, v in cpu_setting(dataclasses.asdict(cfg)).items() if getattr(cfg, k) != v}
+    changes = {k: v for k, v in cpu_setting(dict(load_weights_folder=cfg.load_weights_folder)).items()
+               if getattr(cfg, k) != v}
     if not changes:
         return None
+    length = f"{cfg.num_epochs} epochs" if cfg.num_epochs is not None else f"{cfg.steps} steps"
     return (f"no GPU found: --data {cfg.data} trains the paper's GPU setting ({cfg.depth_net} at {cfg.width}x"
-            f"{cfg.height}, batch {cfg.batch_size}, {cfg.num_epochs} epochs); for the small-image CPU setting add "
+            f"{cfg.height}, batch {cfg.batch_size}, {length}); for the small-image CPU setting add "
             f"--cpu ({setting_flags(changes)})")
 
 
@@ -942,10 +998,12 @@ def validate(cfg):
         raise ConfigError(f"--min_depth {cfg.min_depth} / --max_depth {cfg.max_depth}: need 0 < min < max")
     if cfg.max_steps < 0:
         raise ConfigError(f"--max_steps {cfg.max_steps}: give 0 (no limit) or a number of batches")
+    if cfg.steps < 0:
+        raise ConfigError(f"--steps {cfg.steps}: give 0 (--num_epochs decides) or a number of optimiser steps")
     if cfg.warmup_steps < 0:
         raise ConfigError(f"--warmup_steps {cfg.warmup_steps}: give 0 (no warm-up) or a number of batches")
     for name in ("batch_size", "num_epochs", "isd_iters", "max_nonfinite", "colmap_workers"):
-        if getattr(cfg, name) < 1:
+        if getattr(cfg, name) is not None and getattr(cfg, name) < 1:  # num_epochs None: chosen from --steps
             raise ConfigError(f"--{name} must be at least 1")
     if cfg.data == "nyu" and not cfg.data_path:
         raise ConfigError("--data nyu needs --data_path DIR, the NYUv2 root in data.py's layout")
@@ -977,6 +1035,12 @@ def parse_config(argv=None):
     supplies the model fields not given; training from weights takes the preset and sizes given; --resume takes
     every setting not given from the run's config.json."""
     given = vars(build_parser().parse_args(argv))
+    if given.get("steps") and "num_epochs" in given:
+        raise ConfigError(f"--steps {given['steps']} and --num_epochs {given['num_epochs']}: give one (--steps "
+                          f"chooses the epochs from the batches of an epoch)")
+    if given.get("resume") and "steps" in given:
+        raise ConfigError("--resume keeps the epochs its run chose (its config.json); give --num_epochs N to train "
+                          "it longer, not --steps")
     folder = given.get("load_weights_folder")
     use_folder = folder and (given.get("eval_only") or given.get("predict"))
     weights_config = read_json(os.path.join(folder, "config.json")) if use_folder else None
@@ -1008,21 +1072,22 @@ def write_json(path, obj):
 # Run management, 2: the main job, its run folder and learning rates
 # ---------------------------------------------------------------------------
 
-def train(cfg):
+def train(cfg, started=None):
     """The main job: data (rendered / COLMAP where missing), training, per-epoch validation and
     checkpoints, the held-out evaluation. Returns the test metrics (rank 0) or None. Rank 0 holds the run
-    folder's lock from before anything is read or written until it returns (`claim_run_dir`)."""
+    folder's lock from before anything is read or written until it returns (`claim_run_dir`). started: the
+    time.time() the command began, when earlier than this call (the training-time line counts from it)."""
     rank, world, device = init_distributed(cfg)
     run_dir = os.path.join(cfg.log_dir, cfg.model_name)
     lock = claim_run_dir(run_dir, fresh=not cfg.resume) if rank == 0 else None
     try:
-        return train_locked(cfg, rank, world, device, run_dir)
+        return train_locked(cfg, rank, world, device, run_dir, started)
     finally:
         if lock is not None:
             lock.close()
 
 
-def train_locked(cfg, rank, world, device, run_dir):
+def train_locked(cfg, rank, world, device, run_dir, started=None):
     """`train` once rank 0 holds the run folder."""
     preset = PRESETS[cfg.preset]
     start = time.time()
@@ -1033,7 +1098,11 @@ def train_locked(cfg, rank, world, device, run_dir):
         check_eval_splits(cfg)
     barrier()
     train_set = training_set(cfg, preset)
+    budget = cfg.num_epochs is None  # a --steps budget: the epochs follow from the batches
+    batches = len(train_loader(train_set, cfg, 0, rank, world)) if budget else None
+    cfg = epochs_for_steps(cfg, batches) if budget else cfg
     run = build_run(cfg, preset, device, world)
+    run.started = started or start
     if cfg.resume:
         resume_run(run, run_dir, cfg)
     log = None
@@ -1043,6 +1112,8 @@ def train_locked(cfg, rank, world, device, run_dir):
         print(f"training preset {cfg.preset} ({preset.meaning}), {cfg.depth_net}, {len(train_set)} items, "
               f"{cfg.width}x{cfg.height}, {world} process(es) on {device}; writing {run_dir}", flush=True)
         print(precision_line(cfg, device), flush=True)
+        if budget:
+            print(steps_line(cfg, batches), flush=True)
     data_seconds = time.time() - start
     for run.epoch in range(run.epoch, cfg.num_epochs):
         if budget_spent(run, cfg):
@@ -2052,8 +2123,12 @@ def first_estimate(run, cfg, bar, done, epoch_start, first_done, start_step):
     bar.close()  # ends the bar's line on a terminal; its next update starts a new one
     epochs = cfg.num_epochs - run.epoch
     iterations = planned_iterations(cfg, run.epoch, epochs, bar.total, max_batches)
+    since = ""
+    if run.started is not None:  # the command's time to the end of training, its data preparation included
+        ends = epoch_start + iterations * seconds_per_iteration(run, cfg)
+        since = f"; training ends {format_duration(ends - run.started)} after the command started"
     print("training time: " + format_eta(epochs, bar.total, seconds_per_iteration(run, cfg), start, max_batches,
-                                         iterations), flush=True)
+                                         iterations) + since, flush=True)
     bar.later_s = seconds_after_epoch(run, cfg, bar.total, start_step)
 
 
@@ -2321,12 +2396,13 @@ def run_video(cfg):
     """--data video --video FILE: one dataset root per video, <data_path>/<stem>/ (frames in <stem>/, COLMAP in
     colmap/<stem>/), each step skipped when its output is there; then training on that root (as --data folder)
     and the depth video of every frame of FILE -> the depth video's path."""
+    started = time.time()
     stem = os.path.splitext(os.path.basename(cfg.video))[0]
     root = os.path.join(cfg.data_path, stem)
     frames_dir = video_frames(cfg, root, stem)
     video_poses(cfg, root, stem, frames_dir)
     run_cfg = dataclasses.replace(cfg, data_path=root)
-    train(run_cfg)
+    train(run_cfg, started)
     run_dir = os.path.join(cfg.log_dir, cfg.model_name)
     weights = last_checkpoint(os.path.join(run_dir, "models"))
     print(f"model: {weights}", flush=True)

@@ -410,6 +410,27 @@ def test_constant_baseline_is_the_median_of_the_ground_truth(trained):
     assert metrics["baselines"]["untrained"]["abs_rel"] == pytest.approx(untrained["abs_rel"], rel=1e-6)
 
 
+def test_a_step_budget_trains_its_epochs_saves_them_and_a_resumed_run_keeps_them(root, tmp_path, capsys):
+    """4 training items in batches of 2: --steps 5 -> ceil(5 / 2) = 3 epochs, ISD from epoch 2 (0-based); the
+    run's config.json and checkpoints hold them. Resumed after its first epoch with batches of 1 (4 an epoch, which
+    would choose 2 epochs), the run keeps its 3."""
+    argv = ["--data_path", root, "--height", str(SIZE), "--width", str(SIZE), "--batch_size", "2", "--num_workers",
+            "0", "--preset", "b", "--log_dir", str(tmp_path), "--model_name", "budget", "--quiet"]
+    assert train.main(argv + ["--steps", "5", "--max_steps", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert "--steps 5: 3 epochs x 2 batches = 6 steps (--num_epochs N to choose the epochs)" in printed
+    folder = tmp_path / "budget"
+    saved = train.read_json(str(folder / "config.json"))
+    assert (saved["steps"], saved["num_epochs"], saved["isd_start_epoch"]) == (5, 3, 2)
+    assert train.read_json(str(folder / "models" / "weights_0" / "config.json")) == saved
+    assert train.main(argv + ["--resume", "--max_steps", "0", "--batch_size", "1"]) == 0
+    assert "--steps" not in capsys.readouterr().out  # nothing chosen again
+    records = train.read_log(str(folder / "log.jsonl"))
+    assert [r["epoch"] for r in records if r["type"] == "epoch"] == [0, 1, 2]
+    assert [r["step"] for r in records if r["type"] == "epoch"] == [2, 6, 10]  # then 4 batches of 1 an epoch
+    assert train.read_json(str(folder / "config.json"))["num_epochs"] == 3
+
+
 def test_a_new_run_moves_the_earlier_one_aside(root, tmp_path):
     cfg = tiny_config(root, tmp_path, preset="b", model_name="again")
     train.train(cfg)
@@ -626,11 +647,72 @@ def test_without_a_gpu_the_paper_setting_prints_the_cpu_flags():
     paper = train.parse_config(["--data", "folder", "--data_path", "somewhere"])
     hint = train.cpu_hint(paper, cuda=False)
     assert hint.startswith("no GPU found: --data folder trains the paper's GPU setting (mpvit_small at 320x256")
-    assert f"add --cpu ({train.setting_flags(train.CPU_SETTING)})" in hint
+    assert f"add --cpu ({train.setting_flags(train.cpu_setting({}))})" in hint
+    assert f"--steps {train.CPU_STEPS}" in hint and "--num_epochs" not in hint  # --cpu gives steps, not epochs
     assert "--height 64 --width 96 --mpvit mpvit_tiny --batch_size 8 --learning_rate 0.001" in hint
     assert "\n" not in hint and train.cpu_hint(paper, cuda=True) is None
     assert train.cpu_hint(train.parse_config(["--data", "folder", "--data_path", "x", "--cpu"]), cuda=False) is None
     assert train.cpu_hint(train.parse_config([]), cuda=False) is None  # synthetic: already the CPU setting
+
+
+@pytest.mark.parametrize("batches, epochs, isd_start", [
+    (94, 3, 2),  # the main job's 94 batches an epoch: its own 3 epochs, ISD's second iteration in the last
+    (12, 20, 13),  # a 15 s clip of 12 batches: 240 steps, ISD's 2 iterations in the last third (7 of 20 epochs)
+    (15, 16, 10), (240, 1, 0), (500, 1, 0), (120, 2, 1), (119, 3, 2),
+])
+def test_a_step_budget_chooses_the_epochs_and_isds_last_third(batches, epochs, isd_start):
+    """Reference: ceil(240 / batches) epochs, so that at least the budget is trained; ISD from floor(2 n / 3), as
+    the main job's epoch 2 of 3."""
+    assert train.CPU_STEPS == 240
+    cfg = train.make_config(dict(data="video", video="clip.mp4", cpu=True))
+    assert (cfg.steps, cfg.num_epochs, cfg.isd_start_epoch) == (train.CPU_STEPS, None, None)  # chosen at training
+    chosen = train.epochs_for_steps(cfg, batches)
+    assert (chosen.num_epochs, chosen.isd_start_epoch) == (epochs, isd_start)
+    assert (epochs - 1) * batches < train.CPU_STEPS <= epochs * batches
+    assert train.epochs_for_steps(chosen, 1) == chosen  # chosen once: a resumed run keeps its epochs
+    given = train.epochs_for_steps(train.make_config(dict(data="video", video="x", cpu=True, isd_start_epoch=1)),
+                                   batches)
+    assert (given.num_epochs, given.isd_start_epoch) == (epochs, 1)  # --isd_start_epoch given is kept
+
+
+def test_cpu_gives_every_small_dataset_the_main_jobs_steps_and_num_epochs_given_wins():
+    assert train.MAIN_JOB_STEPS == train.MAIN_JOB_BATCHES * train.CPU_SETTING["num_epochs"] == 282
+    assert train.CPU_STEPS == min(train.MAIN_JOB_STEPS, train.CLIP_STEP_LIMIT)
+    for flags in (["--data", "video", "--video", "clip.mp4"], ["--data", "folder", "--data_path", "frames"],
+                  ["--data", "nyu", "--data_path", "nyu"], ["--data", "synthetic"]):
+        cfg = train.parse_config(flags + ["--cpu"])
+        assert (cfg.steps, cfg.num_epochs, cfg.isd_start_epoch) == (train.CPU_STEPS, None, None), flags
+        epochs = train.parse_config(flags + ["--cpu", "--num_epochs", "5"])
+        assert (epochs.steps, epochs.num_epochs, epochs.isd_start_epoch) == (0, 5, 2), flags  # CPU_SETTING's ISD
+        steps = train.parse_config(flags + ["--steps", "100"])
+        assert (steps.steps, steps.num_epochs) == (100, None), flags
+    # the main job's rooms at --cpu: their 94 batches give the main job's own epochs
+    main = train.epochs_for_steps(train.parse_config(["--cpu"]), train.MAIN_JOB_BATCHES)
+    assert (main.num_epochs, main.isd_start_epoch) == (train.CPU_SETTING["num_epochs"],
+                                                       train.CPU_SETTING["isd_start_epoch"])
+
+
+def test_the_main_job_and_the_benchmark_jobs_keep_their_epochs():
+    """python train.py (--data synthetic without --cpu) and every job of benchmarks/learning.py: CPU_SETTING's
+    epochs, no step budget."""
+    from benchmarks import learning
+    main = train.parse_config([])
+    assert (main.steps, main.num_epochs, main.isd_start_epoch) == (0, 3, 2)
+    for name, (preset, fields, _) in learning.ROWS.items():
+        cfg = learning.job_config((name, preset, 0, "runs", fields))
+        expected = train.CPU_SETTING | train.RECIPE_OVERRIDES[cfg.recipe]
+        assert (cfg.steps, cfg.num_epochs, cfg.isd_start_epoch) == (0, 3, expected["isd_start_epoch"]), name
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--steps", "100", "--num_epochs", "3"], "--steps 100 and --num_epochs 3: give one"),
+    (["--resume", "--steps", "100"], "--resume keeps the epochs its run chose"),
+    (["--steps", "-1"], "--steps -1: give 0"),
+])
+def test_bad_step_budgets_give_one_line_errors(argv, message, capsys, tmp_path):
+    assert train.main(argv + ["--log_dir", str(tmp_path)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
 
 
 def test_default_loader_workers_fit_the_machine_without_a_warning():
