@@ -114,7 +114,7 @@ def result_path(stage, candidate, row, seed):
     return os.path.join(STORE, stage, folder_name(candidate), f"{row}_seed{seed}.json")
 
 
-def jobs_of(stage, candidates, seeds, rows=ROWS):
+def jobs_of(stage, candidates, seeds, rows=ROWS, threads=1):
     """(job, stored path, candidate) for each (candidate, row, seed): the learning benchmark's job tuples, every run
     at fp32 (learning.PINNED) in a log folder of its own."""
     out = []
@@ -125,7 +125,8 @@ def jobs_of(stage, candidates, seeds, rows=ROWS):
             for row in YARDSTICK_ROWS if yard else rows:
                 preset, row_fields = learning.ROWS[row][:2]
                 log_dir = os.path.join(LOG_DIR, stage, folder_name(candidate))
-                job = (row, preset, seed, log_dir, {**learning.PINNED, **row_fields, **STAGES[stage], **fields})
+                job = (row, preset, seed, log_dir, {**learning.PINNED, **row_fields, **STAGES[stage], **fields,
+                                                    "threads": threads})
                 out.append((job, result_path(stage, candidate, row, seed), candidate))
     return out
 
@@ -194,6 +195,8 @@ def parse_args(argv=None):
                         choices=[name for name in learning.ROWS if name not in learning.SUPERVISED],
                         help=f"the learning benchmark's rows each candidate trains (default: {' '.join(ROWS)})")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run (1: 2 runs side by side on 2 "
+                                                                 "cores; 2: one run at a time with --workers 1)")
     parser.add_argument("--cached_only", action="store_true")
     return parser.parse_args(argv)
 
@@ -204,7 +207,7 @@ def main(argv=None):
     seeds = args.seeds or ((0,) if args.stage == "screen" else (0, 1))
     data_path = learning.benchmark_data()
     ensure_val_rooms()
-    jobs = jobs_of(args.stage, candidates, seeds, args.rows)
+    jobs = jobs_of(args.stage, candidates, seeds, args.rows, args.threads)
     if not args.cached_only:
         train_missing(jobs, args.workers, learning.current_provenance(data_path) | dict(
             val_rooms=provenance.data_fingerprint(VAL_PATH)))
