@@ -519,8 +519,10 @@ def write_results(path, results, rows, scales, command, wall, status=None, judge
     if others:
         lines += ["", "## Raw units, injected rotation noise, diagnostics and the supervised yardsticks", ""]
         lines += table(others, rows, results, constant, gaps, status, with_paper=False, room=room)
-        lines += ["", "In COLMAP's raw units (the paper's own setting of Table 1):", ""] + claim_lines(rows, RAW_CLAIMS)
         lines += [""] + ceiling_lines(rows, results)
+        lines += ["", "## The paper's AlignNet claim in COLMAP's raw units", "",
+                  "The paper's own setting of Table 1 (rows b, e, g there): every sequence at COLMAP's arbitrary "
+                  "scale.", ""] + claim_lines(rows, RAW_CLAIMS)
     lines += ["", "## Baselines (the same held-out images)", "", "| baseline | AbsRel | a1 | scale_std |",
               "|---|---|---|---|"]
     untrained = {r["depth_net"]: r["metrics"]["baselines"]["untrained"] for r in results}

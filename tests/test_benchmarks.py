@@ -261,24 +261,56 @@ def test_results_read_each_row_against_its_yardstick(tmp_path):
     assert learning.gaps_closed(worse, learning.summary_rows(worse)) == {"g": None, "sup-resnet18": None}
 
 
+def test_rows_read_against_the_average_room_the_posenet_rows_marked_and_the_yardstick_as_ceiling(tmp_path):
+    """/ average room = row / the average training room's AbsRel; PoseNet rows marked and their claims not read; a
+    row that ends above the constant says so; a yardstick beaten by a row of its net is no ceiling; the raw-unit
+    claim g-raw vs b-raw read with its paper difference (rows g and b)."""
+    def with_room(result, room=0.20):
+        result["metrics"]["baselines"]["average_room"] = dict(abs_rel=room, a1=0.65, scale_std=0.3)
+        return result
+    results = [with_room(fake_result(*args)) for args in (
+        ("a", "resnet18", 0.22), ("b", "resnet18", 0.18), ("g", "resnet18", 0.23), ("b-raw", "resnet18", 0.19),
+        ("g-raw", "resnet18", 0.17), ("sup-resnet18", "resnet18", 0.175))]
+    out = tmp_path / "results.md"
+    learning.write_results(str(out), results, learning.summary_rows(results), {}, "python -m benchmarks.learning", 1.0)
+    text = out.read_text()
+    tables = markdown_tables(text)
+    head, *rows = tables["Table 1"]
+    table1 = {row[0]: row for row in rows}
+    assert table1["b"][head.index("/ average room")] == "0.900"
+    assert table1["a"][head.index("learns (every seed below the constant)")].startswith("PoseNet not learned")
+    assert table1["b"][head.index("learns (every seed below the constant)")] == "yes"
+    assert table1["g"][head.index("learns (every seed below the constant)")].startswith("no")
+    claims = {row[1]: row for row in tables["The paper's claims as pairs of rows"][1:]}
+    assert claims["a vs b (abs_rel)"][5].startswith("not read")
+    raw = {row[1]: row for row in tables["The paper's AlignNet claim in COLMAP's raw units"][1:]}
+    assert raw["g-raw vs b-raw (abs_rel)"][2] == "+0.0200"
+    assert raw["g-raw vs b-raw (abs_rel)"][4] == f"{learning.PAPER_ABS_REL['b'] - learning.PAPER_ABS_REL['g']:+.3f}"
+    assert "Yardstick sup-resnet18 (AbsRel 0.1750): no ceiling: g-raw reach it or beat it." in text
+    assert "average training room" in tables["Baselines (the same held-out images)"][2][0]
+
+
 def test_table1_serves_row_h_from_row_a_and_reads_each_claim_against_the_seed_spread(tmp_path):
     """Row h shows row a's runs beside the paper's h; a claim's difference beyond the larger seed spread of its rows
-    reads "beyond", inside it "within", and the wrong sign "opposite"."""
+    reads "beyond", inside it "within", and the wrong sign "opposite"; a pair with a PoseNet row is not read."""
     results = [fake_result("a", "resnet18", 0.20), {**fake_result("a", "resnet18", 0.21), "seed": 1},
                fake_result("b", "resnet18", 0.17), {**fake_result("b", "resnet18", 0.175), "seed": 1},
-               fake_result("c", "resnet18", 0.204), {**fake_result("c", "resnet18", 0.206), "seed": 1}]
+               fake_result("e", "resnet18", 0.20), {**fake_result("e", "resnet18", 0.21), "seed": 1},
+               fake_result("f", "resnet18", 0.204), {**fake_result("f", "resnet18", 0.206), "seed": 1},
+               fake_result("g", "resnet18", 0.204), {**fake_result("g", "resnet18", 0.206), "seed": 1}]
     out = tmp_path / "results.md"
     learning.write_results(str(out), results, learning.summary_rows(results), {}, "python -m benchmarks.learning", 1.0)
     tables = markdown_tables(out.read_text())
     table1 = {row[0]: row for row in tables["Table 1"][1:]}
-    assert set(table1) == {"a", "b", "c", "h"} and table1["h"][3] == table1["a"][3] == "0.2050"
+    assert set(table1) == {"a", "b", "e", "f", "g", "h"} and table1["h"][3] == table1["a"][3] == "0.2050"
     assert table1["h"][tables["Table 1"][0].index("paper AbsRel (NYUv2)")] == "0.167"
     claims = {row[1]: row for row in tables["The paper's claims as pairs of rows"][1:]}
-    # a (0.205, spread 0.01) vs b (0.1725): the paper says b is worse; ours is better by 0.0325 > 0.01
-    assert claims["a vs b (abs_rel)"][2] == "-0.0325" and claims["a vs b (abs_rel)"][5] == "opposite, beyond the seed spread"
-    # c (0.205, spread 0.002) vs a (0.205, spread 0.01): a difference of 0.0000 is within
-    assert claims["c vs a (abs_rel)"][5].endswith("within the seed spread")
-    assert claims["i vs h (abs_rel)"][5] == "not measured yet"
+    # e (0.205, spread 0.01) vs b (0.1725): the paper says b is worse; ours is better by 0.0325 > 0.01
+    assert claims["e vs b (abs_rel)"][2] == "-0.0325" and claims["e vs b (abs_rel)"][5] == "opposite, beyond the seed spread"
+    # g (0.205, spread 0.002) vs f (0.205, spread 0.002): a difference of 0.0000 is within
+    assert claims["g vs f (abs_rel)"][5].endswith("within the seed spread")
+    assert claims["k vs j (abs_rel)"][5] == "not measured yet"
+    assert claims["g vs a (abs_rel)"][5] == "not read: PoseNet not learned at this budget"
 
 
 def stored(name, seed, abs_rel, job, now):
