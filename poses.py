@@ -7,10 +7,14 @@ Implements, from the paper (Zhao et al., "GasMono", ICCV 2023):
   * Sec. 3.1.1, Eq. 2 -- translation rescaling t* = s t_cp + dt (`refine_translation`);
   * Sec. 3.1.2 -- the residual pose of Optim_R, T_r (x) T* (`compose_residual`);
   * pose-error metrics used to judge coarse poses against ground truth;
+  * ours, beyond the paper -- depth maps of posed frames fused into one coloured point cloud in COLMAP's frame
+    (`fuse_depths`: one scale per sequence from COLMAP's points, `sparse_depth_scale`; `depth_edge_mask`,
+    `depth_to_world`, `voxel_thin`), written as binary PLY (`write_ply`, `read_ply`);
   * Sec. 3.1 and 4.1 -- COLMAP coarse poses for every training sequence (`run_colmap`, `run_dataset`):
     pycolmap with the intrinsics held fixed, sequential matching and the global mapper (GLOMAP),
     sequences COLMAP cannot register excluded and reported, the authors' `cpose/` layout, and the
-    accuracy of coarse poses against ground truth (`evaluate_poses`);
+    accuracy of coarse poses against ground truth (`evaluate_poses`); for a folder of frames also the
+    triangulated points each frame sees (`folder_poses`, sparse_depths.npz);
   * for every writer of the project: atomic writes (`atomic_write`), a full disk as one error naming the file and
     the bytes it needed (`no_space_is_an_error`, `NoSpace`), and one process per folder (`lock_folder`: a run
     folder, a COLMAP sequence of the cache; a folder that cannot be written is one error, `NotWritable`);
@@ -30,6 +34,7 @@ import collections
 import contextlib
 import dataclasses
 import errno
+import itertools
 import json
 import math
 import multiprocessing
@@ -41,6 +46,7 @@ import tempfile
 import time
 import warnings
 import weakref
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -249,6 +255,189 @@ def translation_direction_error_deg(t_a, t_b):
     """Angle between translation directions (scale-free), (...,3) -> (...) degrees."""
     cos = F.cosine_similarity(t_a, t_b, dim=-1).clamp(-1, 1)
     return torch.rad2deg(torch.acos(cos))
+
+
+# ---------------------------------------------------------------------------
+# Point clouds (ours, beyond the paper): depth maps fused into one cloud in COLMAP's frame
+# ---------------------------------------------------------------------------
+# Each frame's depth is brought into COLMAP's unit by one scale for the whole sequence (`sparse_depth_scale`: the
+# median ratio of COLMAP's triangulated points' depths to the depth map at their pixels), its pixels near depth
+# edges dropped (`depth_edge_mask`), back-projected (`backproject`) and placed by the frame's cam_from_world pose
+# (`camera_to_world`); the frames' points are then thinned to one per voxel (`voxel_thin`). `fuse_depths` does all
+# of it; `write_ply` / `read_ply` store the result.
+
+# ours: a pixel is dropped where its depth changes, to any of its 8 neighbours, faster than on a plane seen at 80
+# degrees from its normal. On a plane at incidence theta the log depth changes by about tan(theta) / f per pixel
+# (d = c / (n . K^-1 p); exact at the principal point), so the test is |log d(p) - log d(q)| > tan(theta) |p - q| / f.
+# A flying pixel, blended between a near and a far surface, is such a steep "surface" along the viewing ray.
+MAX_INCIDENCE_DEG = 80.0
+# ours: the voxel's side is the footprint of one depth-map pixel at the median depth of COLMAP's points
+# (median depth / fx): near surfaces are thinned to that spacing, far ones keep every pixel.
+VOXEL_PIXELS = 1.0
+PLY_VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+PLY_TYPES = {"<f4": "float", "|u1": "uchar"}  # NumPy dtype -> PLY property type (MeshLab, CloudCompare, Open3D)
+
+
+class DepthView(NamedTuple):
+    """One frame's input to `fuse_depths`, every array at the depth map's size."""
+    rgb: np.ndarray  # (H,W,3) uint8 colours of the depth map's pixels
+    depth: np.ndarray  # (H,W) depth in the depth source's own unit (0 or non-finite: no depth)
+    K: np.ndarray  # (3,3) pinhole intrinsics in pixels (pixel centres at integers)
+    E: np.ndarray  # (4,4) cam_from_world pose, COLMAP's frame and unit
+    sparse: np.ndarray  # (M,3) COLMAP's points seen by the frame: pixel u, v at this size, depth z in COLMAP units
+
+
+class Cloud(NamedTuple):
+    """`fuse_depths`' result, in COLMAP's frame and unit."""
+    points: np.ndarray  # (N,3) float32, one per occupied voxel
+    colours: np.ndarray  # (N,3) uint8 RGB
+    scale: float  # COLMAP units per unit of the depth maps (`sparse_depth_scale`)
+    sparse_points: int  # COLMAP observations that fixed the scale
+    voxel: float  # voxel side, COLMAP units
+    pixels: int  # depth pixels of all frames
+    kept: int  # of them, those kept by `depth_edge_mask`
+
+
+def camera_to_world(points, E):
+    """x_world = R^T (x_cam - t) of a cam_from_world pose E (4,4): points (N,3) -> (N,3), NumPy."""
+    return (np.asarray(points) - E[:3, 3]) @ E[:3, :3]  # row vectors: (x - t)^T R = (R^T (x - t))^T
+
+
+def depth_to_world(depth, K, E):
+    """Every pixel's 3D point in the world: depth (H,W), K (3,3), cam_from_world E (4,4) -> (H*W,3) float64 in
+    row-major pixel order (`backproject`, then `camera_to_world`)."""
+    inv_K = torch.from_numpy(np.linalg.inv(homogeneous_K(K)))[None]  # (1,4,4)
+    cam = backproject(torch.as_tensor(depth, dtype=torch.float64)[None, None], inv_K)  # (1,4,H*W)
+    return camera_to_world(cam[0, :3].T.numpy(), E)  # (H*W,3)
+
+
+def depth_edge_mask(depth, focal, max_incidence_deg=MAX_INCIDENCE_DEG):
+    """Pixels away from depth edges: depth (H,W), focal length px -> (H,W) bool, False where the depth is not
+    positive and finite, or changes to a neighbour with a depth faster than a plane seen at max_incidence_deg
+    (MAX_INCIDENCE_DEG) would: the pixels on both sides of a depth edge and the flying pixels between them."""
+    depth = np.asarray(depth, dtype=np.float64)
+    valid = np.isfinite(depth) & (depth > 0)  # (H,W)
+    log_depth = np.log(np.where(valid, depth, 1.0))  # (H,W)
+    limit = math.tan(math.radians(max_incidence_deg)) / focal  # log-depth change per pixel
+    H, W = depth.shape
+    padded, padded_valid = np.pad(log_depth, 1, mode="edge"), np.pad(valid, 1, mode="edge")  # (H+2,W+2)
+    steep = np.zeros((H, W), bool)
+    for dy, dx in itertools.product((-1, 0, 1), repeat=2):
+        if dy or dx:
+            neighbour = padded[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]  # (H,W)
+            neighbour_valid = padded_valid[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]
+            steep |= neighbour_valid & (np.abs(neighbour - log_depth) > limit * math.hypot(dx, dy))
+    return valid & ~steep
+
+
+def voxel_thin(points, colours, size, weights=None):
+    """One point per occupied cube of side `size` (cubes [k size, (k+1) size) on each axis): the weighted mean
+    position and colour of its points. points (N,3), colours (N,3), weights (N,) (default: 1 each) -> (M,3)
+    float64 points, (M,3) float64 colours, (M,) weights (the sums). A voxel's mean lies inside it, so thinning
+    thinned clouds again, with their weights, gives the mean of all their points."""
+    points = np.asarray(points, dtype=np.float64)
+    weights = np.ones(len(points)) if weights is None else np.asarray(weights, dtype=np.float64)
+    if not len(points):
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
+    cells = np.floor(points / size).astype(np.int64)  # (N,3)
+    cells -= cells.min(0)
+    dims = cells.max(0) + 1  # (3,)
+    if np.prod(dims.astype(np.float64)) >= 2.0 ** 62:
+        raise ValueError(f"voxel_thin: {dims} voxels of side {size:g} overflow the voxel keys; give a larger size")
+    keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]  # (N,)
+    _, voxel = np.unique(keys, return_inverse=True)  # (N,) voxel of each point
+    total = np.bincount(voxel, weights)  # (M,)
+
+    def mean(values):  # (N,3) -> (M,3) weighted mean per voxel
+        return np.stack([np.bincount(voxel, weights * values[:, k]) for k in range(3)], 1) / total[:, None]
+
+    return mean(points), mean(np.asarray(colours, dtype=np.float64)), total
+
+
+def sparse_depth_scale(depths, sparse):
+    """One scale for a sequence: the median over every COLMAP observation of z / depth at its pixel (nearest
+    pixel). depths: [(H,W)], sparse: [(M,3) u v z] in those depth maps' pixels -> (scale, observations used).
+    COLMAP units per unit of the depth maps; observations outside a map or on a pixel without depth are left out."""
+    ratios = []
+    for depth, uvz in zip(depths, sparse):
+        H, W = depth.shape
+        u, v = np.round(uvz[:, 0]).astype(np.int64), np.round(uvz[:, 1]).astype(np.int64)  # (M,)
+        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (uvz[:, 2] > 0)
+        d = depth[v[inside], u[inside]]  # (M',)
+        usable = np.isfinite(d) & (d > 0)
+        ratios.append(uvz[inside, 2][usable] / d[usable])
+    ratios = np.concatenate(ratios) if ratios else np.zeros(0)
+    if not len(ratios):
+        raise InputError("no COLMAP point falls on a pixel with depth: the depth maps and the sparse points do not "
+                         "belong together (check that COLMAP ran on these frames)")
+    return float(np.median(ratios)), len(ratios)
+
+
+def fuse_depths(views, voxel_pixels=VOXEL_PIXELS, max_incidence_deg=MAX_INCIDENCE_DEG):
+    """Depth maps of one sequence -> one Cloud in COLMAP's frame and unit: the depths times one scale
+    (`sparse_depth_scale`), pixels near depth edges dropped (`depth_edge_mask`), back-projected and placed by each
+    view's pose (`depth_to_world`), thinned to voxels of voxel_pixels x (median COLMAP point depth / mean fx)
+    (`voxel_thin`: each view first, then all of them, so memory holds one view's pixels at a time)."""
+    if not views:
+        raise InputError("no frame to fuse: none has a COLMAP pose")
+    scale, used = sparse_depth_scale([v.depth for v in views], [v.sparse for v in views])
+    median_depth = float(np.median(np.concatenate([v.sparse[:, 2] for v in views])))
+    voxel = voxel_pixels * median_depth / float(np.mean([v.K[0, 0] for v in views]))
+    parts, pixels, kept = [], 0, 0
+    for view in views:
+        depth = np.asarray(view.depth, dtype=np.float64) * scale  # (H,W) COLMAP units
+        mask = depth_edge_mask(depth, view.K[0, 0], max_incidence_deg).reshape(-1)  # (H*W,)
+        points = depth_to_world(np.where(mask.reshape(depth.shape), depth, 0.0), view.K, view.E)[mask]  # (P,3)
+        parts.append(voxel_thin(points, view.rgb.reshape(-1, 3)[mask], voxel))
+        pixels, kept = pixels + mask.size, kept + int(mask.sum())
+    points, colours, weights = (np.concatenate(arrays) for arrays in zip(*parts))
+    points, colours, _ = voxel_thin(points, colours, voxel, weights)
+    return Cloud(points.astype(np.float32), np.clip(np.round(colours), 0, 255).astype(np.uint8), scale, used,
+                 voxel, pixels, kept)
+
+
+def ply_bytes(points, colours, comments=()):
+    """A binary little-endian PLY of coloured vertices: points (N,3), colours (N,3) uint8 -> bytes (x y z float,
+    red green blue uchar: the layout MeshLab, CloudCompare and Open3D read)."""
+    vertices = np.empty(len(points), PLY_VERTEX)
+    for k, axis in enumerate("xyz"):
+        vertices[axis] = points[:, k]
+    for k, channel in enumerate(("red", "green", "blue")):
+        vertices[channel] = colours[:, k]
+    header = (["ply", "format binary_little_endian 1.0"] + [f"comment {c}" for c in comments]
+              + [f"element vertex {len(points)}"] + ply_property_lines() + ["end_header"])
+    return ("\n".join(header) + "\n").encode("ascii") + vertices.tobytes()
+
+
+def write_ply(path, points, colours, comments=()):
+    """`ply_bytes` written atomically to `path`."""
+    atomic_write_bytes(path, ply_bytes(points, colours, comments))
+
+
+def ply_property_lines():
+    """The property lines of `ply_bytes`' header, one per field of PLY_VERTEX."""
+    return [f"property {PLY_TYPES[PLY_VERTEX[name].str]} {name}" for name in PLY_VERTEX.names]
+
+
+def read_ply(path):
+    """A PLY written by `write_ply` -> (points (N,3) float32, colours (N,3) uint8). Another layout, or a file cut
+    off before its last vertex, is an error naming the file."""
+    with open(path, "rb") as f:
+        raw = f.read()
+    end = raw.find(b"end_header\n")
+    lines = [line for line in raw[:max(end, 0)].decode("ascii", "replace").splitlines()
+             if not line.startswith("comment ")]
+    count = re.fullmatch(r"element vertex (\d+)", lines[2]) if len(lines) > 2 else None
+    if end < 0 or count is None or lines != ["ply", "format binary_little_endian 1.0", lines[2]] + ply_property_lines():
+        raise InputError(f"{path}: not a PLY of the layout write_ply writes (binary little-endian x y z float, red "
+                         f"green blue uchar vertices); open it in MeshLab or CloudCompare instead")
+    offset, count = end + len(b"end_header\n"), int(count.group(1))
+    if len(raw) - offset < count * PLY_VERTEX.itemsize:
+        raise InputError(f"{path}: cut off ({len(raw) - offset} bytes of vertices, {count} need "
+                         f"{count * PLY_VERTEX.itemsize}); write it again")
+    vertices = np.frombuffer(raw, PLY_VERTEX, count, offset)  # (N,)
+    return (np.stack([vertices[axis] for axis in "xyz"], 1),  # (N,3)
+            np.stack([vertices[channel] for channel in ("red", "green", "blue")], 1))  # (N,3)
 
 
 # ---------------------------------------------------------------------------
@@ -789,6 +978,9 @@ def run_colmap(image_dir, intrinsics, workdir, options=None):
 FOCAL_GRID = (0.5, 1.5, 11)  # ours: candidate fx / W, geometric (11.6% apart); 53-90 deg fields of view, NYUv2 0.81
 SWEEP_FRAMES = 30  # ours: frames mapped per candidate (each candidate is one GLOMAP run)
 INTRINSICS_NAME = "intrinsics.txt"  # contract: written beside poses.txt, `fx fy cx cy`; training reads it
+SPARSE_NAME = "sparse_depths.npz"  # contract: written beside poses.txt by folder_poses: `names` (F,) the registered
+# frames, `counts` (F,) and `uvz` (sum counts, 3): the triangulated points each frame sees, in name order, as pixel u, v
+# (pixel centres at integers) and depth z in that frame's camera (COLMAP units); point clouds take their scale from it
 
 
 def camera_size(database):
@@ -886,19 +1078,77 @@ def focal_record(image_dir, out_dir, intrinsics, options):
 
 
 def folder_poses(image_dir, out_dir, intrinsics, options):
-    """`--data folder`: coarse poses of one folder of frames -> out_dir/intrinsics.txt, poses.txt and
-    summary.json (last) -> (poses, summary). intrinsics None: estimated (`estimate_focal`). Raises
+    """`--data folder`: coarse poses of one folder of frames -> out_dir/intrinsics.txt, poses.txt, sparse_depths.npz
+    and summary.json (last) -> (poses, summary). intrinsics None: estimated (`estimate_focal`). Raises
     ColmapFailure after saving the excluded-sequence summary."""
+    workdir = os.path.join(out_dir, WORKDIR_NAME)
     with colmap_log(out_dir):
         intrinsics, record = focal_record(image_dir, out_dir, intrinsics, options)
-        poses, summary = colmap_with_retry(image_dir, intrinsics, os.path.join(out_dir, WORKDIR_NAME), options)
+        try:  # the sparse model is read back from the workdir, so it is kept until then
+            poses, summary = colmap_with_retry(image_dir, intrinsics, workdir,
+                                               dataclasses.replace(options, keep_workdir=True))
+            sparse = sparse_observations(largest_model(os.path.join(workdir, "sparse")), poses) if poses else {}
+        finally:
+            if not options.keep_workdir:
+                shutil.rmtree(workdir, ignore_errors=True)
     summary["focal_estimate"] = record
+    sparse_path = os.path.join(out_dir, SPARSE_NAME)
     if not summary["registered"]:
+        if os.path.exists(sparse_path):
+            os.remove(sparse_path)
         save_sequence(out_dir, {}, summary)
         raise ColmapFailure(summary)
     write_intrinsics_txt(os.path.join(out_dir, INTRINSICS_NAME), intrinsics)
+    write_sparse_depths(sparse_path, sparse)
     save_sequence(out_dir, poses, summary)
     return poses, summary
+
+
+def largest_model(sparse_dir):
+    """The model of a mapper's output folder (<sparse_dir>/<index>/) with the most registered images, as
+    `map_sequence` picks it; None when there is none."""
+    pycolmap = import_pycolmap()
+    folders = sorted((d for d in os.listdir(sparse_dir) if d.isdigit()), key=int) if os.path.isdir(sparse_dir) else []
+    models = [pycolmap.Reconstruction(os.path.join(sparse_dir, d)) for d in folders]
+    return max(models, key=lambda model: model.num_reg_images(), default=None)
+
+
+def sparse_observations(reconstruction, names):
+    """{image name: (M,3) u v z} for the images `names` of a COLMAP reconstruction: every triangulated point
+    the image sees, at its observed pixel (pixel centres at integers: COLMAP's minus COLMAP_PIXEL_OFFSET) with its
+    depth z = (R X + t)_z in that image's camera (COLMAP units)."""
+    observations = {}
+    for image in reconstruction.images.values():
+        if image.name not in names:
+            continue
+        seen = [(p.xy, p.point3D_id) for p in image.points2D if p.has_point3D()]
+        uv = np.array([xy for xy, _ in seen], dtype=np.float64).reshape(-1, 2) - COLMAP_PIXEL_OFFSET  # (M,2)
+        xyz = np.array([reconstruction.points3D[i].xyz for _, i in seen]).reshape(-1, 3)  # (M,3) world
+        E = image.cam_from_world().matrix()  # (3,4)
+        observations[image.name] = np.column_stack([uv, xyz @ E[2, :3] + E[2, 3]])  # (M,3)
+    return observations
+
+
+def write_sparse_depths(path, observations):
+    """{frame name: (M,3) u v z} -> SPARSE_NAME's arrays (names sorted), written atomically."""
+    names = sorted(observations)
+    arrays = dict(names=np.array(names, dtype=str), counts=np.array([len(observations[n]) for n in names], np.int64),
+                  uvz=np.concatenate([observations[n] for n in names]) if names else np.zeros((0, 3)))
+    atomic_write(path, lambda f: np.savez(f, **arrays), mode="wb")
+
+
+def read_sparse_depths(path):
+    """A sparse_depths.npz written by `write_sparse_depths` -> {frame name: (M,3) u v z}."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path} does not exist: COLMAP's points of these frames were not saved (poses "
+                                f"computed before point clouds existed); run `python poses.py --data folder "
+                                f"--data_path FRAMES_DIR` again, it writes the file beside poses.txt")
+    with np.load(path) as arrays:
+        names, counts, uvz = arrays["names"], arrays["counts"], arrays["uvz"]
+    if uvz.ndim != 2 or uvz.shape[1] != 3 or counts.sum() != len(uvz) or len(names) != len(counts):
+        raise InputError(f"{path}: damaged ({len(names)} names, {counts.sum()} counted points, uvz {uvz.shape}); "
+                         f"run `python poses.py --data folder --data_path FRAMES_DIR` again")
+    return {str(name): part for name, part in zip(names, np.split(uvz, np.cumsum(counts)[:-1]))}
 
 
 # --- per-sequence files: poses.txt + summary.json, and the authors' cpose layout ---

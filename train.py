@@ -15,14 +15,15 @@ Implements, from the paper:
     it departs from the paper's text (`AUTHORS_RECIPE`, `authors_terms`, `optimizer_groups`; README "Where we
     differ");
 with the Monodepth2 conventions around them: checkpoint folders, evaluation with per-image median scaling,
-prediction to 16-bit PNG, and DistributedDataParallel under `torchrun`; and one process per run folder
+prediction to 16-bit PNG, and DistributedDataParallel under `torchrun`; ours: the depth of posed frames fused
+into one point cloud of the room (`run_cloud`, through poses.fuse_depths); and one process per run folder
 (`claim_run_dir`), a full disk as one line (`poses.NoSpace`).
 
 Reading order: the method first, top-down as the paper: Table 1's presets (`PRESETS`), then one training
 step -- a batch as (target, source) pairs, the pose estimate, reprojection, the loss terms and Algorithm 1
 (`train_batch`) -- and the loop that calls it (`run_epoch`). Run management follows: configuration and the
 command line, the main job `train`, networks and checkpoints, data, evaluation and prediction, logging and the
-time estimate, the video command and `main`.
+time estimate, the video command (depth video and point cloud) and `main`.
 
 Pose convention: every network sees the pair (target, source) in that order and its output is read as
 T_{t->s} directly, for both source frames. Monodepth2 instead feeds frames in temporal order and inverts
@@ -46,6 +47,7 @@ import json
 import math
 import os
 import random
+import resource
 import shutil
 import sys
 import time
@@ -2032,6 +2034,154 @@ def check_video_written(tmp, path, count, video):
                       f"{os.path.dirname(path)} are complete")
 
 
+CLOUD_NAME = "cloud.ply"  # <out>/cloud.ply; --data video: <log_dir>/<model_name>/cloud.ply
+CLOUD_PICTURE = "cloud.png"  # beside it: the cloud from above and from the first camera
+CLOUD_VIEW_ZOOM = 2  # ours: the first camera's view is drawn at twice the depth map's size
+TOP_VIEW_PIXELS = 480  # ours: the longer side of the view from above
+MAX_SPLAT_PX = 4  # ours: a point is drawn as a square of its voxel's projected size, 1 to 4 pixels
+
+
+def cloud_inputs(frames_dir):
+    """COLMAP's files of a frame folder, in <parent>/colmap/<folder>/ where `python poses.py --data folder`
+    writes them -> (poses {name: (4,4) cam_from_world}, K (3,3) of the stored frames, {name: (M,3) u v z})."""
+    folder = os.path.normpath(frames_dir)
+    colmap_dir = poses.scene_output_dir(os.path.dirname(folder), os.path.basename(folder))
+    files = (poses.POSES_NAME, poses.INTRINSICS_NAME, poses.SPARSE_NAME)
+    missing = [name for name in files if not os.path.isfile(os.path.join(colmap_dir, name))]
+    if missing:
+        raise ConfigError(f"{frames_dir}: no {', '.join(missing)} in {colmap_dir}, so no point cloud: run `python "
+                          f"poses.py --data folder --data_path {frames_dir}`, which writes {', '.join(files)} there")
+    return (poses.read_poses_txt(os.path.join(colmap_dir, poses.POSES_NAME)), data.scene_K_colmap(folder, None),
+            poses.read_sparse_depths(os.path.join(colmap_dir, poses.SPARSE_NAME)))
+
+
+def depth_view(rgb, depth, K, E, sparse, frame_size):
+    """poses.DepthView of a depth map (H,W) of a frame stored at frame_size (H0,W0), whose K (3,3) and COLMAP
+    points (M,3) u v z are in stored pixels: both taken to the depth map's pixels (the area resize of
+    network_input: c' = s (c + 1/2) - 1/2, data.scale_intrinsics)."""
+    (H0, W0), (H, W) = frame_size, depth.shape
+    sx, sy = W / W0, H / H0
+    uvz = np.column_stack([(sparse[:, 0] + 0.5) * sx - 0.5, (sparse[:, 1] + 0.5) * sy - 0.5, sparse[:, 2]])  # (M,3)
+    return poses.DepthView(rgb, depth, data.scale_intrinsics(K, sx, sy), E, uvz)
+
+
+@torch.no_grad()
+def cloud_views(depth_net, frames_dir, cfg, device):
+    """Every frame of a folder that has a COLMAP pose through the depth network at the network size ->
+    (names, [poses.DepthView] in name order, names of the frames without a pose)."""
+    table, K, sparse = cloud_inputs(frames_dir)
+    names, views, skipped = [], [], []
+    for name in poses.list_frames(frames_dir):
+        if name not in table:
+            skipped.append(name)
+            continue
+        rgb = data.read_image(os.path.join(frames_dir, name))  # (H0,W0,3)
+        image = network_input(rgb, cfg)  # (1,3,H,W)
+        disp = predict_disparity(depth_net, image.to(device))  # (1,1,H,W)
+        depth = gasmono.disp_to_depth(disp, cfg.min_depth, cfg.max_depth)[1][0, 0].double().cpu().numpy()  # (H,W)
+        colours = (image[0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)  # (H,W,3)
+        names.append(name)
+        views.append(depth_view(colours, depth, K, table[name], sparse[name], rgb.shape[:2]))
+    return names, views, skipped
+
+
+def splat(uv, key, colours, size_px, height, width):
+    """Points drawn as squares of side size_px (N,) at pixels uv (N,2), the smallest key (N,) in front ->
+    (height,width,3) uint8, white where no point falls."""
+    image = np.full((height * width, 3), 255, np.uint8)
+    corner = np.round(uv - (size_px[:, None] - 1) / 2).astype(np.int64)  # (N,2) top-left pixel of each square
+    pixels, owners = [], []
+    for dy, dx in itertools.product(range(MAX_SPLAT_PX), repeat=2):
+        drawn = np.flatnonzero(size_px > max(dy, dx))  # the points whose square covers this offset
+        col, row = corner[drawn, 0] + dx, corner[drawn, 1] + dy
+        inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
+        pixels.append(row[inside] * width + col[inside])
+        owners.append(drawn[inside])
+    pixels, owners = np.concatenate(pixels), np.concatenate(owners)
+    order = np.argsort(key[owners], kind="stable")  # front first
+    _, first = np.unique(pixels[order], return_index=True)  # the first occurrence: the front point of each pixel
+    image[pixels[order][first]] = colours[owners[order][first]]
+    return image.reshape(height, width, 3)
+
+
+def view_from_camera(cloud, K, E, height, width):
+    """The cloud as the camera K (3,3), E (4,4) sees it, nearest point in front -> (height,width,3) uint8."""
+    cam = cloud.points.astype(np.float64) @ E[:3, :3].T + E[:3, 3]  # (N,3)
+    ahead = cam[:, 2] > 0
+    cam, colours = cam[ahead], cloud.colours[ahead]
+    uv = cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]  # (N,2)
+    size = np.clip(np.ceil(cloud.voxel * K[0, 0] / cam[:, 2]), 1, MAX_SPLAT_PX)  # (N,) the voxel's size in pixels
+    return splat(uv, cam[:, 2], colours, size, height, width)
+
+
+def view_from_above(cloud, E_all):
+    """The cloud's points below the cameras seen from above (up: against the cameras' mean y axis; the first
+    camera looks up the picture) -> ((H,W,3) uint8, camera centres (F,2) in its pixels)."""
+    R = E_all[:, :3, :3]  # (F,3,3)
+    up = -R[:, 1].mean(0)  # camera y points down: its world direction is R's second row
+    up /= np.linalg.norm(up)
+    forward = R[0, 2] - (R[0, 2] @ up) * up
+    forward /= np.linalg.norm(forward)
+    axes = np.stack([np.cross(forward, up), -forward])  # (2,3) picture x (right) and y (down)
+    centres = poses.camera_centres(E_all)  # (F,3)
+    below = cloud.points @ up <= (centres @ up).max()
+    flat, path = cloud.points[below] @ axes.T, centres @ axes.T  # (N,2), (F,2)
+    low = np.minimum(flat.min(0), path.min(0)) if len(flat) else path.min(0)
+    high = np.maximum(flat.max(0), path.max(0)) if len(flat) else path.max(0)
+    pixel = max((high - low).max(), cloud.voxel) / TOP_VIEW_PIXELS
+    width, height = (np.ceil((high - low) / pixel)).astype(int) + 1
+    size = np.full(len(flat), np.clip(np.ceil(cloud.voxel / pixel), 1, MAX_SPLAT_PX))  # (N,)
+    image = splat((flat - low) / pixel, -(cloud.points[below] @ up), cloud.colours[below], size, height, width)
+    return image, (path - low) / pixel
+
+
+def plot_cloud(cloud, views, name, out_path):
+    """cloud.png: the cloud from above (below the cameras' height, the camera path drawn) and from the first
+    camera (`name`, at CLOUD_VIEW_ZOOM x the depth map's size)."""
+    top, path = view_from_above(cloud, np.stack([v.E for v in views]))
+    H, W = views[0].depth.shape
+    first = view_from_camera(cloud, data.scale_intrinsics(views[0].K, CLOUD_VIEW_ZOOM, CLOUD_VIEW_ZOOM), views[0].E,
+                             CLOUD_VIEW_ZOOM * H, CLOUD_VIEW_ZOOM * W)
+    fig = Figure(figsize=(10, 4.5))
+    axes = fig.subplots(1, 2)
+    axes[0].imshow(top)
+    axes[0].plot(path[:, 0], path[:, 1], "k-", lw=0.8)
+    axes[0].plot(path[:1, 0], path[:1, 1], "ko", ms=4)
+    axes[0].set_title("from above (below the cameras; their path in black)", fontsize=9)
+    axes[1].imshow(first)
+    axes[1].set_title(f"from the first camera ({name})", fontsize=9)
+    for ax in axes:
+        ax.axis("off")
+    fig.tight_layout()
+    save_figure(fig, out_path)
+
+
+def run_cloud(cfg, device, frames_dir, out):
+    """The frames of a folder with COLMAP poses (`cloud_inputs`) fused into one coloured point cloud in COLMAP's
+    frame and unit (poses.fuse_depths of the network's depth, one scale per folder: the median ratio of COLMAP's
+    points' depths to the predicted depth at their pixels) -> (<out>/cloud.ply, <out>/cloud.png). Frames without a
+    pose are skipped and named; prints the scale, the voxel, the time and the peak memory."""
+    start = time.time()
+    names, views, skipped = cloud_views(load_depth_net(cfg, device), frames_dir, cfg, device)
+    network_s = time.time() - start
+    if skipped:
+        print(f"cloud: {len(skipped)} of {len(names) + len(skipped)} frames have no COLMAP pose and are skipped: "
+              + ", ".join(skipped), flush=True)
+    cloud = poses.fuse_depths(views)
+    path, picture = os.path.join(out, CLOUD_NAME), os.path.join(out, CLOUD_PICTURE)
+    poses.write_ply(path, cloud.points, cloud.colours, comments=(
+        f"gasmono: {len(views)} frames of {frames_dir} fused in COLMAP's frame and unit",
+        f"depth scale {cloud.scale:.6g}, voxel {cloud.voxel:.6g}"))
+    plot_cloud(cloud, views, names[0], picture)
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+    print(f"cloud: {len(cloud.points)} points from {len(views)} frames; depth x {cloud.scale:.4g} (the median ratio "
+          f"of {cloud.sparse_points} COLMAP points' depths to the predicted depth at their pixels); voxel "
+          f"{cloud.voxel:.4g} COLMAP units ({poses.VOXEL_PIXELS:g} depth-map pixel at the median point depth); "
+          f"{1 - cloud.kept / cloud.pixels:.1%} of the pixels dropped near depth edges; {time.time() - start:.1f} s "
+          f"({network_s:.1f} s of it the depth network), peak memory {peak_mb:.0f} MB", flush=True)
+    return path, picture
+
+
 # ---------------------------------------------------------------------------
 # Run management, 6: logging, the time estimate and plots
 # ---------------------------------------------------------------------------
@@ -2246,7 +2396,7 @@ def plot_depths(samples, out_path):
 
 
 # ---------------------------------------------------------------------------
-# Run management, 7: one command: your video -> frames -> COLMAP -> training -> depth video
+# Run management, 7: one command: your video -> frames -> COLMAP -> training -> depth video, point cloud
 # ---------------------------------------------------------------------------
 
 VIDEO_UNWRITABLE = "pass a --data_path on a writable disk (it receives the video's frames and coarse poses)"
@@ -2297,7 +2447,12 @@ def video_poses(cfg, root, stem, frames_dir):
     out_dir = poses.scene_output_dir(root, stem)
     with contextlib.closing(poses.lock_folder(out_dir, wait=True, unwritable=VIDEO_UNWRITABLE)):  # poses.py's lock
         summary = poses.read_summary(out_dir)
-        if summary is None:
+        no_points = summary is not None and summary["registered"] and \
+            not os.path.isfile(os.path.join(out_dir, poses.SPARSE_NAME))
+        if no_points:  # cached before point clouds existed: COLMAP runs again, so that the poses and points agree
+            print(f"coarse poses: {out_dir} holds no {poses.SPARSE_NAME} (COLMAP's points, for the point cloud): "
+                  f"running COLMAP again", flush=True)
+        if summary is None or no_points:
             options = poses.ColmapOptions(num_threads=os.cpu_count() or 1)
             try:
                 _, summary = poses.folder_poses(frames_dir, out_dir, None, options)
@@ -2319,8 +2474,9 @@ def video_poses(cfg, root, stem, frames_dir):
 
 def run_video(cfg):
     """--data video --video FILE: one dataset root per video, <data_path>/<stem>/ (frames in <stem>/, COLMAP in
-    colmap/<stem>/), each step skipped when its output is there; then training on that root (as --data folder)
-    and the depth video of every frame of FILE -> the depth video's path."""
+    colmap/<stem>/), each step skipped when its output is there; then training on that root (as --data folder),
+    the depth video of every frame of FILE and the point cloud of its keyframes (<log_dir>/<model_name>/cloud.ply,
+    `run_cloud`) -> the depth video's path."""
     stem = os.path.splitext(os.path.basename(cfg.video))[0]
     root = os.path.join(cfg.data_path, stem)
     frames_dir = video_frames(cfg, root, stem)
@@ -2332,8 +2488,11 @@ def run_video(cfg):
     print(f"model: {weights}", flush=True)
     out = cfg.out or os.path.join(run_dir, "depth")
     predict_cfg = dataclasses.replace(run_cfg, predict=cfg.video, load_weights_folder=weights, out=out)
-    path = run_predict_video(predict_cfg, init_distributed(predict_cfg)[2])
-    print(f"depth video: {path}\ndepth PNGs: {os.path.join(out, stem + '_depth')}", flush=True)
+    device = init_distributed(predict_cfg)[2]
+    path = run_predict_video(predict_cfg, device)
+    cloud, picture = run_cloud(predict_cfg, device, frames_dir, run_dir)
+    print(f"depth video: {path}\ndepth PNGs: {os.path.join(out, stem + '_depth')}\npoint cloud: {cloud} (picture: "
+          f"{picture})", flush=True)
     return path
 
 

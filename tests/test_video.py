@@ -293,8 +293,10 @@ def test_one_command_writes_a_model_and_a_depth_video_of_every_frame(video, tmp_
     assert os.path.isfile(run / "models" / "weights_0" / "encoder.pth")
     assert decoded(str(run / "depth" / "room_depth.mp4")).shape[0] == FRAMES
     printed = capsys.readouterr().out
-    for artefact in ("frames:", "coarse poses:", "model:", "depth video:"):
+    for artefact in ("frames:", "coarse poses:", "model:", "depth video:", f"point cloud: {run / 'cloud.ply'}"):
         assert artefact in printed
+    points, _ = poses.read_ply(str(run / "cloud.ply"))
+    assert len(points) > 1000 and os.path.isfile(run / "cloud.png")
 
 
 def test_one_command_on_a_sequence_colmap_cannot_register_trains_nothing(tmp_path, capsys, monkeypatch):
@@ -346,18 +348,45 @@ def test_a_clip_colmap_mostly_fails_to_register_says_registered_and_needed_frame
     assert not (tmp_path / "runs").exists()
 
 
+GT_POINT_STRIDE = 16  # write_gt_colmap: one COLMAP point every 16 pixels, at its GT depth
+
+
 def write_gt_colmap(root, stem, sequence, registered=None):
     """What video_poses caches in <root>/colmap/<stem>/, from the renderer's GT (COLMAP is tested above): the
-    first `registered` (default all) kept frames' poses, the intrinsics and a summary."""
+    first `registered` (default all) kept frames' poses, the intrinsics, their points and a summary."""
     rows = data.read_frames_txt(root / stem / data.FRAMES_TXT)
     kept = {name: sequence.poses[index] for name, index, _ in rows[:registered]}
     out_dir = poses.scene_output_dir(str(root), stem)
+    v, u = np.mgrid[:H, :W]
+    poses.write_sparse_depths(os.path.join(out_dir, poses.SPARSE_NAME), {
+        name: np.column_stack([u.ravel(), v.ravel(), sequence.depths[index].ravel()])[::GT_POINT_STRIDE]
+        for name, index, _ in rows[:registered]})
     K = sequence.K
     summary = {"registered": True, "scene": stem, "frames": len(rows), "frames_registered": len(kept),
                "median_point_depth": float(np.median(sequence.depths)),
                "focal_estimate": {"focal": K[0, 0], "source": "given"}}
     poses.save_sequence(out_dir, kept, summary)
     poses.write_intrinsics_txt(os.path.join(out_dir, poses.INTRINSICS_NAME), (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+
+
+def test_a_pose_cache_without_colmap_points_is_computed_again(video, room, tmp_path, capsys, monkeypatch):
+    root = tmp_path / "videos" / "room"
+    data.extract_video(video, root)
+    write_gt_colmap(root, "room", room)
+    out_dir = poses.scene_output_dir(str(root), "room")
+    os.remove(os.path.join(out_dir, poses.SPARSE_NAME))  # as cached before point clouds existed
+    calls = []
+
+    def colmap(image_dir, out, intrinsics, options):  # COLMAP itself is tested above: GT stands in for it
+        calls.append(image_dir)
+        write_gt_colmap(root, "room", room)
+        return poses.read_poses_txt(os.path.join(out, poses.POSES_NAME)), poses.read_summary(out)
+
+    monkeypatch.setattr(poses, "folder_poses", colmap)
+    cfg = train.make_config(dict(data="video", video=video, batch_size=2))
+    train.video_poses(cfg, str(root), "room", str(root / "room"))
+    assert calls == [str(root / "room")] and "running COLMAP again" in capsys.readouterr().out
+    assert os.path.isfile(os.path.join(out_dir, poses.SPARSE_NAME))
 
 
 def parameters(path):
@@ -379,6 +408,7 @@ def test_fine_tuning_a_weights_folder_on_a_video_trains_and_writes_its_depth_vid
     assert f"loaded {folder}" in printed and "training time: 1 epoch x " in printed
     run = tmp_path / "runs" / "video_b"
     assert decoded(str(run / "depth" / "room_depth.mp4")).shape[0] == FRAMES
+    assert "running COLMAP again" not in printed and os.path.isfile(run / "cloud.ply")  # the cached poses serve
     loaded = parameters(os.path.join(folder, "encoder.pth"))
     tuned = parameters(run / "models" / "weights_0" / "encoder.pth")
     change = max((tuned[k] - loaded[k]).abs().max().item() for k in loaded)

@@ -1,0 +1,270 @@
+"""Point clouds of posed frames (poses.fuse_depths and its parts, train.run_cloud), against references: planes and
+rendered rooms whose geometry is known exactly, hand-computed voxel means, COLMAP's points against GT depth."""
+import dataclasses
+import os
+
+import numpy as np
+import pytest
+import torch
+
+import data
+import gasmono
+import poses
+import train
+
+H, W = 64, 96  # tiny renders, at the network size of the run test
+COLMAP_UNIT = 2.5  # the sequences' "COLMAP" frame of the GT-posed tests: the GT world scaled by this
+SPARSE_STRIDE = 8  # GT-posed tests: one COLMAP-like point every 8 pixels
+
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
+
+
+def plane_depth(n, c, K, height, width):
+    """z-depth (H,W) of the plane n . X = c in the camera: X = d K^-1 p, so d = c / (n . K^-1 p)."""
+    rays = np.linalg.inv(K) @ poses.pixel_grid(height, width, torch.float64, "cpu").numpy()  # (3,H*W)
+    return (c / (n @ rays)).reshape(height, width)
+
+
+def random_pose(rng):
+    """A cam_from_world pose (4,4): a random rotation and translation."""
+    axis_angle = torch.from_numpy(rng.normal(size=(1, 3)))
+    E = np.eye(4)
+    E[:3, :3] = poses.axis_angle_to_matrix(axis_angle)[0].numpy()
+    E[:3, 3] = rng.normal(size=3)
+    return E
+
+
+def test_a_plane_at_known_depth_backprojects_to_that_plane():
+    """Reference: the plane n . X_cam = c is, in the world (X_cam = R X + t), the plane (R^T n) . X = c - n . t;
+    each point projects back to its own pixel."""
+    rng = np.random.default_rng(0)
+    K = np.array([[70.0, 0, 40.3], [0, 75.0, 30.8], [0, 0, 1]])  # principal point off the centre, fx != fy
+    n = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])  # tilted 21 degrees
+    depth = plane_depth(n, 2.0, K, H, W)
+    E = random_pose(rng)
+    world = poses.depth_to_world(depth, K, E)  # (H*W,3)
+    R, t = E[:3, :3], E[:3, 3]
+    np.testing.assert_allclose(world @ (R.T @ n), 2.0 - n @ t, atol=1e-9)
+    cam = world @ R.T + t  # (H*W,3)
+    np.testing.assert_allclose(cam[:, 2], depth.reshape(-1), rtol=1e-12)
+    pixels = (cam @ K.T)[:, :2] / cam[:, 2:]
+    np.testing.assert_allclose(pixels, poses.pixel_grid(H, W, torch.float64, "cpu").numpy()[:2].T, atol=1e-9)
+
+
+def test_voxel_thinning_means_each_cube_and_merges_thinned_clouds_exactly():
+    """Reference by hand: voxel [0, 1)^3 holds (0.1, 0.2, 0.3) and (0.5, 0.6, 0.7); voxel [1, 2) x [0, 1)^2 holds
+    (1.5, 0.5, 0.5)."""
+    points = np.array([[0.1, 0.2, 0.3], [1.5, 0.5, 0.5], [0.5, 0.6, 0.7]])
+    colours = np.array([[0, 0, 0], [9, 9, 9], [100, 50, 10]])
+    thinned, mean_colours, counts = poses.voxel_thin(points, colours, 1.0)
+    np.testing.assert_allclose(thinned, [[0.3, 0.4, 0.5], [1.5, 0.5, 0.5]])
+    np.testing.assert_allclose(mean_colours, [[50, 25, 5], [9, 9, 9]])
+    np.testing.assert_array_equal(counts, [2, 1])
+    rng = np.random.default_rng(1)
+    cloud, rgb = rng.uniform(-2, 2, (5000, 3)), rng.uniform(0, 255, (5000, 3))
+    whole = poses.voxel_thin(cloud, rgb, 0.3)
+    halves = [poses.voxel_thin(cloud[part], rgb[part], 0.3) for part in (slice(0, 2000), slice(2000, None))]
+    points, colours, weights = (np.concatenate(arrays) for arrays in zip(*halves))
+    merged = poses.voxel_thin(points, colours, 0.3, weights)
+    for a, b in zip(whole, merged):
+        np.testing.assert_allclose(a, b, rtol=1e-12)
+
+
+def test_the_scale_is_the_median_ratio_of_colmap_depths_to_the_depth_at_their_pixels():
+    rng = np.random.default_rng(2)
+    depths = [rng.uniform(1, 4, (H, W)) for _ in range(3)]
+    sparse = []
+    for depth in depths:
+        u, v = rng.integers(0, W, 200), rng.integers(0, H, 200)
+        z = 3.7 * depth[v, u]
+        z[:60] *= rng.uniform(0.2, 5, 60)  # 30% outliers (mismatched points)
+        outside = np.array([[-3.0, 5, 1], [W + 2.0, 5, 1]])  # beyond the map: left out
+        sparse.append(np.vstack([np.column_stack([u + rng.uniform(-0.4, 0.4, 200), v, z]), outside]))
+    scale, used = poses.sparse_depth_scale(depths, sparse)
+    assert used == 600 and scale == pytest.approx(3.7, rel=0.02)
+    with pytest.raises(poses.InputError, match="no COLMAP point"):
+        poses.sparse_depth_scale(depths, [s[-2:] for s in sparse])
+
+
+def step_view(ramp_px):
+    """A wall at 3 m with a nearer square at 1 m, the edge blended linearly over ramp_px pixels (as a network's
+    depth is), seen from the identity pose; COLMAP's points are its exact depths."""
+    K = np.array([[80.0, 0, (W - 1) / 2], [0, 80.0, (H - 1) / 2], [0, 0, 1]])
+    v, u = np.mgrid[:H, :W]
+    distance = np.maximum(np.abs(u - W / 2), np.abs(v - H / 2)) - 16  # < 0 inside the square
+    near = np.clip(0.5 - distance / ramp_px, 0, 1)  # 1 inside, 0 outside, a ramp between
+    depth = 1 / (near / 1.0 + (1 - near) / 3.0)  # blended in disparity
+    sparse = np.column_stack([u.ravel(), v.ravel(), depth.ravel()])[::SPARSE_STRIDE]
+    return poses.DepthView(np.zeros((H, W, 3), np.uint8), depth, K, np.eye(4), sparse)
+
+
+def test_pixels_near_a_depth_edge_are_dropped_so_that_no_point_flies_between_the_surfaces():
+    view = step_view(ramp_px=4)
+    fused = poses.fuse_depths([view])
+    unmasked = poses.fuse_depths([view], max_incidence_deg=90)  # tan(90 deg): no pixel is steep enough
+    flying = lambda cloud: ((cloud.points[:, 2] > 1.05) & (cloud.points[:, 2] < 2.85)).sum()  # noqa: E731
+    assert flying(unmasked) > 50 and flying(fused) == 0
+    assert fused.kept > 0.8 * fused.pixels  # only the edge's neighbourhood goes
+    n = np.array([np.sin(np.radians(45)), 0, np.cos(np.radians(45))])  # seen at 14 to 76 degrees: no edge
+    slanted = plane_depth(n, 2.0, view.K, H, W)
+    assert poses.depth_edge_mask(slanted, view.K[0, 0]).all()
+
+
+def distance_to_room(points, room):
+    """Distance (N,) of points (N,3) metres to the nearest surface of a rendered room (data.Room: box 0 the room's
+    inside, then its boxes): outside a box the distance to it, inside the distance to its nearest face."""
+    distances = []
+    for lo, hi in zip(room.lo, room.hi):
+        outside = np.linalg.norm(np.maximum(np.maximum(lo - points, points - hi), 0), axis=1)  # (N,)
+        inside = np.minimum(points - lo, hi - points).min(1)  # (N,)
+        distances.append(np.where(outside > 0, outside, inside))
+    return np.min(distances, 0)
+
+
+def gt_view(sequence, frame, unit=COLMAP_UNIT):
+    """DepthView of a rendered frame with its GT depth and pose, in a frame `unit` x the GT world (as COLMAP's
+    arbitrary scale); its COLMAP-like points: every SPARSE_STRIDE-th pixel at its depth in that unit."""
+    depth = sequence.depths[frame].astype(np.float64)  # (H,W) metres
+    E = sequence.poses[frame].copy()
+    E[:3, 3] *= unit
+    v, u = np.mgrid[:depth.shape[0], :depth.shape[1]]
+    sparse = np.column_stack([u.ravel(), v.ravel(), unit * depth.ravel()])[::SPARSE_STRIDE]
+    return poses.DepthView(sequence.images[frame], depth, sequence.K, E, sparse)
+
+
+@pytest.fixture(scope="module")
+def room():
+    seed = [0, 3]
+    return data.render_sequence(seed, 5, H, W), data.sample_room(np.random.default_rng(seed))  # render's own draw
+
+
+def test_two_views_of_a_room_with_gt_depth_and_poses_fuse_to_points_that_agree_within_a_voxel(room):
+    sequence, geometry = room
+    views = [gt_view(sequence, 0), gt_view(sequence, 4)]  # about 50 cm and 10 degrees apart
+    fused = poses.fuse_depths(views)
+    assert fused.scale == pytest.approx(COLMAP_UNIT, rel=1e-6)
+    assert np.quantile(distance_to_room(fused.points / COLMAP_UNIT, geometry), 0.99) < fused.voxel / COLMAP_UNIT / 2
+    first, second = (poses.fuse_depths([view]) for view in views)
+    assert first.voxel == pytest.approx(fused.voxel, rel=0.05)  # the same voxel within the sparse points' medians
+    # the first view's points that the second camera sees (in its image, at its GT depth)
+    E, K = views[1].E, views[1].K
+    cam = first.points.astype(np.float64) @ E[:3, :3].T + E[:3, 3]  # (N,3)
+    uv = np.round((cam @ K.T)[:, :2] / cam[:, 2:]).astype(int)
+    inside = (cam[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    seen = inside.copy()
+    seen[inside] = np.abs(COLMAP_UNIT * sequence.depths[4][uv[inside, 1], uv[inside, 0]] / cam[inside, 2] - 1) < 0.02
+    assert seen.mean() > 0.5  # the views overlap
+    nearest = torch.cdist(torch.from_numpy(first.points[seen]).double(),
+                          torch.from_numpy(second.points).double()).min(1).values.numpy()  # (S,)
+    assert np.median(nearest) < fused.voxel / 2 and np.quantile(nearest, 0.95) < fused.voxel
+
+
+def test_a_ply_written_and_read_back_gives_the_same_points_and_colours(tmp_path):
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(1000, 3)).astype(np.float32)
+    colours = rng.integers(0, 256, (1000, 3), dtype=np.uint8)
+    path = tmp_path / "cloud.ply"
+    poses.write_ply(str(path), points, colours, comments=("a test cloud",))
+    raw = path.read_bytes()
+    header = raw[:raw.index(b"end_header\n")].decode().splitlines()
+    assert header == ["ply", "format binary_little_endian 1.0", "comment a test cloud", "element vertex 1000",
+                      "property float x", "property float y", "property float z", "property uchar red",
+                      "property uchar green", "property uchar blue"]
+    assert len(raw) == raw.index(b"end_header\n") + len(b"end_header\n") + 1000 * 15
+    read_points, read_colours = poses.read_ply(str(path))
+    np.testing.assert_array_equal(read_points, points)
+    np.testing.assert_array_equal(read_colours, colours)
+    (tmp_path / "cut.ply").write_bytes(raw[:-7])
+    with pytest.raises(poses.InputError, match="cut.ply: cut off"):
+        poses.read_ply(str(tmp_path / "cut.ply"))
+    (tmp_path / "ascii.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
+    with pytest.raises(poses.InputError, match="ascii.ply: not a PLY of the layout"):
+        poses.read_ply(str(tmp_path / "ascii.ply"))
+
+
+def test_colmap_saves_its_points_at_their_pixels_and_depths(tmp_path):
+    """Reference: the renderer's GT depth at each saved point's pixel; COLMAP's unit is one factor for the whole
+    sequence, so z / GT depth is the same for every point (within COLMAP's own error)."""
+    sequence = data.render_sequence([0, 100], 12, 128, 192)
+    data.write_sequence(tmp_path / "room", sequence)
+    out = str(tmp_path / "colmap" / "room")
+    K = sequence.K
+    table, _ = poses.folder_poses(str(tmp_path / "room"), out, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
+                                  poses.ColmapOptions(num_threads=1))
+    sparse = poses.read_sparse_depths(os.path.join(out, poses.SPARSE_NAME))
+    assert sorted(sparse) == sorted(table) and not os.path.exists(os.path.join(out, poses.WORKDIR_NAME))
+    ratios = []
+    for name, uvz in sparse.items():
+        assert len(uvz) >= poses.MIN_FRAME_POINTS
+        u, v = np.round(uvz[:, 0]).astype(int), np.round(uvz[:, 1]).astype(int)
+        ratios.append(uvz[:, 2] / sequence.depths[int(name[:6])][v, u])
+    low, high = np.quantile(np.concatenate(ratios), [0.1, 0.9])
+    assert high / low < 1.05
+
+
+def write_posed_folder(root, sequence, without=()):
+    """A folder of frames with COLMAP's files from GT (<root>/frames, <root>/colmap/frames: poses of every frame
+    but `without`, the intrinsics, the points of gt_view) -> the frame folder."""
+    frames = root / "frames"
+    frames.mkdir(parents=True)
+    for index, rgb in enumerate(sequence.images):
+        data.write_image(frames / data.image_name(index), rgb[..., ::-1])
+    out_dir = poses.scene_output_dir(str(root), "frames")
+    names = [data.image_name(i) for i in range(len(sequence.images)) if data.image_name(i) not in without]
+    views = {name: gt_view(sequence, int(name[:6])) for name in names}
+    os.makedirs(out_dir)
+    poses.write_poses_txt(os.path.join(out_dir, poses.POSES_NAME), {n: view.E for n, view in views.items()})
+    K = sequence.K
+    poses.write_intrinsics_txt(os.path.join(out_dir, poses.INTRINSICS_NAME), (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    poses.write_sparse_depths(os.path.join(out_dir, poses.SPARSE_NAME), {n: view.sparse for n, view in views.items()})
+    return frames
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    """An untrained ResNet-18 depth network (preset a) saved as a weights folder at the frames' size."""
+    folder = str(tmp_path_factory.mktemp("weights"))
+    cfg = train.make_config(dict(preset="a", height=H, width=W, data_path=folder))
+    nets = train.build_nets(cfg, train.PRESETS["a"], depth_only=True)
+    gasmono.save_model_folder(folder, train.checkpoint_modules(nets), H, W)
+    train.write_json(os.path.join(folder, "config.json"), dataclasses.asdict(cfg))
+    return folder, cfg
+
+
+def test_a_frame_without_a_pose_is_skipped_with_a_note_naming_it(room, weights, tmp_path, capsys):
+    sequence, _ = room
+    frames = write_posed_folder(tmp_path, sequence, without=("000002.jpg",))
+    folder, cfg = weights
+    cfg = dataclasses.replace(cfg, load_weights_folder=folder)
+    cloud, picture = train.run_cloud(cfg, torch.device("cpu"), str(frames), str(tmp_path / "out"))
+    printed = capsys.readouterr().out
+    assert "1 of 5 frames have no COLMAP pose and are skipped: 000002.jpg" in printed
+    assert f"points from 4 frames; depth x " in printed and "peak memory" in printed
+    points, colours = poses.read_ply(cloud)
+    assert len(points) > 1000 and colours.dtype == np.uint8 and os.path.getsize(picture) > 10_000
+
+
+def test_a_folder_without_colmap_files_names_the_command_that_writes_them(room, weights, tmp_path):
+    sequence, _ = room
+    frames = write_posed_folder(tmp_path, sequence)
+    os.remove(os.path.join(poses.scene_output_dir(str(tmp_path), "frames"), poses.SPARSE_NAME))
+    with pytest.raises(train.ConfigError, match=f"no {poses.SPARSE_NAME} in .*: run `python poses.py --data folder "
+                                                f"--data_path {frames}`"):
+        train.cloud_inputs(str(frames))
+
+
+def test_the_benchmark_recovers_a_known_similarity_and_measures_distances_to_a_room_exactly():
+    from benchmarks import cloud as bench
+    rng = np.random.default_rng(4)
+    src = rng.normal(size=(12, 3))
+    R = random_pose(rng)[:3, :3]
+    s, R_fit, t = bench.similarity(src, 0.37 * src @ R.T + [1.0, -2.0, 0.5])
+    assert s == pytest.approx(0.37, rel=1e-9) and np.allclose(R_fit, R, atol=1e-9) and np.allclose(t, [1, -2, 0.5])
+    room = data.Room(lo=np.array([[0.0, 0, 0], [1, 1, 0]]), hi=np.array([[4.0, 3, 2.5], [2, 2, 1]]), textures=[],
+                     light=np.zeros(3))
+    points = np.array([[0.5, 1.5, 1.2],  # 0.5 m from the wall x = 0
+                       [1.5, 1.5, 1.3],  # 0.3 m above the box's top
+                       [1.5, 1.5, 0.8],  # inside the box, 0.2 m below its top
+                       [2.5, 2.5, 1.5]])  # 0.5 m from the wall y = 3, 0.87 m from the box's nearest corner
+    np.testing.assert_allclose(bench.distance_to_room(points, room), [0.5, 0.3, 0.2, 0.5], atol=1e-12)
