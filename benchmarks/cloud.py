@@ -11,7 +11,8 @@ centres onto the GT ones (`similarity`: Umeyama 1991, least squares); then
   accuracy      the median distance (m) from the cloud's points to the room's true surface: the faces of its boxes
                 (data.Room, drawn again from the room's seed), computed exactly (`distance_to_room`);
   completeness  the share of the GT surface points (the GT depth maps of the registered frames at their stored
-                size, back-projected with the GT poses, thinned to GT_VOXEL_M) within COMPLETE_WITHIN_M of the cloud.
+                size, back-projected with the GT poses, thinned to GT_VOXEL_M; SURFACE_SAMPLES of them drawn at
+                random) within COMPLETE_WITHIN_M of the cloud.
 
 `--clip` times the fusion of a 15 s clip instead (`write_clip`: 150 frames of a rendered room, the renderer's GT
 standing in for COLMAP's files, as the fusion is what is timed), by train.run_cloud in a fresh process per --weights,
@@ -36,6 +37,7 @@ import train
 
 COMPLETE_WITHIN_M = 0.05  # completeness: a GT surface point within 5 cm of the cloud is covered
 GT_VOXEL_M = 0.01  # the GT surface points are thinned to 1 cm, so that no view's overlap weighs more
+SURFACE_SAMPLES = 20000  # of them, completeness counts this many drawn at random: a standard error under 0.4%
 ON_SURFACE_M = 0.005  # a check of the reference: GT depth back-projected with GT poses lies on data.Room's faces
 NEAREST_ENTRIES = 2 ** 23  # distances per torch.cdist call: 64 MB in float64
 CLIP_FRAMES = 150  # --clip: 15 s at 10 fps, every frame a keyframe (a handheld 15 s clip kept 100-200 here)
@@ -104,8 +106,8 @@ def registered_room(data_path, scene, rooms_dir):
 
 def gt_surface(data_path, scene, names, room):
     """The GT surface points (N,3) metres of a room: the GT depth of the frames `names` at their stored size,
-    back-projected with the GT poses and intrinsics, thinned to GT_VOXEL_M. Checked against the reference first:
-    every back-projected point lies within ON_SURFACE_M of data.Room's faces."""
+    back-projected with the GT poses and intrinsics, thinned to GT_VOXEL_M, SURFACE_SAMPLES of them drawn at random.
+    Checked against the reference first: every back-projected point lies within ON_SURFACE_M of data.Room's faces."""
     scene_dir = os.path.join(data_path, scene)
     gt = poses.read_poses_txt(os.path.join(scene_dir, "poses_gt.txt"))
     K = data.scene_K_from_txt(scene_dir, None)
@@ -118,7 +120,10 @@ def gt_surface(data_path, scene, names, room):
     if off > ON_SURFACE_M:
         raise SystemExit(f"{scene}: its GT depth lies up to {off:.3f} m off data.Room's faces: not the room drawn "
                          f"from seed {room_seed(scene)}")
-    return poses.voxel_thin(points, np.zeros_like(points), GT_VOXEL_M)[0]
+    surface = poses.voxel_thin(points, np.zeros_like(points), GT_VOXEL_M)[0]  # (M,3)
+    if len(surface) <= SURFACE_SAMPLES:
+        return surface
+    return surface[np.random.default_rng(0).choice(len(surface), SURFACE_SAMPLES, replace=False)]
 
 
 def score(cloud, to_gt, room, surface):
@@ -153,7 +158,8 @@ def room_rows(data_path, scene, frames_dir, cfg, depth_net):
                                                    poses.INTRINSICS_NAME))[0]
     facts = dict(frames=f"{len(names)}/{len(names) + len(skipped)}",
                  focal_error=focal / data.scene_K_from_txt(scene_dir, None)[0, 0] - 1,
-                 centre_fit_m=float(np.sqrt((fit ** 2).sum(1).mean())), voxel_m=clouds["trained"].voxel * to_gt[0])
+                 centre_fit_m=float(np.sqrt((fit ** 2).sum(1).mean())), voxel_m=clouds["trained"].voxel * to_gt[0],
+                 gt_scale_error=clouds["GT depth"].scale * to_gt[0] - 1)  # units per metre x metres per unit
     return {row: score(cloud, to_gt, room, surface) for row, cloud in clouds.items()}, facts
 
 
@@ -175,7 +181,8 @@ def rooms_table(args):
         results[scene] = room_rows(args.data_path, scene, frames_dir, cfg, depth_net)
         rows, facts = results[scene]
         print(f"{scene}: frames {facts['frames']}, focal {100 * facts['focal_error']:+.1f}%, camera centres fit to "
-              f"{100 * facts['centre_fit_m']:.1f} cm, voxel {100 * facts['voxel_m']:.1f} cm; " + "; ".join(
+              f"{100 * facts['centre_fit_m']:.1f} cm, GT depth's scale step {100 * facts['gt_scale_error']:+.1f}%, "
+              f"voxel {100 * facts['voxel_m']:.1f} cm; " + "; ".join(
                   f"{row} {r['accuracy']:.3f} m / {r['completeness']:.3f}" for row, r in rows.items()), flush=True)
     print_table(results)
 
@@ -183,14 +190,14 @@ def rooms_table(args):
 def print_table(results):
     """Markdown: one line per room and row, then the medians over rooms and whether the model beat the constant."""
     rows = list(next(iter(results.values()))[0])
-    print("\n| room | frames | focal error | centre fit | voxel | " + " | ".join(
+    print("\n| room | frames | focal error | centre fit | GT scale step | voxel | " + " | ".join(
         f"{row}: accuracy (m) / completeness" for row in rows) + " |")
-    print("|---" * (5 + len(rows)) + "|")
+    print("|---" * (6 + len(rows)) + "|")
     for scene, (scores, facts) in results.items():
         print(f"| {scene} | {facts['frames']} | {100 * facts['focal_error']:+.1f}% | {100 * facts['centre_fit_m']:.1f}"
-              f" cm | {100 * facts['voxel_m']:.1f} cm | " + " | ".join(
+              f" cm | {100 * facts['gt_scale_error']:+.1f}% | {100 * facts['voxel_m']:.1f} cm | " + " | ".join(
                   f"{scores[row]['accuracy']:.3f} / {scores[row]['completeness']:.3f}" for row in rows) + " |")
-    print("| median | | | | | " + " | ".join(
+    print("| median | | | | | | " + " | ".join(
         f"{np.median([r[0][row]['accuracy'] for r in results.values()]):.3f} / "
         f"{np.median([r[0][row]['completeness'] for r in results.values()]):.3f}" for row in rows) + " |")
     beaten = [scene for scene, (scores, _) in results.items()
