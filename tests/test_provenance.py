@@ -181,7 +181,8 @@ STUBS = {"train.first_estimate": nothing, "train.seconds_after_epoch": nothing,
          "train.planned_batches": lambda *a, **k: 0, "train.ProgressBar": StubBar, "train.plot_losses": nothing,
          "train.plot_depths": nothing, "train.save_figure": nothing, "train.metrics_table": lambda *a, **k: "",
          "train.precision_line": lambda *a, **k: "", "poses.format_report": lambda *a, **k: "",
-         "poses.progress_bar": lambda *a, **k: "", "train.rng_state": lambda: {}, "train.set_rng_state": nothing}
+         "poses.progress_bar": lambda *a, **k: "", "train.rng_state": lambda: {}, "train.set_rng_state": nothing,
+         "train.say_once": nothing}
 
 
 def test_a_job_with_everything_that_cannot_change_a_result_stubbed_out_trains_the_same_weights(
