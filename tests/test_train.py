@@ -388,7 +388,7 @@ def test_run_folder_layout(trained):
     assert {"loss", "rec_t", "rec_r", "smooth", "isd", "automask", "align_scale"} <= set(steps[0])
     assert [r["epoch"] for r in records if r["type"] == "epoch"] == [0, 1]
     assert set(metrics) == set(train.METRIC_NAMES) | {"num_images", "median", "scale_std", "baselines"}
-    assert set(metrics["baselines"]) == {"constant", "untrained"}
+    assert set(metrics["baselines"]) == {"constant", "average_room", "untrained"}
     assert metrics["num_images"] == 5
     assert records[-1]["val"]["num_images"] == 1
     first, last = [r["time_left"] for r in records if r["type"] == "epoch"]
