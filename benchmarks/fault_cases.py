@@ -1,12 +1,11 @@
-"""Reliability, part 2, measured: a cut-off video, two runs into one folder and a full disk, each as a user meets it.
+"""The faults a user meets, measured as they meet them: a cut-off video, two runs into one folder, a full disk.
 
   * cut:  a rendered room written as .mp4 by OpenCV (its index last) and made streamable (`benchmarks/mp4.faststart`:
           the index first, as phones and `ffmpeg -movflags faststart` write it), cut at CUT_FRACTIONS of its bytes.
           `python data.py video` on each cut: exit code, frames read and kept against the frames that decode intact
           before the cut (a kept frame past them would be invented), the lines it printed; `train.py --predict` on
           one cut.
-  * lock: fault_injection's small run (preset m, 64x64) started twice one second apart into one folder, as the
-          issue did; then, while a run trains, the same command with --resume and --eval_only into its weights;
+  * lock: fault_injection's small run (preset m, 64x64) started twice one second apart into one folder; then, while a run trains, the same command with --resume and --eval_only into its weights;
           then that run killed with SIGKILL and --resume started after it; and two `poses.py` started at once on
           one dataset: how often COLMAP ran per room, and whether the cache is whole.
   * disk: the same small run with --log_dir on a real tmpfs mounted in a user namespace (`unshare -rm`, no root),
@@ -15,7 +14,7 @@
           checkpoint must load, no temporary file), then the filler deleted and --resume, compared bit for bit
           with an uninterrupted run.
 
-Reliability, part 3 (issue 35), the faults that did not hold and the console of a run:
+A user's own faults, and the console of a run:
 
   * user:    --log_dir on a read-only tmpfs (mounted read-only in a user namespace, `unshare -rm`: root ignores
              chmod, a read-only mount it does not); the newest checkpoint's depth.pth cut to half its bytes, then
@@ -62,7 +61,7 @@ LOCK_WAIT_S = 120  # a run's start and first checkpoint take ~10-20 s on 2 share
 TMPFS_SIZE = "2g"  # the tmpfs' limit: room for the run (3 checkpoints of ~0.2 GB); the filler takes the rest
 FILL_CHUNKS = (1 << 20, 1 << 12, 1)  # filler writes: MiB blocks, then pages, then bytes, each until ENOSPC
 CONSOLE_ROOMS, CONSOLE_BLANK = 5, ("scene_001", "scene_003")  # 4 training rooms (1 test), 2 of them blanked
-CONSOLE_FRAMES, CONSOLE_SIZE = 12, (96, 128)  # the issue's rooms: 12 frames; COLMAP registers rooms this size
+CONSOLE_FRAMES, CONSOLE_SIZE = 12, (96, 128)  # the main job's 12 frames; COLMAP registers rooms this size
 GLOG_LINE = re.compile(r"^[IWEF]\d{8} \d\d:\d\d:\d\d\.\d+ +\d+ [\w.]+:\d+\] ", re.MULTILINE)  # glog's prefix
 ETA_ROOMS = 3  # 2 training rooms of CONSOLE_FRAMES: 18 items, 9 batches of 2 per epoch
 DISK_TRIALS = (("checkpoint", 1), ("checkpoint", 3), ("log", 6), ("plot", 2), ("metrics", 1), ("png", 5),
@@ -195,7 +194,7 @@ def refused(argv):
 
 
 def two_runs_one_second_apart(root, work):
-    """The issue's case: the same command twice, seeds 0 and 1, one second apart -> (row, ok)."""
+    """The same command twice, seeds 0 and 1, one second apart -> (row, ok)."""
     log_dir = os.path.join(work, "two")
     first = start(run_argv(root, log_dir, "--seed", "0"))
     time.sleep(1.0)

@@ -1,4 +1,4 @@
-"""The first-GPU check (issue #25): one command that proves train.py's CUDA path in under 8 minutes on one GPU.
+"""The first-GPU check: one command that proves train.py's CUDA path in under 8 minutes on one GPU.
 
 Every section is timed and reported pass / fail / skipped (with its reason) in <out>/gpu_check.json and
 <out>/gpu_check.md; the command exits 1 when a check fails. In the order run:
@@ -59,9 +59,9 @@ from benchmarks.fault_injection import train_flags
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REPORT_NAME = "gpu_check"  # <out>/gpu_check.json and <out>/gpu_check.md
 RENDER_FILE = "render.json"  # the settings --data_dir was rendered with, checked on reuse
-BUDGET_S = {False: 480, True: 180}  # the issue: the full check <= 8 min on one GPU, the --quick dry run < 3 min
+BUDGET_S = {False: 480, True: 180}  # ours: the full check <= 8 min on one GPU, the --quick dry run < 3 min
 CPU = torch.device("cpu")
-PARITY_PRESETS = ("a", "b", "g", "o")  # the issue: Monodepth2, raw coarse poses, Eq. 2, the full method
+PARITY_PRESETS = ("a", "b", "g", "o")  # Monodepth2, raw coarse poses, Eq. 2, the full method
 CHECKED_PRECISIONS = ("fp32", "bf16", "fp16")
 # ours: the loss before any update differs between devices by the order of fp32 sums only. Measured on the CPU, where
 # 2 threads instead of 1 or channels_last change the kernels' order: up to 2.5e-6 relative (preset o, 64x96, batch 4);
@@ -75,7 +75,7 @@ PARITY_TRAINED_RTOL = 1e-3
 # size; 0 on the CPU (gloo), CUDA's atomics change the last bits of some gradients, and AdamW magnifies that only where
 # a gradient is near 0; updates that differ (a DDP that trains otherwise) give ~1
 DDP_UPDATE_RTOL = 1e-2
-DDP_STEPS = 2  # the issue
+DDP_STEPS = 2  # ours: two steps compared with and without DDP
 BATCH_SEED = 0  # the fixed batches: data order, augmentation and random images the same on every device
 # Loss scales that overflow the backward genuinely: fp16's largest value is 65504 < 2^16, so at 2^64 every gradient
 # above 2^-48 is inf (per-pixel gradients of a mean over ~1e5 pixels are ~1e-5); fp32 (the CPU dry run, where train
@@ -87,7 +87,7 @@ RECOVERY_SCALE = 2.0 ** 8  # ours: the scale after the overflow, at which no gra
 # (benchmarks/cpu_setting_runs/b8-lr1e-3-cos-full_seed0.json); a 5% fall separates learning from an untrained net
 LEARN_MIN_FALL = 0.05
 PREDICTION_ATOL = 1e-4  # ours: sigmoid disparities in [0, 1] of one checkpoint on two devices, TF32 off
-LOADER_WORKERS = 4  # the issue: --num_workers 4
+LOADER_WORKERS = 4  # ours: --num_workers 4
 LOADER_MAX_SLOWDOWN = 1.10  # ours: waiting for data may add at most 10% to a step
 COLMAP_THREADS = 2  # ours: threads per COLMAP process; the check runs usable CPUs / 2 sequences in parallel
 DDP_TIMEOUT_S = 240  # ours: torchrun's start, NCCL's rendezvous and two steps take well under a minute

@@ -1,6 +1,6 @@
 """Accuracy parity of --precision: loss curves of the full method (preset o) in bf16 autocast beside fp32.
 
-The issue's criterion: a short CPU training run in bf16 has a loss curve within the seed noise of fp32. Every
+The question: does a short CPU training run in bf16 have a loss curve within the seed noise of fp32? Every
 case trains from its seed's initialisation on the same fixed batches (so the batches add no noise); the seed
 noise is the gap between the fp32 curves of two seeds, and bf16 is compared with fp32 of the same seed. Every
 optimiser step counts, ISD's 2 iterations per batch included (Algorithm 1).

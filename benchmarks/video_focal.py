@@ -5,7 +5,7 @@ Each room of data.py's renderer is written to an .mp4 (cv2.VideoWriter), its fra
 focal estimated (`poses.estimate_focal`: sweep, then bundle-adjustment refinement) and with the true
 intrinsics. Reported per room: the focal error in percent, and the median / max relative rotation error
 against GT (poses.evaluate_poses) for both runs; also COLMAP's plain self-calibration (focal refined from its
-prior 1.2 max(W, H)) as the baseline the issue asks to beat.
+prior 1.2 max(W, H)) as the baseline to beat.
 
 A room that COLMAP cannot register (under 70% of its frames) is reported as excluded, as training would.
 

@@ -121,7 +121,7 @@ def test_the_time_guard_fails_the_check_and_skips_what_is_left(tmp_path):
 
 def test_the_full_profile_makes_valid_cuda_configs_with_enough_batches(tmp_path):
     """The sizes only the GPU run uses, built as it builds them (no CUDA needed to make a Config): the paper's
-    setting where the issue asks for it, and enough training items for every loop over batches."""
+    setting where the check trains at it, and enough training items for every loop over batches."""
     ctx = gpu_check.make_context(gpu_check.parse_args(["--device", "cuda", "--out", str(tmp_path)]), str(tmp_path))
     assert ctx.profile is gpu_check.FULL and ctx.budget_s == gpu_check.BUDGET_S[False] == 480
     paper = train.parse_config(gpu_check.job_argv(ctx, "paper", gpu_check.PAPER_SETTING | ctx.profile.paper))

@@ -32,7 +32,7 @@ import train
 
 REFERENCE = np.load(os.path.join(os.path.dirname(os.path.abspath(__file__)), "reference", "authors_losses.npz"))
 AUTHORS_COMMIT = "8a4c1edecc8ca7a13a1e721c8f4bcd076891f150"
-REL = 1e-5  # the tolerance: relative, per term
+REL = 1e-5  # ours: the tolerance, relative, per term
 SCALES = (0, 1, 2, 3)
 SOURCES = (-1, 1)
 

@@ -1,5 +1,5 @@
 """Reliability: nothing a run wrote is lost, no input crashes the process, and every error is one line that
-names the file and the fix. One test (or more) per case of the reliability issue, each checking the exit code,
+names the file and the fix. One test (or more) per case a user meets, each checking the exit code,
 the message and the files on disk; the killed-at-random-points check is benchmarks/fault_injection.py."""
 import datetime
 import errno
@@ -697,7 +697,7 @@ def command(*args):
 def test_17_resume_past_a_truncated_checkpoint_warns_in_one_line(root, tmp_path, capsys):
     assert run_main(train_argv(root, tmp_path, "--num_epochs", "2"), capsys)[0] == 0
     depth = tmp_path / "r" / "models" / "weights_1" / "depth.pth"
-    depth.write_bytes(depth.read_bytes()[:len(depth.read_bytes()) // 2])  # the issue's fault: half its bytes
+    depth.write_bytes(depth.read_bytes()[:len(depth.read_bytes()) // 2])  # a cut-off checkpoint: half its bytes
     code, out, err = command("train.py", *train_argv(root, tmp_path, "--num_epochs", "2", "--resume"))
     assert code == 0, err
     warned = [line for line in err.splitlines() if "damaged checkpoint" in line]
