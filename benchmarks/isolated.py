@@ -165,19 +165,28 @@ def refined_pose(pose_net, pairs, batch):
     return train.residual_pose(pose_net, warped, pairs.target_rep, pairs.T_cp)
 
 
-def residual_loss(pose_net, cfg):
-    """loss_fn of the residual PoseNet alone: Eq. 5 with T_r T* and the GT depth."""
+def residual_loss(pose_net, cfg, trace=None):
+    """loss_fn of the residual PoseNet alone: Eq. 5 with T_r T* and the GT depth. With `trace` ({"residual": [],
+    "refined": []}), each batch also appends the medians over its pairs of T_r's own rotation angle and of T_r T*'s
+    rotation error against GT, in degrees, as the network is in training."""
     def loss_fn(pairs, batch):
-        return reconstruction(pairs, gt_depth(batch, pairs.target.shape[-2:]), refined_pose(pose_net, pairs, batch),
-                              cfg)
+        T_R = refined_pose(pose_net, pairs, batch)  # (S*B,4,4)
+        if trace is not None:
+            R, R_gt = T_R[:, :3, :3].detach().double(), batch["T_gt"].transpose(0, 1).reshape(-1, 4, 4)[:, :3, :3]
+            trace["residual"].append(poses.rotation_error_deg(R, pairs.T_cp[:, :3, :3].double()).median().item())
+            trace["refined"].append(poses.rotation_error_deg(R, R_gt.double()).median().item())
+        return reconstruction(pairs, gt_depth(batch, pairs.target.shape[-2:]), T_R, cfg)
     return loss_fn
 
 
 def train_residual(cfg, steps=RESIDUAL_STEPS):
-    """Optim_R's PoseNet (zero-initialised last layer: T_r = I at the start) trained alone -> (PoseNet, losses)."""
+    """Optim_R's PoseNet (zero-initialised last layer: T_r = I at the start) trained alone -> (PoseNet, losses,
+    trace: per batch, the median rotation of T_r and of T_r T*'s error against GT, residual_loss's)."""
     train.prepare_data(cfg, RESIDUAL_PRESET)
     run = train.build_run(cfg, RESIDUAL_PRESET, torch.device("cpu"), 1)  # seeded
-    return run.nets["pose"], train_alone(run, cfg, residual_loss(run.nets["pose"], cfg), steps)
+    trace = {"residual": [], "refined": []}
+    history = train_alone(run, cfg, residual_loss(run.nets["pose"], cfg, trace), steps)
+    return run.nets["pose"], history, trace
 
 
 @torch.no_grad()

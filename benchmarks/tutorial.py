@@ -1,19 +1,23 @@
 """Small helpers the tutorial notebooks share (Zhao et al., "GasMono", ICCV 2023, Table 1's rows step by step): the
 tutorial dataset rendered once and checked on reuse (rendered again when data.py's renderer changed), a Table 1 row's config, a fixed number of training batches
-through the main job's own `train.run_epoch`, and held-out scoring through `train.evaluate`. No model, loss or
-measurement of its own: the notebooks teach train.py's code. Table 1 itself, measured: benchmarks/learning.py.
+through the main job's own `train.run_epoch`, held-out scoring through `train.evaluate`, and the learning
+benchmark's stored Table 1 with each row's status (`stored_table`). No model, loss or measurement of its own: the
+notebooks teach train.py's code. Table 1 itself, measured: benchmarks/learning.py.
 """
 import dataclasses
 import hashlib
 import json
 import os
+import re
 import shutil
+
+import numpy as np
 
 
 try:
     import data
     import train
-    from benchmarks import provenance
+    from benchmarks import learning, provenance
 except ModuleNotFoundError as error:  # `python benchmarks/tutorial.py` puts benchmarks/, not the repo, on the path
     raise SystemExit(f"benchmarks/tutorial.py: cannot import the modules ({error}); import it from the repository "
                      f"root as `from benchmarks import tutorial`") from error
@@ -103,3 +107,74 @@ def predict_depth(depth_net, sample, cfg):
 def untrained_run(cfg):
     """A train.Run of freshly initialised networks, seeded as every trained row starts: the 0-step reference."""
     return train.build_run(cfg, train.PRESETS[cfg.preset], train.init_distributed(cfg)[2], 1)
+
+
+# The rows whose PoseNet predicts R or t: PoseNet alone, given the true depth, does not learn these rooms' poses at
+# the benchmark's budget (benchmarks/posenet_alone_results.md), so no claim is read from them
+POSENET_ROWS = tuple(name for name in learning.TABLE1
+                     if "posenet" in (train.PRESETS[name].rotation, train.PRESETS[name].translation))
+POSENET_NOTE = "PoseNet not learned at this budget"
+
+
+def table_status(md_path):
+    """{row: status} from the status column of every table in the learning benchmark's markdown (learning.
+    write_results: "current" or "stale: why"); {} when the file is missing."""
+    if not os.path.isfile(md_path):
+        return {}
+    status, column = {}, None
+    with open(md_path) as f:
+        for line in f:
+            cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
+            if not line.startswith("|"):
+                column = None
+            elif cells[0] == "row" and "status" in cells:
+                column = cells.index("status")
+            elif column is not None and len(cells) > column and not set(cells[0]) <= set("-"):
+                status[cells[0]] = cells[column]
+    return status
+
+
+def written_reasons(status):
+    """The kinds of reason ("code", "data", "config") in a status cell of learning.write_results, e.g. "stale:
+    seed 1: code (3: ...); data (renders differ)" -> {"code", "data"}."""
+    words = re.sub(r"\([^()]*\)", "", status).replace("stale:", "").split(";")
+    return {re.sub(r"^\s*seed \d+:", "", part).split()[0] for part in words if part.strip()}
+
+
+def code_changed(result, now):
+    """Whether a stored learning result's code fingerprint differs from `now` (provenance.code_fingerprint of
+    learning.run_job) in any name that can change a number (learning.NO_EFFECT left out)."""
+    return any(not provenance.stopped(name, learning.NO_EFFECT)
+               for name in provenance.differences(result["provenance"]["code"], now))
+
+
+def stored_table(json_path=None, md_path=None, names=learning.TABLE1, now=None):
+    """The learning benchmark's stored results (benchmarks/learning_results.json, written with the .md beside it
+    by `python -m benchmarks.learning --cached_only`) per row of `names`: [{"row", "meaning", "abs_rel" (one per
+    seed), "seeds", "mean", "spread", "ratio" (to the constant depth map), "status", "posenet" (a POSENET_ROWS
+    row)}]; row h is row a's runs. status: "current", "missing", or "stale (...)": the seeds whose code differs
+    from this checkout's, or the reason the .md's status column gives (data, config); "; missing seed N" where a
+    seed of learning.SEEDS has no result. now: this checkout's code fingerprint (computed when None)."""
+    json_path = json_path or os.path.splitext(learning.RESULTS_FILE)[0] + ".json"
+    md_path = md_path or learning.RESULTS_FILE
+    results = train.read_json(json_path) or []
+    written = table_status(md_path)
+    now = now or provenance.code_fingerprint([learning.run_job], stop=learning.NO_EFFECT)
+    rows = []
+    for name in names:
+        runs = sorted((r for r in results if r["preset"] == learning.SAME_AS.get(name, name)), key=lambda r: r["seed"])
+        values = [r["metrics"]["abs_rel"] for r in runs]
+        constant = runs[0]["metrics"]["baselines"]["constant"]["abs_rel"] if runs else float("nan")
+        old_code = [r["seed"] for r in runs if code_changed(r, now)]
+        other = [kind for kind in ("data", "config") if kind in written_reasons(written.get(name, ""))]
+        reasons = ([f"code: seed {', '.join(map(str, old_code))}"] if old_code else []) + other
+        status = "missing" if not runs else f"stale ({'; '.join(reasons)})" if reasons else "current"
+        lacking = [seed for seed in learning.SEEDS if runs and seed not in {r["seed"] for r in runs}]
+        if lacking:
+            status += "; missing seed " + ", ".join(map(str, lacking))
+        rows.append(dict(row=name, meaning=learning.row_meaning(name), abs_rel=values, seeds=len(values),
+                         mean=float(np.mean(values)) if values else float("nan"),
+                         spread=float(np.ptp(values)) if values else float("nan"),
+                         ratio=float(np.mean(values)) / constant if values else float("nan"),
+                         status=status, posenet=name in POSENET_ROWS))
+    return rows

@@ -281,6 +281,32 @@ def test_table1_serves_row_h_from_row_a_and_reads_each_claim_against_the_seed_sp
     assert claims["i vs h (abs_rel)"][5] == "not measured yet"
 
 
+def test_the_stored_table_marks_stale_missing_and_posenet_rows(tmp_path):
+    """tutorial.stored_table per Table 1 row: current where the code matches this checkout and the table says
+    current; stale by code seed by seed, or as the table's status says (data); missing rows and seeds; row h
+    from row a's runs; the PoseNet rows marked."""
+    now = {"train.train": "1"}
+
+    def result(name, seed, abs_rel, code=now):
+        return dict(fake_result(name, "resnet18", abs_rel), seed=seed, provenance=dict(code=code))
+
+    results = [result("a", 0, 0.21), result("a", 1, 0.21), result("b", 0, 0.17),
+               result("b", 1, 0.18, code={"train.train": "2"}), result("g", 0, 0.18)]
+    md = tmp_path / "results.md"
+    learning.write_results(str(md), results, learning.summary_rows(results), {}, "python -m benchmarks.learning", 1.0,
+                           status={"g": "stale: data (renders differ; rendered on another CPU)"})
+    train.write_json(str(tmp_path / "results.json"), results)
+    rows = {row["row"]: row for row in tutorial.stored_table(str(tmp_path / "results.json"), str(md), now=now)}
+    assert list(rows) == list(learning.TABLE1)
+    assert rows["a"]["status"] == rows["h"]["status"] == "current" and rows["h"]["abs_rel"] == [0.21, 0.21]
+    assert rows["a"]["posenet"] and rows["i"]["posenet"] and not rows["b"]["posenet"] and not rows["o"]["posenet"]
+    assert rows["b"]["status"] == "stale (code: seed 1)" and rows["b"]["spread"] == pytest.approx(0.01)
+    assert rows["g"]["status"] == "stale (data); missing seed 1"
+    assert rows["c"]["status"] == "missing" and rows["c"]["seeds"] == 0
+    assert tutorial.written_reasons("stale: seed 1: code (3: x.job_config, y, ...); seed 0: config seed") == \
+        {"code", "config"}
+
+
 def stored(name, seed, abs_rel, job, now):
     return dict(fake_result(name, "resnet18", abs_rel), seed=seed,
                 provenance=dict(now, config=dataclasses.asdict(learning.job_config(job))))
