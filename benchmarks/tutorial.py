@@ -172,9 +172,41 @@ def stored_table(json_path=None, md_path=None, names=learning.TABLE1, now=None):
         lacking = [seed for seed in learning.SEEDS if runs and seed not in {r["seed"] for r in runs}]
         if lacking:
             status += "; missing seed " + ", ".join(map(str, lacking))
+        scale_std = [r["metrics"]["scale_std"] for r in runs]
         rows.append(dict(row=name, meaning=learning.row_meaning(name), abs_rel=values, seeds=len(values),
                          mean=float(np.mean(values)) if values else float("nan"),
                          spread=float(np.ptp(values)) if values else float("nan"),
                          ratio=float(np.mean(values)) / constant if values else float("nan"),
+                         scale_std=float(np.mean(scale_std)) if runs else float("nan"),
+                         scale_std_spread=float(np.ptp(scale_std)) if runs else float("nan"),
                          status=status, posenet=name in POSENET_ROWS))
     return rows
+
+
+def read_claims(table):
+    """Each claim of the paper (learning.PAPER_CLAIMS: better row, worse row, metric) read from stored_table's
+    rows: [(claim, "better vs worse", worse - better or None, larger seed spread or None, reading)]. A claim is not
+    read where a row is a PoseNet row (POSENET_NOTE), missing, or stale; a difference inside the larger seed
+    spread of its two rows is not established."""
+    rows = {row["row"]: row for row in table}
+    readings = []
+    for better, worse, metric, claim in learning.PAPER_CLAIMS:
+        b, w = rows.get(better), rows.get(worse)
+        pair = f"{better} vs {worse}"
+        if b is None or w is None or not b["seeds"] or not w["seeds"]:
+            readings.append((claim, pair, None, None, "not measured"))
+            continue
+        value, spread = ("mean", "spread") if metric == "abs_rel" else (metric, f"{metric}_spread")
+        diff = w[value] - b[value]
+        noise = max(b[spread], w[spread])
+        side = "agrees" if diff > 0 else "opposite"
+        if b["posenet"] or w["posenet"]:
+            reading = f"not read: {POSENET_NOTE}"
+        elif min(b["seeds"], w["seeds"]) < 2:
+            reading = f"{side}, 1 seed: no spread yet"
+        else:
+            reading = f"{side}, {'beyond' if abs(diff) > noise else 'within'} the seed spread"
+        if b["status"] != "current" or w["status"] != "current":
+            reading += " (stale results)"
+        readings.append((claim, pair, diff, noise, reading))
+    return readings

@@ -291,7 +291,8 @@ def test_the_stored_table_marks_stale_missing_and_posenet_rows(tmp_path):
         return dict(fake_result(name, "resnet18", abs_rel), seed=seed, provenance=dict(code=code))
 
     results = [result("a", 0, 0.21), result("a", 1, 0.21), result("b", 0, 0.17),
-               result("b", 1, 0.18, code={"train.train": "2"}), result("g", 0, 0.18)]
+               result("b", 1, 0.18, code={"train.train": "2"}), result("g", 0, 0.18), result("k", 0, 0.17),
+               result("k", 1, 0.171), result("j", 0, 0.19), result("j", 1, 0.191)]
     md = tmp_path / "results.md"
     learning.write_results(str(md), results, learning.summary_rows(results), {}, "python -m benchmarks.learning", 1.0,
                            status={"g": "stale: data (renders differ; rendered on another CPU)"})
@@ -305,6 +306,13 @@ def test_the_stored_table_marks_stale_missing_and_posenet_rows(tmp_path):
     assert rows["c"]["status"] == "missing" and rows["c"]["seeds"] == 0
     assert tutorial.written_reasons("stale: seed 1: code (3: x.job_config, y, ...); seed 0: config seed") == \
         {"code", "config"}
+    claims = {pair: (diff, reading) for _, pair, diff, _, reading in tutorial.read_claims(list(rows.values()))}
+    assert claims["k vs j"][0] == pytest.approx(0.02) and claims["k vs j"][1] == "agrees, beyond the seed spread"
+    assert claims["i vs h"] == (None, "not measured")
+    assert claims["a vs b"][1] == f"not read: {tutorial.POSENET_NOTE} (stale results)"  # b's seed 1 is stale
+    assert claims["g vs f"] == (None, "not measured")
+    assert claims["e vs b"] == (None, "not measured")
+    assert claims["g vs a"][1] == f"not read: {tutorial.POSENET_NOTE} (stale results)"
 
 
 def stored(name, seed, abs_rel, job, now):
