@@ -18,9 +18,15 @@ experiments of tutorial notebooks 05-08, on the main job's rooms (train.py's def
     (`distil`).
 
 GT depth and GT poses train nothing in train.py; here they hold the other parts fixed, and measure.
+
+The residual PoseNet at other rates and budgets than notebook 06's, from the repository root:
+    python -m benchmarks.isolated --runs 1e-3:240 1e-2:160     # -> benchmarks/residual_posenet_results.json
 """
+import argparse
 import dataclasses
 import os
+import sys
+import time
 
 import numpy as np
 import torch
@@ -32,6 +38,7 @@ import gasmono
 import losses
 import poses
 import train
+from benchmarks import provenance
 
 ALIGN_STEPS = 120  # ours: AlignNet batches per seed in notebook 05 (2-3 min on one shared core)
 RESIDUAL_STEPS = 80  # ours: residual-PoseNet batches per run in notebook 06 (about 1.5 min on one shared core)
@@ -187,6 +194,20 @@ def train_residual(cfg, steps=RESIDUAL_STEPS):
     trace = {"residual": [], "refined": []}
     history = train_alone(run, cfg, residual_loss(run.nets["pose"], cfg, trace), steps)
     return run.nets["pose"], history, trace
+
+
+def residual_curve(rate, steps, seed=0, noise_deg=1.0, measured=40, **fields):
+    """Optim_R's PoseNet trained alone at AdamW `rate` for `steps` batches (train.py's warm-up, x0.9 per epoch)
+    on coarse rotations turned by noise_deg -> {rate, steps, seed, noise_deg, seconds, loss, trace (train_residual's),
+    coarse, refined, residual: medians of rotation_errors over the first `measured` x EVAL_BATCH items' pairs}.
+    fields: more Config fields (residual_config's)."""
+    cfg = residual_config(seed, noise_deg=noise_deg, lr_schedule="exponential", pose_learning_rate=rate, **fields)
+    start = time.time()
+    pose_net, history, trace = train_residual(cfg, steps)
+    seconds = time.time() - start
+    errors = rotation_errors(cfg, pose_net, measured)
+    return dict(rate=rate, steps=steps, seed=seed, noise_deg=noise_deg, seconds=seconds, loss=history, trace=trace,
+                **{key: float(np.median(values)) for key, values in errors.items()})
 
 
 @torch.no_grad()
@@ -386,3 +407,32 @@ def distil(depth_net, disps_best, images, steps, lr):
         optimizer.step()
         history.append(loss.item())
     return history
+
+
+RESIDUAL_RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "residual_posenet_results.json")
+
+
+def main(argv=None):
+    """The residual PoseNet alone at other rates and budgets than notebook 06's: one residual_curve per
+    RATE:STEPS, written to --out (JSON, a list) with the command and the CPU."""
+    parser = argparse.ArgumentParser(description="Optim_R's residual PoseNet trained alone on GT depth against "
+                                                 "injected rotation noise, at several AdamW rates and budgets")
+    parser.add_argument("--runs", nargs="+", default=["1e-3:240", "1e-2:160"], help="RATE:STEPS per run")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--noise_deg", type=float, default=1.0)
+    parser.add_argument("--out", default=RESIDUAL_RESULTS)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    command = "python -m benchmarks.isolated " + " ".join(sys.argv[1:] if argv is None else argv)
+    results = []
+    for run in args.runs:
+        rate, steps = run.split(":")
+        results.append(dict(residual_curve(float(rate), int(steps), args.seed, args.noise_deg), command=command.strip(),
+                            machine=provenance.machine()))
+        print(f"rate {rate}, {steps} batches: median rotation error {results[-1]['coarse']:.3f} deg coarse, "
+              f"{results[-1]['refined']:.3f} deg with T_r; T_r's own {results[-1]['residual']:.4f} deg", flush=True)
+        train.write_json(args.out, results)
+
+
+if __name__ == "__main__":
+    main()

@@ -83,6 +83,15 @@ def test_rotation_noise_raises_the_residual_loss(root):
     assert losses[1.0] > losses[0.0] * 1.1
 
 
+def test_a_residual_curve_traces_the_rotation_of_every_batch(root):
+    """residual_curve: one loss and one T_r / T_r T* rotation per batch, T_r's own rotation small but no longer
+    zero after training, the medians of the measured pairs beside them."""
+    result = isolated.residual_curve(1e-3, 3, measured=1, **small(root))
+    assert len(result["loss"]) == len(result["trace"]["residual"]) == len(result["trace"]["refined"]) == 3
+    assert result["trace"]["residual"][0] < 1e-3  # the zero-initialised last layer: T_r = I at the first batch
+    assert 0.0 < result["residual"] < 1.0 and 0.3 < result["coarse"] < 2.0 and result["rate"] == 1e-3
+
+
 def test_edge_band_and_uniform_entropy():
     depth = torch.ones(1, 1, 16, 16)
     depth[..., 8:] = 2.0  # a vertical depth step between columns 7 and 8
