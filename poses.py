@@ -7,10 +7,14 @@ Implements, from the paper (Zhao et al., "GasMono", ICCV 2023):
   * Sec. 3.1.1, Eq. 2 -- translation rescaling t* = s t_cp + dt (`refine_translation`);
   * Sec. 3.1.2 -- the residual pose of Optim_R, T_r (x) T* (`compose_residual`);
   * pose-error metrics used to judge coarse poses against ground truth;
+  * ours, beyond the paper -- depth maps of posed frames fused into one coloured point cloud in COLMAP's frame
+    (`fuse_depths`: one scale per sequence from COLMAP's points, `sparse_depth_scale`; `depth_edge_mask`,
+    `depth_to_world`, `voxel_thin`), written as binary PLY (`write_ply`, `read_ply`);
   * Sec. 3.1 and 4.1 -- COLMAP coarse poses for every training sequence (`run_colmap`, `run_dataset`):
     pycolmap with the intrinsics held fixed, sequential matching and the global mapper (GLOMAP),
     sequences COLMAP cannot register excluded and reported, the authors' `cpose/` layout, and the
-    accuracy of coarse poses against ground truth (`evaluate_poses`);
+    accuracy of coarse poses against ground truth (`evaluate_poses`); for a folder of frames also the
+    triangulated points each frame sees (`folder_poses`, sparse_depths.npz);
   * for every writer of the project: atomic writes (`atomic_write`), a full disk as one error naming the file and
     the bytes it needed (`no_space_is_an_error`, `NoSpace`), and one process per folder (`lock_folder`: a run
     folder, a COLMAP sequence of the cache; a folder that cannot be written is one error, `NotWritable`);
@@ -19,7 +23,7 @@ Implements, from the paper (Zhao et al., "GasMono", ICCV 2023):
 
 Command line (see `python poses.py --help`):
   python poses.py --data folder --data_path DIR --intrinsics FX FY CX CY --out OUT_DIR
-  python poses.py --data nyu|synthetic --data_path ROOT [--workers N] [--evaluate]
+  python poses.py --data nyu|synthetic --data_path ROOT [--colmap_dir DIR] [--workers N] [--evaluate]
 
 Conventions: absolute poses are 4x4 cam_from_world matrices (COLMAP's convention,
 x_cam = R x_world + t); intrinsics K, inv_K are (B,4,4) in pixels. All tensor
@@ -30,6 +34,7 @@ import collections
 import contextlib
 import dataclasses
 import errno
+import itertools
 import json
 import math
 import multiprocessing
@@ -41,6 +46,7 @@ import tempfile
 import time
 import warnings
 import weakref
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -249,6 +255,189 @@ def translation_direction_error_deg(t_a, t_b):
     """Angle between translation directions (scale-free), (...,3) -> (...) degrees."""
     cos = F.cosine_similarity(t_a, t_b, dim=-1).clamp(-1, 1)
     return torch.rad2deg(torch.acos(cos))
+
+
+# ---------------------------------------------------------------------------
+# Point clouds (ours, beyond the paper): depth maps fused into one cloud in COLMAP's frame
+# ---------------------------------------------------------------------------
+# Each frame's depth is brought into COLMAP's unit by one scale for the whole sequence (`sparse_depth_scale`: the
+# median ratio of COLMAP's triangulated points' depths to the depth map at their pixels), its pixels near depth
+# edges dropped (`depth_edge_mask`), back-projected (`backproject`) and placed by the frame's cam_from_world pose
+# (`camera_to_world`); the frames' points are then thinned to one per voxel (`voxel_thin`). `fuse_depths` does all
+# of it; `write_ply` / `read_ply` store the result.
+
+# ours: a pixel is dropped where its depth changes, to any of its 8 neighbours, faster than on a plane seen at 80
+# degrees from its normal. On a plane at incidence theta the log depth changes by about tan(theta) / f per pixel
+# (d = c / (n . K^-1 p); exact at the principal point), so the test is |log d(p) - log d(q)| > tan(theta) |p - q| / f.
+# A flying pixel, blended between a near and a far surface, is such a steep "surface" along the viewing ray.
+MAX_INCIDENCE_DEG = 80.0
+# ours: the voxel's side is the footprint of one depth-map pixel at the median depth of COLMAP's points
+# (median depth / fx): near surfaces are thinned to that spacing, far ones keep every pixel.
+VOXEL_PIXELS = 1.0
+PLY_VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+PLY_TYPES = {"<f4": "float", "|u1": "uchar"}  # NumPy dtype -> PLY property type (MeshLab, CloudCompare, Open3D)
+
+
+class DepthView(NamedTuple):
+    """One frame's input to `fuse_depths`, every array at the depth map's size."""
+    rgb: np.ndarray  # (H,W,3) uint8 colours of the depth map's pixels
+    depth: np.ndarray  # (H,W) depth in the depth source's own unit (0 or non-finite: no depth)
+    K: np.ndarray  # (3,3) pinhole intrinsics in pixels (pixel centres at integers)
+    E: np.ndarray  # (4,4) cam_from_world pose, COLMAP's frame and unit
+    sparse: np.ndarray  # (M,3) COLMAP's points seen by the frame: pixel u, v at this size, depth z in COLMAP units
+
+
+class Cloud(NamedTuple):
+    """`fuse_depths`' result, in COLMAP's frame and unit."""
+    points: np.ndarray  # (N,3) float32, one per occupied voxel
+    colours: np.ndarray  # (N,3) uint8 RGB
+    scale: float  # COLMAP units per unit of the depth maps (`sparse_depth_scale`)
+    sparse_points: int  # COLMAP observations that fixed the scale
+    voxel: float  # voxel side, COLMAP units
+    pixels: int  # depth pixels of all frames
+    kept: int  # of them, those kept by `depth_edge_mask`
+
+
+def camera_to_world(points, E):
+    """x_world = R^T (x_cam - t) of a cam_from_world pose E (4,4): points (N,3) -> (N,3), NumPy."""
+    return (np.asarray(points) - E[:3, 3]) @ E[:3, :3]  # row vectors: (x - t)^T R = (R^T (x - t))^T
+
+
+def depth_to_world(depth, K, E):
+    """Every pixel's 3D point in the world: depth (H,W), K (3,3), cam_from_world E (4,4) -> (H*W,3) float64 in
+    row-major pixel order (`backproject`, then `camera_to_world`)."""
+    inv_K = torch.from_numpy(np.linalg.inv(homogeneous_K(K)))[None]  # (1,4,4)
+    cam = backproject(torch.as_tensor(depth, dtype=torch.float64)[None, None], inv_K)  # (1,4,H*W)
+    return camera_to_world(cam[0, :3].T.numpy(), E)  # (H*W,3)
+
+
+def depth_edge_mask(depth, focal, max_incidence_deg=MAX_INCIDENCE_DEG):
+    """Pixels away from depth edges: depth (H,W), focal length px -> (H,W) bool, False where the depth is not
+    positive and finite, or changes to a neighbour with a depth faster than a plane seen at max_incidence_deg
+    (MAX_INCIDENCE_DEG) would: the pixels on both sides of a depth edge and the flying pixels between them."""
+    depth = np.asarray(depth, dtype=np.float64)
+    valid = np.isfinite(depth) & (depth > 0)  # (H,W)
+    log_depth = np.log(np.where(valid, depth, 1.0))  # (H,W)
+    limit = math.tan(math.radians(max_incidence_deg)) / focal  # log-depth change per pixel
+    H, W = depth.shape
+    padded, padded_valid = np.pad(log_depth, 1, mode="edge"), np.pad(valid, 1, mode="edge")  # (H+2,W+2)
+    steep = np.zeros((H, W), bool)
+    for dy, dx in itertools.product((-1, 0, 1), repeat=2):
+        if dy or dx:
+            neighbour = padded[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]  # (H,W)
+            neighbour_valid = padded_valid[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]
+            steep |= neighbour_valid & (np.abs(neighbour - log_depth) > limit * math.hypot(dx, dy))
+    return valid & ~steep
+
+
+def voxel_thin(points, colours, size, weights=None):
+    """One point per occupied cube of side `size` (cubes [k size, (k+1) size) on each axis): the weighted mean
+    position and colour of its points. points (N,3), colours (N,3), weights (N,) (default: 1 each) -> (M,3)
+    float64 points, (M,3) float64 colours, (M,) weights (the sums). A voxel's mean lies inside it, so thinning
+    thinned clouds again, with their weights, gives the mean of all their points."""
+    points = np.asarray(points, dtype=np.float64)
+    weights = np.ones(len(points)) if weights is None else np.asarray(weights, dtype=np.float64)
+    if not len(points):
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
+    cells = np.floor(points / size).astype(np.int64)  # (N,3)
+    cells -= cells.min(0)
+    dims = cells.max(0) + 1  # (3,)
+    if np.prod(dims.astype(np.float64)) >= 2.0 ** 62:
+        raise ValueError(f"voxel_thin: {dims} voxels of side {size:g} overflow the voxel keys; give a larger size")
+    keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]  # (N,)
+    _, voxel = np.unique(keys, return_inverse=True)  # (N,) voxel of each point
+    total = np.bincount(voxel, weights)  # (M,)
+
+    def mean(values):  # (N,3) -> (M,3) weighted mean per voxel
+        return np.stack([np.bincount(voxel, weights * values[:, k]) for k in range(3)], 1) / total[:, None]
+
+    return mean(points), mean(np.asarray(colours, dtype=np.float64)), total
+
+
+def sparse_depth_scale(depths, sparse):
+    """One scale for a sequence: the median over every COLMAP observation of z / depth at its pixel (nearest
+    pixel). depths: [(H,W)], sparse: [(M,3) u v z] in those depth maps' pixels -> (scale, observations used).
+    COLMAP units per unit of the depth maps; observations outside a map or on a pixel without depth are left out."""
+    ratios = []
+    for depth, uvz in zip(depths, sparse):
+        H, W = depth.shape
+        u, v = np.round(uvz[:, 0]).astype(np.int64), np.round(uvz[:, 1]).astype(np.int64)  # (M,)
+        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (uvz[:, 2] > 0)
+        d = depth[v[inside], u[inside]]  # (M',)
+        usable = np.isfinite(d) & (d > 0)
+        ratios.append(uvz[inside, 2][usable] / d[usable])
+    ratios = np.concatenate(ratios) if ratios else np.zeros(0)
+    if not len(ratios):
+        raise InputError("no COLMAP point falls on a pixel with depth: the depth maps and the sparse points do not "
+                         "belong together (check that COLMAP ran on these frames)")
+    return float(np.median(ratios)), len(ratios)
+
+
+def fuse_depths(views, voxel_pixels=VOXEL_PIXELS, max_incidence_deg=MAX_INCIDENCE_DEG):
+    """Depth maps of one sequence -> one Cloud in COLMAP's frame and unit: the depths times one scale
+    (`sparse_depth_scale`), pixels near depth edges dropped (`depth_edge_mask`), back-projected and placed by each
+    view's pose (`depth_to_world`), thinned to voxels of voxel_pixels x (median COLMAP point depth / mean fx)
+    (`voxel_thin`: each view first, then all of them, so memory holds one view's pixels at a time)."""
+    if not views:
+        raise InputError("no frame to fuse: none has a COLMAP pose")
+    scale, used = sparse_depth_scale([v.depth for v in views], [v.sparse for v in views])
+    median_depth = float(np.median(np.concatenate([v.sparse[:, 2] for v in views])))
+    voxel = voxel_pixels * median_depth / float(np.mean([v.K[0, 0] for v in views]))
+    parts, pixels, kept = [], 0, 0
+    for view in views:
+        depth = np.asarray(view.depth, dtype=np.float64) * scale  # (H,W) COLMAP units
+        mask = depth_edge_mask(depth, view.K[0, 0], max_incidence_deg).reshape(-1)  # (H*W,)
+        points = depth_to_world(np.where(mask.reshape(depth.shape), depth, 0.0), view.K, view.E)[mask]  # (P,3)
+        parts.append(voxel_thin(points, view.rgb.reshape(-1, 3)[mask], voxel))
+        pixels, kept = pixels + mask.size, kept + int(mask.sum())
+    points, colours, weights = (np.concatenate(arrays) for arrays in zip(*parts))
+    points, colours, _ = voxel_thin(points, colours, voxel, weights)
+    return Cloud(points.astype(np.float32), np.clip(np.round(colours), 0, 255).astype(np.uint8), scale, used,
+                 voxel, pixels, kept)
+
+
+def ply_bytes(points, colours, comments=()):
+    """A binary little-endian PLY of coloured vertices: points (N,3), colours (N,3) uint8 -> bytes (x y z float,
+    red green blue uchar: the layout MeshLab, CloudCompare and Open3D read)."""
+    vertices = np.empty(len(points), PLY_VERTEX)
+    for k, axis in enumerate("xyz"):
+        vertices[axis] = points[:, k]
+    for k, channel in enumerate(("red", "green", "blue")):
+        vertices[channel] = colours[:, k]
+    header = (["ply", "format binary_little_endian 1.0"] + [f"comment {c}" for c in comments]
+              + [f"element vertex {len(points)}"] + ply_property_lines() + ["end_header"])
+    return ("\n".join(header) + "\n").encode("ascii") + vertices.tobytes()
+
+
+def write_ply(path, points, colours, comments=()):
+    """`ply_bytes` written atomically to `path`."""
+    atomic_write_bytes(path, ply_bytes(points, colours, comments))
+
+
+def ply_property_lines():
+    """The property lines of `ply_bytes`' header, one per field of PLY_VERTEX."""
+    return [f"property {PLY_TYPES[PLY_VERTEX[name].str]} {name}" for name in PLY_VERTEX.names]
+
+
+def read_ply(path):
+    """A PLY written by `write_ply` -> (points (N,3) float32, colours (N,3) uint8). Another layout, or a file cut
+    off before its last vertex, is an error naming the file."""
+    with open(path, "rb") as f:
+        raw = f.read()
+    end = raw.find(b"end_header\n")
+    lines = [line for line in raw[:max(end, 0)].decode("ascii", "replace").splitlines()
+             if not line.startswith("comment ")]
+    count = re.fullmatch(r"element vertex (\d+)", lines[2]) if len(lines) > 2 else None
+    if end < 0 or count is None or lines != ["ply", "format binary_little_endian 1.0", lines[2]] + ply_property_lines():
+        raise InputError(f"{path}: not a PLY of the layout write_ply writes (binary little-endian x y z float, red "
+                         f"green blue uchar vertices); open it in MeshLab or CloudCompare instead")
+    offset, count = end + len(b"end_header\n"), int(count.group(1))
+    if len(raw) - offset < count * PLY_VERTEX.itemsize:
+        raise InputError(f"{path}: cut off ({len(raw) - offset} bytes of vertices, {count} need "
+                         f"{count * PLY_VERTEX.itemsize}); write it again")
+    vertices = np.frombuffer(raw, PLY_VERTEX, count, offset)  # (N,)
+    return (np.stack([vertices[axis] for axis in "xyz"], 1),  # (N,3)
+            np.stack([vertices[channel] for channel in ("red", "green", "blue")], 1))  # (N,3)
 
 
 # ---------------------------------------------------------------------------
@@ -789,6 +978,9 @@ def run_colmap(image_dir, intrinsics, workdir, options=None):
 FOCAL_GRID = (0.5, 1.5, 11)  # ours: candidate fx / W, geometric (11.6% apart); 53-90 deg fields of view, NYUv2 0.81
 SWEEP_FRAMES = 30  # ours: frames mapped per candidate (each candidate is one GLOMAP run)
 INTRINSICS_NAME = "intrinsics.txt"  # contract: written beside poses.txt, `fx fy cx cy`; training reads it
+SPARSE_NAME = "sparse_depths.npz"  # contract: written beside poses.txt by folder_poses: `names` (F,) the registered
+# frames, `counts` (F,) and `uvz` (sum counts, 3): the triangulated points each frame sees, in name order, as pixel u, v
+# (pixel centres at integers) and depth z in that frame's camera (COLMAP units); point clouds take their scale from it
 
 
 def camera_size(database):
@@ -886,19 +1078,77 @@ def focal_record(image_dir, out_dir, intrinsics, options):
 
 
 def folder_poses(image_dir, out_dir, intrinsics, options):
-    """`--data folder`: coarse poses of one folder of frames -> out_dir/intrinsics.txt, poses.txt and
-    summary.json (last) -> (poses, summary). intrinsics None: estimated (`estimate_focal`). Raises
+    """`--data folder`: coarse poses of one folder of frames -> out_dir/intrinsics.txt, poses.txt, sparse_depths.npz
+    and summary.json (last) -> (poses, summary). intrinsics None: estimated (`estimate_focal`). Raises
     ColmapFailure after saving the excluded-sequence summary."""
+    workdir = os.path.join(out_dir, WORKDIR_NAME)
     with colmap_log(out_dir):
         intrinsics, record = focal_record(image_dir, out_dir, intrinsics, options)
-        poses, summary = colmap_with_retry(image_dir, intrinsics, os.path.join(out_dir, WORKDIR_NAME), options)
+        try:  # the sparse model is read back from the workdir, so it is kept until then
+            poses, summary = colmap_with_retry(image_dir, intrinsics, workdir,
+                                               dataclasses.replace(options, keep_workdir=True))
+            sparse = sparse_observations(largest_model(os.path.join(workdir, "sparse")), poses) if poses else {}
+        finally:
+            if not options.keep_workdir:
+                shutil.rmtree(workdir, ignore_errors=True)
     summary["focal_estimate"] = record
+    sparse_path = os.path.join(out_dir, SPARSE_NAME)
     if not summary["registered"]:
+        if os.path.exists(sparse_path):
+            os.remove(sparse_path)
         save_sequence(out_dir, {}, summary)
         raise ColmapFailure(summary)
     write_intrinsics_txt(os.path.join(out_dir, INTRINSICS_NAME), intrinsics)
+    write_sparse_depths(sparse_path, sparse)
     save_sequence(out_dir, poses, summary)
     return poses, summary
+
+
+def largest_model(sparse_dir):
+    """The model of a mapper's output folder (<sparse_dir>/<index>/) with the most registered images, as
+    `map_sequence` picks it; None when there is none."""
+    pycolmap = import_pycolmap()
+    folders = sorted((d for d in os.listdir(sparse_dir) if d.isdigit()), key=int) if os.path.isdir(sparse_dir) else []
+    models = [pycolmap.Reconstruction(os.path.join(sparse_dir, d)) for d in folders]
+    return max(models, key=lambda model: model.num_reg_images(), default=None)
+
+
+def sparse_observations(reconstruction, names):
+    """{image name: (M,3) u v z} for the images `names` of a COLMAP reconstruction: every triangulated point
+    the image sees, at its observed pixel (pixel centres at integers: COLMAP's minus COLMAP_PIXEL_OFFSET) with its
+    depth z = (R X + t)_z in that image's camera (COLMAP units)."""
+    observations = {}
+    for image in reconstruction.images.values():
+        if image.name not in names:
+            continue
+        seen = [(p.xy, p.point3D_id) for p in image.points2D if p.has_point3D()]
+        uv = np.array([xy for xy, _ in seen], dtype=np.float64).reshape(-1, 2) - COLMAP_PIXEL_OFFSET  # (M,2)
+        xyz = np.array([reconstruction.points3D[i].xyz for _, i in seen]).reshape(-1, 3)  # (M,3) world
+        E = image.cam_from_world().matrix()  # (3,4)
+        observations[image.name] = np.column_stack([uv, xyz @ E[2, :3] + E[2, 3]])  # (M,3)
+    return observations
+
+
+def write_sparse_depths(path, observations):
+    """{frame name: (M,3) u v z} -> SPARSE_NAME's arrays (names sorted), written atomically."""
+    names = sorted(observations)
+    arrays = dict(names=np.array(names, dtype=str), counts=np.array([len(observations[n]) for n in names], np.int64),
+                  uvz=np.concatenate([observations[n] for n in names]) if names else np.zeros((0, 3)))
+    atomic_write(path, lambda f: np.savez(f, **arrays), mode="wb")
+
+
+def read_sparse_depths(path):
+    """A sparse_depths.npz written by `write_sparse_depths` -> {frame name: (M,3) u v z}."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path} does not exist: COLMAP's points of these frames were not saved (poses "
+                                f"computed before point clouds existed); run `python poses.py --data folder "
+                                f"--data_path FRAMES_DIR` again, it writes the file beside poses.txt")
+    with np.load(path) as arrays:
+        names, counts, uvz = arrays["names"], arrays["counts"], arrays["uvz"]
+    if uvz.ndim != 2 or uvz.shape[1] != 3 or counts.sum() != len(uvz) or len(names) != len(counts):
+        raise InputError(f"{path}: damaged ({len(names)} names, {counts.sum()} counted points, uvz {uvz.shape}); "
+                         f"run `python poses.py --data folder --data_path FRAMES_DIR` again")
+    return {str(name): part for name, part in zip(names, np.split(uvz, np.cumsum(counts)[:-1]))}
 
 
 # --- per-sequence files: poses.txt + summary.json, and the authors' cpose layout ---
@@ -973,11 +1223,22 @@ def read_authors_cpose(folder):
     return result
 
 
-# --- datasets: <root>/<scene>/ frames -> <root>/colmap/<scene>/ ---
+# --- datasets: <root>/<scene>/ frames -> <root>/colmap/<scene>/ (or <colmap_dir>/<scene>/) ---
 
-def scene_output_dir(root, scene):
-    """Where a dataset scene's coarse poses live: <root>/colmap/<scene>."""
-    return os.path.join(root, COLMAP_DIR, scene)
+def cache_dir(root, colmap_dir=None):
+    """The COLMAP cache of a dataset: `colmap_dir` when given (a dataset on a read-only disk keeps its frames where
+    they are and its coarse poses go there), <root>/colmap otherwise."""
+    return os.path.join(root, COLMAP_DIR) if colmap_dir is None else colmap_dir
+
+
+def scene_output_dir(root, scene, colmap_dir=None):
+    """Where a dataset scene's coarse poses live: <root>/colmap/<scene>, or <colmap_dir>/<scene>."""
+    return os.path.join(cache_dir(root, colmap_dir), scene)
+
+
+def colmap_dir_flag(colmap_dir):
+    """The ` --colmap_dir DIR` of a command line that must find the same cache ("" for the default)."""
+    return "" if colmap_dir is None else f" --colmap_dir {colmap_dir}"
 
 
 def dataset_scenes(root):
@@ -988,27 +1249,29 @@ def dataset_scenes(root):
                   and os.path.isdir(os.path.join(root, name)) and list_frames(os.path.join(root, name)))
 
 
-def load_coarse_poses(root, scene):
+def load_coarse_poses(root, scene, colmap_dir=None):
     """Coarse cam_from_world poses {image name: (4,4)} of a dataset scene, with clear errors when unusable."""
-    out_dir = scene_output_dir(root, scene)
+    out_dir = scene_output_dir(root, scene, colmap_dir)
     summary = read_summary(out_dir)
     if summary is None:
         raise FileNotFoundError(f"no coarse poses for scene {scene!r} ({out_dir}/{SUMMARY_NAME} is missing); "
-                                f"run `python poses.py --data nyu|synthetic --data_path {root}` first")
+                                f"run `python poses.py --data nyu|synthetic --data_path {root}"
+                                f"{colmap_dir_flag(colmap_dir)}` first")
     if not summary["registered"]:
         raise ValueError(f"scene {scene!r} is excluded from training: {summary['reason']} "
                          f"(use registered_scenes({root!r}) to pick the scenes with poses)")
     return read_poses_txt(os.path.join(out_dir, POSES_NAME))
 
 
-def registered_scenes(root):
+def registered_scenes(root, colmap_dir=None):
     """Scenes with coarse poses, warning about the excluded ones; an error if a scene was never processed."""
     scenes = dataset_scenes(root)
-    summaries = {scene: read_summary(scene_output_dir(root, scene)) for scene in scenes}
+    summaries = {scene: read_summary(scene_output_dir(root, scene, colmap_dir)) for scene in scenes}
     missing = [scene for scene in scenes if summaries[scene] is None]
     if missing:
         raise FileNotFoundError(f"{len(missing)} of {len(scenes)} scenes in {root} have no coarse poses (first: "
-                                f"{missing[0]}); run `python poses.py --data nyu|synthetic --data_path {root}`")
+                                f"{missing[0]}); run `python poses.py --data nyu|synthetic --data_path {root}"
+                                f"{colmap_dir_flag(colmap_dir)}`")
     excluded = [scene for scene in scenes if not summaries[scene]["registered"]]
     if excluded:
         warnings.warn(f"{len(excluded)} of {len(scenes)} scenes in {root} are excluded from training because COLMAP "
@@ -1032,17 +1295,23 @@ def process_scene(job):
     "error": true and not saved, so that the next run retries the scene. The sequence's lock (`lock_folder`)
     makes a second process (another poses.py, another run on the same data) wait, then take the cache.
     """
-    data, root, scene, options, overwrite = job
-    out_dir = scene_output_dir(root, scene)
+    data, root, scene, options, overwrite, colmap_dir = job
+    out_dir = scene_output_dir(root, scene, colmap_dir)
     cached = None if overwrite else read_summary(out_dir)
     if cached is not None:  # no lock needed to read a finished cache (which may lie on a read-only disk)
         return {**cached, "cached": True}
-    cache_fix = "the COLMAP cache is written into the dataset: copy it to a writable disk and pass that --data_path"
-    with contextlib.closing(lock_folder(out_dir, wait=True, unwritable=cache_fix)):  # one process per sequence
+    with contextlib.closing(lock_folder(out_dir, wait=True, unwritable=cache_fix(colmap_dir))):  # one process per sequence
         cached = None if overwrite else read_summary(out_dir)  # maybe written by the process we waited for
         if cached is not None:
             return {**cached, "cached": True}
         return compute_scene(data, root, scene, options, out_dir)
+
+
+def cache_fix(colmap_dir):
+    """The fix of a COLMAP cache that cannot be written."""
+    if colmap_dir is None:
+        return "the COLMAP cache is written into the dataset: pass --colmap_dir DIR on a writable disk"
+    return "pass a --colmap_dir on a writable disk"
 
 
 def compute_scene(data, root, scene, options, out_dir):
@@ -1098,12 +1367,13 @@ def progress_bar(done, total, start, unit="scenes", width=30):
     return f"[{bar}] {done}/{total} {unit}, {elapsed:.0f} s elapsed, ~{left:.0f} s left"
 
 
-def run_dataset(data, root, options=None, workers=1, overwrite=False):
-    """Coarse poses for every scene of a dataset, cached and resumable -> summaries sorted by scene."""
+def run_dataset(data, root, options=None, workers=1, overwrite=False, colmap_dir=None):
+    """Coarse poses for every scene of a dataset, cached (in cache_dir(root, colmap_dir)) and resumable ->
+    summaries sorted by scene."""
     scenes = dataset_scenes(root)
     if not scenes:
         raise FileNotFoundError(f"no scene folders with frames in {root}; expected <root>/<scene>/<frame:06d>.jpg")
-    jobs = [(data, root, scene, options or ColmapOptions(), overwrite) for scene in scenes]
+    jobs = [(data, root, scene, options or ColmapOptions(), overwrite, colmap_dir) for scene in scenes]
     start, summaries = time.time(), []
     for summary in map_jobs(jobs, workers):
         summaries.append(summary)
@@ -1134,15 +1404,16 @@ def reason_kind(reason):
     return re.sub(r"\d+/\d+", "k/n", re.sub(r" \([^()]*\)", "", reason))
 
 
-def excluded_summary(summaries, data, root):
+def excluded_summary(summaries, data, root, colmap_dir=None):
     """The failed sequences in two lines: the most common reason and where every reason is ([] when none)."""
     kinds = collections.Counter(reason_kind(s["reason"]) for s in summaries if not s["registered"])
     if not kinds:
         return []
     kind, count = kinds.most_common(1)[0]
     return [f"  most often ({count} of {sum(kinds.values())}): {kind}",
-            f"  every reason: `python poses.py --data {data} --data_path {root}` (from the cache), or "
-            f"{os.path.join(root, COLMAP_DIR, '<scene>', SUMMARY_NAME)} and {COLMAP_LOG_NAME} beside it"]
+            f"  every reason: `python poses.py --data {data} --data_path {root}{colmap_dir_flag(colmap_dir)}` (from "
+            f"the cache), or {os.path.join(cache_dir(root, colmap_dir), '<scene>', SUMMARY_NAME)} and "
+            f"{COLMAP_LOG_NAME} beside it"]
 
 
 # --- accuracy against ground truth ---
@@ -1169,7 +1440,7 @@ def evaluate_poses(estimated, ground_truth):
             "scale": (T_est[:, :3, 3].norm(dim=-1) / T_gt[:, :3, 3].norm(dim=-1)).numpy()}  # (P,)
 
 
-def evaluate_dataset(root, summaries):
+def evaluate_dataset(root, summaries, colmap_dir=None):
     """Per-scene accuracy of the coarse poses against <root>/<scene>/poses_gt.txt -> list of row dicts."""
     rows = []
     for s in summaries:
@@ -1181,7 +1452,7 @@ def evaluate_dataset(root, summaries):
             raise FileNotFoundError(f"--evaluate needs ground-truth poses, and {gt_path} is missing "
                                     f"(synthetic data from `python data.py synthetic` has them)")
         if s["registered"]:
-            row.update(evaluate_poses(load_coarse_poses(root, s["scene"]), read_poses_txt(gt_path)))
+            row.update(evaluate_poses(load_coarse_poses(root, s["scene"], colmap_dir), read_poses_txt(gt_path)))
         rows.append(row)
     return rows
 
@@ -1224,7 +1495,10 @@ def parse_args(argv=None):
                         help="pixel intrinsics of the frames (--data folder; default: estimated, one shared "
                              "focal by a sweep, written to OUT/intrinsics.txt)")
     parser.add_argument("--out", help="output folder for poses.txt + summary.json (--data folder; default "
-                                      "DATA_PATH/../colmap/<sequence>, where train.py --data folder looks)")
+                                      "DATA_PATH/../colmap/<sequence>, where train.py --data folder looks, or "
+                                      "COLMAP_DIR/<sequence> with --colmap_dir)")
+    parser.add_argument("--colmap_dir", help="the COLMAP cache, COLMAP_DIR/<scene>/ (default DATA_PATH/colmap; "
+                                             "for a dataset on a read-only disk; pass the same to train.py)")
     parser.add_argument("--workers", type=int, default=1, help="sequences processed in parallel")
     parser.add_argument("--overwrite", action="store_true", help="redo sequences that are already done")
     parser.add_argument("--keep_workdir", action="store_true", help="keep COLMAP's database and model (colmap_work/)")
@@ -1240,16 +1514,51 @@ def parse_args(argv=None):
     args = parser.parse_args(argv)
     if args.data == "folder" and args.out is None:  # beside the other sequences: <root>/colmap/<sequence>
         folder = os.path.normpath(args.data_path)
-        args.out = scene_output_dir(os.path.dirname(folder), os.path.basename(folder))
+        args.out = scene_output_dir(os.path.dirname(folder), os.path.basename(folder), args.colmap_dir)
     if args.data == "folder" and args.evaluate:
         parser.error("--evaluate compares a dataset with its poses_gt.txt files: use --data synthetic")
     return args
 
 
+def check_writable(folder, fix):
+    """Raise NotWritable (the folder, the reason and `fix`) unless a file can be created in `folder`, tried in the
+    folder or, while it is missing, in its nearest existing parent (nothing is left behind), so that a writer
+    that runs after COLMAP is refused before COLMAP starts."""
+    existing = os.path.abspath(folder)
+    while not os.path.lexists(existing):
+        existing = os.path.dirname(existing)
+    try:
+        if not os.path.isdir(existing):  # a file where a folder of the path should be
+            raise OSError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), existing)
+        probe, path = tempfile.mkstemp(dir=existing, prefix=".write_test_")
+        os.close(probe)
+        os.remove(path)
+    except OSError as error:
+        if error.errno not in UNWRITABLE:
+            raise
+        raise NotWritable(f"{folder} cannot be written ({os.strerror(error.errno).lower()}): {fix}") from None
+
+
+def check_writers(args):
+    """Every folder `python poses.py` will write, checked before any COLMAP work: --out (--data folder), the
+    dataset's COLMAP cache where a sequence is still to compute (a finished cache is only read, and may lie on a
+    read-only disk), and --cpose."""
+    if args.data == "folder":
+        check_writable(args.out, "pass an --out (or a --colmap_dir) on a writable disk")
+    else:
+        todo = [scene for scene in dataset_scenes(args.data_path)
+                if args.overwrite or read_summary(scene_output_dir(args.data_path, scene, args.colmap_dir)) is None]
+        if todo:
+            check_writable(cache_dir(args.data_path, args.colmap_dir), cache_fix(args.colmap_dir))
+    if args.cpose:
+        check_writable(args.cpose, "pass a --cpose on a writable disk")
+
+
 def main_folder(args, options):
     """`--data folder`: poses of one folder of frames -> OUT_DIR/poses.txt + summary.json; exit status."""
     try:
-        with contextlib.closing(lock_folder(args.out, wait=True, unwritable="pass an --out on a writable disk")):
+        with contextlib.closing(lock_folder(args.out, wait=True,
+                                            unwritable="pass an --out (or a --colmap_dir) on a writable disk")):
             poses, summary = folder_poses(args.data_path, args.out, args.intrinsics, options)
     except ColmapFailure as failure:
         print(f"error: COLMAP could not register {failure}; no poses written", file=sys.stderr)
@@ -1267,17 +1576,19 @@ def main_folder(args, options):
 def main(argv=None):
     """Entry point of `python poses.py`; returns the exit status."""
     args = parse_args(argv)
+    check_writers(args)
     options = ColmapOptions(mapper=args.mapper, max_features=args.max_features, peak_threshold=args.peak_threshold,
                             overlap=args.overlap, num_threads=args.num_threads, keep_workdir=args.keep_workdir)
     if args.data == "folder":
         return main_folder(args, options)
-    summaries = run_dataset(args.data, args.data_path, options, args.workers, args.overwrite)
+    summaries = run_dataset(args.data, args.data_path, options, args.workers, args.overwrite, args.colmap_dir)
     print(format_report(summaries))
     for s in summaries:
         if args.cpose and s["registered"]:
-            export_authors_cpose(load_coarse_poses(args.data_path, s["scene"]), os.path.join(args.cpose, s["scene"]))
+            export_authors_cpose(load_coarse_poses(args.data_path, s["scene"], args.colmap_dir),
+                                 os.path.join(args.cpose, s["scene"]))
     if args.evaluate:
-        print(format_evaluation(evaluate_dataset(args.data_path, summaries)))
+        print(format_evaluation(evaluate_dataset(args.data_path, summaries, args.colmap_dir)))
     return 1 if any(s.get("error") for s in summaries) else 0
 
 

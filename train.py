@@ -15,14 +15,15 @@ Implements, from the paper:
     it departs from the paper's text (`AUTHORS_RECIPE`, `authors_terms`, `optimizer_groups`; README "Where we
     differ");
 with the Monodepth2 conventions around them: checkpoint folders, evaluation with per-image median scaling,
-prediction to 16-bit PNG, and DistributedDataParallel under `torchrun`; and one process per run folder
+prediction to 16-bit PNG, and DistributedDataParallel under `torchrun`; ours: the depth of posed frames fused
+into one point cloud of the room (`run_cloud`, through poses.fuse_depths); and one process per run folder
 (`claim_run_dir`), a full disk as one line (`poses.NoSpace`).
 
 Reading order: the method first, top-down as the paper: Table 1's presets (`PRESETS`), then one training
 step -- a batch as (target, source) pairs, the pose estimate, reprojection, the loss terms and Algorithm 1
 (`train_batch`) -- and the loop that calls it (`run_epoch`). Run management follows: configuration and the
 command line, the main job `train`, networks and checkpoints, data, evaluation and prediction, logging and the
-time estimate, the video command and `main`.
+time estimate, the video command (depth video and point cloud) and `main`.
 
 Pose convention: every network sees the pair (target, source) in that order and its output is read as
 T_{t->s} directly, for both source frames. Monodepth2 instead feeds frames in temporal order and inverts
@@ -32,6 +33,7 @@ Usage:  python train.py                                  # synthetic rooms: rend
         python train.py --data nyu --data_path DIR      # the paper's NYUv2 setting
         python train.py --eval_only --load_weights_folder W --data synthetic
         python train.py --predict IMAGE_OR_DIR --load_weights_folder W --out DIR
+        python train.py --predict FRAMES_DIR --load_weights_folder W --out DIR --cloud  # and cloud.ply
         torchrun --nproc_per_node N train.py ...        # DistributedDataParallel
 """
 import argparse
@@ -40,12 +42,14 @@ import contextlib
 import dataclasses
 import datetime
 import errno
+import functools
 import io
 import itertools
 import json
 import math
 import os
 import random
+import resource
 import shutil
 import sys
 import time
@@ -481,6 +485,7 @@ class Run:
     nonfinite: int = 0  # non-finite losses in a row
     scaler: torch.amp.GradScaler = None  # --precision fp16's loss scale (grad_scaler)
     seconds_per_batch: float = None  # last measured (the first estimate, then each epoch's end); None before
+    started: float = None  # time.time() the command began (--data video: before its frames and COLMAP)
 
 
 class EpochResult(NamedTuple):
@@ -596,6 +601,18 @@ def usable_cpus():
 # it to any dataset; fine-tuning (--load_weights_folder) keeps --mpvit, the network of the weights.
 CPU_SETTING = dict(height=64, width=96, mpvit="mpvit_tiny", batch_size=8, learning_rate=1e-3, lr_schedule="cosine",
                    warmup_steps=20, num_epochs=3, isd_start_epoch=2, num_workers=0)
+# --cpu trains a number of optimiser steps, not CPU_SETTING's 3 epochs, on any dataset; the epochs follow from the
+# batches (epochs_for_steps), and ISD's second iteration starts at CPU_SETTING's fraction of them (epoch 2 of 3). A real
+# 15 s clip of 12 batches an epoch learnt nothing at the 36 steps of 3 epochs (0.85x the constant's AbsRel) and
+# scored 0.34x at 288 steps (measured). The main job's steps: its 96 training rooms give 94 batches of 8 an epoch
+# (benchmarks/README.md, "Main job"), x CPU_SETTING's 3 epochs = 282.
+MAIN_JOB_BATCHES = 94
+MAIN_JOB_STEPS = MAIN_JOB_BATCHES * CPU_SETTING["num_epochs"]
+# The steps that keep a 15 s clip within 15 minutes end to end on 2 AVX2 cores: at 288 steps that clip took 287 s
+# (frames, COLMAP) + 603 s (training, 2.1 s a step with ISD's last third) + 51 s (the depth video) = 941 s; 15 minutes
+# leave ~560 s, ~268 steps, and rounding up to whole epochs adds up to one epoch (12-15 batches).
+CLIP_STEP_LIMIT = 240
+CPU_STEPS = min(MAIN_JOB_STEPS, CLIP_STEP_LIMIT)
 GPU_SETTING_DATA = ("nyu", "7scenes", "folder", "video")  # defaults: the paper's GPU setting (Sec. 4.1, Config)
 
 
@@ -654,6 +671,8 @@ class Config:
     # data
     data: str = option("synthetic", "dataset", choices=("synthetic", "nyu", "7scenes", "scannet", "folder", "video"))
     data_path: str = option(None, "dataset root (synthetic: rendered there when missing)", type=str)
+    colmap_dir: str = option(None, "the COLMAP cache of coarse poses, COLMAP_DIR/<scene>/ (default: "
+                                   "<data_path>/colmap); for a dataset on a read-only disk", type=str)
     video: str = option(None, "--data video: your video; frames -> COLMAP -> training -> depth video", type=str)
     height: int = option(256, "input height, a multiple of 32 (Sec. 4.1: 320x256)")
     width: int = option(320, "input width, a multiple of 32")
@@ -705,6 +724,11 @@ class Config:
     warmup_steps: int = option(0, "batches of linear learning-rate warm-up from 0, before either schedule")
     num_epochs: int = option(40, "epochs (Sec. 4.1: 40 on NYUv2)")
     max_steps: int = option(0, "stop after this many batches, ending that epoch early (0: no limit)")
+    steps: int = option(0, "optimiser steps of the run: its epochs are ceil(steps / the batches of an epoch), "
+                           "chosen when training starts and printed, and ISD's second iteration starts at "
+                           f"{CPU_SETTING['isd_start_epoch']}/{CPU_SETTING['num_epochs']} of them (the main job's) "
+                           f"unless --isd_start_epoch is given (0: --num_epochs; --cpu: {CPU_STEPS}, unless "
+                           "--num_epochs is given)")
     recipe: str = option("paper", "loss of the paper's text or of the authors' code; authors also changes the "
                                   "defaults listed at the end (README: Where we differ)", choices=RECIPES)
     depth_encoder_lr: float = option(None, "AdamW learning rate of the depth encoder, in a group of its own "
@@ -722,8 +746,9 @@ class Config:
     # system
     device: str = option("auto", "device", choices=("auto", "cpu", "cuda"))
     cpu: bool = option(False, "the small-image CPU setting for the flags not given: "
-                              f"{setting_flags(CPU_SETTING)} (--data synthetic's; with --load_weights_folder "
-                              "--mpvit stays the weights' network)")
+                              f"{setting_flags(CPU_SETTING)} (--data synthetic's), with --steps {CPU_STEPS} in "
+                              "place of its epochs unless --num_epochs is given; with --load_weights_folder "
+                              "--mpvit stays the weights' network")
     precision: str = option("auto", "autocast of the networks and losses: bf16 (CPUs with native bf16, CUDA) or "
                                     "fp16 (CUDA only, with a gradient scaler); the warp's geometry stays fp32. auto: "
                                     "bf16 on a CPU with native bf16 (amx_bf16 or avx512_bf16), fp32 on other CPUs "
@@ -762,6 +787,9 @@ class Config:
                                   "nyu_test --out DIR` (default <data_path>/nyu_test)", type=str)
     median_scaling: bool = option(False, "--predict: multiply depth by the median-scaling ratio of the run's "
                                          "held-out evaluation (metrics.json beside models/)")
+    cloud: bool = option(False, "--predict FOLDER: also fuse its frames into one coloured point cloud, <out>/cloud.ply "
+                                "and cloud.png; the folder needs COLMAP's files (`python poses.py --data folder`). "
+                                "--data video writes <log_dir>/<model_name>/cloud.ply without it")
     scene: str = option("all", "--data 7scenes: the scene evaluated (all: per-scene table and average)",
                         choices=SCENE_CHOICES)
     test_list: str = option(None, "--data scannet: the test list, lines `sceneXXXX_XX N`", type=str)
@@ -850,6 +878,9 @@ def make_config(given=None, weights_config=None, run_config=None):
     values.update(given)
     for key in ("frame_ids", "scales"):
         values[key] = tuple(values.get(key, getattr(Config, key)))
+    if values.get("steps") and "num_epochs" not in given:  # chosen when training starts: epochs_for_steps
+        values["num_epochs"] = None
+        values["isd_start_epoch"] = given.get("isd_start_epoch")
     cfg = Config(**values)
     preset = PRESETS[cfg.preset]
     if cfg.depth_net is None:
@@ -882,9 +913,41 @@ def resumed_values(run_config):
     return defaults | {k: v for k, v in run_config.items() if k in CONFIG_FIELDS}
 
 
+EPOCH_FIELDS = ("num_epochs", "isd_start_epoch")  # what a --steps budget chooses (epochs_for_steps)
+
+
 def cpu_setting(given):
-    """The CPU_SETTING fields --cpu sets: all, but --mpvit when fine-tuning (the weights hold its network)."""
-    return {k: v for k, v in CPU_SETTING.items() if not (k == "mpvit" and given.get("load_weights_folder"))}
+    """The fields --cpu sets: CPU_SETTING's, but --mpvit when fine-tuning (the weights hold its network), and
+    CPU_STEPS optimiser steps (--steps) in place of its EPOCH_FIELDS unless --num_epochs is given."""
+    values = {k: v for k, v in CPU_SETTING.items() if not (k == "mpvit" and given.get("load_weights_folder"))}
+    if "num_epochs" in given:
+        return values
+    return {k: v for k, v in values.items() if k not in EPOCH_FIELDS} | dict(steps=CPU_STEPS)
+
+
+def epochs_for_steps(cfg, batches):
+    """cfg with the epochs of its --steps budget, for epochs of `batches` batches: ceil(steps / batches) of them,
+    ISD's second iteration from CPU_SETTING's fraction of them on (2 of 3: floor(2 n / 3)) unless
+    --isd_start_epoch was given. A cfg whose epochs are set (--num_epochs given, or a resumed run's) is returned
+    as it is."""
+    if cfg.num_epochs is not None:
+        return cfg
+    epochs = math.ceil(cfg.steps / batches)
+    isd_start = cfg.isd_start_epoch
+    if isd_start is None:
+        isd_start = epochs * CPU_SETTING["isd_start_epoch"] // CPU_SETTING["num_epochs"]
+    return dataclasses.replace(cfg, num_epochs=epochs, isd_start_epoch=isd_start)
+
+
+def steps_line(cfg, batches):
+    """The line a run with a --steps budget prints once its epochs are chosen (epochs_for_steps): `--steps 240:
+    20 epochs x 12 batches = 240 steps, ISD's 2 iterations from epoch 14 of 20 (--num_epochs N to choose the
+    epochs)`."""
+    isd = PRESETS[cfg.preset].isd and cfg.isd_iters > 1 and cfg.isd_start_epoch < cfg.num_epochs
+    return (f"--steps {cfg.steps}: {cfg.num_epochs} epoch{'s' * (cfg.num_epochs != 1)} x {batches} batches = "
+            f"{cfg.num_epochs * batches} steps" + (f", ISD's {cfg.isd_iters} iterations from epoch "
+                                                    f"{cfg.isd_start_epoch + 1} of {cfg.num_epochs}" if isd else "")
+            + " (--num_epochs N to choose the epochs)")
 
 
 def cpu_hint(cfg, cuda):
@@ -893,11 +956,13 @@ def cpu_hint(cfg, cuda):
     change."""
     if cuda or cfg.cpu or cfg.data not in GPU_SETTING_DATA or cfg.eval_only or cfg.predict:
         return None
-    changes = {k: v for k, v in cpu_setting(dataclasses.asdict(cfg)).items() if getattr(cfg, k) != v}
+    changes = {k: v for k, v in cpu_setting(dict(load_weights_folder=cfg.load_weights_folder)).items()
+               if getattr(cfg, k) != v}
     if not changes:
         return None
+    length = f"{cfg.num_epochs} epochs" if cfg.num_epochs is not None else f"{cfg.steps} steps"
     return (f"no GPU found: --data {cfg.data} trains the paper's GPU setting ({cfg.depth_net} at {cfg.width}x"
-            f"{cfg.height}, batch {cfg.batch_size}, {cfg.num_epochs} epochs); for the small-image CPU setting add "
+            f"{cfg.height}, batch {cfg.batch_size}, {length}); for the small-image CPU setting add "
             f"--cpu ({setting_flags(changes)})")
 
 
@@ -942,10 +1007,12 @@ def validate(cfg):
         raise ConfigError(f"--min_depth {cfg.min_depth} / --max_depth {cfg.max_depth}: need 0 < min < max")
     if cfg.max_steps < 0:
         raise ConfigError(f"--max_steps {cfg.max_steps}: give 0 (no limit) or a number of batches")
+    if cfg.steps < 0:
+        raise ConfigError(f"--steps {cfg.steps}: give 0 (--num_epochs decides) or a number of optimiser steps")
     if cfg.warmup_steps < 0:
         raise ConfigError(f"--warmup_steps {cfg.warmup_steps}: give 0 (no warm-up) or a number of batches")
     for name in ("batch_size", "num_epochs", "isd_iters", "max_nonfinite", "colmap_workers"):
-        if getattr(cfg, name) < 1:
+        if getattr(cfg, name) is not None and getattr(cfg, name) < 1:  # num_epochs None: chosen from --steps
             raise ConfigError(f"--{name} must be at least 1")
     if cfg.data == "nyu" and not cfg.data_path:
         raise ConfigError("--data nyu needs --data_path DIR, the NYUv2 root in data.py's layout")
@@ -977,6 +1044,12 @@ def parse_config(argv=None):
     supplies the model fields not given; training from weights takes the preset and sizes given; --resume takes
     every setting not given from the run's config.json."""
     given = vars(build_parser().parse_args(argv))
+    if given.get("steps") and "num_epochs" in given:
+        raise ConfigError(f"--steps {given['steps']} and --num_epochs {given['num_epochs']}: give one (--steps "
+                          f"chooses the epochs from the batches of an epoch)")
+    if given.get("resume") and "steps" in given:
+        raise ConfigError("--resume keeps the epochs its run chose (its config.json); give --num_epochs N to train "
+                          "it longer, not --steps")
     folder = given.get("load_weights_folder")
     use_folder = folder and (given.get("eval_only") or given.get("predict"))
     weights_config = read_json(os.path.join(folder, "config.json")) if use_folder else None
@@ -1008,21 +1081,22 @@ def write_json(path, obj):
 # Run management, 2: the main job, its run folder and learning rates
 # ---------------------------------------------------------------------------
 
-def train(cfg):
+def train(cfg, started=None):
     """The main job: data (rendered / COLMAP where missing), training, per-epoch validation and
     checkpoints, the held-out evaluation. Returns the test metrics (rank 0) or None. Rank 0 holds the run
-    folder's lock from before anything is read or written until it returns (`claim_run_dir`)."""
+    folder's lock from before anything is read or written until it returns (`claim_run_dir`). started: the
+    time.time() the command began, when earlier than this call (the training-time line counts from it)."""
     rank, world, device = init_distributed(cfg)
     run_dir = os.path.join(cfg.log_dir, cfg.model_name)
     lock = claim_run_dir(run_dir, fresh=not cfg.resume) if rank == 0 else None
     try:
-        return train_locked(cfg, rank, world, device, run_dir)
+        return train_locked(cfg, rank, world, device, run_dir, started)
     finally:
         if lock is not None:
             lock.close()
 
 
-def train_locked(cfg, rank, world, device, run_dir):
+def train_locked(cfg, rank, world, device, run_dir, started=None):
     """`train` once rank 0 holds the run folder."""
     preset = PRESETS[cfg.preset]
     start = time.time()
@@ -1033,7 +1107,11 @@ def train_locked(cfg, rank, world, device, run_dir):
         check_eval_splits(cfg)
     barrier()
     train_set = training_set(cfg, preset)
+    budget = cfg.num_epochs is None  # a --steps budget: the epochs follow from the batches
+    batches = len(train_loader(train_set, cfg, 0, rank, world)) if budget else None
+    cfg = epochs_for_steps(cfg, batches) if budget else cfg
     run = build_run(cfg, preset, device, world)
+    run.started = started or start
     if cfg.resume:
         resume_run(run, run_dir, cfg)
     log = None
@@ -1043,6 +1121,8 @@ def train_locked(cfg, rank, world, device, run_dir):
         print(f"training preset {cfg.preset} ({preset.meaning}), {cfg.depth_net}, {len(train_set)} items, "
               f"{cfg.width}x{cfg.height}, {world} process(es) on {device}; writing {run_dir}", flush=True)
         print(precision_line(cfg, device), flush=True)
+        if budget:
+            print(steps_line(cfg, batches), flush=True)
     data_seconds = time.time() - start
     for run.epoch in range(run.epoch, cfg.num_epochs):
         if budget_spent(run, cfg):
@@ -1438,7 +1518,8 @@ NOISE_SEED = 0  # ours: --coarse_rotation_noise_deg draws, the same noisy poses 
 
 
 def coarse_pose_dir(cfg):
-    return os.path.join(cfg.data_path, poses.COLMAP_DIR)
+    """The COLMAP cache: --colmap_dir, or <data_path>/colmap."""
+    return poses.cache_dir(cfg.data_path, cfg.colmap_dir)
 
 
 def render_if_missing(cfg):
@@ -1486,9 +1567,12 @@ def process_running(pid):
     return True
 
 
+COLMAP_BY_TRAIN = ("synthetic", "nyu", "7scenes")  # datasets whose missing coarse poses train.py computes itself
+
+
 def prepare_data(cfg, preset):
-    """Synthetic: render when missing. Coarse poses: run COLMAP (poses.py) where missing on synthetic data;
-    on real data say how to produce them."""
+    """Synthetic: render when missing. Coarse poses: run COLMAP (poses.py) into the cache (--colmap_dir, or the
+    dataset's colmap/) where missing on COLMAP_BY_TRAIN's datasets; for your own frames say how to produce them."""
     render_if_missing(cfg)
     split = os.path.join(cfg.data_path, "train_files.txt")
     if not os.path.isfile(split):
@@ -1496,24 +1580,27 @@ def prepare_data(cfg, preset):
     if not preset.uses_coarse:
         return
     scenes = sorted({scene for scene, _, _ in data.read_split(split)})
-    missing = [s for s in scenes if poses.read_summary(poses.scene_output_dir(cfg.data_path, s)) is None
-               and not os.path.isfile(os.path.join(poses.scene_output_dir(cfg.data_path, s), poses.POSES_NAME))]
+    cache = coarse_pose_dir(cfg)
+    missing = [s for s in scenes if poses.read_summary(os.path.join(cache, s)) is None
+               and not os.path.isfile(os.path.join(cache, s, poses.POSES_NAME))]
+    flag = poses.colmap_dir_flag(cfg.colmap_dir)
     if missing and cfg.data in ("folder", "video"):  # one COLMAP run per sequence folder
-        raise ConfigError(f"no coarse poses for {len(missing)} of {len(scenes)} sequences in {coarse_pose_dir(cfg)} "
+        raise ConfigError(f"no coarse poses for {len(missing)} of {len(scenes)} sequences in {cache} "
                           f"(first: {missing[0]}): run `python poses.py --data folder --data_path "
-                          f"{os.path.join(cfg.data_path, missing[0])}` for each")
-    if missing and cfg.data != "synthetic":
+                          f"{os.path.join(cfg.data_path, missing[0])}{flag}` for each")
+    if missing and cfg.data not in COLMAP_BY_TRAIN:
         raise ConfigError(f"no coarse poses for {len(missing)} of {len(scenes)} training scenes in "
-                          f"{coarse_pose_dir(cfg)}: run `python poses.py --data {cfg.data} --data_path "
-                          f"{cfg.data_path}` first")
+                          f"{cache}: run `python poses.py --data {cfg.data} --data_path "
+                          f"{cfg.data_path}{flag}` first")
     if missing:  # the training scenes only: validation and test scenes need no poses
-        print(f"running COLMAP on {len(missing)} synthetic training sequences ({cfg.colmap_workers} in parallel; "
-              f"cached in {coarse_pose_dir(cfg)})", flush=True)
+        print(f"running COLMAP on {len(missing)} training sequences ({cfg.colmap_workers} in parallel; cached in "
+              f"{cache}; `python poses.py --data {cfg.data} --data_path {cfg.data_path}{flag}` does the same "
+              f"alone)", flush=True)
         options = poses.ColmapOptions(num_threads=max(1, (os.cpu_count() or 1) // cfg.colmap_workers))
-        jobs = [(cfg.data, cfg.data_path, scene, options, False) for scene in missing]
+        jobs = [(cfg.data, cfg.data_path, scene, options, False, cfg.colmap_dir) for scene in missing]
         summaries = list(poses.map_jobs(jobs, cfg.colmap_workers))
         summaries = sorted(summaries, key=lambda summary: summary["scene"])
-        excluded = poses.excluded_summary(summaries, cfg.data, cfg.data_path)
+        excluded = poses.excluded_summary(summaries, cfg.data, cfg.data_path, cfg.colmap_dir)
         print(poses.format_report(summaries, excluded), flush=True)
 
 
@@ -1528,7 +1615,8 @@ def coarse_scales(cfg, scenes):
         if not depth or not math.isfinite(depth) or depth <= 0:
             raise ConfigError(f"{os.path.join(folder, poses.SUMMARY_NAME)} has no median_point_depth (an older "
                               f"poses.py wrote it): rerun `python poses.py --data {cfg.data} --data_path "
-                              f"{cfg.data_path} --overwrite`, or pass --coarse_depth 0 for COLMAP's raw units")
+                              f"{cfg.data_path}{poses.colmap_dir_flag(cfg.colmap_dir)} --overwrite`, or pass "
+                              f"--coarse_depth 0 for COLMAP's raw units")
         factors[scene] = cfg.coarse_depth / depth
     return factors
 
@@ -1544,7 +1632,7 @@ def oracle_scales(cfg, scenes):
         if not os.path.isfile(path):
             raise ConfigError(f"--coarse_scale_oracle needs ground-truth poses and {path} is missing (synthetic "
                               f"data from `python data.py synthetic` has them); drop the flag for real data")
-        colmap_scale = poses.evaluate_poses(poses.load_coarse_poses(cfg.data_path, scene),
+        colmap_scale = poses.evaluate_poses(poses.load_coarse_poses(cfg.data_path, scene, cfg.colmap_dir),
                                             poses.read_poses_txt(path))["scale"]  # (P,) |t_cp| / |t_gt|
         metric[scene] = 1.0 / float(np.median(colmap_scale))
     if not cfg.coarse_depth:
@@ -1611,29 +1699,51 @@ def registered_lines(cfg, lines):
     return kept
 
 
+SAID = set()  # the lines say_once has printed in this process
+
+
+def say_once(line):
+    """Print a line the first time this process says it: a notebook or benchmark that builds the same training set
+    many times reads its skipped-items note once."""
+    if line not in SAID:
+        SAID.add(line)
+        print(line, flush=True)
+
+
+def dataset_intrinsics(cfg):
+    """MonoDataset's intrinsics_fn of the dataset: DATASET_INTRINSICS, the COLMAP cache's for your own frames."""
+    if DATASET_INTRINSICS[cfg.data] is data.scene_K_colmap:
+        return functools.partial(data.scene_K_colmap, colmap_dir=cfg.colmap_dir)
+    return DATASET_INTRINSICS[cfg.data]
+
+
 def training_set(cfg, preset):
-    """The training MonoDataset: split lines whose neighbours exist (data.drop_unusable) and, when the preset
-    uses coarse poses, whose frames COLMAP all registered, their translations rescaled by --coarse_depth."""
+    """The training MonoDataset: split lines whose frames are all there (a broken link or a missing target is an
+    error, data.check_listed_frames), whose neighbours exist (data.drop_unusable) and, when the preset uses coarse
+    poses, whose frames COLMAP all registered, their translations rescaled by --coarse_depth."""
     path = os.path.join(cfg.data_path, "train_files.txt")
-    lines, dropped = data.drop_unusable(cfg.data_path, data.read_split(path), cfg.frame_ids)
+    listed = data.read_split(path)
+    data.check_listed_frames(path, cfg.data_path, listed, cfg.frame_ids)  # no silent skip of a lost frame
+    lines, dropped = data.drop_unusable(cfg.data_path, listed, cfg.frame_ids)
     if dropped:
-        print(f"train: {sum(dropped.values())} items skipped, a frame or neighbour {cfg.frame_ids} missing: "
-              + ", ".join(f"{scene} ({count})" for scene, count in sorted(dropped.items())), flush=True)
+        say_once(f"train: {sum(dropped.values())} items skipped, a neighbour frame {tuple(cfg.frame_ids[1:])} absent "
+                 f"(the first and last frames of a sequence lack one): "
+                 + ", ".join(f"{scene} ({count})" for scene, count in sorted(dropped.items())))
     if preset.uses_coarse:
         kept = registered_lines(cfg, lines)
         if len(kept) < len(lines):
             missing = {scene for scene, _, _ in set(lines) - set(kept)}
             whole = [s for s in missing if not os.path.isfile(os.path.join(coarse_pose_dir(cfg), s, poses.POSES_NAME))]
-            print(f"train: {len(lines) - len(kept)} of {len(lines)} items lack coarse poses and are skipped (in "
-                  f"{len(missing)} scenes, {len(whole)} of them excluded whole; "
-                  f"{os.path.join(coarse_pose_dir(cfg), '<scene>', poses.SUMMARY_NAME)} says why)", flush=True)
+            say_once(f"train: {len(lines) - len(kept)} of {len(lines)} items lack coarse poses and are skipped (in "
+                     f"{len(missing)} scenes, {len(whole)} of them excluded whole; "
+                     f"{os.path.join(coarse_pose_dir(cfg), '<scene>', poses.SUMMARY_NAME)} says why)")
         lines = kept
     if not lines:
         raise ConfigError(f"{path}: no usable items" + (" with coarse poses" if preset.uses_coarse else ""))
     data.check_frames(cfg.data_path, lines, cfg.frame_ids)  # an empty or cut-off frame: an error before training
     dataset = data.MonoDataset(cfg.data_path, lines, cfg.height, cfg.width, frame_ids=cfg.frame_ids,
                                coarse_pose_dir=coarse_pose_dir(cfg) if preset.uses_coarse else None,
-                               is_train=True, intrinsics_fn=DATASET_INTRINSICS[cfg.data], aug_hue=cfg.aug_hue,
+                               is_train=True, intrinsics_fn=dataset_intrinsics(cfg), aug_hue=cfg.aug_hue,
                                aug_per_frame=cfg.aug_per_frame, keep_raw=cfg.unaugmented_loss)
     if preset.uses_coarse and cfg.coarse_rotation_noise_deg:  # diagnostic: inaccurate coarse rotations
         dataset.coarse_poses = {scene: poses.perturb_rotations(table, cfg.coarse_rotation_noise_deg,
@@ -1797,22 +1907,60 @@ def untrained_depth_net(cfg, device):
     return net
 
 
+def average_room(data_path):
+    """The baseline with no network: the mean over the training frames (<data_path>/train_files.txt) of their GT
+    depth divided by its median, one fixed map (H0,W0) float64, the same for every image (the layout every room
+    shares: floor near at the bottom, far wall in the middle); pixels invalid in every frame are 1. None when the
+    training frames have no GT depth (<scene>/depth/ PNGs: synthetic rooms only)."""
+    lines = data.read_split(os.path.join(data_path, "train_files.txt"))
+    if not lines or not os.path.isdir(os.path.join(data_path, lines[0][0], "depth")):
+        return None
+    total = count = None
+    for scene, frame in sorted({(scene, frame) for scene, frame, _ in lines}):
+        depth = data.read_depth_png(os.path.join(data_path, scene, "depth", f"{frame:06d}.png")).astype(np.float64)
+        valid = depth > 0  # (H0,W0)
+        normalised = np.where(valid, depth / np.median(depth[valid]), 0.0)  # (H0,W0), median 1
+        total = normalised if total is None else total + normalised
+        count = valid.astype(np.float64) if count is None else count + valid
+    return np.where(count > 0, total / np.maximum(count, 1), 1.0)  # (H0,W0)
+
+
+def score_fixed_map(depth_map, samples, cfg):
+    """`score` of one fixed depth map (H,W) used as the prediction of every sample (resized bilinearly to each GT
+    size), median-scaled per image like any prediction."""
+    def pairs():
+        for sample in samples:
+            h, w = sample.depth.shape
+            fixed = depth_map if depth_map.shape == (h, w) else cv2.resize(depth_map, (w, h),
+                                                                          interpolation=cv2.INTER_LINEAR)
+            yield torch.from_numpy(sample.depth), torch.from_numpy(fixed)  # (H0,W0), (H0,W0)
+    return score(pairs(), cfg)
+
+
 def baselines(cfg, split, device):
-    """{name: metrics} of the constant depth map and of the untrained network on a split, by `evaluate`."""
-    return {name: evaluate(net, eval_samples(cfg, split, required=True), cfg, device)[0]
-            for name, net in (("constant", ConstantDisparity()), ("untrained", untrained_depth_net(cfg, device)))}
+    """{name: metrics} on a split of the constant depth map, of the average training room (`average_room`, where
+    the training frames have GT depth) and of the untrained network, each scored as the trained network."""
+    result = {"constant": evaluate(ConstantDisparity(), eval_samples(cfg, split, required=True), cfg, device)[0]}
+    room = average_room(cfg.data_path) if cfg.data_path and os.path.isfile(
+        os.path.join(cfg.data_path, "train_files.txt")) else None
+    if room is not None:
+        result["average_room"] = score_fixed_map(room, eval_samples(cfg, split, required=True), cfg)
+    result["untrained"] = evaluate(untrained_depth_net(cfg, device), eval_samples(cfg, split, required=True), cfg,
+                                   device)[0]
+    return result
 
 
 def metrics_table(metrics, baseline_rows=None):
     """Monodepth2's metrics table, plus the count and the scale statistics; with baseline_rows ({name:
     metrics}) one row each beside the result and the AbsRel ratio to the constant depth map."""
     rows = {"trained": metrics, **(baseline_rows or {})}
-    lines = [f"{'':>10} " + " | ".join(f"{n:>8}" for n in METRIC_NAMES)]
-    lines += [f"{name:>10} " + " | ".join(f"{m[n]:8.4f}" for n in METRIC_NAMES) for name, m in rows.items()]
+    lines = [f"{'':>12} " + " | ".join(f"{n:>8}" for n in METRIC_NAMES)]
+    lines += [f"{name:>12} " + " | ".join(f"{m[n]:8.4f}" for n in METRIC_NAMES) for name, m in rows.items()]
     lines.append(f"{metrics['num_images']} images, median-scaling ratio median {metrics['median']:.4f}, "
                  f"scale_std {metrics['scale_std']:.4f}")
-    if baseline_rows and "constant" in baseline_rows:
-        lines.append(f"abs_rel / constant depth map's: {metrics['abs_rel'] / baseline_rows['constant']['abs_rel']:.3f}")
+    for name, label in (("constant", "constant depth map's"), ("average_room", "average training room's")):
+        if baseline_rows and name in baseline_rows:
+            lines.append(f"abs_rel / {label}: {metrics['abs_rel'] / baseline_rows[name]['abs_rel']:.3f}")
     return "\n".join(lines)
 
 
@@ -2032,6 +2180,154 @@ def check_video_written(tmp, path, count, video):
                       f"{os.path.dirname(path)} are complete")
 
 
+CLOUD_NAME = "cloud.ply"  # <out>/cloud.ply; --data video: <log_dir>/<model_name>/cloud.ply
+CLOUD_PICTURE = "cloud.png"  # beside it: the cloud from above and from the first camera
+CLOUD_VIEW_ZOOM = 2  # ours: the first camera's view is drawn at twice the depth map's size
+TOP_VIEW_PIXELS = 480  # ours: the longer side of the view from above
+MAX_SPLAT_PX = 4  # ours: a point is drawn as a square of its voxel's projected size, 1 to 4 pixels
+
+
+def cloud_inputs(frames_dir):
+    """COLMAP's files of a frame folder, in <parent>/colmap/<folder>/ where `python poses.py --data folder`
+    writes them -> (poses {name: (4,4) cam_from_world}, K (3,3) of the stored frames, {name: (M,3) u v z})."""
+    folder = os.path.normpath(frames_dir)
+    colmap_dir = poses.scene_output_dir(os.path.dirname(folder), os.path.basename(folder))
+    files = (poses.POSES_NAME, poses.INTRINSICS_NAME, poses.SPARSE_NAME)
+    missing = [name for name in files if not os.path.isfile(os.path.join(colmap_dir, name))]
+    if missing:
+        raise ConfigError(f"{frames_dir}: no {', '.join(missing)} in {colmap_dir}, so no point cloud: run `python "
+                          f"poses.py --data folder --data_path {frames_dir}`, which writes {', '.join(files)} there")
+    return (poses.read_poses_txt(os.path.join(colmap_dir, poses.POSES_NAME)), data.scene_K_colmap(folder, None),
+            poses.read_sparse_depths(os.path.join(colmap_dir, poses.SPARSE_NAME)))
+
+
+def depth_view(rgb, depth, K, E, sparse, frame_size):
+    """poses.DepthView of a depth map (H,W) of a frame stored at frame_size (H0,W0), whose K (3,3) and COLMAP
+    points (M,3) u v z are in stored pixels: both taken to the depth map's pixels (the area resize of
+    network_input: c' = s (c + 1/2) - 1/2, data.scale_intrinsics)."""
+    (H0, W0), (H, W) = frame_size, depth.shape
+    sx, sy = W / W0, H / H0
+    uvz = np.column_stack([(sparse[:, 0] + 0.5) * sx - 0.5, (sparse[:, 1] + 0.5) * sy - 0.5, sparse[:, 2]])  # (M,3)
+    return poses.DepthView(rgb, depth, data.scale_intrinsics(K, sx, sy), E, uvz)
+
+
+@torch.no_grad()
+def cloud_views(depth_net, frames_dir, cfg, device):
+    """Every frame of a folder that has a COLMAP pose through the depth network at the network size ->
+    (names, [poses.DepthView] in name order, names of the frames without a pose)."""
+    table, K, sparse = cloud_inputs(frames_dir)
+    names, views, skipped = [], [], []
+    for name in poses.list_frames(frames_dir):
+        if name not in table:
+            skipped.append(name)
+            continue
+        rgb = data.read_image(os.path.join(frames_dir, name))  # (H0,W0,3)
+        image = network_input(rgb, cfg)  # (1,3,H,W)
+        disp = predict_disparity(depth_net, image.to(device))  # (1,1,H,W)
+        depth = gasmono.disp_to_depth(disp, cfg.min_depth, cfg.max_depth)[1][0, 0].double().cpu().numpy()  # (H,W)
+        colours = (image[0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)  # (H,W,3)
+        names.append(name)
+        views.append(depth_view(colours, depth, K, table[name], sparse[name], rgb.shape[:2]))
+    return names, views, skipped
+
+
+def splat(uv, key, colours, size_px, height, width):
+    """Points drawn as squares of side size_px (N,) at pixels uv (N,2), the smallest key (N,) in front ->
+    (height,width,3) uint8, white where no point falls."""
+    image = np.full((height * width, 3), 255, np.uint8)
+    corner = np.round(uv - (size_px[:, None] - 1) / 2).astype(np.int64)  # (N,2) top-left pixel of each square
+    pixels, owners = [], []
+    for dy, dx in itertools.product(range(MAX_SPLAT_PX), repeat=2):
+        drawn = np.flatnonzero(size_px > max(dy, dx))  # the points whose square covers this offset
+        col, row = corner[drawn, 0] + dx, corner[drawn, 1] + dy
+        inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
+        pixels.append(row[inside] * width + col[inside])
+        owners.append(drawn[inside])
+    pixels, owners = np.concatenate(pixels), np.concatenate(owners)
+    order = np.argsort(key[owners], kind="stable")  # front first
+    _, first = np.unique(pixels[order], return_index=True)  # the first occurrence: the front point of each pixel
+    image[pixels[order][first]] = colours[owners[order][first]]
+    return image.reshape(height, width, 3)
+
+
+def view_from_camera(cloud, K, E, height, width):
+    """The cloud as the camera K (3,3), E (4,4) sees it, nearest point in front -> (height,width,3) uint8."""
+    cam = cloud.points.astype(np.float64) @ E[:3, :3].T + E[:3, 3]  # (N,3)
+    ahead = cam[:, 2] > 0
+    cam, colours = cam[ahead], cloud.colours[ahead]
+    uv = cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]  # (N,2)
+    size = np.clip(np.ceil(cloud.voxel * K[0, 0] / cam[:, 2]), 1, MAX_SPLAT_PX)  # (N,) the voxel's size in pixels
+    return splat(uv, cam[:, 2], colours, size, height, width)
+
+
+def view_from_above(cloud, E_all):
+    """The cloud's points below the cameras seen from above (up: against the cameras' mean y axis; the first
+    camera looks up the picture) -> ((H,W,3) uint8, camera centres (F,2) in its pixels)."""
+    R = E_all[:, :3, :3]  # (F,3,3)
+    up = -R[:, 1].mean(0)  # camera y points down: its world direction is R's second row
+    up /= np.linalg.norm(up)
+    forward = R[0, 2] - (R[0, 2] @ up) * up
+    forward /= np.linalg.norm(forward)
+    axes = np.stack([np.cross(forward, up), -forward])  # (2,3) picture x (right) and y (down)
+    centres = poses.camera_centres(E_all)  # (F,3)
+    below = cloud.points @ up <= (centres @ up).max()
+    flat, path = cloud.points[below] @ axes.T, centres @ axes.T  # (N,2), (F,2)
+    low = np.minimum(flat.min(0), path.min(0)) if len(flat) else path.min(0)
+    high = np.maximum(flat.max(0), path.max(0)) if len(flat) else path.max(0)
+    pixel = max((high - low).max(), cloud.voxel) / TOP_VIEW_PIXELS
+    width, height = (np.ceil((high - low) / pixel)).astype(int) + 1
+    size = np.full(len(flat), np.clip(np.ceil(cloud.voxel / pixel), 1, MAX_SPLAT_PX))  # (N,)
+    image = splat((flat - low) / pixel, -(cloud.points[below] @ up), cloud.colours[below], size, height, width)
+    return image, (path - low) / pixel
+
+
+def plot_cloud(cloud, views, name, out_path):
+    """cloud.png: the cloud from above (below the cameras' height, the camera path drawn) and from the first
+    camera (`name`, at CLOUD_VIEW_ZOOM x the depth map's size)."""
+    top, path = view_from_above(cloud, np.stack([v.E for v in views]))
+    H, W = views[0].depth.shape
+    first = view_from_camera(cloud, data.scale_intrinsics(views[0].K, CLOUD_VIEW_ZOOM, CLOUD_VIEW_ZOOM), views[0].E,
+                             CLOUD_VIEW_ZOOM * H, CLOUD_VIEW_ZOOM * W)
+    fig = Figure(figsize=(10, 4.5))
+    axes = fig.subplots(1, 2)
+    axes[0].imshow(top)
+    axes[0].plot(path[:, 0], path[:, 1], "k-", lw=0.8)
+    axes[0].plot(path[:1, 0], path[:1, 1], "ko", ms=4)
+    axes[0].set_title("from above (below the cameras; their path in black)", fontsize=9)
+    axes[1].imshow(first)
+    axes[1].set_title(f"from the first camera ({name})", fontsize=9)
+    for ax in axes:
+        ax.axis("off")
+    fig.tight_layout()
+    save_figure(fig, out_path)
+
+
+def run_cloud(cfg, device, frames_dir, out):
+    """The frames of a folder with COLMAP poses (`cloud_inputs`) fused into one coloured point cloud in COLMAP's
+    frame and unit (poses.fuse_depths of the network's depth, one scale per folder: the median ratio of COLMAP's
+    points' depths to the predicted depth at their pixels) -> (<out>/cloud.ply, <out>/cloud.png). Frames without a
+    pose are skipped and named; prints the scale, the voxel, the time and the peak memory."""
+    start = time.time()
+    names, views, skipped = cloud_views(load_depth_net(cfg, device), frames_dir, cfg, device)
+    network_s = time.time() - start
+    if skipped:
+        print(f"cloud: {len(skipped)} of {len(names) + len(skipped)} frames have no COLMAP pose and are skipped: "
+              + ", ".join(skipped), flush=True)
+    cloud = poses.fuse_depths(views)
+    path, picture = os.path.join(out, CLOUD_NAME), os.path.join(out, CLOUD_PICTURE)
+    poses.write_ply(path, cloud.points, cloud.colours, comments=(
+        f"gasmono: {len(views)} frames of {frames_dir} fused in COLMAP's frame and unit",
+        f"depth scale {cloud.scale:.6g}, voxel {cloud.voxel:.6g}"))
+    plot_cloud(cloud, views, names[0], picture)
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+    print(f"cloud: {len(cloud.points)} points from {len(views)} frames; depth x {cloud.scale:.4g} (the median ratio "
+          f"of {cloud.sparse_points} COLMAP points' depths to the predicted depth at their pixels); voxel "
+          f"{cloud.voxel:.4g} COLMAP units ({poses.VOXEL_PIXELS:g} depth-map pixel at the median point depth); "
+          f"{1 - cloud.kept / cloud.pixels:.1%} of the pixels dropped near depth edges; {time.time() - start:.1f} s "
+          f"({network_s:.1f} s of it the depth network), peak memory {peak_mb:.0f} MB", flush=True)
+    return path, picture
+
+
 # ---------------------------------------------------------------------------
 # Run management, 6: logging, the time estimate and plots
 # ---------------------------------------------------------------------------
@@ -2052,8 +2348,12 @@ def first_estimate(run, cfg, bar, done, epoch_start, first_done, start_step):
     bar.close()  # ends the bar's line on a terminal; its next update starts a new one
     epochs = cfg.num_epochs - run.epoch
     iterations = planned_iterations(cfg, run.epoch, epochs, bar.total, max_batches)
+    since = ""
+    if run.started is not None:  # the command's time to the end of training, its data preparation included
+        ends = epoch_start + iterations * seconds_per_iteration(run, cfg)
+        since = f"; training ends {format_duration(ends - run.started)} after the command started"
     print("training time: " + format_eta(epochs, bar.total, seconds_per_iteration(run, cfg), start, max_batches,
-                                         iterations), flush=True)
+                                         iterations) + since, flush=True)
     bar.later_s = seconds_after_epoch(run, cfg, bar.total, start_step)
 
 
@@ -2246,7 +2546,7 @@ def plot_depths(samples, out_path):
 
 
 # ---------------------------------------------------------------------------
-# Run management, 7: one command: your video -> frames -> COLMAP -> training -> depth video
+# Run management, 7: one command: your video -> frames -> COLMAP -> training -> depth video, point cloud
 # ---------------------------------------------------------------------------
 
 VIDEO_UNWRITABLE = "pass a --data_path on a writable disk (it receives the video's frames and coarse poses)"
@@ -2292,12 +2592,17 @@ def more_frames_fix(cfg, root):
 
 
 def video_poses(cfg, root, stem, frames_dir):
-    """Coarse poses of the frame folder with the focal estimated (cached in <root>/colmap/<stem>/); a
-    sequence COLMAP cannot register is an error naming the video."""
-    out_dir = poses.scene_output_dir(root, stem)
+    """Coarse poses of the frame folder with the focal estimated (cached in <root>/colmap/<stem>/, or
+    <colmap_dir>/<stem>/); a sequence COLMAP cannot register is an error naming the video."""
+    out_dir = poses.scene_output_dir(root, stem, cfg.colmap_dir)
     with contextlib.closing(poses.lock_folder(out_dir, wait=True, unwritable=VIDEO_UNWRITABLE)):  # poses.py's lock
         summary = poses.read_summary(out_dir)
-        if summary is None:
+        no_points = summary is not None and summary["registered"] and \
+            not os.path.isfile(os.path.join(out_dir, poses.SPARSE_NAME))
+        if no_points:  # cached before point clouds existed: COLMAP runs again, so that the poses and points agree
+            print(f"coarse poses: {out_dir} holds no {poses.SPARSE_NAME} (COLMAP's points, for the point cloud): "
+                  f"running COLMAP again", flush=True)
+        if summary is None or no_points:
             options = poses.ColmapOptions(num_threads=os.cpu_count() or 1)
             try:
                 _, summary = poses.folder_poses(frames_dir, out_dir, None, options)
@@ -2319,21 +2624,26 @@ def video_poses(cfg, root, stem, frames_dir):
 
 def run_video(cfg):
     """--data video --video FILE: one dataset root per video, <data_path>/<stem>/ (frames in <stem>/, COLMAP in
-    colmap/<stem>/), each step skipped when its output is there; then training on that root (as --data folder)
-    and the depth video of every frame of FILE -> the depth video's path."""
+    colmap/<stem>/), each step skipped when its output is there; then training on that root (as --data folder),
+    the depth video of every frame of FILE and the point cloud of its keyframes (<log_dir>/<model_name>/cloud.ply,
+    `run_cloud`) -> the depth video's path."""
+    started = time.time()
     stem = os.path.splitext(os.path.basename(cfg.video))[0]
     root = os.path.join(cfg.data_path, stem)
     frames_dir = video_frames(cfg, root, stem)
     video_poses(cfg, root, stem, frames_dir)
     run_cfg = dataclasses.replace(cfg, data_path=root)
-    train(run_cfg)
+    train(run_cfg, started)
     run_dir = os.path.join(cfg.log_dir, cfg.model_name)
     weights = last_checkpoint(os.path.join(run_dir, "models"))
     print(f"model: {weights}", flush=True)
     out = cfg.out or os.path.join(run_dir, "depth")
     predict_cfg = dataclasses.replace(run_cfg, predict=cfg.video, load_weights_folder=weights, out=out)
-    path = run_predict_video(predict_cfg, init_distributed(predict_cfg)[2])
-    print(f"depth video: {path}\ndepth PNGs: {os.path.join(out, stem + '_depth')}", flush=True)
+    device = init_distributed(predict_cfg)[2]
+    path = run_predict_video(predict_cfg, device)
+    cloud, picture = run_cloud(predict_cfg, device, frames_dir, run_dir)
+    print(f"depth video: {path}\ndepth PNGs: {os.path.join(out, stem + '_depth')}\npoint cloud: {cloud} (picture: "
+          f"{picture})", flush=True)
     return path
 
 
@@ -2342,10 +2652,16 @@ def main(argv=None):
     """Command-line entry: train (default), --eval_only or --predict; one-line errors with the fix."""
     try:
         cfg = parse_config(argv)
+        if cfg.cloud and not (cfg.predict and os.path.isdir(cfg.predict)):
+            raise ConfigError("--cloud fuses the frames of a --predict FOLDER that has COLMAP poses; --data video "
+                              "writes <log_dir>/<model_name>/cloud.ply without it")
         if cfg.predict and is_video(cfg.predict):
             run_predict_video(cfg, init_distributed(cfg)[2])
         elif cfg.predict:
             run_predict(cfg, init_distributed(cfg)[2])
+            if cfg.cloud:
+                cloud, picture = run_cloud(cfg, init_distributed(cfg)[2], cfg.predict, cfg.out)
+                print(f"point cloud: {cloud} (picture: {picture})", flush=True)
         elif cfg.eval_only:
             run_eval_only(cfg, init_distributed(cfg)[2])
         else:

@@ -14,8 +14,9 @@ never the test rooms. A candidate's score is the mean over rows a, b, o of (vali
 map's), and a row "learns" when it ends below the constant on those rooms. The held-out test rooms give the final
 numbers only.
 
-Two stages: `screen` (one epoch, seed 0: cosine over that epoch) and `final` (the CPU setting's full 3 epochs,
-seeds 0 and 1). Each finished run is kept as benchmarks/lr_search_runs/<stage>/<candidate>/<row>_seed<k>.json and
+Stages: `screen` (one epoch, seed 0: cosine over that epoch), `final` (the CPU setting's full 3 epochs, seeds 0
+and 1), and two other ways to spend the main job's budget (`epochs4`: a fourth epoch; `isd_last2`: ISD's second
+iteration in the last two of 3 epochs), run on row o with `--rows o`. Each finished run is kept as benchmarks/lr_search_runs/<stage>/<candidate>/<row>_seed<k>.json and
 reused by the next invocation, so that an interrupted search resumes.
 
 Usage, from the repository root:
@@ -49,7 +50,11 @@ LOG_DIR = os.path.join("runs", "lr_search")
 VAL_RENDER = dict(train.SYNTHETIC_RENDER, scenes=41, seed=1, test_scenes=40, val_scenes=0)
 VAL_PATH = os.path.join(REPO, "data", "lr_search_val")
 ROWS = ("a", "b", "o")  # chosen on together: PoseNet poses, raw coarse poses, the full method
-STAGES = {"screen": dict(num_epochs=1, isd_start_epoch=1), "final": {}}  # screen: one epoch, no ISD 2nd iteration
+STAGES = {"screen": dict(num_epochs=1, isd_start_epoch=1),  # one epoch, no ISD 2nd iteration
+          "final": {},  # the CPU setting's own epochs
+          # the main job's budget spent otherwise (it has ~4 minutes of headroom in 15): a fourth epoch, ISD's
+          # second iteration in the last one; or 3 epochs with ISD's second iteration in the last two
+          "epochs4": dict(num_epochs=4, isd_start_epoch=3), "isd_last2": dict(num_epochs=3, isd_start_epoch=1)}
 
 
 def rates(encoder, decoder, pose):
@@ -64,6 +69,7 @@ CANDIDATES = {  # name: (encoder, decoder, pose networks) AdamW rates
     "1e-3/3e-4/3e-4": rates(1e-3, 3e-4, 3e-4),  # the decoder's sigmoid disparity saturated at 1e-3 (yardsticks)
     "1e-3/3e-4/1e-4": rates(1e-3, 3e-4, 1e-4),
     "3e-4/3e-4/1e-4": rates(3e-4, 3e-4, 1e-4),
+    "1e-3/1e-3/1e-4": rates(1e-3, 1e-3, 1e-4),  # the authors' structure: the pose networks at a rate of their own
 }
 YARDSTICK_CANDIDATES = {f"sup {lr:g}": dict(learning_rate=lr) for lr in (1e-4, 3e-4)}
 YARDSTICK_ROWS = tuple(learning.SUPERVISED)
@@ -108,7 +114,7 @@ def result_path(stage, candidate, row, seed):
     return os.path.join(STORE, stage, folder_name(candidate), f"{row}_seed{seed}.json")
 
 
-def jobs_of(stage, candidates, seeds):
+def jobs_of(stage, candidates, seeds, rows=ROWS, threads=1):
     """(job, stored path, candidate) for each (candidate, row, seed): the learning benchmark's job tuples, every run
     at fp32 (learning.PINNED) in a log folder of its own."""
     out = []
@@ -116,10 +122,11 @@ def jobs_of(stage, candidates, seeds):
         yard = candidate in YARDSTICK_CANDIDATES
         fields = (YARDSTICK_CANDIDATES if yard else CANDIDATES)[candidate]
         for seed in seeds:
-            for row in YARDSTICK_ROWS if yard else ROWS:
+            for row in YARDSTICK_ROWS if yard else rows:
                 preset, row_fields = learning.ROWS[row][:2]
                 log_dir = os.path.join(LOG_DIR, stage, folder_name(candidate))
-                job = (row, preset, seed, log_dir, {**learning.PINNED, **row_fields, **STAGES[stage], **fields})
+                job = (row, preset, seed, log_dir, {**learning.PINNED, **row_fields, **STAGES[stage], **fields,
+                                                    "threads": threads})
                 out.append((job, result_path(stage, candidate, row, seed), candidate))
     return out
 
@@ -184,7 +191,12 @@ def parse_args(argv=None):
     parser.add_argument("--candidates", nargs="+", default=None,
                         choices=tuple(CANDIDATES) + tuple(YARDSTICK_CANDIDATES))
     parser.add_argument("--seeds", nargs="+", type=int, default=None)
+    parser.add_argument("--rows", nargs="+", default=list(ROWS),
+                        choices=[name for name in learning.ROWS if name not in learning.SUPERVISED],
+                        help=f"the learning benchmark's rows each candidate trains (default: {' '.join(ROWS)})")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run (1: 2 runs side by side on 2 "
+                                                                 "cores; 2: one run at a time with --workers 1)")
     parser.add_argument("--cached_only", action="store_true")
     return parser.parse_args(argv)
 
@@ -195,7 +207,7 @@ def main(argv=None):
     seeds = args.seeds or ((0,) if args.stage == "screen" else (0, 1))
     data_path = learning.benchmark_data()
     ensure_val_rooms()
-    jobs = jobs_of(args.stage, candidates, seeds)
+    jobs = jobs_of(args.stage, candidates, seeds, args.rows, args.threads)
     if not args.cached_only:
         train_missing(jobs, args.workers, learning.current_provenance(data_path) | dict(
             val_rooms=provenance.data_fingerprint(VAL_PATH)))
