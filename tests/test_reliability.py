@@ -441,7 +441,7 @@ def test_12_colmap_failure_is_retried_with_the_next_seed_and_recorded(tmp_path, 
         (poses.COLMAP_SEED, False, "flaky"), (poses.COLMAP_SEED + 1, True, None)]
 
 
-# A video, a folder, a disk ----------------------------------------------------------------------------------------------
+# A video, a folder, a disk ----------------------------------------------------------------------------------
 # 13. A cut-off video: test_video's test_a_cut_off_video_* and test_predict_on_a_cut_off_video_*.
 
 # 14. One run per folder at a time ---------------------------------------------------------------------------
@@ -628,7 +628,7 @@ def test_15_a_full_disk_writing_the_colmap_cache_names_the_file(tmp_path, monkey
     assert os.listdir(out_dir) == []  # no summary: the sequence counts as not done, and is redone
 
 
-# A user's faults, the console --------------------------------------------------------------------------------------------
+# A user's faults, the console -------------------------------------------------------------------------------
 # 16. A --log_dir that cannot be written (a read-only disk: root ignores chmod, so the error is raised as the
 #     kernel raises it; a file where a folder should be is real)
 
@@ -817,7 +817,7 @@ def test_21_the_estimate_weighs_each_epoch_by_its_iterations_per_batch(tmp_path)
         "4 epochs x 10 batches at 6 s/batch: about 4 min (finishes ~15:00)"
 
 
-# A user's own files -----------------------------------------------------------------------------------------------------
+# A user's own files -----------------------------------------------------------------------------------------
 # 22. A listed frame that is a broken link (its target moved or deleted) is named before the first step
 
 def old_rule(root, lines, frame_ids):
