@@ -109,11 +109,8 @@ def untrained_run(cfg):
     return train.build_run(cfg, train.PRESETS[cfg.preset], train.init_distributed(cfg)[2], 1)
 
 
-# The rows whose PoseNet predicts R or t: PoseNet alone, given the true depth, does not learn these rooms' poses at
-# the benchmark's budget (benchmarks/posenet_alone_results.md), so no claim is read from them
-POSENET_ROWS = tuple(name for name in learning.TABLE1
-                     if "posenet" in (train.PRESETS[name].rotation, train.PRESETS[name].translation))
-POSENET_NOTE = "PoseNet not learned at this budget"
+POSENET_ROWS = learning.POSENET_ROWS  # PoseNet predicts R or t: no claim is read from them
+POSENET_NOTE = "PoseNet not learned at this budget"  # learning.POSENET_MARK without its link
 
 
 def table_status(md_path):
