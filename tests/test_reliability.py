@@ -1,5 +1,5 @@
 """Reliability: nothing a run wrote is lost, no input crashes the process, and every error is one line that
-names the file and the fix. One test (or more) per case of the reliability issue, each checking the exit code,
+names the file and the fix. One test (or more) per case a user meets, each checking the exit code,
 the message and the files on disk; the killed-at-random-points check is benchmarks/fault_injection.py."""
 import contextlib
 import datetime
@@ -441,7 +441,7 @@ def test_12_colmap_failure_is_retried_with_the_next_seed_and_recorded(tmp_path, 
         (poses.COLMAP_SEED, False, "flaky"), (poses.COLMAP_SEED + 1, True, None)]
 
 
-# Reliability, part 2 ----------------------------------------------------------------------------------------
+# A video, a folder, a disk ----------------------------------------------------------------------------------
 # 13. A cut-off video: test_video's test_a_cut_off_video_* and test_predict_on_a_cut_off_video_*.
 
 # 14. One run per folder at a time ---------------------------------------------------------------------------
@@ -628,7 +628,7 @@ def test_15_a_full_disk_writing_the_colmap_cache_names_the_file(tmp_path, monkey
     assert os.listdir(out_dir) == []  # no summary: the sequence counts as not done, and is redone
 
 
-# Reliability, part 3 ----------------------------------------------------------------------------------------
+# A user's faults, the console -------------------------------------------------------------------------------
 # 16. A --log_dir that cannot be written (a read-only disk: root ignores chmod, so the error is raised as the
 #     kernel raises it; a file where a folder should be is real)
 
@@ -700,7 +700,7 @@ def command(*args):
 def test_17_resume_past_a_truncated_checkpoint_warns_in_one_line(root, tmp_path, capsys):
     assert run_main(train_argv(root, tmp_path, "--num_epochs", "2"), capsys)[0] == 0
     depth = tmp_path / "r" / "models" / "weights_1" / "depth.pth"
-    depth.write_bytes(depth.read_bytes()[:len(depth.read_bytes()) // 2])  # the issue's fault: half its bytes
+    depth.write_bytes(depth.read_bytes()[:len(depth.read_bytes()) // 2])  # a cut-off checkpoint: half its bytes
     code, out, err = command("train.py", *train_argv(root, tmp_path, "--num_epochs", "2", "--resume"))
     assert code == 0, err
     warned = [line for line in err.splitlines() if "damaged checkpoint" in line]
@@ -817,7 +817,7 @@ def test_21_the_estimate_weighs_each_epoch_by_its_iterations_per_batch(tmp_path)
         "4 epochs x 10 batches at 6 s/batch: about 4 min (finishes ~15:00)"
 
 
-# Reliability, part 4 ----------------------------------------------------------------------------------------
+# A user's own files -----------------------------------------------------------------------------------------
 # 22. A listed frame that is a broken link (its target moved or deleted) is named before the first step
 
 def old_rule(root, lines, frame_ids):
