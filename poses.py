@@ -271,9 +271,10 @@ def translation_direction_error_deg(t_a, t_b):
 # (d = c / (n . K^-1 p); exact at the principal point), so the test is |log d(p) - log d(q)| > tan(theta) |p - q| / f.
 # A flying pixel, blended between a near and a far surface, is such a steep "surface" along the viewing ray.
 MAX_INCIDENCE_DEG = 80.0
-# ours: the voxel's side is the footprint of one depth-map pixel at the median depth of COLMAP's points
-# (median depth / fx): near surfaces are thinned to that spacing, far ones keep every pixel.
-VOXEL_PIXELS = 1.0
+# ours: the voxel's side, as a fraction of the median depth of COLMAP's points: 1/77, one pixel there of the CPU
+# setting's depth map (96 px wide, focal 0.8 x 96 = 76.8 px): 3.9 cm for a room seen from 3 m. At the paper's 320 px
+# a pixel-sized voxel kept 9 million points of a 15 s clip and needed 2.8 GB; this one keeps the CPU setting's count.
+VOXEL_FRACTION = 1 / 77
 PLY_VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
 PLY_TYPES = {"<f4": "float", "|u1": "uchar"}  # NumPy dtype -> PLY property type (MeshLab, CloudCompare, Open3D)
 
@@ -373,16 +374,16 @@ def sparse_depth_scale(depths, sparse):
     return float(np.median(ratios)), len(ratios)
 
 
-def fuse_depths(views, voxel_pixels=VOXEL_PIXELS, max_incidence_deg=MAX_INCIDENCE_DEG):
+def fuse_depths(views, voxel_fraction=VOXEL_FRACTION, max_incidence_deg=MAX_INCIDENCE_DEG):
     """Depth maps of one sequence -> one Cloud in COLMAP's frame and unit: the depths times one scale
     (`sparse_depth_scale`), pixels near depth edges dropped (`depth_edge_mask`), back-projected and placed by each
-    view's pose (`depth_to_world`), thinned to voxels of voxel_pixels x (median COLMAP point depth / mean fx)
+    view's pose (`depth_to_world`), thinned to voxels of voxel_fraction x the median COLMAP point depth
     (`voxel_thin`: each view first, then all of them, so memory holds one view's pixels at a time)."""
     if not views:
         raise InputError("no frame to fuse: none has a COLMAP pose")
     scale, used = sparse_depth_scale([v.depth for v in views], [v.sparse for v in views])
     median_depth = float(np.median(np.concatenate([v.sparse[:, 2] for v in views])))
-    voxel = voxel_pixels * median_depth / float(np.mean([v.K[0, 0] for v in views]))
+    voxel = voxel_fraction * median_depth
     parts, pixels, kept = [], 0, 0
     for view in views:
         depth = np.asarray(view.depth, dtype=np.float64) * scale  # (H,W) COLMAP units

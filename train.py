@@ -2039,6 +2039,7 @@ CLOUD_PICTURE = "cloud.png"  # beside it: the cloud from above and from the firs
 CLOUD_VIEW_ZOOM = 2  # ours: the first camera's view is drawn at twice the depth map's size
 TOP_VIEW_PIXELS = 480  # ours: the longer side of the view from above
 MAX_SPLAT_PX = 4  # ours: a point is drawn as a square of its voxel's projected size, 1 to 4 pixels
+MAX_DRAWN_POINTS = 300_000  # ours: a picture of 480 px shows no more (it has 230,000 pixels); more only cost time
 
 
 def cloud_inputs(frames_dir):
@@ -2087,7 +2088,10 @@ def cloud_views(depth_net, frames_dir, cfg, device):
 
 def splat(uv, key, colours, size_px, height, width):
     """Points drawn as squares of side size_px (N,) at pixels uv (N,2), the smallest key (N,) in front ->
-    (height,width,3) uint8, white where no point falls."""
+    (height,width,3) uint8, white where no point falls. Of more than MAX_DRAWN_POINTS, that many drawn at random."""
+    if len(uv) > MAX_DRAWN_POINTS:
+        drawn = np.random.default_rng(0).choice(len(uv), MAX_DRAWN_POINTS, replace=False)
+        uv, key, colours, size_px = uv[drawn], key[drawn], colours[drawn], size_px[drawn]
     image = np.full((height * width, 3), 255, np.uint8)
     corner = np.round(uv - (size_px[:, None] - 1) / 2).astype(np.int64)  # (N,2) top-left pixel of each square
     pixels, owners = [], []
@@ -2176,7 +2180,7 @@ def run_cloud(cfg, device, frames_dir, out):
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
     print(f"cloud: {len(cloud.points)} points from {len(views)} frames; depth x {cloud.scale:.4g} (the median ratio "
           f"of {cloud.sparse_points} COLMAP points' depths to the predicted depth at their pixels); voxel "
-          f"{cloud.voxel:.4g} COLMAP units ({poses.VOXEL_PIXELS:g} depth-map pixel at the median point depth); "
+          f"{cloud.voxel:.4g} COLMAP units (1/{1 / poses.VOXEL_FRACTION:.0f} of the median point depth); "
           f"{1 - cloud.kept / cloud.pixels:.1%} of the pixels dropped near depth edges; {time.time() - start:.1f} s "
           f"({network_s:.1f} s of it the depth network), peak memory {peak_mb:.0f} MB", flush=True)
     return path, picture
