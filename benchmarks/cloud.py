@@ -15,17 +15,20 @@ centres onto the GT ones (`similarity`: Umeyama 1991, least squares); then
                 random) within COMPLETE_WITHIN_M of the cloud.
 
 `--clip` times the fusion of a 15 s clip instead (`write_clip`: 150 frames of a rendered room, the renderer's GT
-standing in for COLMAP's files, as the fusion is what is timed), by train.run_cloud in a fresh process per --weights,
-which prints its time and peak memory.
+standing in for COLMAP's files, as the fusion is what is timed): alone, on constant depth maps of each --depth_sizes
+(`fuse_constant`), then by train.run_cloud per --weights; each in a fresh process that prints its time and peak
+memory.
 
 Run from the repository root:
     python -m benchmarks.cloud --weights runs/synthetic_o/models/weights_0 [--rooms 5] [--out DIR]
-    python -m benchmarks.cloud --clip --weights W [W2 ...] [--size 128x192] [--out DIR]
+    python -m benchmarks.cloud --clip [--depth_sizes 64x96 256x320] [--weights W ...] [--size 128x192] [--out DIR]
 """
 import argparse
 import multiprocessing
 import os
+import resource
 import tempfile
+import time
 
 import cv2
 import numpy as np
@@ -239,12 +242,42 @@ def write_clip(root, height, width):
     return frames_dir
 
 
+def fuse_constant(frames_dir, size, out):
+    """--clip's fusion alone, in a fresh process: constant depth maps of size (H,W) through poses.fuse_depths,
+    the PLY and the picture, as train.run_cloud writes them; prints the time and the peak memory."""
+    torch.set_num_threads(1)
+    table, K, sparse = train.cloud_inputs(frames_dir)
+    names = poses.list_frames(frames_dir)
+    views = []
+    for name in names:
+        rgb = data.read_image(os.path.join(frames_dir, name))  # (H0,W0,3)
+        small = cv2.resize(rgb, size[::-1], interpolation=cv2.INTER_AREA)  # (H,W,3)
+        views.append(train.depth_view(small, np.ones(size), K, table[name], sparse[name], rgb.shape[:2]))
+    start = time.time()
+    cloud = poses.fuse_depths(views)
+    fused = time.time() - start
+    os.makedirs(out, exist_ok=True)
+    poses.write_ply(os.path.join(out, train.CLOUD_NAME), cloud.points, cloud.colours)
+    train.plot_cloud(cloud, views, names[0], os.path.join(out, train.CLOUD_PICTURE))
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+    print(f"{size[0]}x{size[1]} depth maps: {len(views)} frames, {cloud.pixels} pixels -> {len(cloud.points)} points; "
+          f"fuse_depths {fused:.1f} s, with the PLY and the picture {time.time() - start:.1f} s; peak memory "
+          f"{peak_mb:.0f} MB", flush=True)
+
+
 def clip(args):
-    """--clip: the fusion of a 15 s clip (`write_clip`) by each --weights, each in a fresh process, which prints its
-    time and peak memory."""
+    """--clip: the fusion of a 15 s clip (`write_clip`) alone at each --depth_sizes (constant depth maps), then by
+    each --weights (train.run_cloud, the depth network included), each in a fresh process, which prints its time
+    and peak memory."""
     height, width = map(int, args.size.split("x"))
     frames_dir = write_clip(os.path.join(args.out, "clip"), height, width)
-    for index, weights in enumerate(args.weights):
+    spawn = multiprocessing.get_context("spawn")
+    for size in args.depth_sizes:
+        process = spawn.Process(target=fuse_constant, args=(frames_dir, tuple(map(int, size.split("x"))),
+                                                            os.path.join(args.out, f"constant_{size}")))
+        process.start()
+        process.join()
+    for index, weights in enumerate(args.weights or []):
         process = multiprocessing.get_context("spawn").Process(
             target=fuse_clip, args=(weights, frames_dir, os.path.join(args.out, f"fused_{index}")))
         print(f"{weights}:", flush=True)
@@ -254,13 +287,15 @@ def clip(args):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--weights", required=True, nargs="+",
-                        help="a models/weights_N folder of a synthetic run (--clip: one or more, each timed)")
+    parser.add_argument("--weights", nargs="+", help="a models/weights_N folder of a synthetic run (--clip: none or "
+                                                     "more, each timed)")
     parser.add_argument("--data_path", default=train.DATASET_OVERRIDES["synthetic"]["data_path"],
                         help="the main job's rooms (their test rooms are scored)")
     parser.add_argument("--rooms", type=int, default=5, help="test rooms scored (the first ones COLMAP registers)")
     parser.add_argument("--clip", action="store_true", help="time the fusion of a 15 s clip instead")
     parser.add_argument("--size", default="128x192", help="--clip: rendered HxW")
+    parser.add_argument("--depth_sizes", nargs="*", default=["64x96", "256x320"],
+                        help="--clip: HxW of the constant depth maps fused without a network")
     parser.add_argument("--out", help="working folder (default: a temporary one)")
     args = parser.parse_args(argv)
     args.out = args.out or tempfile.mkdtemp(prefix="cloud_")
@@ -268,8 +303,10 @@ def main(argv=None):
     torch.set_num_threads(1)  # the fusion is NumPy's; the depth network is small
     if args.clip:
         clip(args)
-    else:
+    elif args.weights:
         rooms_table(args)
+    else:
+        parser.error("--weights W is needed to score the rooms")
 
 
 if __name__ == "__main__":
