@@ -2182,7 +2182,7 @@ def run_cloud(cfg, device, frames_dir, out):
           f"of {cloud.sparse_points} COLMAP points' depths to the predicted depth at their pixels); voxel "
           f"{cloud.voxel:.4g} COLMAP units (1/{1 / poses.VOXEL_FRACTION:.0f} of the median point depth); "
           f"{1 - cloud.kept / cloud.pixels:.1%} of the pixels dropped near depth edges; {time.time() - start:.1f} s "
-          f"({network_s:.1f} s of it the depth network), peak memory {peak_mb:.0f} MB", flush=True)
+          f"({network_s:.1f} s of it the depth network); peak memory of this process {peak_mb:.0f} MB", flush=True)
     return path, picture
 
 

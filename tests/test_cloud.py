@@ -240,7 +240,7 @@ def test_a_frame_without_a_pose_is_skipped_with_a_note_naming_it(room, weights, 
     cloud, picture = train.run_cloud(cfg, torch.device("cpu"), str(frames), str(tmp_path / "out"))
     printed = capsys.readouterr().out
     assert "1 of 5 frames have no COLMAP pose and are skipped: 000002.jpg" in printed
-    assert f"points from 4 frames; depth x " in printed and "peak memory" in printed
+    assert "points from 4 frames; depth x " in printed and "peak memory" in printed
     points, colours = poses.read_ply(cloud)
     assert len(points) > 1000 and colours.dtype == np.uint8 and os.path.getsize(picture) > 10_000
 
