@@ -33,6 +33,7 @@ Usage:  python train.py                                  # synthetic rooms: rend
         python train.py --data nyu --data_path DIR      # the paper's NYUv2 setting
         python train.py --eval_only --load_weights_folder W --data synthetic
         python train.py --predict IMAGE_OR_DIR --load_weights_folder W --out DIR
+        python train.py --predict FRAMES_DIR --load_weights_folder W --out DIR --cloud  # and cloud.ply
         torchrun --nproc_per_node N train.py ...        # DistributedDataParallel
 """
 import argparse
@@ -764,6 +765,9 @@ class Config:
                                   "nyu_test --out DIR` (default <data_path>/nyu_test)", type=str)
     median_scaling: bool = option(False, "--predict: multiply depth by the median-scaling ratio of the run's "
                                          "held-out evaluation (metrics.json beside models/)")
+    cloud: bool = option(False, "--predict FOLDER: also fuse its frames into one coloured point cloud, <out>/cloud.ply "
+                                "and cloud.png; the folder needs COLMAP's files (`python poses.py --data folder`). "
+                                "--data video writes <log_dir>/<model_name>/cloud.ply without it")
     scene: str = option("all", "--data 7scenes: the scene evaluated (all: per-scene table and average)",
                         choices=SCENE_CHOICES)
     test_list: str = option(None, "--data scannet: the test list, lines `sceneXXXX_XX N`", type=str)
@@ -2505,10 +2509,16 @@ def main(argv=None):
     """Command-line entry: train (default), --eval_only or --predict; one-line errors with the fix."""
     try:
         cfg = parse_config(argv)
+        if cfg.cloud and not (cfg.predict and os.path.isdir(cfg.predict)):
+            raise ConfigError("--cloud fuses the frames of a --predict FOLDER that has COLMAP poses; --data video "
+                              "writes <log_dir>/<model_name>/cloud.ply without it")
         if cfg.predict and is_video(cfg.predict):
             run_predict_video(cfg, init_distributed(cfg)[2])
         elif cfg.predict:
             run_predict(cfg, init_distributed(cfg)[2])
+            if cfg.cloud:
+                cloud, picture = run_cloud(cfg, init_distributed(cfg)[2], cfg.predict, cfg.out)
+                print(f"point cloud: {cloud} (picture: {picture})", flush=True)
         elif cfg.eval_only:
             run_eval_only(cfg, init_distributed(cfg)[2])
         else:

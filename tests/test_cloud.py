@@ -245,6 +245,30 @@ def test_a_frame_without_a_pose_is_skipped_with_a_note_naming_it(room, weights, 
     assert len(points) > 1000 and colours.dtype == np.uint8 and os.path.getsize(picture) > 10_000
 
 
+def test_predict_with_cloud_writes_the_depth_and_the_cloud_of_a_posed_folder(room, weights, tmp_path, capsys):
+    sequence, _ = room
+    frames = write_posed_folder(tmp_path, sequence)
+    out = tmp_path / "out"
+    assert train.main(["--predict", str(frames), "--load_weights_folder", weights[0], "--out", str(out),
+                       "--cloud"]) == 0
+    assert f"point cloud: {out / train.CLOUD_NAME} (picture: {out / train.CLOUD_PICTURE})" in capsys.readouterr().out
+    assert len(poses.read_ply(str(out / train.CLOUD_NAME))[0]) > 1000
+    assert sorted(os.listdir(out)) == sorted([train.CLOUD_NAME, train.CLOUD_PICTURE] + [
+        f"{i:06d}_{kind}" for i in range(len(sequence.images)) for kind in ("depth.png", "disp.jpeg")])
+
+
+@pytest.mark.parametrize("target", ["an image", "training"])
+def test_cloud_without_a_frame_folder_is_a_one_line_error(room, weights, tmp_path, capsys, target):
+    sequence, _ = room
+    frames = write_posed_folder(tmp_path, sequence)
+    argv = ["--predict", str(frames / "000000.jpg"), "--load_weights_folder", weights[0], "--out", str(tmp_path)] \
+        if target == "an image" else ["--data_path", str(tmp_path)]
+    assert train.main(argv + ["--cloud"]) == 1
+    assert capsys.readouterr().err.strip() == ("train.py: error: --cloud fuses the frames of a --predict FOLDER "
+                                               "that has COLMAP poses; --data video writes "
+                                               "<log_dir>/<model_name>/cloud.ply without it")
+
+
 def test_a_folder_without_colmap_files_names_the_command_that_writes_them(room, weights, tmp_path):
     sequence, _ = room
     frames = write_posed_folder(tmp_path, sequence)
