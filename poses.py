@@ -8,8 +8,10 @@ Implements, from the paper (Zhao et al., "GasMono", ICCV 2023):
   * Sec. 3.1.2 -- the residual pose of Optim_R, T_r (x) T* (`compose_residual`);
   * pose-error metrics used to judge coarse poses against ground truth;
   * ours, beyond the paper -- depth maps of posed frames fused into one coloured point cloud in COLMAP's frame
-    (`fuse_depths`: one scale per sequence from COLMAP's points, `sparse_depth_scale`; `depth_edge_mask`,
-    `depth_to_world`, `voxel_thin`), written as binary PLY (`write_ply`, `read_ply`);
+    (`fuse_depths`: one scale per sequence from COLMAP's points, `sparse_depth_scale`, or one per keyframe smoothed
+    along the path, `keyframe_depth_scales`; the multi-view depth check of COLMAP's stereo fusion,
+    `consistent_views`; `depth_edge_mask`, `depth_to_world`, `voxel_thin`), written as binary PLY (`write_ply`,
+    `read_ply`);
   * Sec. 3.1 and 4.1 -- COLMAP coarse poses for every training sequence (`run_colmap`, `run_dataset`):
     pycolmap with the intrinsics held fixed, sequential matching and the global mapper (GLOMAP),
     sequences COLMAP cannot register excluded and reported, the authors' `cpose/` layout, and the
@@ -260,17 +262,36 @@ def translation_direction_error_deg(t_a, t_b):
 # ---------------------------------------------------------------------------
 # Point clouds (ours, beyond the paper): depth maps fused into one cloud in COLMAP's frame
 # ---------------------------------------------------------------------------
-# Each frame's depth is brought into COLMAP's unit by one scale for the whole sequence (`sparse_depth_scale`: the
-# median ratio of COLMAP's triangulated points' depths to the depth map at their pixels), its pixels near depth
-# edges dropped (`depth_edge_mask`), back-projected (`backproject`) and placed by the frame's cam_from_world pose
-# (`camera_to_world`); the frames' points are then thinned to one per voxel (`voxel_thin`). `fuse_depths` does all
-# of it; `write_ply` / `read_ply` store the result.
+# Each frame's depth is brought into COLMAP's unit, by one scale for the whole sequence (`sparse_depth_scale`: the
+# median ratio of COLMAP's triangulated points' depths to the depth map at their pixels) or by one per keyframe
+# (`keyframe_depth_scales`: each frame's median ratio, then a running median along the camera path); its pixels
+# near depth edges dropped (`depth_edge_mask`), and those whose point too few neighbouring keyframes see at the
+# same depth (`consistent_views`, the check of COLMAP's stereo fusion); back-projected (`backproject`) and placed by
+# the frame's cam_from_world pose (`camera_to_world`); the frames' points are then thinned to one per voxel
+# (`voxel_thin`). `fuse_depths` does all of it; `write_ply` / `read_ply` store the result.
 
 # ours: a pixel is dropped where its depth changes, to any of its 8 neighbours, faster than on a plane seen at 80
 # degrees from its normal. On a plane at incidence theta the log depth changes by about tan(theta) / f per pixel
 # (d = c / (n . K^-1 p); exact at the principal point), so the test is |log d(p) - log d(q)| > tan(theta) |p - q| / f.
 # A flying pixel, blended between a near and a far surface, is such a steep "surface" along the viewing ray.
 MAX_INCIDENCE_DEG = 80.0
+# The multi-view check of COLMAP's stereo fusion (StereoFusionOptions): a pixel's point, projected into another
+# view, agrees with it where that view's depth at the pixel it falls on (nearest) is within a relative tolerance of
+# the point's depth there; the point is kept where enough other views agree. COLMAP's defaults, for multi-view
+# stereo depth, are 4 other views (min_num_pixels = 5: the pixel and 4 others) within 1% (max_depth_error = 0.01).
+# ours: 2 other views within 2%, looser, for a network's depth: each frame is predicted alone, so two views of a
+# wall differ by a few percent where two multi-view stereo maps agree within one; 2% is 5 cm at 2.5 m.
+# benchmarks/cloud.py compares both settings on a trained model's clouds.
+MIN_CONSISTENT_VIEWS = 2
+DEPTH_TOLERANCE = 0.02  # |d_j(q) - z_j| / z_j
+# ours: the views checked are the keyframes nearest along the path, 10 on each side (COLMAP checks the 50 images
+# sharing most sparse points, check_num_images = 50, of a photo collection; a clip's overlap is its neighbours)
+CHECK_NEIGHBOURS = 10
+# ours: a per-keyframe scale is the running median of the frames' own ratios over 3 keyframes (1 on each side, 2
+# at the ends), the smallest window in which one frame with wrong COLMAP points is outvoted; a median keeps a step
+# in scale where a mean would blur it. Whether the network's scale varies from frame to frame (then the frames' own
+# ratios win) or COLMAP's points are too few per frame (then one scale does) is benchmarks/cloud.py's to measure.
+SCALE_WINDOW = 3
 # ours: the voxel's side, as a fraction of the median depth of COLMAP's points: 1/77, one pixel there of the CPU
 # setting's depth map (96 px wide, focal 0.8 x 96 = 76.8 px): 3.9 cm for a room seen from 3 m. At the paper's 320 px
 # a pixel-sized voxel kept 9 million points of a 15 s clip and needed 2.8 GB; this one keeps the CPU setting's count.
@@ -289,14 +310,21 @@ class DepthView(NamedTuple):
 
 
 class Cloud(NamedTuple):
-    """`fuse_depths`' result, in COLMAP's frame and unit."""
+    """`fuse_depths`' result, in COLMAP's frame and unit, and what it kept."""
     points: np.ndarray  # (N,3) float32, one per occupied voxel
     colours: np.ndarray  # (N,3) uint8 RGB
-    scale: float  # COLMAP units per unit of the depth maps (`sparse_depth_scale`)
+    scale: float  # COLMAP units per unit of the depth maps, one for the sequence (`sparse_depth_scale`)
+    scales: np.ndarray  # (F,) the scale each view's depth was multiplied by (all `scale`, or per keyframe)
+    scale_window: int | None  # per keyframe: the keyframes of its running median (None: `scale` for all)
     sparse_points: int  # COLMAP observations that fixed the scale
     voxel: float  # voxel side, COLMAP units
     pixels: int  # depth pixels of all frames
-    kept: int  # of them, those kept by `depth_edge_mask`
+    kept: int  # of them, those fused: kept by `depth_edge_mask` and by `consistent_views`
+    edge_kept: int  # those `depth_edge_mask` alone keeps
+    consistent_kept: int  # those the multi-view check alone keeps (all valid pixels when min_views is 0)
+    min_views: int  # the multi-view check: at least this many other views agree (0: no check)
+    tolerance: float  # ... within this relative depth difference
+    neighbours: int  # ... of the views this many keyframes away or nearer along the path
 
 
 def camera_to_world(points, E):
@@ -331,6 +359,37 @@ def depth_edge_mask(depth, focal, max_incidence_deg=MAX_INCIDENCE_DEG):
     return valid & ~steep
 
 
+def depth_agrees(world, depth, K, E, tolerance):
+    """COLMAP's depth check of points against one other view: world points (N,3), that view's depth (H,W), K (3,3)
+    and cam_from_world E (4,4) -> (N,) bool, True where the point lies in front of the view, falls inside its image
+    (nearest pixel q) and |depth(q) - z| <= tolerance z, z the point's depth in that view."""
+    cam = np.asarray(world) @ E[:3, :3].T + E[:3, 3]  # (N,3)
+    z = cam[:, 2]  # (N,)
+    ahead = z > 0
+    uv = cam[:, :2] / np.where(ahead, z, 1.0)[:, None] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]  # (N,2)
+    u, v = np.round(uv[:, 0]), np.round(uv[:, 1])  # (N,) nearest pixel
+    H, W = depth.shape
+    inside = ahead & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    row, col = np.where(inside, v, 0).astype(np.int64), np.where(inside, u, 0).astype(np.int64)  # (N,)
+    seen = np.where(inside, depth[row, col], np.nan)  # (N,) the view's depth where the point falls
+    with np.errstate(invalid="ignore"):
+        return inside & (seen > 0) & (np.abs(seen - z) <= tolerance * z)
+
+
+def consistent_views(depths, Ks, Es, index, neighbours, tolerance):
+    """How many other views agree with each pixel of view `index` (`depth_agrees`): depths [(H,W)] in one unit
+    (0 or non-finite: no depth), Ks [(3,3)], Es [(4,4)] cam_from_world, of a sequence in path order; the views
+    checked are those at most `neighbours` positions away -> (H,W) int counts (0 where the pixel has no depth)."""
+    depth = np.asarray(depths[index], dtype=np.float64)  # (H,W)
+    valid = (np.isfinite(depth) & (depth > 0)).reshape(-1)  # (H*W,)
+    world = depth_to_world(np.where(valid.reshape(depth.shape), depth, 0.0), Ks[index], Es[index])[valid]  # (P,3)
+    counts = np.zeros(depth.size, np.int64)
+    others = [j for j in range(max(0, index - neighbours), min(len(depths), index + neighbours + 1)) if j != index]
+    for j in others:
+        counts[valid] += depth_agrees(world, np.asarray(depths[j], dtype=np.float64), Ks[j], Es[j], tolerance)
+    return counts.reshape(depth.shape)
+
+
 def voxel_thin(points, colours, size, weights=None):
     """One point per occupied cube of side `size` (cubes [k size, (k+1) size) on each axis): the weighted mean
     position and colour of its points. points (N,3), colours (N,3), weights (N,) (default: 1 each) -> (M,3)
@@ -355,46 +414,86 @@ def voxel_thin(points, colours, size, weights=None):
     return mean(points), mean(np.asarray(colours, dtype=np.float64)), total
 
 
+def depth_ratios(depth, uvz):
+    """z / depth at the nearest pixel of each COLMAP observation: depth (H,W), uvz (M,3) u v z in its pixels ->
+    (M',) ratios of the observations inside the map, on a pixel with depth, with z > 0."""
+    H, W = depth.shape
+    u, v = np.round(uvz[:, 0]).astype(np.int64), np.round(uvz[:, 1]).astype(np.int64)  # (M,)
+    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (uvz[:, 2] > 0)
+    d = depth[v[inside], u[inside]]  # (M',)
+    usable = np.isfinite(d) & (d > 0)
+    return uvz[inside, 2][usable] / d[usable]
+
+
+NO_SPARSE_ON_DEPTH = ("no COLMAP point falls on a pixel with depth: the depth maps and the sparse points do not "
+                      "belong together (check that COLMAP ran on these frames)")
+
+
 def sparse_depth_scale(depths, sparse):
     """One scale for a sequence: the median over every COLMAP observation of z / depth at its pixel (nearest
     pixel). depths: [(H,W)], sparse: [(M,3) u v z] in those depth maps' pixels -> (scale, observations used).
     COLMAP units per unit of the depth maps; observations outside a map or on a pixel without depth are left out."""
-    ratios = []
-    for depth, uvz in zip(depths, sparse):
-        H, W = depth.shape
-        u, v = np.round(uvz[:, 0]).astype(np.int64), np.round(uvz[:, 1]).astype(np.int64)  # (M,)
-        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (uvz[:, 2] > 0)
-        d = depth[v[inside], u[inside]]  # (M',)
-        usable = np.isfinite(d) & (d > 0)
-        ratios.append(uvz[inside, 2][usable] / d[usable])
+    ratios = [depth_ratios(depth, uvz) for depth, uvz in zip(depths, sparse)]
     ratios = np.concatenate(ratios) if ratios else np.zeros(0)
     if not len(ratios):
-        raise InputError("no COLMAP point falls on a pixel with depth: the depth maps and the sparse points do not "
-                         "belong together (check that COLMAP ran on these frames)")
+        raise InputError(NO_SPARSE_ON_DEPTH)
     return float(np.median(ratios)), len(ratios)
 
 
-def fuse_depths(views, voxel_fraction=VOXEL_FRACTION, max_incidence_deg=MAX_INCIDENCE_DEG):
-    """Depth maps of one sequence -> one Cloud in COLMAP's frame and unit: the depths times one scale
-    (`sparse_depth_scale`), pixels near depth edges dropped (`depth_edge_mask`), back-projected and placed by each
-    view's pose (`depth_to_world`), thinned to voxels of voxel_fraction x the median COLMAP point depth
-    (`voxel_thin`: each view first, then all of them, so memory holds one view's pixels at a time)."""
+def keyframe_depth_scales(depths, sparse, window=SCALE_WINDOW):
+    """One scale per keyframe, smoothed along the path: each frame's median z / depth of its COLMAP observations
+    (`depth_ratios`), then the median of those over the `window` frames centred on it (fewer at the ends; frames
+    without an observation left out). depths [(H,W)], sparse [(M,3)] in path order -> ((F,) scales, observations
+    used)."""
+    ratios = [depth_ratios(depth, uvz) for depth, uvz in zip(depths, sparse)]
+    per_frame = np.array([np.median(r) if len(r) else np.nan for r in ratios])  # (F,)
+    half = window // 2
+    windows = [per_frame[max(0, i - half):i + half + 1] for i in range(len(per_frame))]
+    scales = np.array([np.median(w[np.isfinite(w)]) if np.isfinite(w).any() else np.nan for w in windows])  # (F,)
+    if not np.isfinite(scales).all():
+        frames = np.flatnonzero(~np.isfinite(scales)).tolist()
+        raise InputError(f"keyframes {frames} (in path order) have no scale: no COLMAP point of theirs or of the "
+                         f"{half} keyframes on each side falls on a pixel with depth; fuse with one scale for the "
+                         f"sequence (scale_window=None), or a larger scale_window")
+    return scales, sum(len(r) for r in ratios)
+
+
+def fuse_depths(views, voxel_fraction=VOXEL_FRACTION, max_incidence_deg=MAX_INCIDENCE_DEG,
+                min_views=MIN_CONSISTENT_VIEWS, tolerance=DEPTH_TOLERANCE, neighbours=CHECK_NEIGHBOURS,
+                scale_window=None):
+    """Depth maps of one sequence, in path order -> one Cloud in COLMAP's frame and unit: the depths times one
+    scale (`sparse_depth_scale`), or times a scale per keyframe smoothed over `scale_window` keyframes
+    (`keyframe_depth_scales`); pixels near depth edges dropped (`depth_edge_mask`; max_incidence_deg 90: none),
+    and pixels whose point fewer than min_views of the views at most `neighbours` keyframes away see within
+    `tolerance` of their depth (`consistent_views`; min_views 0: none); back-projected and placed by each view's
+    pose (`depth_to_world`), thinned to voxels of voxel_fraction x the median COLMAP point depth (`voxel_thin`:
+    each view first, then all of them, so memory holds one view's points at a time)."""
     if not views:
         raise InputError("no frame to fuse: none has a COLMAP pose")
     scale, used = sparse_depth_scale([v.depth for v in views], [v.sparse for v in views])
-    median_depth = float(np.median(np.concatenate([v.sparse[:, 2] for v in views])))
-    voxel = voxel_fraction * median_depth
-    parts, pixels, kept = [], 0, 0
-    for view in views:
-        depth = np.asarray(view.depth, dtype=np.float64) * scale  # (H,W) COLMAP units
-        mask = depth_edge_mask(depth, view.K[0, 0], max_incidence_deg).reshape(-1)  # (H*W,)
+    scales = (np.full(len(views), scale) if scale_window is None else
+              keyframe_depth_scales([v.depth for v in views], [v.sparse for v in views], scale_window)[0])  # (F,)
+    depths = [np.asarray(v.depth, dtype=np.float64) * s for v, s in zip(views, scales)]  # [(H,W)] COLMAP units
+    voxel = voxel_fraction * float(np.median(np.concatenate([v.sparse[:, 2] for v in views])))
+    Ks, Es = [v.K for v in views], [v.E for v in views]
+    parts, pixels, kept, edge_kept, consistent_kept = [], 0, 0, 0, 0
+    for index, (view, depth) in enumerate(zip(views, depths)):
+        edge = depth_edge_mask(depth, view.K[0, 0], max_incidence_deg)  # (H,W)
+        agree = (consistent_views(depths, Ks, Es, index, neighbours, tolerance) >= min_views if min_views else
+                 np.isfinite(depth) & (depth > 0))  # (H,W)
+        mask = (edge & agree).reshape(-1)  # (H*W,)
         points = depth_to_world(np.where(mask.reshape(depth.shape), depth, 0.0), view.K, view.E)[mask]  # (P,3)
         parts.append(voxel_thin(points, view.rgb.reshape(-1, 3)[mask], voxel))
         pixels, kept = pixels + mask.size, kept + int(mask.sum())
+        edge_kept, consistent_kept = edge_kept + int(edge.sum()), consistent_kept + int(agree.sum())
+    if not kept:
+        raise InputError(f"no pixel of the {len(views)} frames is seen by {min_views} of its neighbouring frames "
+                         f"within {tolerance:.0%} of its depth (a sequence needs {min_views + 1} frames or more "
+                         f"that overlap); fuse with a smaller min_views (0: no multi-view check)")
     points, colours, weights = (np.concatenate(arrays) for arrays in zip(*parts))
     points, colours, _ = voxel_thin(points, colours, voxel, weights)
-    return Cloud(points.astype(np.float32), np.clip(np.round(colours), 0, 255).astype(np.uint8), scale, used,
-                 voxel, pixels, kept)
+    return Cloud(points.astype(np.float32), np.clip(np.round(colours), 0, 255).astype(np.uint8), scale, scales,
+                 scale_window, used, voxel, pixels, kept, edge_kept, consistent_kept, min_views, tolerance, neighbours)
 
 
 def ply_bytes(points, colours, comments=()):

@@ -2306,11 +2306,28 @@ def plot_cloud(cloud, views, name, out_path):
     save_figure(fig, out_path)
 
 
+def cloud_report(cloud):
+    """What poses.fuse_depths kept, in two lines: the scale, then the pixels each mask kept."""
+    if cloud.scale_window is None:
+        scale = (f"depth x {cloud.scale:.4g} (the median ratio of {cloud.sparse_points} COLMAP points' depths to the "
+                 f"predicted depth at their pixels)")
+    else:
+        scale = (f"depth x {cloud.scales.min():.4g} to {cloud.scales.max():.4g} per keyframe (each frame's median "
+                 f"ratio of COLMAP points' depths to the predicted depth, a running median over "
+                 f"{cloud.scale_window}; one for the video: {cloud.scale:.4g})")
+    check = (f"{cloud.consistent_kept / cloud.pixels:.1%} seen at their depth (within {cloud.tolerance:.0%}) by "
+             f"{cloud.min_views} or more of the keyframes {cloud.neighbours} or fewer away along the path"
+             if cloud.min_views else "no multi-view check")
+    return scale, (f"cloud: of {cloud.pixels} pixels, {check}; {cloud.edge_kept / cloud.pixels:.1%} away from depth "
+                   f"edges; {cloud.kept / cloud.pixels:.1%} both, fused")
+
+
 def run_cloud(cfg, device, frames_dir, out):
     """The frames of a folder with COLMAP poses (`cloud_inputs`) fused into one coloured point cloud in COLMAP's
-    frame and unit (poses.fuse_depths of the network's depth, one scale per folder: the median ratio of COLMAP's
-    points' depths to the predicted depth at their pixels) -> (<out>/cloud.ply, <out>/cloud.png). Frames without a
-    pose are skipped and named; prints the scale, the voxel, the time and the peak memory."""
+    frame and unit (poses.fuse_depths of the network's depth: one scale per folder, the median ratio of COLMAP's
+    points' depths to the predicted depth at their pixels; a pixel kept where neighbouring keyframes see its point
+    at the same depth and away from depth edges) -> (<out>/cloud.ply, <out>/cloud.png). Frames without a pose are
+    skipped and named; prints the scale, the pixels kept, the voxel, the time and the peak memory."""
     start = time.time()
     names, views, skipped = cloud_views(load_depth_net(cfg, device), frames_dir, cfg, device)
     network_s = time.time() - start
@@ -2318,17 +2335,19 @@ def run_cloud(cfg, device, frames_dir, out):
         print(f"cloud: {len(skipped)} of {len(names) + len(skipped)} frames have no COLMAP pose and are skipped: "
               + ", ".join(skipped), flush=True)
     cloud = poses.fuse_depths(views)
+    fusion_s = time.time() - start - network_s
     path, picture = os.path.join(out, CLOUD_NAME), os.path.join(out, CLOUD_PICTURE)
     poses.write_ply(path, cloud.points, cloud.colours, comments=(
         f"gasmono: {len(views)} frames of {frames_dir} fused in COLMAP's frame and unit",
         f"depth scale {cloud.scale:.6g}, voxel {cloud.voxel:.6g}"))
     plot_cloud(cloud, views, names[0], picture)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
-    print(f"cloud: {len(cloud.points)} points from {len(views)} frames; depth x {cloud.scale:.4g} (the median ratio "
-          f"of {cloud.sparse_points} COLMAP points' depths to the predicted depth at their pixels); voxel "
-          f"{cloud.voxel:.4g} COLMAP units (1/{1 / poses.VOXEL_FRACTION:.0f} of the median point depth); "
-          f"{1 - cloud.kept / cloud.pixels:.1%} of the pixels dropped near depth edges; {time.time() - start:.1f} s "
-          f"({network_s:.1f} s of it the depth network); peak memory of this process {peak_mb:.0f} MB", flush=True)
+    scale, kept = cloud_report(cloud)
+    print(kept, flush=True)
+    print(f"cloud: {len(cloud.points)} points from {len(views)} frames; {scale}; voxel {cloud.voxel:.4g} COLMAP units "
+          f"(1/{1 / poses.VOXEL_FRACTION:.0f} of the median point depth); {time.time() - start:.1f} s ({network_s:.1f} "
+          f"s of it the depth network, {fusion_s:.1f} s the fusion); peak memory of this process {peak_mb:.0f} MB",
+          flush=True)
     return path, picture
 
 

@@ -101,8 +101,8 @@ def step_view(ramp_px):
 
 def test_pixels_near_a_depth_edge_are_dropped_so_that_no_point_flies_between_the_surfaces():
     view = step_view(ramp_px=4)
-    fused = poses.fuse_depths([view])
-    unmasked = poses.fuse_depths([view], max_incidence_deg=90)  # tan(90 deg): no pixel is steep enough
+    fused = poses.fuse_depths([view], min_views=0)  # one view: no other to agree with
+    unmasked = poses.fuse_depths([view], max_incidence_deg=90, min_views=0)  # tan(90 deg): no pixel is that steep
     flying = lambda cloud: ((cloud.points[:, 2] > 1.05) & (cloud.points[:, 2] < 2.85)).sum()  # noqa: E731
     assert flying(unmasked) > 50 and flying(fused) == 0
     assert fused.kept > 0.8 * fused.pixels  # only the edge's neighbourhood goes
@@ -142,10 +142,10 @@ def room():
 def test_two_views_of_a_room_with_gt_depth_and_poses_fuse_to_points_that_agree_within_a_voxel(room):
     sequence, geometry = room
     views = [gt_view(sequence, 0), gt_view(sequence, 4)]  # about 50 cm and 10 degrees apart
-    fused = poses.fuse_depths(views)
+    fused = poses.fuse_depths(views, min_views=1)
     assert fused.scale == pytest.approx(COLMAP_UNIT, rel=1e-6)
     assert np.quantile(distance_to_room(fused.points / COLMAP_UNIT, geometry), 0.99) < fused.voxel / COLMAP_UNIT / 2
-    first, second = (poses.fuse_depths([view]) for view in views)
+    first, second = (poses.fuse_depths([view], min_views=0) for view in views)
     assert first.voxel == pytest.approx(fused.voxel, rel=0.05)  # the same voxel within the sparse points' medians
     # the first view's points that the second camera sees (in its image, at its GT depth)
     E, K = views[1].E, views[1].K
@@ -158,6 +158,87 @@ def test_two_views_of_a_room_with_gt_depth_and_poses_fuse_to_points_that_agree_w
     nearest = torch.cdist(torch.from_numpy(first.points[seen]).double(),
                           torch.from_numpy(second.points).double()).min(1).values.numpy()  # (S,)
     assert np.median(nearest) < fused.voxel / 2 and np.quantile(nearest, 0.95) < fused.voxel
+
+
+def off_the_room(cloud, geometry):
+    """The share of a cloud's points (in COLMAP_UNIT x metres) farther than a voxel from the room's faces."""
+    return (distance_to_room(cloud.points / COLMAP_UNIT, geometry) > cloud.voxel / COLMAP_UNIT).mean()
+
+
+def gt_depths(views):
+    """The views' depth maps in COLMAP's unit, as fuse_depths scales them, with their K and E."""
+    return [COLMAP_UNIT * v.depth for v in views], [v.K for v in views], [v.E for v in views]
+
+
+def test_two_views_with_gt_depth_and_poses_agree_wherever_one_sees_the_others_points_and_are_kept(room):
+    """Reference by hand: view 0's GT points projected into view 1 with the pinhole model; with GT depth and poses,
+    view 1's depth agrees with theirs wherever they land in its image (but where view 1 sees something in front)."""
+    sequence, geometry = room
+    views = [gt_view(sequence, 0), gt_view(sequence, 1)]
+    depths, Ks, Es = gt_depths(views)
+    counts = poses.consistent_views(depths, Ks, Es, 0, 1, poses.DEPTH_TOLERANCE)  # (H,W)
+    cam = poses.depth_to_world(depths[0], Ks[0], Es[0]) @ Es[1][:3, :3].T + Es[1][:3, 3]  # (H*W,3) in view 1
+    uv = np.round(cam[:, :2] / cam[:, 2:] * [Ks[1][0, 0], Ks[1][1, 1]] + [Ks[1][0, 2], Ks[1][1, 2]])  # (H*W,2)
+    inside = (cam[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    agree = counts.reshape(-1) == 1
+    assert counts.max() == 1 and not (agree & ~inside).any() and inside.mean() > 0.8
+    assert agree.sum() > 0.98 * inside.sum()
+    fused = poses.fuse_depths(views, min_views=1, neighbours=1)
+    back = poses.consistent_views(depths, Ks, Es, 1, 1, poses.DEPTH_TOLERANCE)  # view 1's pixels that view 0 sees
+    assert fused.consistent_kept == agree.sum() + (back >= 1).sum() and fused.kept > 0.8 * fused.pixels
+    assert np.quantile(distance_to_room(fused.points / COLMAP_UNIT, geometry), 0.99) < fused.voxel / COLMAP_UNIT / 2
+
+
+def test_a_view_with_wrong_depth_is_dropped_where_it_is_wrong(room):
+    """Four GT views, the third's depth 15% too far on its left half (its COLMAP points stay right): that half finds
+    no other view to agree with and no point of it is fused; without the check its points float off the walls."""
+    sequence, geometry = room
+    views = [gt_view(sequence, frame) for frame in range(4)]
+    wrong = views[2].depth.copy()
+    wrong[:, :W // 2] *= 1.15
+    views[2] = views[2]._replace(depth=wrong)
+    depths, Ks, Es = gt_depths(views)
+    counts = poses.consistent_views(depths, Ks, Es, 2, 3, poses.DEPTH_TOLERANCE)  # (H,W)
+    assert (counts[:, :W // 2] >= 2).mean() < 0.01 and (counts[:, W // 2:] >= 2).mean() > 0.8
+    checked, unchecked = (poses.fuse_depths(views, min_views=views_needed) for views_needed in (2, 0))
+    assert checked.scale == pytest.approx(COLMAP_UNIT, rel=1e-6)  # 3 of 4 views' points see the GT unit
+    assert off_the_room(checked, geometry) < 0.005 and off_the_room(unchecked, geometry) > 0.05
+    assert checked.min_views == 2 and checked.tolerance == poses.DEPTH_TOLERANCE
+    assert checked.kept <= min(checked.consistent_kept, checked.edge_kept) and checked.kept < 0.9 * checked.pixels
+
+
+def test_a_scale_per_keyframe_recovers_known_scales_a_step_and_a_frame_with_wrong_points():
+    """Reference: 12 frames whose depth maps are COLMAP's depth / 2 (frames 0-5) and / 3 (frames 6-11), 30% of
+    the points of each frame mismatched, and every point of frame 3 wrong (x 5): the running median over 3 frames
+    gives each its scale, the step kept, frame 3 outvoted; one scale for the sequence misses half the frames by a third."""
+    rng = np.random.default_rng(5)
+    truth = np.where(np.arange(12) < 6, 2.0, 3.0)  # (F,)
+    depths, sparse = [rng.uniform(1, 4, (H, W)) for _ in truth], []
+    for frame, (depth, scale) in enumerate(zip(depths, truth)):
+        u, v = rng.integers(0, W, 80), rng.integers(0, H, 80)
+        z = scale * depth[v, u]
+        z[:24] *= rng.uniform(0.2, 5, 24)  # mismatched points
+        sparse.append(np.column_stack([u, v, 5 * z if frame == 3 else z]))
+    scales, used = poses.keyframe_depth_scales(depths, sparse, window=3)
+    np.testing.assert_allclose(scales, truth, rtol=0.03)
+    assert used == 12 * 80
+    one, _ = poses.sparse_depth_scale(depths, sparse)
+    assert (np.abs(one / truth - 1) > 0.3).sum() >= 6
+    sparse[5:8] = [s[:0] for s in sparse[5:8]]  # frames 5-7 without points: frame 6's window has none
+    with pytest.raises(poses.InputError, match=r"keyframes \[6\] \(in path order\) have no scale"):
+        poses.keyframe_depth_scales(depths, sparse, window=3)
+
+
+def test_fusing_two_views_with_their_own_scales_puts_both_on_the_room(room):
+    """Two GT views whose depth maps are off by known factors (/ 2 and / 3, COLMAP's points right): one scale per
+    keyframe finds both and their points lie on the room's faces; one scale for both misplaces one of them."""
+    sequence, geometry = room
+    views = [gt_view(sequence, 0), gt_view(sequence, 1)]
+    views = [view._replace(depth=view.depth / factor) for view, factor in zip(views, (2.0, 3.0))]
+    own = poses.fuse_depths(views, min_views=0, scale_window=1)
+    np.testing.assert_allclose(own.scales, [2 * COLMAP_UNIT, 3 * COLMAP_UNIT], rtol=1e-6)
+    one = poses.fuse_depths(views, min_views=0)
+    assert off_the_room(own, geometry) < 0.005 and off_the_room(one, geometry) > 0.3
 
 
 def test_a_ply_written_and_read_back_gives_the_same_points_and_colours(tmp_path):
@@ -240,7 +321,11 @@ def test_a_frame_without_a_pose_is_skipped_with_a_note_naming_it(room, weights, 
     cloud, picture = train.run_cloud(cfg, torch.device("cpu"), str(frames), str(tmp_path / "out"))
     printed = capsys.readouterr().out
     assert "1 of 5 frames have no COLMAP pose and are skipped: 000002.jpg" in printed
-    assert "points from 4 frames; depth x " in printed and "peak memory" in printed
+    assert "points from 4 frames; depth x " in printed and "peak memory" in printed and "s the fusion)" in printed
+    check = (f"cloud: of {4 * H * W} pixels, ", f" seen at their depth (within {poses.DEPTH_TOLERANCE:.0%}) by "
+             f"{poses.MIN_CONSISTENT_VIEWS} or more of the keyframes {poses.CHECK_NEIGHBOURS} or fewer away along the "
+             f"path; ", " away from depth edges; ", " both, fused\n")
+    assert all(part in printed for part in check), printed
     points, colours = poses.read_ply(cloud)
     assert len(points) > 1000 and colours.dtype == np.uint8 and os.path.getsize(picture) > 10_000
 
