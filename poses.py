@@ -363,17 +363,17 @@ def depth_agrees(world, depth, K, E, tolerance):
     """COLMAP's depth check of points against one other view: world points (N,3), that view's depth (H,W), K (3,3)
     and cam_from_world E (4,4) -> (N,) bool, True where the point lies in front of the view, falls inside its image
     (nearest pixel q) and |depth(q) - z| <= tolerance z, z the point's depth in that view."""
-    cam = np.asarray(world) @ E[:3, :3].T + E[:3, 3]  # (N,3)
-    z = cam[:, 2]  # (N,)
-    ahead = z > 0
-    uv = cam[:, :2] / np.where(ahead, z, 1.0)[:, None] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]  # (N,2)
-    u, v = np.round(uv[:, 0]), np.round(uv[:, 1])  # (N,) nearest pixel
+    P = K @ E[:3]  # (3,4) world -> (u z, v z, z): K's last row is (0, 0, 1)
+    pix = np.asarray(world) @ P[:, :3].T + P[:, 3]  # (N,3)
+    z = pix[:, 2]  # (N,)
     H, W = depth.shape
-    inside = ahead & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    row, col = np.where(inside, v, 0).astype(np.int64), np.where(inside, u, 0).astype(np.int64)  # (N,)
-    seen = np.where(inside, depth[row, col], np.nan)  # (N,) the view's depth where the point falls
-    with np.errstate(invalid="ignore"):
-        return inside & (seen > 0) & (np.abs(seen - z) <= tolerance * z)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a point in the camera's plane: out of the image
+        u, v = np.rint(pix[:, 0] / z), np.rint(pix[:, 1] / z)  # (N,) nearest pixel
+        inside = np.flatnonzero((z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H))  # (N',)
+    seen = depth.reshape(-1)[v[inside].astype(np.int64) * W + u[inside].astype(np.int64)]  # (N',) its depth there
+    agrees = np.zeros(len(z), bool)
+    agrees[inside] = (seen > 0) & (np.abs(seen - z[inside]) <= tolerance * z[inside])
+    return agrees
 
 
 def consistent_views(depths, Ks, Es, index, neighbours, tolerance):
