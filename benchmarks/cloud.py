@@ -1,31 +1,33 @@
-"""Point clouds of rendered rooms against their true surfaces, through the fusion of `train.py --cloud`
-(train.cloud_views, poses.fuse_depths): the cloud of a trained model's depth, of the GT depth (the floor: what
-COLMAP's poses and the fusion allow) and of a constant depth map (the ceiling to beat).
+"""Point clouds of rendered clips against their true surfaces, through the command a user runs on a video
+(`train.py --data video --video FILE --cpu`, ending in train.run_cloud): the trained model's cloud, the GT depth's
+(the floor: what COLMAP's poses and the fusion allow) and a constant depth map's (the ceiling to beat).
 
-Rooms: the held-out test rooms of the main job's data (data/synthetic, 128x192, 12 frames; the model never trained
-on them), each run through COLMAP as the video command does (poses.folder_poses, the focal estimated; cached in
-<out>/rooms/colmap/<room>/). Every depth source goes through the same fusion at the network size, one scale per
-room (the median ratio of COLMAP's points' depths to the depth at their pixels). To score a cloud, it is taken from
-COLMAP's frame into the GT frame by the similarity (scale, rotation, translation) that best maps COLMAP's camera
-centres onto the GT ones (`similarity`: Umeyama 1991, least squares); then
-  accuracy      the median distance (m) from the cloud's points to the room's true surface: the faces of its boxes
+Rooms: data.py's renderer, seeds [ROOM_SEED, k] (the main job's are [0, i]: none was trained on), each rendered
+along its handheld path as a 15 s clip (CLIP_FRAMES frames, every one a keyframe at 10-16 cm per frame) in an .mp4.
+The command extracts the keyframes, runs COLMAP with the focal estimated, fine-tunes the --weights given and writes
+<run>/cloud.ply. Rows: "trained", that cloud.ply; "trained, ..." (VARIANTS), the same depth maps (train.cloud_views
+of the run's last checkpoint) fused otherwise; "GT depth", the renderer's depth of the keyframes at the network's
+size; "constant", a constant depth map; the last two through poses.fuse_depths' defaults. A cloud is taken into
+the GT frame by the similarity that best maps COLMAP's camera centres onto the GT ones (`similarity`: Umeyama 1991,
+least squares), then scored in metres:
+  accuracy      the median distance from its points to the room's true surface: the faces of its boxes
                 (data.Room, drawn again from the room's seed), computed exactly (`distance_to_room`);
-  completeness  the share of the GT surface points (the GT depth maps of the registered frames at their stored
-                size, back-projected with the GT poses, thinned to GT_VOXEL_M; SURFACE_SAMPLES of them drawn at
-                random) within COMPLETE_WITHIN_M of the cloud.
+  completeness  the share of the GT surface points (the keyframes' GT depth back-projected with the GT poses,
+                thinned to GT_VOXEL_M, SURFACE_SAMPLES drawn at random) within COMPLETE_WITHIN_M of it (`within`).
 
-`--clip` times the fusion of a 15 s clip instead (`write_clip`: 150 frames of a rendered room, the renderer's GT
-standing in for COLMAP's files, as the fusion is what is timed): alone, on constant depth maps of each --depth_sizes
-(`fuse_constant`), then by train.run_cloud per --weights; each in a fresh process that prints its time and peak
-memory.
+`--clip` times the fusion of a 15 s clip instead (`write_clip`: the renderer's GT standing in for COLMAP's files,
+as the fusion is what is timed), on the GT depth at each --depth_sizes, each in a fresh process that prints its time
+and peak memory (`fuse_gt`); the rooms' runs print train.run_cloud's, the depth network's included.
 
 Run from the repository root:
-    python -m benchmarks.cloud --weights runs/synthetic_o/models/weights_0 [--rooms 5] [--out DIR]
-    python -m benchmarks.cloud --clip [--depth_sizes 64x96 256x320] [--weights W ...] [--size 128x192] [--out DIR]
+    python -m benchmarks.cloud --weights W [--rooms 5] [--size 256x320] [--out DIR] [-- TRAIN_FLAGS]
+    python -m benchmarks.cloud --clip [--depth_sizes 64x96 256x320] [--size 128x192] [--out DIR]
 """
 import argparse
+import itertools
 import multiprocessing
 import os
+import pathlib
 import resource
 import tempfile
 import time
@@ -37,16 +39,22 @@ import torch
 import data
 import poses
 import train
+from benchmarks.video_focal import write_room_video
 
 COMPLETE_WITHIN_M = 0.05  # completeness: a GT surface point within 5 cm of the cloud is covered
 GT_VOXEL_M = 0.01  # the GT surface points are thinned to 1 cm, so that no view's overlap weighs more
 SURFACE_SAMPLES = 20000  # of them, completeness counts this many drawn at random: a standard error under 0.4%
 ON_SURFACE_M = 0.005  # a check of the reference: GT depth back-projected with GT poses lies on data.Room's faces
-NEAREST_ENTRIES = 2 ** 23  # distances per torch.cdist call: 64 MB in float64
-CLIP_FRAMES = 150  # --clip: 15 s at 10 fps, every frame a keyframe (a handheld 15 s clip kept 100-200 here)
+ROOM_SEED = 49  # the rooms: renderer seeds [49, k], k = 0, 1, ...
+CLIP_FRAMES = 150  # 15 s at 10 fps, every frame a keyframe (a handheld 15 s clip kept 100-200 here)
 CLIP_SEED = 7  # --clip: the room rendered
 CLIP_UNIT = 2.5  # --clip: units per metre of the GT poses standing in for COLMAP's (an arbitrary unit)
 CLIP_POINTS = 400  # --clip: COLMAP-like points per frame (COLMAP triangulated 60-90 per 128x192 frame here)
+VARIANTS = {"trained, scale per keyframe": dict(scale_window=poses.SCALE_WINDOW),
+            "trained, own scale per frame": dict(scale_window=1),
+            "trained, no multi-view check": dict(min_views=0),
+            "trained, COLMAP's check": dict(min_views=4, tolerance=0.01),  # StereoFusionOptions' defaults
+            "trained, no edge mask": dict(max_incidence_deg=90)}
 
 
 def similarity(src, dst):
@@ -73,164 +81,169 @@ def distance_to_room(points, room):
     return np.min(distances, 0)
 
 
-def nearest_distance(queries, points):
-    """Distance (N,) from each query (N,3) to its nearest point of `points` (M,3), exact: torch.cdist over chunks of
-    queries holding at most NEAREST_ENTRIES distances each."""
-    reference = torch.from_numpy(np.asarray(points, dtype=np.float64))  # (M,3)
-    queries = np.asarray(queries, dtype=np.float64)  # (N,3)
-    chunks = np.array_split(queries, max(1, len(queries) * len(points) // NEAREST_ENTRIES))
-    return np.concatenate([torch.cdist(torch.from_numpy(chunk), reference).min(1).values.numpy() for chunk in chunks])
+def within(queries, points, radius):
+    """(N,) bool: a point of `points` (M,3) lies within `radius` of the query (N,3), exactly. The points are put in
+    cubes of side `radius`; a query's candidates are the points of the 27 cubes around its own."""
+    queries, points = np.asarray(queries, np.float64), np.asarray(points, np.float64)
+    origin = np.minimum(queries.min(0), points.min(0)) - radius
+    query_cells, point_cells = (np.floor((x - origin) / radius).astype(np.int64) for x in (queries, points))
+    dims = np.maximum(query_cells.max(0), point_cells.max(0)) + 2  # (3,) with room for the +1 neighbours
+
+    def key(cells):  # (N,3) -> (N,)
+        return (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+
+    order = np.argsort(key(point_cells), kind="stable")
+    keys = key(point_cells)[order]  # (M,) sorted
+    covered = np.zeros(len(queries), bool)
+    for offset in itertools.product((-1, 0, 1), repeat=3):
+        cell = key(query_cells + offset)  # (N,)
+        start, end = np.searchsorted(keys, cell, "left"), np.searchsorted(keys, cell, "right")
+        counts = end - start  # (N,) candidates of each query in this cube
+        query = np.repeat(np.arange(len(queries)), counts)
+        candidate = order[np.repeat(start - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())]
+        close = ((queries[query] - points[candidate]) ** 2).sum(1) <= radius ** 2
+        covered[query[close]] = True
+    return covered
 
 
-def room_seed(scene):
-    """The renderer's seed of a room of the main job's data: scene_<i> is drawn from [SYNTHETIC_RENDER seed, i]."""
-    return [train.SYNTHETIC_RENDER["seed"], int(scene.split("_")[1])]
-
-
-def registered_room(data_path, scene, rooms_dir):
-    """COLMAP on a room's frames, as the video command runs it (focal estimated), cached: <rooms_dir>/<scene>/ links
-    to the frames, <rooms_dir>/colmap/<scene>/ gets COLMAP's files -> the frame folder, or None when COLMAP cannot
-    register the room."""
-    frames_dir = os.path.join(rooms_dir, scene)
-    os.makedirs(frames_dir, exist_ok=True)
-    source = os.path.join(data_path, scene)
-    for name in poses.list_frames(source):
-        if not os.path.exists(os.path.join(frames_dir, name)):
-            os.symlink(os.path.abspath(os.path.join(source, name)), os.path.join(frames_dir, name))
-    out_dir = poses.scene_output_dir(rooms_dir, scene)
-    summary = poses.read_summary(out_dir)
-    if summary is None:
-        try:
-            _, summary = poses.folder_poses(frames_dir, out_dir, None, poses.ColmapOptions(num_threads=1))
-        except poses.ColmapFailure as failure:
-            summary = failure.summary
-    return frames_dir if summary["registered"] else None
-
-
-def gt_surface(data_path, scene, names, room):
-    """The GT surface points (N,3) metres of a room: the GT depth of the frames `names` at their stored size,
-    back-projected with the GT poses and intrinsics, thinned to GT_VOXEL_M, SURFACE_SAMPLES of them drawn at random.
-    Checked against the reference first: every back-projected point lies within ON_SURFACE_M of data.Room's faces."""
-    scene_dir = os.path.join(data_path, scene)
-    gt = poses.read_poses_txt(os.path.join(scene_dir, "poses_gt.txt"))
-    K = data.scene_K_from_txt(scene_dir, None)
+def gt_surface(sequence, indices, room):
+    """The GT surface points (N,3) metres of a clip: the GT depth of the frames `indices`, back-projected with the
+    GT poses and intrinsics, thinned to GT_VOXEL_M, SURFACE_SAMPLES of them drawn at random. Checked against the
+    reference first: every back-projected point lies within ON_SURFACE_M of data.Room's faces."""
     parts = []
-    for name in names:
-        depth = data.read_depth_png(os.path.join(scene_dir, "depth", os.path.splitext(name)[0] + ".png"))
-        parts.append(poses.depth_to_world(depth, K, gt[name])[depth.reshape(-1) > 0])
-    points = np.concatenate(parts)
-    off = distance_to_room(points, room).max()
-    if off > ON_SURFACE_M:
-        raise SystemExit(f"{scene}: its GT depth lies up to {off:.3f} m off data.Room's faces: not the room drawn "
-                         f"from seed {room_seed(scene)}")
-    surface = poses.voxel_thin(points, np.zeros_like(points), GT_VOXEL_M)[0]  # (M,3)
+    for index in indices:
+        points = poses.depth_to_world(sequence.depths[index], sequence.K, sequence.poses[index])  # (H*W,3)
+        off = distance_to_room(points, room).max()
+        if off > ON_SURFACE_M:
+            raise SystemExit(f"frame {index}: its GT depth lies up to {off:.3f} m off data.Room's faces: not the room "
+                             f"the renderer drew")
+        parts.append(poses.voxel_thin(points, np.zeros_like(points), GT_VOXEL_M))
+    points, colours, weights = (np.concatenate(arrays) for arrays in zip(*parts))
+    surface = poses.voxel_thin(points, colours, GT_VOXEL_M, weights)[0]  # (M,3)
     if len(surface) <= SURFACE_SAMPLES:
         return surface
     return surface[np.random.default_rng(0).choice(len(surface), SURFACE_SAMPLES, replace=False)]
 
 
-def score(cloud, to_gt, room, surface):
-    """accuracy (m) and completeness of a Cloud in COLMAP's frame, taken to the GT frame by (s, R, t)."""
+def score(points, to_gt, room, surface):
+    """accuracy (m) and completeness of a cloud's points (N,3) in COLMAP's frame, taken to the GT frame by (s, R, t);
+    None where the fusion kept no point."""
+    if points is None:
+        return None
     s, R, t = to_gt
-    points = s * cloud.points.astype(np.float64) @ R.T + t  # (N,3) metres
-    covered = nearest_distance(surface, points) <= COMPLETE_WITHIN_M
-    return dict(accuracy=float(np.median(distance_to_room(points, room))), completeness=float(covered.mean()),
-                points=len(points))
+    points = s * points.astype(np.float64) @ R.T + t  # (N,3) metres
+    return dict(accuracy=float(np.median(distance_to_room(points, room))),
+                completeness=float(within(surface, points, COMPLETE_WITHIN_M).mean()), points=len(points))
 
 
-def room_rows(data_path, scene, frames_dir, cfg, depth_net):
-    """The clouds of one room (trained, trained without the edge mask, GT depth, constant) -> {row: scores} and the
-    room's facts (frames, focal error, camera-centre fit)."""
-    names, views, skipped = train.cloud_views(depth_net, frames_dir, cfg, torch.device("cpu"))
-    scene_dir = os.path.join(data_path, scene)
-    gt_poses = poses.read_poses_txt(os.path.join(scene_dir, "poses_gt.txt"))
+def fused_points(views, **options):
+    """poses.fuse_depths' points (N,3), or None where it keeps no pixel (its InputError is printed)."""
+    try:
+        return poses.fuse_depths(views, **options).points
+    except poses.InputError as error:
+        print(f"  {error}", flush=True)
+        return None
+
+
+def run_room(k, args, flags):
+    """One room through the user's command, then its rows -> ({row: scores}, facts)."""
+    seed, stem = [ROOM_SEED, k], f"room_{k}"
+    height, width = map(int, args.size.split("x"))
+    sequence = data.render_sequence(seed, args.frames, height, width)
+    out = os.path.join(args.out, stem)
+    os.makedirs(out, exist_ok=True)
+    video = os.path.join(out, f"{stem}.mp4")
+    write_room_video(video, sequence)
+    argv = ["--data", "video", "--video", video, "--data_path", os.path.join(out, "videos"), "--log_dir",
+            os.path.join(out, "runs"), "--model_name", stem] + flags
+    start = time.time()
+    if train.main(argv) != 0:
+        raise SystemExit(f"train.py {' '.join(argv)} failed (its error is above)")
+    seconds = time.time() - start
+    run_dir, frames_dir = os.path.join(out, "runs", stem), os.path.join(out, "videos", stem, stem)
+    cfg = train.parse_config(["--predict", frames_dir, "--load_weights_folder",
+                              train.last_checkpoint(os.path.join(run_dir, "models")), "--out", out])
+    names, views, _ = train.cloud_views(train.load_depth_net(cfg, torch.device("cpu")), frames_dir, cfg,
+                                        torch.device("cpu"))
+    index = {name: i for name, i, _ in data.read_frames_txt(os.path.join(frames_dir, data.FRAMES_TXT))}
+    indices = [index[name] for name in names]
     colmap_centres = poses.camera_centres(np.stack([v.E for v in views]))
-    gt_centres = poses.camera_centres(np.stack([gt_poses[n] for n in names]))
+    gt_centres = poses.camera_centres(sequence.poses[indices])
     to_gt = similarity(colmap_centres, gt_centres)
     fit = colmap_centres * to_gt[0] @ to_gt[1].T + to_gt[2] - gt_centres
-    room = data.sample_room(np.random.default_rng(room_seed(scene)))
-    surface = gt_surface(data_path, scene, names, room)
+    room = data.sample_room(np.random.default_rng(seed))  # render_sequence's first draw
+    surface = gt_surface(sequence, indices, room)
     size = views[0].depth.shape
-    gt_depths = [cv2.resize(data.read_depth_png(os.path.join(scene_dir, "depth", os.path.splitext(n)[0] + ".png")),
-                            size[::-1], interpolation=cv2.INTER_NEAREST).astype(np.float64) for n in names]
-    clouds = {"trained": poses.fuse_depths(views),
-              "trained, no edge mask": poses.fuse_depths(views, max_incidence_deg=90),
-              "GT depth": poses.fuse_depths([v._replace(depth=d) for v, d in zip(views, gt_depths)]),
-              "constant": poses.fuse_depths([v._replace(depth=np.ones(size)) for v in views])}
-    focal = poses.read_intrinsics_txt(os.path.join(poses.scene_output_dir(os.path.dirname(frames_dir), scene),
-                                                   poses.INTRINSICS_NAME))[0]
-    facts = dict(frames=f"{len(names)}/{len(names) + len(skipped)}",
-                 focal_error=focal / data.scene_K_from_txt(scene_dir, None)[0, 0] - 1,
-                 centre_fit_m=float(np.sqrt((fit ** 2).sum(1).mean())), voxel_m=clouds["trained"].voxel * to_gt[0],
-                 gt_scale_error=clouds["GT depth"].scale * to_gt[0] - 1)  # units per metre x metres per unit
-    return {row: score(cloud, to_gt, room, surface) for row, cloud in clouds.items()}, facts
+    gt_views = [v._replace(depth=cv2.resize(sequence.depths[i], size[::-1], interpolation=cv2.INTER_NEAREST))
+                for v, i in zip(views, indices)]
+    points = {"trained": poses.read_ply(os.path.join(run_dir, train.CLOUD_NAME))[0]}
+    points |= {row: fused_points(views, **options) for row, options in VARIANTS.items()}
+    points |= {"GT depth": fused_points(gt_views), "constant": fused_points([v._replace(depth=np.ones(size))
+                                                                            for v in views])}
+    gt_scale = poses.sparse_depth_scale([v.depth for v in gt_views], [v.sparse for v in gt_views])[0]
+    voxel = poses.VOXEL_FRACTION * np.median(np.concatenate([v.sparse[:, 2] for v in views]))
+    focal = train.cloud_inputs(frames_dir)[1][0, 0]
+    facts = dict(frames=f"{len(names)}/{args.frames}", minutes=seconds / 60, focal_error=focal / sequence.K[0, 0] - 1,
+                 centre_fit_m=float(np.sqrt((fit ** 2).sum(1).mean())), voxel_m=voxel * to_gt[0],
+                 gt_scale_error=gt_scale * to_gt[0] - 1)  # units per metre x metres per unit
+    return {row: score(p, to_gt, room, surface) for row, p in points.items()}, facts
 
 
-def rooms_table(args):
-    """--rooms: the table of every row over the first `rooms` test rooms COLMAP registers."""
-    rooms_dir = os.path.join(args.out, "rooms")
-    scenes = sorted({scene for scene, _, _ in data.read_split(os.path.join(args.data_path, "test_files.txt"))})
-    results = {}
-    for scene in scenes:
-        if len(results) == args.rooms:
-            break
-        frames_dir = registered_room(args.data_path, scene, rooms_dir)
-        if frames_dir is None:
-            print(f"{scene}: COLMAP could not register it ({poses.scene_output_dir(rooms_dir, scene)}); next room")
-            continue
-        cfg = train.parse_config(["--predict", frames_dir, "--load_weights_folder", args.weights[0], "--out",
-                                  args.out])
-        depth_net = train.load_depth_net(cfg, torch.device("cpu"))
-        results[scene] = room_rows(args.data_path, scene, frames_dir, cfg, depth_net)
-        rows, facts = results[scene]
-        print(f"{scene}: frames {facts['frames']}, focal {100 * facts['focal_error']:+.1f}%, camera centres fit to "
-              f"{100 * facts['centre_fit_m']:.1f} cm, GT depth's scale step {100 * facts['gt_scale_error']:+.1f}%, "
-              f"voxel {100 * facts['voxel_m']:.1f} cm; " + "; ".join(
-                  f"{row} {r['accuracy']:.3f} m / {r['completeness']:.3f}" for row, r in rows.items()), flush=True)
-    print_table(results)
+def cell(scores):
+    """accuracy / completeness, or the fusion's empty result."""
+    return "no point kept" if scores is None else f"{scores['accuracy']:.3f} / {scores['completeness']:.3f}"
+
+
+def median(results, row, measure):
+    """The median of a measure over the rooms where the row kept points."""
+    return np.median([r[0][row][measure] for r in results.values() if r[0][row] is not None])
 
 
 def print_table(results):
-    """Markdown: one line per room and row, then the medians over rooms and whether the model beat the constant."""
+    """Markdown: one line per room, then the medians over rooms and where the model beat the constant."""
     rows = list(next(iter(results.values()))[0])
-    print("\n| room | frames | focal error | centre fit | GT scale step | voxel | " + " | ".join(
+    print("\n| room | keyframes | command (min) | focal error | centre fit | GT scale step | voxel | " + " | ".join(
         f"{row}: accuracy (m) / completeness" for row in rows) + " |")
-    print("|---" * (6 + len(rows)) + "|")
-    for scene, (scores, facts) in results.items():
-        print(f"| {scene} | {facts['frames']} | {100 * facts['focal_error']:+.1f}% | {100 * facts['centre_fit_m']:.1f}"
-              f" cm | {100 * facts['gt_scale_error']:+.1f}% | {100 * facts['voxel_m']:.1f} cm | " + " | ".join(
-                  f"{scores[row]['accuracy']:.3f} / {scores[row]['completeness']:.3f}" for row in rows) + " |")
-    print("| median | | | | | | " + " | ".join(
-        f"{np.median([r[0][row]['accuracy'] for r in results.values()]):.3f} / "
-        f"{np.median([r[0][row]['completeness'] for r in results.values()]):.3f}" for row in rows) + " |")
-    beaten = [scene for scene, (scores, _) in results.items()
-              if scores["trained"]["accuracy"] < scores["constant"]["accuracy"]
-              and scores["trained"]["completeness"] > scores["constant"]["completeness"]]
+    print("|---" * (7 + len(rows)) + "|")
+    for stem, (scores, facts) in results.items():
+        print(f"| {stem} | {facts['frames']} | {facts['minutes']:.1f} | {100 * facts['focal_error']:+.1f}% | "
+              f"{100 * facts['centre_fit_m']:.1f} cm | {100 * facts['gt_scale_error']:+.1f}% | "
+              f"{100 * facts['voxel_m']:.1f} cm | " + " | ".join(cell(scores[row]) for row in rows) + " |")
+    print("| median | | | | | | | " + " | ".join(
+        f"{median(results, row, 'accuracy'):.3f} / {median(results, row, 'completeness'):.3f}" for row in rows) + " |")
+    constant = {stem: scores["constant"] or dict(accuracy=np.inf, completeness=0.0)
+                for stem, (scores, _) in results.items()}
+    beaten = [stem for stem, (scores, _) in results.items()
+              if scores["trained"]["accuracy"] < constant[stem]["accuracy"]
+              and scores["trained"]["completeness"] > constant[stem]["completeness"]]
     print(f"\nthe trained model beats the constant on both in {len(beaten)} of {len(results)} rooms")
 
 
-def fuse_clip(weights, frames_dir, out):
-    """--clip's measured step, in a fresh process: train.run_cloud as `train.py --predict FRAMES --cloud` runs it."""
-    torch.set_num_threads(2)
-    cfg = train.parse_config(["--predict", frames_dir, "--load_weights_folder", weights, "--out", out])
-    train.run_cloud(cfg, torch.device("cpu"), frames_dir, out)
+def rooms_table(args, flags):
+    """The table of every row over rooms 0 .. rooms-1."""
+    results = {}
+    for k in range(args.rooms):
+        results[f"room_{k}"] = run_room(k, args, flags)
+        scores, facts = results[f"room_{k}"]
+        print(f"room_{k}: {facts}; " + "; ".join(f"{row} {cell(r)}" for row, r in scores.items()), flush=True)
+    print_table(results)
 
 
 def write_clip(root, height, width):
     """A 15 s clip's frame folder with its COLMAP files, stood in for by the renderer's GT (what is timed is the
-    fusion, not COLMAP): CLIP_FRAMES frames of a room at height x width, their GT poses in a unit CLIP_UNIT x the
-    metre, the GT intrinsics, CLIP_POINTS pixels per frame at their GT depth -> the frame folder."""
+    fusion, not COLMAP): CLIP_FRAMES frames of a room at height x width with their GT depth (data.write_sequence),
+    their GT poses in a unit CLIP_UNIT x the metre, the GT intrinsics, CLIP_POINTS pixels per frame at their GT
+    depth -> the frame folder."""
     frames_dir = os.path.join(root, "room")
     out_dir = poses.scene_output_dir(root, "room")
     if poses.read_summary(out_dir) is not None:
         return frames_dir
     sequence = data.render_sequence([CLIP_SEED, 0], CLIP_FRAMES, height, width)
-    os.makedirs(frames_dir, exist_ok=True)
+    data.write_sequence(pathlib.Path(frames_dir), sequence)
     rng = np.random.default_rng(CLIP_SEED)
     table, sparse = {}, {}
-    for index, (rgb, depth, E) in enumerate(zip(sequence.images, sequence.depths, sequence.poses)):
+    for index, (depth, E) in enumerate(zip(sequence.depths, sequence.poses)):
         name = data.image_name(index)
-        data.write_image(os.path.join(frames_dir, name), rgb[..., ::-1])
         table[name] = np.vstack([np.hstack([E[:3, :3], CLIP_UNIT * E[:3, 3:]]), E[3:]])
         u, v = rng.integers(0, width, CLIP_POINTS), rng.integers(0, height, CLIP_POINTS)
         sparse[name] = np.column_stack([u, v, CLIP_UNIT * depth[v, u]])
@@ -242,17 +255,19 @@ def write_clip(root, height, width):
     return frames_dir
 
 
-def fuse_constant(frames_dir, size, out):
-    """--clip's fusion alone, in a fresh process: constant depth maps of size (H,W) through poses.fuse_depths,
-    the PLY and the picture, as train.run_cloud writes them; prints the time and the peak memory."""
+def fuse_gt(frames_dir, size, out):
+    """--clip's fusion alone, in a fresh process: the GT depth maps resized to (H,W) through poses.fuse_depths, the
+    PLY and the picture, as train.run_cloud writes them; prints the time, the pixels kept and the peak memory."""
     torch.set_num_threads(1)
     table, K, sparse = train.cloud_inputs(frames_dir)
     names = poses.list_frames(frames_dir)
     views = []
     for name in names:
         rgb = data.read_image(os.path.join(frames_dir, name))  # (H0,W0,3)
-        small = cv2.resize(rgb, size[::-1], interpolation=cv2.INTER_AREA)  # (H,W,3)
-        views.append(train.depth_view(small, np.ones(size), K, table[name], sparse[name], rgb.shape[:2]))
+        depth = data.read_depth_png(os.path.join(frames_dir, "depth", os.path.splitext(name)[0] + ".png"))
+        small, depth = (cv2.resize(x, size[::-1], interpolation=cv2.INTER_AREA if x is rgb else cv2.INTER_NEAREST)
+                        for x in (rgb, depth))  # (H,W,3), (H,W)
+        views.append(train.depth_view(small, depth.astype(np.float64), K, table[name], sparse[name], rgb.shape[:2]))
     start = time.time()
     cloud = poses.fuse_depths(views)
     fused = time.time() - start
@@ -262,49 +277,41 @@ def fuse_constant(frames_dir, size, out):
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
     print(f"{size[0]}x{size[1]} depth maps: {len(views)} frames, {cloud.pixels} pixels -> {len(cloud.points)} points; "
           f"fuse_depths {fused:.1f} s, with the PLY and the picture {time.time() - start:.1f} s; peak memory "
-          f"{peak_mb:.0f} MB", flush=True)
+          f"{peak_mb:.0f} MB\n  {train.cloud_report(cloud)[1]}", flush=True)
 
 
 def clip(args):
-    """--clip: the fusion of a 15 s clip (`write_clip`) alone at each --depth_sizes (constant depth maps), then by
-    each --weights (train.run_cloud, the depth network included), each in a fresh process, which prints its time
-    and peak memory."""
+    """--clip: the fusion of a 15 s clip (`write_clip`) at each --depth_sizes, each in a fresh process (`fuse_gt`),
+    which prints its time, the pixels kept and the peak memory."""
     height, width = map(int, args.size.split("x"))
     frames_dir = write_clip(os.path.join(args.out, "clip"), height, width)
-    spawn = multiprocessing.get_context("spawn")
     for size in args.depth_sizes:
-        process = spawn.Process(target=fuse_constant, args=(frames_dir, tuple(map(int, size.split("x"))),
-                                                            os.path.join(args.out, f"constant_{size}")))
-        process.start()
-        process.join()
-    for index, weights in enumerate(args.weights or []):
         process = multiprocessing.get_context("spawn").Process(
-            target=fuse_clip, args=(weights, frames_dir, os.path.join(args.out, f"fused_{index}")))
-        print(f"{weights}:", flush=True)
+            target=fuse_gt, args=(frames_dir, tuple(map(int, size.split("x"))), os.path.join(args.out, f"gt_{size}")))
         process.start()
         process.join()
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--weights", nargs="+", help="a models/weights_N folder of a synthetic run (--clip: none or "
-                                                     "more, each timed)")
-    parser.add_argument("--data_path", default=train.DATASET_OVERRIDES["synthetic"]["data_path"],
-                        help="the main job's rooms (their test rooms are scored)")
-    parser.add_argument("--rooms", type=int, default=5, help="test rooms scored (the first ones COLMAP registers)")
+    parser.add_argument("--weights", help="a models/weights_N folder of a synthetic run, fine-tuned on each room")
+    parser.add_argument("--rooms", type=int, default=5, help="rooms rendered and scored")
+    parser.add_argument("--frames", type=int, default=CLIP_FRAMES, help="frames of each clip")
     parser.add_argument("--clip", action="store_true", help="time the fusion of a 15 s clip instead")
-    parser.add_argument("--size", default="128x192", help="--clip: rendered HxW")
+    parser.add_argument("--size", help="rendered HxW (default: 256x320, --clip 128x192)")
     parser.add_argument("--depth_sizes", nargs="*", default=["64x96", "256x320"],
-                        help="--clip: HxW of the constant depth maps fused without a network")
+                        help="--clip: HxW of the GT depth maps fused without a network")
     parser.add_argument("--out", help="working folder (default: a temporary one)")
+    parser.add_argument("flags", nargs="*", help="train.py flags, after -- (default: --cpu --load_weights_folder W)")
     args = parser.parse_args(argv)
     args.out = args.out or tempfile.mkdtemp(prefix="cloud_")
+    args.size = args.size or ("128x192" if args.clip else "256x320")
     print(f"working folder {args.out}", flush=True)
     torch.set_num_threads(1)  # the fusion is NumPy's; the depth network is small
     if args.clip:
         clip(args)
     elif args.weights:
-        rooms_table(args)
+        rooms_table(args, args.flags or ["--cpu", "--load_weights_folder", args.weights])
     else:
         parser.error("--weights W is needed to score the rooms")
 

@@ -210,7 +210,8 @@ def test_a_view_with_wrong_depth_is_dropped_where_it_is_wrong(room):
 def test_a_scale_per_keyframe_recovers_known_scales_a_step_and_a_frame_with_wrong_points():
     """Reference: 12 frames whose depth maps are COLMAP's depth / 2 (frames 0-5) and / 3 (frames 6-11), 30% of
     the points of each frame mismatched, and every point of frame 3 wrong (x 5): the running median over 3 frames
-    gives each its scale, the step kept, frame 3 outvoted; one scale for the sequence misses half the frames by a third."""
+    gives each its scale, the step kept, frame 3 outvoted; one scale for the sequence misses half the frames by a
+    third."""
     rng = np.random.default_rng(5)
     truth = np.where(np.arange(12) < 6, 2.0, 3.0)  # (F,)
     depths, sparse = [rng.uniform(1, 4, (H, W)) for _ in truth], []
@@ -363,7 +364,7 @@ def test_a_folder_without_colmap_files_names_the_command_that_writes_them(room, 
         train.cloud_inputs(str(frames))
 
 
-def test_the_benchmark_recovers_a_known_similarity_and_measures_distances_to_a_room_exactly():
+def test_the_benchmark_recovers_a_known_similarity_and_measures_distances_and_coverage_exactly():
     from benchmarks import cloud as bench
     rng = np.random.default_rng(4)
     src = rng.normal(size=(12, 3))
@@ -377,3 +378,8 @@ def test_the_benchmark_recovers_a_known_similarity_and_measures_distances_to_a_r
                        [1.5, 1.5, 0.8],  # inside the box, 0.2 m below its top
                        [2.5, 2.5, 1.5]])  # 0.5 m from the wall y = 3, 0.87 m from the box's nearest corner
     np.testing.assert_allclose(bench.distance_to_room(points, room), [0.5, 0.3, 0.2, 0.5], atol=1e-12)
+    cloud, queries = rng.uniform(0, 1, (5000, 3)), rng.uniform(-0.2, 1.2, (2000, 3))
+    nearest = torch.cdist(torch.from_numpy(queries), torch.from_numpy(cloud)).min(1).values.numpy()  # (2000,)
+    covered = bench.within(queries, cloud, 0.05)
+    np.testing.assert_array_equal(covered, nearest <= 0.05)
+    assert 0.2 < covered.mean() < 0.9  # both kinds of query occur
