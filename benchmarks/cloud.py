@@ -145,9 +145,9 @@ def fused_points(views, **options):
         return None
 
 
-def run_room(k, args, flags):
-    """One room through the user's command, then its rows -> ({row: scores}, facts)."""
-    seed, stem = [ROOM_SEED, k], f"room_{k}"
+def run_command(seed, stem, args, flags):
+    """A room's clip rendered, written to <out>/<stem>/<stem>.mp4 and run through `train.py --data video` with the
+    flags given -> (the sequence, the run's folder, the keyframes' folder, the command's seconds)."""
     height, width = map(int, args.size.split("x"))
     sequence = data.render_sequence(seed, args.frames, height, width)
     out = os.path.join(args.out, stem)
@@ -159,10 +159,15 @@ def run_room(k, args, flags):
     start = time.time()
     if train.main(argv) != 0:
         raise SystemExit(f"train.py {' '.join(argv)} failed (its error is above)")
-    seconds = time.time() - start
-    run_dir, frames_dir = os.path.join(out, "runs", stem), os.path.join(out, "videos", stem, stem)
+    return sequence, os.path.join(out, "runs", stem), os.path.join(out, "videos", stem, stem), time.time() - start
+
+
+def run_room(k, args, flags):
+    """One room through the user's command (`run_command`), then its rows -> ({row: scores}, facts)."""
+    seed, stem = [ROOM_SEED, k], f"room_{k}"
+    sequence, run_dir, frames_dir, seconds = run_command(seed, stem, args, flags)
     cfg = train.parse_config(["--predict", frames_dir, "--load_weights_folder",
-                              train.last_checkpoint(os.path.join(run_dir, "models")), "--out", out])
+                              train.last_checkpoint(os.path.join(run_dir, "models")), "--out", run_dir])
     names, views, _ = train.cloud_views(train.load_depth_net(cfg, torch.device("cpu")), frames_dir, cfg,
                                         torch.device("cpu"))
     index = {name: i for name, i, _ in data.read_frames_txt(os.path.join(frames_dir, data.FRAMES_TXT))}
@@ -220,20 +225,17 @@ def print_table(results):
 
 
 def rooms_table(args, flags):
-    """The table of every row over rooms 0 .. rooms-1."""
+    """Rooms 0 .. rooms-1, the table printed after each."""
     results = {}
     for k in range(args.rooms):
         results[f"room_{k}"] = run_room(k, args, flags)
-        scores, facts = results[f"room_{k}"]
-        print(f"room_{k}: {facts}; " + "; ".join(f"{row} {cell(r)}" for row, r in scores.items()), flush=True)
-    print_table(results)
+        print_table(results)
 
 
 def write_clip(root, height, width):
-    """A 15 s clip's frame folder with its COLMAP files, stood in for by the renderer's GT (what is timed is the
-    fusion, not COLMAP): CLIP_FRAMES frames of a room at height x width with their GT depth (data.write_sequence),
-    their GT poses in a unit CLIP_UNIT x the metre, the GT intrinsics, CLIP_POINTS pixels per frame at their GT
-    depth -> the frame folder."""
+    """A 15 s clip's frame folder with its COLMAP files, stood in for by the renderer's GT: CLIP_FRAMES frames at
+    height x width with their GT depth (data.write_sequence), their GT poses in a unit CLIP_UNIT x the metre, the
+    GT intrinsics, CLIP_POINTS pixels per frame at their GT depth -> the frame folder."""
     frames_dir = os.path.join(root, "room")
     out_dir = poses.scene_output_dir(root, "room")
     if poses.read_summary(out_dir) is not None:
