@@ -425,10 +425,6 @@ def depth_ratios(depth, uvz):
     return uvz[inside, 2][usable] / d[usable]
 
 
-NO_SPARSE_ON_DEPTH = ("no COLMAP point falls on a pixel with depth: the depth maps and the sparse points do not "
-                      "belong together (check that COLMAP ran on these frames)")
-
-
 def sparse_depth_scale(depths, sparse):
     """One scale for a sequence: the median over every COLMAP observation of z / depth at its pixel (nearest
     pixel). depths: [(H,W)], sparse: [(M,3) u v z] in those depth maps' pixels -> (scale, observations used).
@@ -436,7 +432,8 @@ def sparse_depth_scale(depths, sparse):
     ratios = [depth_ratios(depth, uvz) for depth, uvz in zip(depths, sparse)]
     ratios = np.concatenate(ratios) if ratios else np.zeros(0)
     if not len(ratios):
-        raise InputError(NO_SPARSE_ON_DEPTH)
+        raise InputError("no COLMAP point falls on a pixel with depth: the depth maps and the sparse points do not "
+                         "belong together (check that COLMAP ran on these frames)")
     return float(np.median(ratios)), len(ratios)
 
 
