@@ -2509,9 +2509,9 @@ def read_log(path):
 def plot_losses(log_path, out_path):
     """Every logged loss term against the optimiser step."""
     steps = [r for r in read_log(log_path) if r["type"] == "step"]
-    terms = ("loss", "rec_t", "rec_r", "smooth", "isd")
+    terms = [t for t in ("loss", "rec_t", "rec_r", "smooth", "isd") if t in steps[0]]  # a supervised run: loss alone
     fig = Figure(figsize=(4 * len(terms), 3))
-    axes = fig.subplots(1, len(terms))
+    axes = fig.subplots(1, len(terms), squeeze=False)[0]
     for ax, term in zip(axes, terms):
         ax.plot([r["iteration"] for r in steps], [r[term] for r in steps], lw=0.8)
         ax.set_title(term)

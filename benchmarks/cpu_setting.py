@@ -1,38 +1,34 @@
-"""The search behind train.CPU_SETTING: which learning rate, schedule, batch size, image size and number of epochs
-let the full method (preset o, Zhao et al., "GasMono", ICCV 2023, Sec. 4.1's networks at a CPU's budget) learn
-most within the main job's 15 minutes on 2 CPU cores. Chosen on the validation rooms only.
+"""The search behind train.CPU_SETTING: which learning rate, schedule, batch size and image size let the full method
+(preset o, Zhao et al., "GasMono", ICCV 2023, Sec. 4.1's networks at a CPU's budget) learn most within the main job's
+15 minutes on 2 CPU cores. Chosen on the validation rooms only.
 
-Two stages, each a set of candidates trained by `train.train` (the main job's code path) on the main job's rooms
-and cached COLMAP poses, 2 at a time with one torch thread each:
-  * screen -- short runs at equal wall time (`SCREEN`): 2 epochs of batch 8 at 64x96, and as many batches of the
-    other batch and image sizes as take the same time (the step times measured on this machine, STEP_SECONDS);
-    ISD's second iteration off, so that the axes are compared on one iteration per batch;
+Two stages, each a set of candidates trained by the learning benchmark's runner (learning.train_jobs, learning.run_job:
+train.train, one torch thread, 2 at a time) on the main job's rooms and cached COLMAP poses:
+  * screen -- runs at equal wall time (`SCREEN`): 188 batches of 8 at 64x96, and as many batches of the other batch
+    and image sizes as take the same time (the step times measured on this machine, STEP_SECONDS); ISD's second
+    iteration off, so that the axes are compared on one iteration per batch;
   * final -- the best candidates at the main job's full budget (`full_budget`), ISD's second iteration in the last
-    epoch, with 2 seeds each: their validation AbsRel picks CPU_SETTING; the held-out test rooms give the final
-    numbers only.
-Each finished run is kept as <log_dir>/<name>_seed<k>.json and reused by the next invocation.
+    epoch, 2 seeds each: their validation AbsRel picks CPU_SETTING; the held-out test rooms give the final numbers.
+Numbers: one JSON per run in --store (benchmarks/cpu_setting_runs/, reused by the next invocation), the stage's table
+in benchmarks/cpu_setting_results.md.
 
 Usage, from the repository root:
-    python -m benchmarks.cpu_setting --stage screen         # writes its section of benchmarks/cpu_setting_results.md
+    python -m benchmarks.cpu_setting --stage screen
     python -m benchmarks.cpu_setting --stage final --candidates b8-lr1e-3-cos b4-lr1e-4-exp --seeds 0 1
 """
 import argparse
-import contextlib
-import multiprocessing
 import os
 import sys
-import time
 
 import torch
 
-try:
-    import train
-except ModuleNotFoundError as error:  # `python benchmarks/cpu_setting.py` puts benchmarks/, not the repo, on the path
-    raise SystemExit(f"benchmarks/cpu_setting.py: cannot import the modules ({error}); run it from the repository "
-                     f"root as `python -m benchmarks.cpu_setting`") from error
+import train
+from benchmarks import learning
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS_FILE = os.path.join(REPO, "benchmarks", "cpu_setting_results.md")
+STORE = os.path.join(REPO, "benchmarks", "cpu_setting_runs")
+MAIN_DATA = os.path.join("data", "synthetic")  # the main job's rooms (train.DATASET_OVERRIDES["synthetic"])
 # Seconds per ISD step of preset o (mpvit_tiny, fp32, 2 threads; `python -m benchmarks.train_speed --sizes 64x96
 # 96x128 --presets o --mpvit mpvit_tiny --batch_size B`, AMD EPYC, AVX2 only): what makes the screen's budgets equal.
 STEP_SECONDS = {(4, 64, 96): 1.89, (8, 64, 96): 2.84, (8, 96, 128): 5.66}
@@ -69,38 +65,32 @@ def full_budget(fields):
     return kept | dict(num_epochs=epochs, isd_start_epoch=epochs - 1)
 
 
-def run_job(job):
-    """Worker (module-level, spawn-safe): train.train one candidate and seed with one torch thread, its output in
-    <log_dir>/<name>_seed<k>.out -> result dict: validation curve, final validation and test metrics, seconds."""
-    name, fields, seed, log_dir = job
-    cfg = train.make_config(dict(seed=seed, log_dir=log_dir, model_name=f"{name}_seed{seed}", threads=1,
-                                 quiet=True, **fields))
-    os.makedirs(log_dir, exist_ok=True)
-    start = time.time()
-    with open(os.path.join(log_dir, f"{cfg.model_name}.out"), "w") as out, \
-            contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
-        metrics = train.train(cfg)
-    records = train.read_log(os.path.join(log_dir, cfg.model_name, "log.jsonl"))
-    val = [r["val"] for r in records if r["type"] == "epoch"]
-    return dict(name=name, seed=seed, fields=fields, seconds=time.time() - start, val_curve=[v["abs_rel"] for v in val],
-                val=val[-1], test=metrics, steps=records[-1]["step"])
+def setting_job(job):
+    """Worker of learning.train_jobs: learning.run_job of one candidate and seed -> the result as this search keeps
+    it: the candidate's fields, the validation curve, the final validation and test metrics, batches, seconds."""
+    result = learning.run_job(job)
+    cfg = learning.job_config(job)
+    records = train.read_log(os.path.join(cfg.log_dir, cfg.model_name, "log.jsonl"))
+    return dict(name=job[0], seed=job[2], fields=candidate_fields(job), seconds=result["seconds"],
+                val_curve=result["val"], val=[r["val"] for r in records if r["type"] == "epoch"][-1],
+                test=result["metrics"], steps=records[-1]["step"], config=result["config"])
 
 
-def train_jobs(jobs, workers, cached_only=False):
-    """Results of every job: those an earlier invocation saved (with the same fields) are read back, the others
-    trained `workers` at a time, each saved when done; cached_only: train nothing."""
-    results, todo = [], []
-    for job in jobs:
-        saved = train.read_json(os.path.join(job[3], f"{job[0]}_seed{job[2]}.json"))
-        (results.append(saved) if saved is not None and saved["fields"] == job[1] else todo.append(job))
+def candidate_fields(job):
+    """A job's Config fields but the data folder: what a stored run is reused by."""
+    return {k: v for k, v in job[4].items() if k != "data_path"}
+
+
+def results_of(jobs, store, workers, cached_only):
+    """Every job's stored result; those missing, or stored with other fields, trained first (unless cached_only)."""
+    path = {job[:3]: os.path.join(store, f"{job[0]}_seed{job[2]}.json") for job in jobs}
+    stored = {key: train.read_json(file) for key, file in path.items()}
+    todo = [(job, path[job[:3]]) for job in jobs
+            if stored[job[:3]] is None or stored[job[:3]]["fields"] != candidate_fields(job)]
     if todo and not cached_only:
-        with multiprocessing.get_context("spawn").Pool(workers) as pool:
-            for result in pool.imap_unordered(run_job, todo):
-                train.write_json(os.path.join(todo[0][3], f"{result['name']}_seed{result['seed']}.json"), result)
-                results.append(result)
-                print(f"{result['name']} seed {result['seed']}: val AbsRel {result['val']['abs_rel']:.4f} in "
-                      f"{result['seconds']:.0f} s", flush=True)
-    return results
+        now = learning.current_provenance(todo[0][0][4]["data_path"])
+        learning.train_jobs(todo, workers, now, worker=setting_job)
+    return [r for r in map(train.read_json, path.values()) if r is not None]
 
 
 def fields_text(fields):
@@ -109,7 +99,7 @@ def fields_text(fields):
 
 def write_table(path, stage, results, val_constant, command, missing=()):
     """Markdown: one row per run, sorted by validation AbsRel; test AbsRel only in the final stage; the candidates
-    not run are named under it."""
+    not run are named under it. Replaces the stage's section of `path`, the other stage's kept."""
     rows = sorted(results, key=lambda r: r["val"]["abs_rel"])
     test = stage == "final"
     lines = [f"## Stage {stage}", "", f"Command: `{command}`. Validation rooms (80 images); the constant depth "
@@ -125,12 +115,11 @@ def write_table(path, stage, results, val_constant, command, missing=()):
                                                else "") + f" {fields_text(r['fields'])} |")
     if missing:
         lines += ["", "Not run: " + ", ".join(f"{name} ({fields_text(SCREEN.get(name, {}))})" for name in missing)]
-    text = "\n".join(lines) + "\n"
     old = open(path).read() if os.path.isfile(path) else "# CPU setting search (train.CPU_SETTING)\n\n"
-    head, sep, tail = old.partition(f"## Stage {stage}\n")
+    head, _, tail = old.partition(f"## Stage {stage}\n")
     rest = tail[tail.find("\n## "):] if "\n## " in tail else ""
     with open(path, "w") as f:
-        f.write(head.rstrip("\n") + "\n\n" + text + rest)
+        f.write(head.rstrip("\n") + "\n\n" + "\n".join(lines) + "\n" + rest)
 
 
 def main(argv=None):
@@ -140,7 +129,8 @@ def main(argv=None):
                         "(default all); final: the screened candidates to run at the full budget")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--workers", type=int, default=2, help="runs trained at once, one torch thread each")
-    parser.add_argument("--log_dir", default=os.path.join(REPO, "runs", "cpu_setting"))
+    parser.add_argument("--log_dir", default=os.path.join(REPO, "runs", "cpu_setting"), help="the runs' folders")
+    parser.add_argument("--store", default=STORE, help="one result JSON per (candidate, seed)")
     parser.add_argument("--results", default=RESULTS_FILE)
     parser.add_argument("--cached_only", action="store_true", help="train nothing: the table of the finished runs")
     args = parser.parse_args(argv)
@@ -150,9 +140,10 @@ def main(argv=None):
     cfg = train.make_config(dict(log_dir=args.log_dir))
     train.prepare_data(cfg, train.FULL)  # render, COLMAP: once
     val_constant = train.baselines(cfg, "val", torch.device("cpu"))["constant"]
-    jobs = [(name, fields, seed, args.log_dir) for seed in args.seeds for name, fields in candidates.items()]
-    results = train_jobs(jobs, args.workers, args.cached_only)
-    missing = sorted({name for name, _, _, _ in jobs} - {r["name"] for r in results})
+    jobs = [(name, "o", seed, args.log_dir, dict(fields, data_path=MAIN_DATA)) for seed in args.seeds
+            for name, fields in candidates.items()]
+    results = results_of(jobs, args.store, args.workers, args.cached_only)
+    missing = sorted({job[0] for job in jobs} - {r["name"] for r in results})
     command = "python -m benchmarks.cpu_setting " + " ".join(sys.argv[1:] if argv is None else argv)
     write_table(args.results, args.stage, results, val_constant, command.strip(), missing)
     print(open(args.results).read())

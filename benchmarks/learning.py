@@ -40,6 +40,7 @@ Settings are chosen on the validation rooms (train.py's per-epoch `val`), never 
 import argparse
 import contextlib
 import dataclasses
+import functools
 import json
 import multiprocessing
 import os
@@ -655,22 +656,28 @@ def row_status(found):
             for name, whys in reasons.items()}
 
 
-def train_jobs(jobs, workers, store, now):
-    """Train the jobs `workers` at a time (one torch thread each): Table 1 and its yardsticks before the other rows,
-    by seed, the ResNet-18 rows (half an MPViT row's time) first, so that a session's budget completes the most
-    rows; each result saved to the store with its provenance `now` as soon as it is done, so an interrupted
-    benchmark resumes."""
-    todo = sorted(jobs, key=lambda job: (job[0] not in TABLE1 + tuple(SUPERVISED), job[2],
-                                         train.PRESETS[job[1]].mpvit))
+def numbered(worker, item):
+    """(k, worker(job)) of item (k, job): the results of imap_unordered, in any order, each with its job's place."""
+    k, job = item
+    return k, worker(job)
+
+
+def train_jobs(jobs, workers, now, worker=run_job):
+    """The one runner of every benchmark that trains jobs (this one, lr_search, cpu_setting): train `jobs`, [(job,
+    its result file)], `workers` at a time, one torch thread each, by `worker` (run_job, or a function of its
+    result): Table 1 and its yardsticks before the other rows, by seed, the ResNet-18 rows (half an MPViT row's
+    time) first, so that a session's budget completes the most rows. Each result is saved to its file with its
+    provenance `now` as soon as it is done, so that an interrupted benchmark resumes."""
+    todo = sorted(jobs, key=lambda item: (item[0][0] not in TABLE1 + tuple(SUPERVISED), item[0][2],
+                                          train.PRESETS[item[0][1]].mpvit))
     if not todo:  # nothing to train: no worker processes to start
         return
-    os.makedirs(store, exist_ok=True)
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
-        for result in pool.imap_unordered(run_job, todo):
+        for k, result in pool.imap_unordered(functools.partial(numbered, worker), enumerate(j for j, _ in todo)):
+            (name, _, seed, _, _), path = todo[k]
             result["provenance"] = dict(now, config=result.pop("config"))
-            train.write_json(result_path(store, result["preset"], result["seed"]), result)
-            print(f"{result['preset']} seed {result['seed']}: held-out AbsRel {result['metrics']['abs_rel']:.4f} "
-                  f"in {result['seconds']:.0f} s", flush=True)
+            train.write_json(path, result)
+            print(f"{name} seed {seed}: done in {result['seconds']:.0f} s, {path}", flush=True)
 
 
 def main(argv=None):
@@ -687,7 +694,7 @@ def main(argv=None):
         for job, _, why in found:
             if why:
                 print(f"{job[0]} seed {job[2]}: training ({why})", flush=True)
-        train_jobs(todo, args.workers, args.store, now)
+        train_jobs([(job, result_path(args.store, job[0], job[2])) for job in todo], args.workers, now)
         extra = [job for job in third_seeds(jobs, args.store) if job not in jobs]
         if not todo and not extra:
             break

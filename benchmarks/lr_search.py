@@ -26,7 +26,6 @@ Usage, from the repository root:
 """
 import argparse
 import dataclasses
-import multiprocessing
 import os
 import sys
 
@@ -90,9 +89,12 @@ def ensure_val_rooms():
 
 
 def search_job(job):
-    """Worker: learning.run_job, then the last checkpoint's depth net and the constant depth map scored on the
-    validation rooms (VAL_RENDER) -> result dict with "val40" and "val40_constant" (metrics)."""
+    """Worker of learning.train_jobs: learning.run_job, then the last checkpoint's depth net and the constant depth
+    map scored on the validation rooms (VAL_RENDER) -> result dict with "val40" and "val40_constant" (metrics) and
+    the candidate (named by the job's log folder)."""
     result = learning.run_job(job)
+    result["candidate"] = next(c for c in (*CANDIDATES, *YARDSTICK_CANDIDATES) if folder_name(c) ==
+                               os.path.basename(job[3]))
     cfg = learning.job_config(job)
     device = torch.device("cpu")
     folder = train.last_checkpoint(os.path.join(cfg.log_dir, cfg.model_name, "models"))
@@ -129,27 +131,6 @@ def jobs_of(stage, candidates, seeds, rows=ROWS, threads=1):
                                                     "threads": threads})
                 out.append((job, result_path(stage, candidate, row, seed), candidate))
     return out
-
-
-def train_missing(jobs, workers, now):
-    """Train the jobs whose result is not stored, `workers` at a time, each saved as soon as it is done."""
-    todo = [(job, path, candidate) for job, path, candidate in jobs if not os.path.isfile(path)]
-    by_job = {id_of(job): (path, candidate) for job, path, candidate in todo}
-    todo.sort(key=lambda item: train.PRESETS[item[0][1]].mpvit)  # the ResNet-18 rows first
-    with multiprocessing.get_context("spawn").Pool(workers) as pool:
-        for result in pool.imap_unordered(search_job, [job for job, _, _ in todo]):
-            path, candidate = by_job[(result["preset"], result["seed"], result["config"]["log_dir"])]
-            result["candidate"] = candidate
-            result["provenance"] = dict(now, config=result.pop("config"))
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            train.write_json(path, result)
-            print(f"{candidate} {result['preset']} seed {result['seed']}: val40 "
-                  f"{ratio(result):.3f}x the constant, test {result['metrics']['abs_rel']:.4f} "
-                  f"in {result['seconds']:.0f} s", flush=True)
-
-
-def id_of(job):
-    return job[0], job[2], job[3]
 
 
 def ratio(result):
@@ -209,8 +190,9 @@ def main(argv=None):
     ensure_val_rooms()
     jobs = jobs_of(args.stage, candidates, seeds, args.rows, args.threads)
     if not args.cached_only:
-        train_missing(jobs, args.workers, learning.current_provenance(data_path) | dict(
-            val_rooms=provenance.data_fingerprint(VAL_PATH)))
+        todo = [(job, path) for job, path, _ in jobs if not os.path.isfile(path)]
+        learning.train_jobs(todo, args.workers, learning.current_provenance(data_path) | dict(
+            val_rooms=provenance.data_fingerprint(VAL_PATH)), worker=search_job)
     text = table(args.stage, jobs)
     command = "python -m benchmarks.lr_search " + " ".join(sys.argv[1:] if argv is None else argv)
     with open(RESULTS_FILE, "w") as f:

@@ -1,7 +1,8 @@
 """A supervised yardstick for the learning benchmark: the depth network of a Table 1 row trained on the renderer's
-GT depth instead of photometric consistency, with everything else of train.train (training items, batches,
-epochs, the loop train.run_epoch with its step train.train_batch, AdamW and its learning-rate schedule, input
-size, checkpoints, validation and held-out evaluation): only the loss differs (`SUPERVISED_LOSS`, a train.Loss).
+GT depth instead of photometric consistency, with everything else of train.train (training items, batches, epochs,
+the loop train.run_epoch with its step train.train_batch and its epoch end train.end_epoch, AdamW and its learning-
+rate schedule, input size, checkpoints, validation and held-out evaluation): only the loss differs (`SUPERVISED_LOSS`,
+a train.Loss).
 
 Implements the scale-invariant log loss of Eigen, Puhrsch & Fergus, "Depth Map Prediction from a Single Image
 using a Multi-Scale Deep Network", NeurIPS 2014, Eq. 4, on the valid GT pixels of each training target frame.
@@ -64,18 +65,6 @@ def supervised_terms(nets, preset, inputs, cfg, best=None, isd_weight=1.0):
 SUPERVISED_LOSS = train.Loss(target_and_gt, supervised_terms)  # train.train_batch / run_epoch's loss_fn
 
 
-def end_epoch(run, cfg, run_dir, log, device, result):
-    """Validation metrics (train.evaluate on the val split), the epoch line and record, the checkpoint
-    <run_dir>/models/weights_<epoch>/ (train.save_checkpoint)."""
-    record = {"train_loss": result.loss}
-    samples = train.eval_samples(cfg, "val")
-    if samples is not None:
-        record["val"], _ = train.evaluate(run.nets["depth"], samples, cfg, device)
-    print(train.epoch_line(run, record), flush=True)
-    log.write(type="epoch", epoch=run.epoch, step=run.step, **record)
-    train.save_checkpoint(os.path.join(run_dir, "models", f"{train.CHECKPOINT_PREFIX}{run.epoch}"), run, cfg)
-
-
 def supervised_set(cfg, preset):
     """train.training_set of the preset (the self-supervised rows' items), checked to carry GT depth."""
     dataset = train.training_set(cfg, preset)
@@ -119,5 +108,5 @@ def train_supervised(cfg):
         loader = train.train_loader(train_set, cfg, run.epoch, 0, 1)
         result = train.run_epoch(run, loader, preset, cfg, device, log, 0, progress=False,
                                  loss_fn=SUPERVISED_LOSS)
-        end_epoch(run, cfg, run_dir, log, device, result)
+        train.end_epoch(run, cfg, run_dir, log, device, result)
     return train.finish(run, cfg, preset, run_dir, log, device, rank=0)

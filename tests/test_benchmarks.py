@@ -459,3 +459,23 @@ def test_a_rate_search_candidate_sets_each_networks_group(monkeypatch):
     assert {rate_of[id(p)] for name in ("pose", "align") for p in nets[name].parameters()} == {1e-4}
     screen = learning.job_config(lr_search.jobs_of("screen", ["1e-3/3e-4/1e-4"], [0])[0][0])
     assert screen.num_epochs == 1 and cfg.num_epochs == train.CPU_SETTING["num_epochs"]
+
+
+def test_the_cpu_setting_search_trains_through_the_one_runner_and_reuses_what_it_stored(tiny_root, tmp_path):
+    """benchmarks/cpu_setting's jobs go through learning.train_jobs (a spawned worker, learning.run_job): the
+    stored run holds its candidate's fields, the validation curve and the test metrics of the run with its
+    provenance; a second call with the same fields trains nothing, another candidate's fields train it again."""
+    from benchmarks import cpu_setting
+    fields = dict(height=SIZE, width=SIZE, batch_size=2, num_epochs=1, isd_start_epoch=0, preset="b")
+    job = ("tiny", "b", 0, str(tmp_path / "runs"), dict(fields, data_path=tiny_root))
+    store = str(tmp_path / "store")
+    result, = cpu_setting.results_of([job], store, 1, cached_only=False)
+    metrics = train.read_json(str(tmp_path / "runs" / "tiny_seed0" / "metrics.json"))
+    assert result["fields"] == fields and result["test"] == metrics and len(result["val_curve"]) == 1
+    assert result["val"]["abs_rel"] == result["val_curve"][0] and result["steps"] == 2  # 4 items, batch 2
+    assert result["provenance"]["config"]["data_path"] == tiny_root and "code" in result["provenance"]
+    stored = os.path.getmtime(os.path.join(store, "tiny_seed0.json"))
+    assert cpu_setting.results_of([job], store, 1, cached_only=False) == [result]
+    assert os.path.getmtime(os.path.join(store, "tiny_seed0.json")) == stored
+    other = job[:4] + (dict(job[4], learning_rate=5e-5),)
+    assert cpu_setting.results_of([other], store, 1, cached_only=True) == [result]  # cached_only: nothing trained
