@@ -54,7 +54,6 @@ import gasmono
 import poses
 import train
 from benchmarks import train_speed
-from benchmarks.fault_injection import train_flags
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REPORT_NAME = "gpu_check"  # <out>/gpu_check.json and <out>/gpu_check.md
@@ -508,6 +507,12 @@ class MainJob:
 
     def checkpoints(self):
         return train.checkpoints(os.path.join(self.run_dir, "models"))
+
+
+def train_flags(fields):
+    """`python train.py` flags that set these Config fields: `--key value`, a bare `--key` for True."""
+    return [word for key, value in fields.items()
+            for word in ([f"--{key}"] if value is True else [f"--{key}", str(value)])]
 
 
 def job_argv(ctx, model_name, fields):

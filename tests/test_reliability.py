@@ -1,16 +1,20 @@
 """Reliability: nothing a run wrote is lost, no input crashes the process, and every error is one line that
 names the file and the fix. One test (or more) per case a user meets, each checking the exit code,
-the message and the files on disk; the killed-at-random-points check is benchmarks/fault_injection.py."""
+the message and the files on disk, and a run killed by SIGKILL inside a checkpoint file or a log line (26)."""
 import contextlib
 import datetime
 import errno
+import io
+import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import threading
 import time
+import warnings
 
 import cv2
 import numpy as np
@@ -1016,3 +1020,80 @@ def test_25_the_write_check_leaves_nothing_and_names_a_file_in_the_way(tmp_path)
     with pytest.raises(poses.NotWritable, match=f"^{tmp_path / 'file' / 'cpose'} cannot be written \\(not a "
                                                 f"directory\\): fix$"):
         poses.check_writable(str(tmp_path / "file" / "cpose"), "fix")
+
+
+# 26. SIGKILL inside a checkpoint file or a log line: the folder stays readable, --resume finishes bit-identical
+
+KILL_RUN = ["--height", str(SIZE), "--width", str(SIZE), "--batch_size", "2", "--num_epochs", "3", "--num_workers",
+            "0", "--preset", "m", "--threads", "1", "--isd_start_epoch", "0", "--model_name", "run", "--device", "cpu"]
+# preset m (MPViT-tiny, PoseNet, ISD): no coarse poses, and the most random and optimiser state to resume
+WALL_TIME_KEYS = ("seconds", "time_left")  # log record fields that are clock readings, different in every run
+
+
+def killed_main(kind, index, fraction, argv):
+    """In a child process: the index-th torch.save (kind "checkpoint") or log line ("log") writes `fraction` of its
+    bytes, then the process kills itself with SIGKILL (no clean-up of any kind); train.main(argv) until then."""
+    calls = [0]
+    if kind == "checkpoint":
+        save = torch.save
+
+        def killed(obj, path, *args, **kwargs):
+            calls[0] += 1
+            if calls[0] < index:
+                return save(obj, path, *args, **kwargs)
+            buffer = io.BytesIO()
+            save(obj, buffer)
+            with open(path, "wb") as f:
+                f.write(buffer.getvalue()[:int(fraction * len(buffer.getvalue()))])
+            os.kill(os.getpid(), signal.SIGKILL)
+        torch.save = killed
+    else:
+        write = train.JsonLog.write
+
+        def killed(self, **record):
+            calls[0] += 1
+            if calls[0] < index:
+                return write(self, **record)
+            self.file.write((json.dumps(record) + "\n").encode()[:int(fraction * len(json.dumps(record)))])
+            os.kill(os.getpid(), signal.SIGKILL)
+        train.JsonLog.write = killed
+    sys.exit(train.main(argv))
+
+
+def log_records(run_dir):
+    return [{k: v for k, v in r.items() if k not in WALL_TIME_KEYS}
+            for r in train.read_log(os.path.join(run_dir, "log.jsonl"))]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(root, tmp_path_factory):
+    log_dir = tmp_path_factory.mktemp("uninterrupted")
+    assert train.main(["--data_path", root, "--log_dir", str(log_dir), *KILL_RUN]) == 0
+    return os.path.join(log_dir, "run")
+
+
+@pytest.mark.parametrize("kind, index", [("checkpoint", 8), ("log", 8)])  # in epoch 2: weights_0 is complete
+def test_26_a_run_killed_inside_a_write_resumes_to_the_uninterrupted_runs_files(root, uninterrupted, tmp_path, kind,
+                                                                                index):
+    argv = ["--data_path", root, "--log_dir", str(tmp_path), *KILL_RUN]
+    child = f"import json, sys, test_reliability as t; t.killed_main(*json.loads(sys.argv[1]))"
+    done = subprocess.run([sys.executable, "-c", child, json.dumps([kind, index, 0.5, argv])], cwd=ROOT_DIR,
+                          capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep
+                                                                   .join([ROOT_DIR, os.path.join(ROOT_DIR, "tests")])))
+    assert done.returncode == -signal.SIGKILL, done.stdout[-2000:] + done.stderr[-2000:]
+    run_dir = tmp_path / "run"
+    kept = train.checkpoints(str(run_dir / "models"))
+    assert list(kept) == [0]  # the checkpoint of epoch 2 unfinished: never read as one
+    for name in gasmono.FOLDER_NAMES + ("adam", "train_state"):
+        if os.path.isfile(os.path.join(kept[0], f"{name}.pth")):
+            gasmono.read_checkpoint(os.path.join(kept[0], f"{name}.pth"))  # every file of weights_0 loads
+    with warnings.catch_warnings(record=True):  # a torn last line is dropped, with a warning
+        train.read_log(str(run_dir / "log.jsonl"))
+    assert train.main(argv + ["--resume"]) == 0
+    assert sorted(os.listdir(run_dir / "models")) == sorted(os.listdir(os.path.join(uninterrupted, "models")))
+    for epoch in range(3):
+        assert_same_weights(state_of(os.path.join(uninterrupted, "models", f"weights_{epoch}")),
+                            state_of(str(run_dir / "models" / f"weights_{epoch}")))
+    assert log_records(str(run_dir)) == log_records(uninterrupted)
+    assert train.read_json(str(run_dir / "metrics.json")) == train.read_json(os.path.join(uninterrupted,
+                                                                                          "metrics.json"))

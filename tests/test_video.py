@@ -11,9 +11,9 @@ import torch
 
 import data
 import gasmono
+import mp4
 import poses
 import train
-from benchmarks import mp4
 
 H, W = 64, 96  # tiny renders: a 16-frame room renders in ~1.5 s
 FRAMES = 16
@@ -150,7 +150,7 @@ CUT_FRACTION = 0.6  # of the streamable file's bytes kept: frames 0-6 of the 16 
 
 @pytest.fixture(scope="module")
 def cut_video(video, tmp_path_factory):
-    """The room video made streamable (index first: benchmarks/mp4.faststart) and cut at CUT_FRACTION."""
+    """The room video made streamable (index first: tests/mp4.py's faststart) and cut at CUT_FRACTION."""
     raw = mp4.faststart(open(video, "rb").read())
     folder = tmp_path_factory.mktemp("cut")
     (folder / "whole.mp4").write_bytes(raw)
