@@ -26,10 +26,13 @@ Implements, from the paper:
     yardstick of its own depth network.
 GT poses are used only for these measurements, never in training; GT depth only in evaluation and the yardstick.
 
-Results: one JSON per (row, seed) in --store (committed, never weights), with its provenance: the commit, the full
-resolved config, the data's fingerprint and the code fingerprint of the job (benchmarks/provenance.py). A result is
-stale when any of them differs from now; the tables mark stale rows and the next invocation retrains them. A row
-whose seeds disagree (SEED_DISAGREEMENT) gets a third seed.
+Results: one JSON per (row, seed) in --store (benchmarks/learning_runs/, committed, never weights), with its
+provenance: the commit, the full resolved config, the data's fingerprint and the code fingerprint of the job
+(benchmarks/provenance.py). A result is stale when any of them differs from now; the tables (--results,
+benchmarks/learning_results.md, its .json and plots beside it) mark stale rows and the next invocation retrains them.
+A row whose seeds disagree (SEED_DISAGREEMENT) gets a third seed. `run_job` (one job) and `train_jobs` (jobs side by
+side, each result stored as soon as it is done) are the job runner of every benchmark that trains jobs (lr_search,
+cpu_setting).
 
 Usage, from the repository root:
     python -m benchmarks.learning                   # every row of both tables, 2 seeds: hours on 2 CPU cores

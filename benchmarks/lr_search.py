@@ -16,8 +16,9 @@ numbers only.
 
 Stages: `screen` (one epoch, seed 0: cosine over that epoch), `final` (the CPU setting's full 3 epochs, seeds 0
 and 1), and two other ways to spend the main job's budget (`epochs4`: a fourth epoch; `isd_last2`: ISD's second
-iteration in the last two of 3 epochs), run on row o with `--rows o`. Each finished run is kept as benchmarks/lr_search_runs/<stage>/<candidate>/<row>_seed<k>.json and
-reused by the next invocation, so that an interrupted search resumes.
+iteration in the last two of 3 epochs), run on row o with `--rows o`. Each finished run is kept as
+benchmarks/lr_search_runs/<stage>/<candidate>/<row>_seed<k>.json and reused by the next invocation, so that an
+interrupted search resumes; the stage's table goes to benchmarks/lr_search_results.md.
 
 Usage, from the repository root:
     python -m benchmarks.lr_search --stage screen

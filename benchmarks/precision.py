@@ -6,7 +6,8 @@ noise is the gap between the fp32 curves of two seeds, and bf16 is compared with
 optimiser step counts, ISD's 2 iterations per batch included (Algorithm 1).
 
 Run from the repository root:  python -m benchmarks.precision [--steps 20] [--seeds 0 1]
-(the default synthetic rooms of `python train.py`, rendered and registered by COLMAP when missing)
+(the default synthetic rooms of `python train.py`, rendered and registered by COLMAP when missing). The numbers: the
+loss of every step per case and the mean gaps, printed (benchmarks/README.md keeps the measured ones).
 """
 import argparse
 import dataclasses

@@ -10,6 +10,7 @@ names what cannot change its numbers (the ETA, the progress bar, plots: `stop`),
 followed, so that editing it keeps results current; a test runs a job with all of it stubbed out to check the list. It over-approximates what one run executes (a reachable function
 that a run never calls still counts), so an edit can make a result stale without touching its path, never the
 reverse. The data fingerprint (`data_fingerprint`) hashes the files of a dataset folder, coarse poses included.
+Measures nothing itself: the learning benchmark's store (benchmarks/learning.py) records and compares these.
 """
 import ast
 import dataclasses

@@ -10,6 +10,7 @@ prior 1.2 max(W, H)) as the baseline to beat.
 A room that COLMAP cannot register (under 70% of its frames) is reported as excluded, as training would.
 
 Run from the repository root:  python -m benchmarks.video_focal [--seeds 0 1 2] [--frames 30] [--size 256x320]
+The numbers: one printed row per room (benchmarks/README.md, "The focal estimate", keeps the measured ones).
 """
 import argparse
 import os

@@ -7,7 +7,8 @@ a train.Loss).
 Implements the scale-invariant log loss of Eigen, Puhrsch & Fergus, "Depth Map Prediction from a Single Image
 using a Multi-Scale Deep Network", NeurIPS 2014, Eq. 4, on the valid GT pixels of each training target frame.
 A diagnostic only, never a setting of train.py: GT depth is used here and in the evaluation, nowhere in training
-the self-supervised rows.
+the self-supervised rows. Run as the learning benchmark's rows sup-resnet18 and sup-mpvit_tiny (`python -m
+benchmarks.learning --rows sup-resnet18 sup-mpvit_tiny`); its numbers land in that benchmark's store and tables.
 """
 import dataclasses
 import os
