@@ -55,14 +55,10 @@ import numpy as np
 import torch
 from matplotlib.figure import Figure
 
-try:
-    import data
-    import poses
-    import train
-    from benchmarks import provenance, yardstick
-except ModuleNotFoundError as error:  # `python benchmarks/learning.py` puts benchmarks/, not the repo, on the path
-    raise SystemExit(f"benchmarks/learning.py: cannot import the modules ({error}); run it from the repository "
-                     f"root as `python -m benchmarks.learning`") from error
+import data
+import poses
+import train
+from benchmarks import provenance, yardstick
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS_FILE = os.path.join(REPO, "benchmarks", "learning_results.md")

@@ -4,9 +4,9 @@ Table 1 (Zhao et al., "GasMono", ICCV 2023) can learn, not only the full method 
 The groups keep the authors' optimiser structure (their trainer.py splits the depth encoder from everything else):
 the depth encoder (`--depth_encoder_lr`), the depth decoder (`--learning_rate`), and the pose networks, PoseNet,
 AlignNet and the residual PoseNet (`--pose_learning_rate`, `--align_learning_rate`). Each candidate is trained on
-rows a (PoseNet poses), b (raw coarse poses) and o (the full method) together by the learning benchmark's own job
-(`learning.run_job`: train.train, one torch thread) on the main job's rooms; the supervised yardsticks get their
-rate apart (`YARDSTICK_CANDIDATES`).
+rows a (PoseNet poses), b (raw coarse poses) and o (the full method) together by the learning benchmark's runner
+(`learning.train_jobs` of `learning.run_job`: train.train, one torch thread) on the main job's rooms; the supervised
+yardsticks get their rate apart (`YARDSTICK_CANDIDATES`).
 
 Chosen on validation rooms only, and on more of them than the main job's 8 (whose order of two final candidates
 did not predict their test order): `VAL_RENDER`, 40 further rooms rendered from another seed, never trained on and
@@ -33,13 +33,9 @@ import sys
 import numpy as np
 import torch
 
-try:
-    import data
-    import train
-    from benchmarks import learning, provenance
-except ModuleNotFoundError as error:  # `python benchmarks/lr_search.py` puts benchmarks/, not the repo, on the path
-    raise SystemExit(f"benchmarks/lr_search.py: cannot import the modules ({error}); run it from the repository "
-                     f"root as `python -m benchmarks.lr_search`") from error
+import data
+import train
+from benchmarks import learning, provenance
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STORE = os.path.join(REPO, "benchmarks", "lr_search_runs")
@@ -187,10 +183,10 @@ def main(argv=None):
     args = parse_args(argv)
     candidates = args.candidates or tuple(CANDIDATES) + tuple(YARDSTICK_CANDIDATES)
     seeds = args.seeds or ((0,) if args.stage == "screen" else (0, 1))
-    data_path = learning.benchmark_data()
-    ensure_val_rooms()
     jobs = jobs_of(args.stage, candidates, seeds, args.rows, args.threads)
-    if not args.cached_only:
+    if not args.cached_only:  # the table alone reads the stored runs, not the rooms
+        data_path = learning.benchmark_data()
+        ensure_val_rooms()
         todo = [(job, path) for job, path, _ in jobs if not os.path.isfile(path)]
         learning.train_jobs(todo, args.workers, learning.current_provenance(data_path) | dict(
             val_rooms=provenance.data_fingerprint(VAL_PATH)), worker=search_job)

@@ -23,14 +23,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-try:
-    import losses
-    import poses
-    import train
-    from benchmarks import learning, provenance
-except ModuleNotFoundError as error:  # `python benchmarks/posenet_alone.py` puts benchmarks/, not the repo, on the path
-    raise SystemExit(f"benchmarks/posenet_alone.py: cannot import the modules ({error}); run it from the repository "
-                     f"root as `python -m benchmarks.posenet_alone`") from error
+import losses
+import poses
+import train
+from benchmarks import learning, provenance
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS_FILE = os.path.join(REPO, "benchmarks", "posenet_alone_results.md")
@@ -52,14 +48,19 @@ def gt_pose(batch):
     return batch["T_gt"].transpose(0, 1).reshape(-1, 4, 4).float()
 
 
+def measured_pairs(dataset):
+    """The first EVAL_ITEMS training items as one batch, and their pairs (train.make_pairs)."""
+    batch = torch.utils.data.default_collate([dataset[i] for i in range(min(EVAL_ITEMS, len(dataset)))])
+    return batch, train.make_pairs(batch, torch.device("cpu"))
+
+
 @torch.no_grad()
 def pose_errors(pose_net, dataset, cfg):
     """Median errors (deg) of PoseNet's T_{t->s} against GT over the pairs of the first EVAL_ITEMS training items:
     rotation and translation direction in eval mode (BatchNorm's running statistics, as every measurement of a
     trained run), rotation with the batch's own statistics (as in training; a copy, so no running statistic
     moves), the angle PoseNet predicts, and "still": the rotation error of predicting no motion."""
-    batch = torch.utils.data.default_collate([dataset[i] for i in range(min(EVAL_ITEMS, len(dataset)))])
-    pairs = train.make_pairs(batch, torch.device("cpu"))
+    batch, pairs = measured_pairs(dataset)
     R_gt = gt_pose(batch)[:, :3, :3].double()  # (S*B,3,3)
     eye = torch.eye(3, dtype=torch.float64).expand_as(R_gt)
     T = train.estimate_pose({"pose": pose_net.eval()}, train.PRESETS["a"], pairs)[0].double()  # (S*B,4,4)
@@ -107,9 +108,7 @@ def train_posenet(cfg, kind, rate, seed, steps=STEPS, every=0):
 def image_motion(cfg):
     """Mean image motion (px at the network size) of the training pairs: all of it (GT depth and pose), the part
     rotation causes (the pose without translation: the same at every depth), and translation's parallax."""
-    dataset = train.training_set(cfg, train.PRESETS["a"])
-    batch = torch.utils.data.default_collate([dataset[i] for i in range(min(EVAL_ITEMS, len(dataset)))])
-    pairs = train.make_pairs(batch, torch.device("cpu"))
+    batch, pairs = measured_pairs(train.training_set(cfg, train.PRESETS["a"]))
     H, W = pairs.target.shape[-2:]
     points = poses.backproject(held_depth(batch, "gt", (H, W)).repeat(2, 1, 1, 1), pairs.inv_K)  # (S*B,4,H*W)
     T = gt_pose(batch)
@@ -128,9 +127,7 @@ def reference_losses(cfg):
     """The auto-masked minimum reprojection loss (Eq. 5) of the first EVAL_ITEMS training items' pairs with the depth
     held at GT or flat and the pose known: GT, GT rotation without translation, or no motion -> {(depth, pose): loss},
     what a PoseNet's loss compares with."""
-    dataset = train.training_set(cfg, train.PRESETS["a"])
-    batch = torch.utils.data.default_collate([dataset[i] for i in range(min(EVAL_ITEMS, len(dataset)))])
-    pairs = train.make_pairs(batch, torch.device("cpu"))
+    batch, pairs = measured_pairs(train.training_set(cfg, train.PRESETS["a"]))
     T = gt_pose(batch)  # (S*B,4,4)
     rotation_only = T.clone()
     rotation_only[:, :3, 3] = 0
