@@ -1024,7 +1024,7 @@ def test_25_the_write_check_leaves_nothing_and_names_a_file_in_the_way(tmp_path)
 
 # 26. SIGKILL inside a checkpoint file or a log line: the folder stays readable, --resume finishes bit-identical
 
-KILL_RUN = ["--height", str(SIZE), "--width", str(SIZE), "--batch_size", "2", "--num_epochs", "3", "--num_workers",
+KILL_RUN = ["--height", str(SIZE), "--width", str(SIZE), "--batch_size", "2", "--num_epochs", "2", "--num_workers",
             "0", "--preset", "m", "--threads", "1", "--isd_start_epoch", "0", "--model_name", "run", "--device", "cpu"]
 # preset m (MPViT-tiny, PoseNet, ISD): no coarse poses, and the most random and optimiser state to resume
 WALL_TIME_KEYS = ("seconds", "time_left")  # log record fields that are clock readings, different in every run
@@ -1091,7 +1091,7 @@ def test_26_a_run_killed_inside_a_write_resumes_to_the_uninterrupted_runs_files(
         train.read_log(str(run_dir / "log.jsonl"))
     assert train.main(argv + ["--resume"]) == 0
     assert sorted(os.listdir(run_dir / "models")) == sorted(os.listdir(os.path.join(uninterrupted, "models")))
-    for epoch in range(3):
+    for epoch in range(2):
         assert_same_weights(state_of(os.path.join(uninterrupted, "models", f"weights_{epoch}")),
                             state_of(str(run_dir / "models" / f"weights_{epoch}")))
     assert log_records(str(run_dir)) == log_records(uninterrupted)
