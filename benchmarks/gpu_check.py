@@ -104,8 +104,8 @@ def train_losses(cfg, device, batches, run=None, drop_path=True):
     unless `run` is given -> (losses, run). drop_path=False: stochastic depth off (each device draws its own masks)."""
     preset = train.PRESETS[cfg.preset]
     run = run or train.build_run(cfg, preset, device, 1)
-    for module in (m for net in run.nets.values() for m in net.modules() if not drop_path):
-        if isinstance(module, gasmono.DropPath):
+    if not drop_path:
+        for module in (m for net in run.nets.values() for m in net.modules() if isinstance(m, gasmono.DropPath)):
             module.eval()
     history = [terms for batch in batches for terms in
                train.train_batch(run.called, run.optimizer, preset, batch, cfg, 0, device, run.scaler).history]
