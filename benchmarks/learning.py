@@ -1,44 +1,33 @@
 """Table 1 of the paper (Zhao et al., "GasMono", ICCV 2023), measured: every row a-o trained by the main job's code
-path at one budget, several seeds, scored on held-out rooms, each finished run kept as a small JSON result with what
-it was computed from, so that the benchmark resumes across sessions and says which results no longer hold.
+path (`train.train`, train.PRESETS) at the main job's setting (train.CPU_SETTING) on its rooms and cached COLMAP poses,
+2 seeds, scored on held-out rooms never trained on (`train.evaluate`: per-image median scaling) beside a constant
+depth map, the average training room and the untrained network. Row h is Monodepth2 again, served by row a's runs.
 
 Implements, from the paper:
-  * Table 1's rows a-o (`TABLE1`, train.PRESETS; row h is Monodepth2 again, served by row a's runs), each trained by
-    `train.train` on the main job's rendered rooms and cached COLMAP poses at the main job's setting (train.py's
-    CPU_SETTING on a CPU), with the paper's NYUv2 AbsRel beside ours (`PAPER_ABS_REL`), and the claims Sec. 4.2
-    draws from the table read as pairs of rows (`PAPER_CLAIMS`): the difference of means against the seed spread;
-  * a second table (`SECOND_TABLE`): rows b, e, g in COLMAP's raw units (`--coarse_depth 0`, the paper's setting)
-    and rows k, l with the coarse rotations turned by NOISE_DEG (`--coarse_rotation_noise_deg`, the inaccurate
-    indoor COLMAP poses Optim_R exists for), and the diagnostics kept from earlier studies (scale oracle, the
-    authors' loss recipe);
-  * held-out evaluation after every epoch on rooms never trained on (`train.evaluate`: per-image median
-    scaling), beside a constant depth map and the untrained network of the same evaluation;
-  * Sec. 3.1.1 -- what AlignNet's scale s learns: per training room, the median s of its pairs against the
-    true ratio r = |k t_cp| / |t_gt| of the (rescaled) coarse translation to the metric one. Photometric
-    consistency needs s r = D_net / D_gt, so if the depth network keeps one scale across rooms, s = c / r:
-    the correlation of log s with log(1/r) across rooms says how much of the per-sequence scale AlignNet learned;
-  * Sec. 3.1.2 -- what Optim_R does to the rotation: the relative-rotation error against GT of the coarse
-    R_cp and of the composed T_r T*, on every training pair;
-  * a supervised yardstick (`SUPERVISED`: sup-resnet18, sup-mpvit_tiny): the same depth network trained on the
-    renderer's GT depth by `yardstick.train_supervised` (Eigen et al. 2014's scale-invariant log loss) with the
-    same training items, batches, epochs, schedule and input size, at its own learning rate (YARDSTICK_LR), and each
-    self-supervised row's "gap closed" = (constant - row) / (constant - yardstick) of held-out AbsRel, against the
-    yardstick of its own depth network.
+  * Table 1 (`TABLE1`) with the paper's NYUv2 AbsRel beside ours (`PAPER_ABS_REL`), and the claims Sec. 4.2 draws
+    from it read as pairs of rows (`PAPER_CLAIMS`): the difference of means against the seed spread;
+  * a second table (`SECOND_TABLE`): rows b, e, g in COLMAP's raw units (`--coarse_depth 0`, the paper's setting),
+    rows k, l with the coarse rotations turned by NOISE_DEG (the inaccurate poses Optim_R exists for), and the
+    diagnostics kept from earlier studies (scale oracle, the authors' loss recipe);
+  * Sec. 3.1.1 -- what AlignNet's s learns: per training room, the median s against the true ratio
+    r = |k t_cp| / |t_gt|; consistency needs s r = D_net / D_gt, so the correlation of log s with log(1/r) across
+    rooms says how much of the per-sequence scale AlignNet learned (`learned_scales`);
+  * Sec. 3.1.2 -- what Optim_R does: the rotation error against GT of R_cp and of T_r T* (`rotation_errors`);
+  * a supervised yardstick per depth network (`SUPERVISED`, benchmarks/yardstick.py) and each row's "gap closed"
+    = (constant - row) / (constant - yardstick) of held-out AbsRel.
 GT poses are used only for these measurements, never in training; GT depth only in evaluation and the yardstick.
 
-Results: one JSON per (row, seed) in --store (benchmarks/learning_runs/, committed, never weights), with its
-provenance: the commit, the full resolved config, the data's fingerprint and the code fingerprint of the job
-(benchmarks/provenance.py). A result is stale when any of them differs from now; the tables (--results,
-benchmarks/learning_results.md, its .json and plots beside it) mark stale rows and the next invocation retrains them.
-A row whose seeds disagree (SEED_DISAGREEMENT) gets a third seed. `run_job` (one job) and `train_jobs` (jobs side by
-side, each result stored as soon as it is done) are the job runner of every benchmark that trains jobs (lr_search,
-cpu_setting).
+The runner of every benchmark that trains jobs (this one, lr_search, cpu_setting): `run_job` trains one job and
+measures it, `train_jobs` runs jobs side by side and stores each result as soon as it is done, with its provenance
+(commit, config, data and code fingerprints: benchmarks/provenance.py). A stored result is stale when any of them
+differs from now; the tables mark it and the next invocation retrains it. Seeds that disagree (SEED_DISAGREEMENT)
+call a third seed. Settings are chosen on the validation rooms, never on the test rooms.
 
-Usage, from the repository root:
+Numbers: one JSON per (row, seed) in --store (benchmarks/learning_runs/, committed, never weights); the tables in
+--results (benchmarks/learning_results.md), its .json and plots beside it. From the repository root:
     python -m benchmarks.learning                   # every row of both tables, 2 seeds: hours on 2 CPU cores
     python -m benchmarks.learning --cached_only     # the tables from the committed results, training nothing
-    python -m benchmarks.learning --rows e-raw g-raw k l k-rot l-rot --results benchmarks/pose_refinement.md
-Settings are chosen on the validation rooms (train.py's per-epoch `val`), never on the test rooms.
+    python -m benchmarks.learning --rows e-raw g-raw k l k-rot l-rot --results benchmarks/pose_refinement_results.md
 """
 import argparse
 import contextlib

@@ -1,29 +1,21 @@
 """The learning rate of each network group at the CPU setting (train.CPU_SETTING), searched so that every row of
 Table 1 (Zhao et al., "GasMono", ICCV 2023) can learn, not only the full method (preset o) it was chosen on.
 
-The groups keep the authors' optimiser structure (their trainer.py splits the depth encoder from everything else):
-the depth encoder (`--depth_encoder_lr`), the depth decoder (`--learning_rate`), and the pose networks, PoseNet,
-AlignNet and the residual PoseNet (`--pose_learning_rate`, `--align_learning_rate`). Each candidate is trained on
-rows a (PoseNet poses), b (raw coarse poses) and o (the full method) together by the learning benchmark's runner
-(`learning.train_jobs` of `learning.run_job`: train.train, one torch thread) on the main job's rooms; the supervised
-yardsticks get their rate apart (`YARDSTICK_CANDIDATES`).
+The groups keep the authors' optimiser structure: the depth encoder (`--depth_encoder_lr`), the depth decoder
+(`--learning_rate`), and the pose networks (`--pose_learning_rate`, `--align_learning_rate`). Each candidate trains
+rows a (PoseNet poses), b (raw coarse poses) and o (the full method) through the learning benchmark's runner
+(`learning.train_jobs` of `learning.run_job`); the supervised yardsticks get their rate apart (`YARDSTICK_CANDIDATES`).
+A candidate is scored on 40 validation rooms of their own (`VAL_RENDER`: never trained on, not the test rooms; the
+main job's 8 did not predict the test order of two candidates): the mean over its rows of validation AbsRel over the
+constant depth map's. The held-out test rooms give the final numbers only.
 
-Chosen on validation rooms only, and on more of them than the main job's 8 (whose order of two final candidates
-did not predict their test order): `VAL_RENDER`, 40 further rooms rendered from another seed, never trained on and
-never the test rooms. A candidate's score is the mean over rows a, b, o of (validation AbsRel / the constant depth
-map's), and a row "learns" when it ends below the constant on those rooms. The held-out test rooms give the final
-numbers only.
-
-Stages: `screen` (one epoch, seed 0: cosine over that epoch), `final` (the CPU setting's full 3 epochs, seeds 0
-and 1), and two other ways to spend the main job's budget (`epochs4`: a fourth epoch; `isd_last2`: ISD's second
-iteration in the last two of 3 epochs), run on row o with `--rows o`. Each finished run is kept as
-benchmarks/lr_search_runs/<stage>/<candidate>/<row>_seed<k>.json and reused by the next invocation, so that an
-interrupted search resumes; the stage's table goes to benchmarks/lr_search_results.md.
-
-Usage, from the repository root:
+Stages: `screen` (one epoch, seed 0), `final` (the CPU setting's 3 epochs, seeds 0 and 1), and two other ways to
+spend the main job's budget, run on row o with `--rows o`: `epochs4` (a fourth epoch), `isd_last2` (ISD's second
+iteration in the last two of 3 epochs). Numbers: one JSON per run in benchmarks/lr_search_runs/<stage>/<candidate>/
+(reused by the next invocation), the stage's table in benchmarks/lr_search_results.md. From the repository root:
     python -m benchmarks.lr_search --stage screen
     python -m benchmarks.lr_search --stage final --candidates NAME NAME --seeds 0 1
-    python -m benchmarks.lr_search --cached_only      # the tables from the stored runs, training nothing
+    python -m benchmarks.lr_search --cached_only      # the table from the stored runs, training nothing
 """
 import argparse
 import dataclasses
