@@ -1022,19 +1022,30 @@ def test_25_the_write_check_leaves_nothing_and_names_a_file_in_the_way(tmp_path)
         poses.check_writable(str(tmp_path / "file" / "cpose"), "fix")
 
 
-# 26. SIGKILL inside a checkpoint file or a log line: the folder stays readable, --resume finishes bit-identical
+# 26. SIGKILL inside a checkpoint file, a log line or a step: the folder stays readable, --resume finishes the same
 
 KILL_RUN = ["--height", str(SIZE), "--width", str(SIZE), "--batch_size", "2", "--num_epochs", "2", "--num_workers",
             "0", "--preset", "m", "--threads", "1", "--isd_start_epoch", "0", "--model_name", "run", "--device", "cpu"]
 # preset m (MPViT-tiny, PoseNet, ISD): no coarse poses, and the most random and optimiser state to resume
 WALL_TIME_KEYS = ("seconds", "time_left")  # log record fields that are clock readings, different in every run
+STEP_KILL_S = 0.5  # ours: a step of KILL_RUN takes 0.5-1 s here, so the kill falls inside the step it is armed in
 
 
 def killed_main(kind, index, fraction, argv):
     """In a child process: the index-th torch.save (kind "checkpoint") or log line ("log") writes `fraction` of its
-    bytes, then the process kills itself with SIGKILL (no clean-up of any kind); train.main(argv) until then."""
-    calls = [0]
-    if kind == "checkpoint":
+    bytes, or the index-th training step ("step") runs for `fraction` x STEP_KILL_S, then the process kills itself
+    with SIGKILL (no clean-up of any kind); train.main(argv) until then."""
+    calls, die = [0], lambda: os.kill(os.getpid(), signal.SIGKILL)
+    if kind == "step":
+        step = train.train_batch
+
+        def killed(*args, **kwargs):
+            calls[0] += 1
+            if calls[0] == index:
+                threading.Timer(fraction * STEP_KILL_S, die).start()  # fires inside the step
+            return step(*args, **kwargs)
+        train.train_batch = killed
+    elif kind == "checkpoint":
         save = torch.save
 
         def killed(obj, path, *args, **kwargs):
@@ -1045,7 +1056,7 @@ def killed_main(kind, index, fraction, argv):
             save(obj, buffer)
             with open(path, "wb") as f:
                 f.write(buffer.getvalue()[:int(fraction * len(buffer.getvalue()))])
-            os.kill(os.getpid(), signal.SIGKILL)
+            die()
         torch.save = killed
     else:
         write = train.JsonLog.write
@@ -1055,7 +1066,7 @@ def killed_main(kind, index, fraction, argv):
             if calls[0] < index:
                 return write(self, **record)
             self.file.write((json.dumps(record) + "\n").encode()[:int(fraction * len(json.dumps(record)))])
-            os.kill(os.getpid(), signal.SIGKILL)
+            die()
         train.JsonLog.write = killed
     sys.exit(train.main(argv))
 
@@ -1072,8 +1083,8 @@ def uninterrupted(root, tmp_path_factory):
     return os.path.join(log_dir, "run")
 
 
-@pytest.mark.parametrize("kind, index", [("checkpoint", 8), ("log", 8)])  # in epoch 2: weights_0 is complete
-def test_26_a_run_killed_inside_a_write_resumes_to_the_uninterrupted_runs_files(root, uninterrupted, tmp_path, kind,
+@pytest.mark.parametrize("kind, index", [("checkpoint", 8), ("log", 8), ("step", 3)])  # epoch 2: weights_0 whole
+def test_26_a_run_killed_by_sigkill_resumes_to_the_uninterrupted_runs_files(root, uninterrupted, tmp_path, kind,
                                                                                 index):
     argv = ["--data_path", root, "--log_dir", str(tmp_path), *KILL_RUN]
     child = f"import json, sys, test_reliability as t; t.killed_main(*json.loads(sys.argv[1]))"
