@@ -1085,7 +1085,7 @@ def uninterrupted(root, tmp_path_factory):
 
 @pytest.mark.parametrize("kind, index", [("checkpoint", 8), ("log", 8), ("step", 3)])  # epoch 2: weights_0 whole
 def test_26_a_run_killed_by_sigkill_resumes_to_the_uninterrupted_runs_files(root, uninterrupted, tmp_path, kind,
-                                                                                index):
+                                                                            index):
     argv = ["--data_path", root, "--log_dir", str(tmp_path), *KILL_RUN]
     child = f"import json, sys, test_reliability as t; t.killed_main(*json.loads(sys.argv[1]))"
     done = subprocess.run([sys.executable, "-c", child, json.dumps([kind, index, 0.5, argv])], cwd=ROOT_DIR,
