@@ -1,6 +1,6 @@
 """Reliability: nothing a run wrote is lost, no input crashes the process, and every error is one line that
 names the file and the fix. One test (or more) per case a user meets, each checking the exit code,
-the message and the files on disk, and a run killed by SIGKILL inside a checkpoint file or a log line (26)."""
+the message and the files on disk, and a run killed by SIGKILL inside a checkpoint file, a log line or a step (26)."""
 import contextlib
 import datetime
 import errno
