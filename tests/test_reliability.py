@@ -1087,10 +1087,10 @@ def uninterrupted(root, tmp_path_factory):
 def test_26_a_run_killed_by_sigkill_resumes_to_the_uninterrupted_runs_files(root, uninterrupted, tmp_path, kind,
                                                                             index):
     argv = ["--data_path", root, "--log_dir", str(tmp_path), *KILL_RUN]
-    child = f"import json, sys, test_reliability as t; t.killed_main(*json.loads(sys.argv[1]))"
+    child = "import json, sys, test_reliability as t; t.killed_main(*json.loads(sys.argv[1]))"
+    path = os.pathsep.join([ROOT_DIR, os.path.join(ROOT_DIR, "tests")])  # train.py's modules and this one
     done = subprocess.run([sys.executable, "-c", child, json.dumps([kind, index, 0.5, argv])], cwd=ROOT_DIR,
-                          capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep
-                                                                   .join([ROOT_DIR, os.path.join(ROOT_DIR, "tests")])))
+                          capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=path))
     assert done.returncode == -signal.SIGKILL, done.stdout[-2000:] + done.stderr[-2000:]
     run_dir = tmp_path / "run"
     kept = train.checkpoints(str(run_dir / "models"))
