@@ -1,45 +1,33 @@
 """The learning rate of each network group at the CPU setting (train.CPU_SETTING), searched so that every row of
 Table 1 (Zhao et al., "GasMono", ICCV 2023) can learn, not only the full method (preset o) it was chosen on.
 
-The groups keep the authors' optimiser structure (their trainer.py splits the depth encoder from everything else):
-the depth encoder (`--depth_encoder_lr`), the depth decoder (`--learning_rate`), and the pose networks, PoseNet,
-AlignNet and the residual PoseNet (`--pose_learning_rate`, `--align_learning_rate`). Each candidate is trained on
-rows a (PoseNet poses), b (raw coarse poses) and o (the full method) together by the learning benchmark's own job
-(`learning.run_job`: train.train, one torch thread) on the main job's rooms; the supervised yardsticks get their
-rate apart (`YARDSTICK_CANDIDATES`).
+The groups keep the authors' optimiser structure: the depth encoder (`--depth_encoder_lr`), the depth decoder
+(`--learning_rate`), and the pose networks (`--pose_learning_rate`, `--align_learning_rate`). Each candidate trains
+rows a (PoseNet poses), b (raw coarse poses) and o (the full method) through the learning benchmark's runner
+(`learning.train_jobs` of `learning.run_job`); the supervised yardsticks get their rate apart (`YARDSTICK_CANDIDATES`).
+A candidate is scored on 40 validation rooms of their own (`VAL_RENDER`: never trained on, not the test rooms; the
+main job's 8 did not predict the test order of two candidates): the mean over its rows of validation AbsRel over the
+constant depth map's. The held-out test rooms give the final numbers only.
 
-Chosen on validation rooms only, and on more of them than the main job's 8 (whose order of two final candidates
-did not predict their test order): `VAL_RENDER`, 40 further rooms rendered from another seed, never trained on and
-never the test rooms. A candidate's score is the mean over rows a, b, o of (validation AbsRel / the constant depth
-map's), and a row "learns" when it ends below the constant on those rooms. The held-out test rooms give the final
-numbers only.
-
-Stages: `screen` (one epoch, seed 0: cosine over that epoch), `final` (the CPU setting's full 3 epochs, seeds 0
-and 1), and two other ways to spend the main job's budget (`epochs4`: a fourth epoch; `isd_last2`: ISD's second
-iteration in the last two of 3 epochs), run on row o with `--rows o`. Each finished run is kept as benchmarks/lr_search_runs/<stage>/<candidate>/<row>_seed<k>.json and
-reused by the next invocation, so that an interrupted search resumes.
-
-Usage, from the repository root:
+Stages: `screen` (one epoch, seed 0), `final` (the CPU setting's 3 epochs, seeds 0 and 1), and two other ways to
+spend the main job's budget, run on row o with `--rows o`: `epochs4` (a fourth epoch), `isd_last2` (ISD's second
+iteration in the last two of 3 epochs). Numbers: one JSON per run in benchmarks/lr_search_runs/<stage>/<candidate>/
+(reused by the next invocation), the stage's table in benchmarks/lr_search_results.md. From the repository root:
     python -m benchmarks.lr_search --stage screen
     python -m benchmarks.lr_search --stage final --candidates NAME NAME --seeds 0 1
-    python -m benchmarks.lr_search --cached_only      # the tables from the stored runs, training nothing
+    python -m benchmarks.lr_search --cached_only      # the table from the stored runs, training nothing
 """
 import argparse
 import dataclasses
-import multiprocessing
 import os
 import sys
 
 import numpy as np
 import torch
 
-try:
-    import data
-    import train
-    from benchmarks import learning, provenance
-except ModuleNotFoundError as error:  # `python benchmarks/lr_search.py` puts benchmarks/, not the repo, on the path
-    raise SystemExit(f"benchmarks/lr_search.py: cannot import the modules ({error}); run it from the repository "
-                     f"root as `python -m benchmarks.lr_search`") from error
+import data
+import train
+from benchmarks import learning, provenance
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STORE = os.path.join(REPO, "benchmarks", "lr_search_runs")
@@ -90,9 +78,12 @@ def ensure_val_rooms():
 
 
 def search_job(job):
-    """Worker: learning.run_job, then the last checkpoint's depth net and the constant depth map scored on the
-    validation rooms (VAL_RENDER) -> result dict with "val40" and "val40_constant" (metrics)."""
+    """Worker of learning.train_jobs: learning.run_job, then the last checkpoint's depth net and the constant depth
+    map scored on the validation rooms (VAL_RENDER) -> result dict with "val40" and "val40_constant" (metrics) and
+    the candidate (named by the job's log folder)."""
     result = learning.run_job(job)
+    result["candidate"] = next(c for c in (*CANDIDATES, *YARDSTICK_CANDIDATES) if folder_name(c) ==
+                               os.path.basename(job[3]))
     cfg = learning.job_config(job)
     device = torch.device("cpu")
     folder = train.last_checkpoint(os.path.join(cfg.log_dir, cfg.model_name, "models"))
@@ -129,27 +120,6 @@ def jobs_of(stage, candidates, seeds, rows=ROWS, threads=1):
                                                     "threads": threads})
                 out.append((job, result_path(stage, candidate, row, seed), candidate))
     return out
-
-
-def train_missing(jobs, workers, now):
-    """Train the jobs whose result is not stored, `workers` at a time, each saved as soon as it is done."""
-    todo = [(job, path, candidate) for job, path, candidate in jobs if not os.path.isfile(path)]
-    by_job = {id_of(job): (path, candidate) for job, path, candidate in todo}
-    todo.sort(key=lambda item: train.PRESETS[item[0][1]].mpvit)  # the ResNet-18 rows first
-    with multiprocessing.get_context("spawn").Pool(workers) as pool:
-        for result in pool.imap_unordered(search_job, [job for job, _, _ in todo]):
-            path, candidate = by_job[(result["preset"], result["seed"], result["config"]["log_dir"])]
-            result["candidate"] = candidate
-            result["provenance"] = dict(now, config=result.pop("config"))
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            train.write_json(path, result)
-            print(f"{candidate} {result['preset']} seed {result['seed']}: val40 "
-                  f"{ratio(result):.3f}x the constant, test {result['metrics']['abs_rel']:.4f} "
-                  f"in {result['seconds']:.0f} s", flush=True)
-
-
-def id_of(job):
-    return job[0], job[2], job[3]
 
 
 def ratio(result):
@@ -205,12 +175,13 @@ def main(argv=None):
     args = parse_args(argv)
     candidates = args.candidates or tuple(CANDIDATES) + tuple(YARDSTICK_CANDIDATES)
     seeds = args.seeds or ((0,) if args.stage == "screen" else (0, 1))
-    data_path = learning.benchmark_data()
-    ensure_val_rooms()
     jobs = jobs_of(args.stage, candidates, seeds, args.rows, args.threads)
-    if not args.cached_only:
-        train_missing(jobs, args.workers, learning.current_provenance(data_path) | dict(
-            val_rooms=provenance.data_fingerprint(VAL_PATH)))
+    if not args.cached_only:  # the table alone reads the stored runs, not the rooms
+        data_path = learning.benchmark_data()
+        ensure_val_rooms()
+        todo = [(job, path) for job, path, _ in jobs if not os.path.isfile(path)]
+        learning.train_jobs(todo, args.workers, learning.current_provenance(data_path) | dict(
+            val_rooms=provenance.data_fingerprint(VAL_PATH)), worker=search_job)
     text = table(args.stage, jobs)
     command = "python -m benchmarks.lr_search " + " ".join(sys.argv[1:] if argv is None else argv)
     with open(RESULTS_FILE, "w") as f:
