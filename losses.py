@@ -34,13 +34,26 @@ NORM_EPS = 1e-7  # Monodepth2: guards the mean-normalisation of disparity
 DELTA_BASE = 1.25  # threshold of the delta < 1.25^k accuracies
 
 
+def window_means(maps):
+    """Means over 3x3 windows, no padding: (B,C,H+2,W+2) -> (B,C,H,W), Monodepth2's avg_pool2d(3, 1). On a CPU
+    as a depthwise convolution with weights 1/9, in the maps' own precision: the same sums in another order
+    (fp32 rounding), 3x faster forward and backward there (benchmarks/README.md, "Training speed")."""
+    if maps.device.type != "cpu":
+        return F.avg_pool2d(maps, 3, 1)
+    channels = maps.shape[1]
+    box = maps.new_full((channels, 1, 3, 3), 1.0 / 9.0)  # (C,1,3,3)
+    with torch.autocast("cpu", enabled=False):
+        return F.conv2d(maps, box, groups=channels)
+
+
 def ssim(x, y):
     """SSIM index map over 3x3 windows with reflection padding (Monodepth2). (B,C,H,W) x2 -> (B,C,H,W)."""
     x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")  # (B,C,H+2,W+2)
-    mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)  # (B,C,H,W)
-    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x ** 2
-    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y ** 2
-    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    stats = window_means(torch.cat([x, y, x * x, y * y, x * y], dim=1))  # (B,5C,H,W)
+    mu_x, mu_y, mean_xx, mean_yy, mean_xy = stats.split(x.shape[1], dim=1)  # 5 x (B,C,H,W)
+    sigma_x = mean_xx - mu_x ** 2
+    sigma_y = mean_yy - mu_y ** 2
+    sigma_xy = mean_xy - mu_x * mu_y
     num = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
     den = (mu_x ** 2 + mu_y ** 2 + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
     return num / den

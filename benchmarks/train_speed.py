@@ -8,11 +8,24 @@ rooms' intrinsics and small random coarse poses, so no dataset is needed. The st
 torch.profiler's top operators by self time in one step of preset o (the full method), at each --sizes
 (default 256x320) and --precision, with --tuned's speed options when given.
 
+--against REV times the main job's step (preset o, mpvit_tiny, 64x96, batch 8, fp32: train.CPU_SETTING) of this
+checkout against git revision REV's, both imported into one process (REV's modules from `git archive`) and
+stepped in turn, at each --threads, without ISD (1 iteration a batch) and with its n = 2; the epoch-weighted
+ratio weights them as the main job's epochs do (two plain epochs, then one ISD epoch).
+
 Run from the repository root:  python -m benchmarks.train_speed [--sizes 128x160 256x320] [--presets a i o]
                                    [--precision fp32 bf16] [--tuned]
                                python -m benchmarks.train_speed --profile [--precision bf16] [--tuned]
+                               python -m benchmarks.train_speed --against f014d27 [--threads 1 2] [--repeats 9]
 """
 import argparse
+import importlib.util
+import io
+import os
+import subprocess
+import sys
+import tarfile
+import tempfile
 
 import torch
 from torch.profiler import ProfilerActivity, profile
@@ -27,6 +40,8 @@ PROFILE_ROWS = 20  # operators listed by --profile
 TIMED_SIZES = ["128x160", "256x320"]  # HEIGHTxWIDTH timed by default
 PROFILE_SIZES = ["256x320"]  # profiled by default (--profile)
 TUNED = dict(channels_last=True, compile_loss=True)  # --tuned: train.py's speed options
+NEGLIGIBLE_GRADIENT = 1e-6  # ours: a tensor's gradient below this x its network's largest is rounding noise
+MODULES = ("poses", "gasmono", "losses", "data", "train")  # the project's modules, each importing only earlier ones
 
 
 def random_batch(batch_size, height, width, num_sources, gen):
@@ -41,19 +56,99 @@ def random_batch(batch_size, height, width, num_sources, gen):
             "scene": ["random"] * batch_size, "frame": torch.zeros(batch_size, dtype=torch.long)}
 
 
-def training_step(key, height, width, batch_size, mpvit, precision, device, tuned=False):
-    """(step, depth net name): step() runs train_batch of preset `key` on one fixed random batch."""
-    cfg = train.make_config(dict(preset=key, height=height, width=width, batch_size=batch_size, mpvit=mpvit,
-                                 precision=precision, device=device.type, isd_start_epoch=0,  # ISD: 2 iterations
-                                 **(TUNED if tuned else {})))
-    preset = train.PRESETS[key]
-    run = train.build_run(cfg, preset, device, 1)
+def training_step(key, height, width, batch_size, mpvit, precision, device, tuned=False, isd=True, trainer=train):
+    """(step, depth net name): step() runs train_batch of preset `key` on one fixed random batch, ISD presets
+    with n = 2 iterations (isd) or 1; `trainer` is the train module to run (train_revision's for another one)."""
+    cfg = trainer.make_config(dict(preset=key, height=height, width=width, batch_size=batch_size, mpvit=mpvit,
+                                   precision=precision, device=device.type, isd_start_epoch=0 if isd else 1,
+                                   **(TUNED if tuned else {})))
+    preset = trainer.PRESETS[key]
+    run = trainer.build_run(cfg, preset, device, 1)
     batch = random_batch(batch_size, height, width, len(cfg.frame_ids) - 1, torch.Generator().manual_seed(0))
 
     def step():
-        train.train_batch(run.called, run.optimizer, preset, batch, cfg, 0, device, run.scaler)
+        trainer.train_batch(run.called, run.optimizer, preset, batch, cfg, 0, device, run.scaler)
 
     return step, cfg.depth_net
+
+
+def train_revision(rev, folder):
+    """train.py of git revision `rev` (its modules extracted into `folder` by git archive), imported beside this
+    checkout's: each of MODULES under its own name while it loads, so that rev's train uses rev's gasmono."""
+    archive = subprocess.run(["git", "archive", rev, *(f"{name}.py" for name in MODULES)], check=True,
+                             capture_output=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+        tar.extractall(folder, filter="data")
+    ours = {name: sys.modules.pop(name) for name in MODULES}
+    try:
+        for name in MODULES:
+            spec = importlib.util.spec_from_file_location(name, os.path.join(folder, f"{name}.py"))
+            sys.modules[name] = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(sys.modules[name])
+        return sys.modules["train"]
+    finally:
+        sys.modules.update(ours)
+
+
+def step_gradients(trainer, size, device):
+    """{network: its parameters' gradients} after one step (no ISD) of the main job's step by a train module,
+    from the seed and random batch every call shares."""
+    cfg = trainer.make_config(dict(preset="o", height=size[0], width=size[1], batch_size=size[2], mpvit=size[3],
+                                   precision="fp32", device=device.type, isd_start_epoch=1))
+    run = trainer.build_run(cfg, trainer.PRESETS["o"], device, 1)
+    batch = random_batch(size[2], size[0], size[1], len(cfg.frame_ids) - 1, torch.Generator().manual_seed(0))
+    trainer.train_batch(run.called, run.optimizer, trainer.PRESETS["o"], batch, cfg, 0, device, run.scaler)
+    return {name: [p.grad for p in net.parameters() if p.grad is not None] for name, net in run.nets.items()}
+
+
+def gradient_difference(grads_a, grads_b):
+    """{network: the largest max |g_a - g_b| / max |g_a| over its parameter tensors}, leaving out the tensors whose
+    gradient is rounding noise (max |g_a| under NEGLIGIBLE_GRADIENT x the network's largest: biases ahead of a
+    normalisation, whose exact gradient is 0)."""
+    out = {}
+    for name, tensors in grads_a.items():
+        largest = max(g.abs().max() for g in tensors)
+        out[name] = max(((a - b).abs().max() / a.abs().max()).item() for a, b in zip(tensors, grads_b[name])
+                        if a.abs().max() >= NEGLIGIBLE_GRADIENT * largest)
+    return out
+
+
+def compare(rev, threads, repeats):
+    """Seconds per step of the main job's step (train.CPU_SETTING, preset o, fp32) here and at `rev`, alternated,
+    at each thread count, without and with ISD; prints them and the epoch-weighted ratio rev / here."""
+    setting = train.CPU_SETTING
+    size = (setting["height"], setting["width"], setting["batch_size"], setting["mpvit"])
+    plain_epochs = setting["isd_start_epoch"]
+    isd_epochs = setting["num_epochs"] - plain_epochs
+    device = torch.device("cpu")
+    print(f"the main job's step (preset o, {size[3]}, {size[0]}x{size[1]}, batch {size[2]}, fp32), {repeats} steps "
+          f"each after 1 warm-up, alternated with {rev}'s; CPU capability {torch.backends.cpu.get_cpu_capability()}")
+    print(f"{'threads':>7} {'ISD':>4} {rev + ' s/step':>16} {'here s/step':>12} {'speed-up':>9}")
+    with tempfile.TemporaryDirectory() as folder:
+        old = train_revision(rev, folder)
+        torch.set_num_threads(1)
+        reference = step_gradients(old, size, device)
+        torch.set_num_threads(2)
+        against = {"here (2 threads)": step_gradients(train, size, device),
+                   f"{rev} at 2 threads (fp32 rounding's size)": step_gradients(old, size, device)}
+        print(f"one step's gradients against {rev}'s at 1 thread, the largest max |difference| / max |gradient| of "
+              f"a parameter tensor (those over {NEGLIGIBLE_GRADIENT:g} x the network's largest):")
+        for label, grads in against.items():
+            print(f"  {label}: " + ", ".join(f"{name} {ratio:.1e}"
+                                             for name, ratio in gradient_difference(reference, grads).items()))
+        for n in threads:
+            torch.set_num_threads(n)
+            seconds = {}
+            for isd in (False, True):
+                steps = [training_step("o", *size, "fp32", device, isd=isd, trainer=t)[0] for t in (old, train)]
+                (old_s, _), (new_s, _) = gasmono.alternated_times(steps, repeats, device)
+                seconds[isd] = old_s, new_s
+                print(f"{n:>7} {'n=2' if isd else 'no':>4} {old_s:>16.3f} {new_s:>12.3f} {old_s / new_s:>8.2f}x",
+                      flush=True)
+            weighted = [(plain_epochs * seconds[False][k] + isd_epochs * seconds[True][k]) / setting["num_epochs"]
+                        for k in (0, 1)]
+            print(f"{n:>7} {'epoch-weighted':>17} {weighted[0]:>8.3f} {weighted[1]:>12.3f} "
+                  f"{weighted[0] / weighted[1]:>8.2f}x", flush=True)
 
 
 def profile_step(key, height, width, batch_size, precision, device, mpvit="mpvit_small", tuned=False):
@@ -83,11 +178,17 @@ def main(argv=None):
     parser.add_argument("--mpvit", default="mpvit_small", help="MPViT size of presets i-o (paper: mpvit_small)")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     parser.add_argument("--tuned", action="store_true", help="also time every case with " + ", ".join(TUNED))
+    parser.add_argument("--against", metavar="REV", help="instead: the main job's step here against git revision "
+                        "REV's, alternated in one process, at each --threads, without and with ISD")
+    parser.add_argument("--threads", nargs="+", type=int, default=[1, 2], help="torch threads of --against")
     parser.add_argument("--profile", action="store_true", help="instead of timing: torch.profiler's top operators "
                         "by self time in one step of preset o per size and precision (with --tuned: "
                         + ", ".join(TUNED) + ")")
     args = parser.parse_args(argv)
     device = torch.device(args.device)
+    if args.against:
+        compare(args.against, args.threads, args.repeats)
+        return
     if args.profile:
         for size in args.sizes or PROFILE_SIZES:
             height, width = (int(v) for v in size.split("x"))
