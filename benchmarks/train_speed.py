@@ -29,6 +29,7 @@ import tempfile
 
 import torch
 from torch.profiler import ProfilerActivity, profile
+from torch.utils.flop_counter import FlopCounterMode
 
 import data
 import gasmono
@@ -37,6 +38,8 @@ import train
 
 POSE_NOISE = 0.05  # axis-angle (rad) and translation (m) spread of the random coarse poses
 PROFILE_ROWS = 20  # operators listed by --profile
+PROFILE_REPEATS = 5  # steps timed (median) for --profile's arithmetic rate
+GEMM_SIZE = 2048  # ours: the matrix product whose rate bounds a step's (large enough to run at the CPU's peak)
 TIMED_SIZES = ["128x160", "256x320"]  # HEIGHTxWIDTH timed by default
 PROFILE_SIZES = ["256x320"]  # profiled by default (--profile)
 TUNED = dict(channels_last=True, compile_loss=True)  # --tuned: train.py's speed options
@@ -165,6 +168,28 @@ def profile_step(key, height, width, batch_size, precision, device, mpvit="mpvit
           f"top {PROFILE_ROWS} operators by self time")
     print(prof.key_averages().table(sort_by="self_device_time_total" if cuda else "self_cpu_time_total",
                                     row_limit=PROFILE_ROWS), flush=True)
+    if not cuda and precision == "fp32":
+        gflop, rate = step_gflop(step), gemm_rate()
+        seconds = gasmono.alternated_times([step], PROFILE_REPEATS, device)[0][0]
+        print(f"arithmetic: {gflop:.1f} GFLOP a step (convolutions and matrix products); a {GEMM_SIZE} fp32 matrix "
+              f"product runs at {rate:.0f} GFLOP/s here, so no step takes under {gflop / rate:.3f} s; this one took "
+              f"{seconds:.3f} s, {gflop / seconds:.0f} GFLOP/s ({gflop / seconds / rate:.0%} of that rate)", flush=True)
+
+
+def step_gflop(step):
+    """GFLOP of one call of step(): torch's FlopCounterMode (convolutions, matrix products, forward and backward)."""
+    with FlopCounterMode(display=False) as counter:
+        step()
+    return counter.get_total_flops() / 1e9
+
+
+def gemm_rate():
+    """GFLOP/s of a GEMM_SIZE x GEMM_SIZE fp32 matrix product at torch's current threads (best of 5 after 2)."""
+    a, b = torch.randn(GEMM_SIZE, GEMM_SIZE), torch.randn(GEMM_SIZE, GEMM_SIZE)
+    for _ in range(2):
+        a @ b
+    best = min(gasmono.alternated_times([lambda: a @ b], 1, torch.device("cpu"))[0][0] for _ in range(5))
+    return 2 * GEMM_SIZE ** 3 / best / 1e9
 
 
 def main(argv=None):

@@ -537,3 +537,64 @@ def test_benchmark_rows_have_times_and_ratios_against_monodepth2():
 def test_benchmark_refuses_fp16_on_cpu_in_one_line():
     result = run_cli("--benchmark", "--precision", "fp16")
     assert result.returncode != 0 and "fp16 needs --device cuda" in result.stderr.strip().splitlines()[-1]
+
+
+# UnfoldGradConv: autograd's gradients of F.conv2d on the shapes the networks use (float64: exact to 1e-12)
+UNFOLD_CASES = [  # (B, C, H, W, O, kernel, stride, padding, groups, bias)
+    (4, 64, 2, 3, 64, 3, 1, 1, 1, False),  # ResNet-18's last stage: 3x3 on a 2x3 map
+    (4, 32, 4, 6, 64, 3, 2, 1, 1, False),  # its strided first conv
+    (4, 32, 4, 6, 64, 1, 2, 0, 1, False),  # its 1x1 strided shortcut
+    (2, 64, 2, 3, 32, 1, 1, 0, 1, True),  # PairHead's 1x1 convs, with bias
+    (2, 12, 2, 3, 12, 7, 1, 3, 12, True),  # MPViT's depthwise CRPE / CPE convs
+    (2, 6, 5, 7, 8, 7, 2, 3, 1, False),  # a 7x7 strided stem on a map the stride does not divide
+    (2, 8, 4, 5, 6, 3, 1, 0, 2, True),  # unpadded, grouped
+]
+
+
+@pytest.mark.parametrize("case", UNFOLD_CASES)
+def test_unfold_grad_conv_equals_autograds_gradients(case):
+    B, C, H, W, O, k, stride, pad, groups, bias = case
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(B, C, H, W, dtype=torch.float64, generator=gen, requires_grad=True)
+    w = torch.randn(O, C // groups, k, k, dtype=torch.float64, generator=gen, requires_grad=True)
+    b = torch.randn(O, dtype=torch.float64, generator=gen, requires_grad=True) if bias else None
+    inputs = [x, w] + ([b] if bias else [])
+    y = F.conv2d(x, w, b, stride, pad, 1, groups)
+    dy = torch.randn(y.shape, dtype=torch.float64, generator=gen)
+    expected = torch.autograd.grad(y, inputs, dy)
+    y_unfold = gasmono.UnfoldGradConv.apply(x, w, b, (stride, stride), (pad, pad), groups)
+    torch.testing.assert_close(y_unfold, y, rtol=0, atol=0)  # the forward is F.conv2d itself
+    for got, want in zip(torch.autograd.grad(y_unfold, inputs, dy), expected):
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_unfold_grad_conv_skips_the_input_gradient_nobody_asked_for():
+    x = torch.randn(2, 4, 2, 3)  # an image input: no gradient wanted
+    w = torch.randn(4, 4, 3, 3, requires_grad=True)
+    y = gasmono.UnfoldGradConv.apply(x, w, None, (1, 1), (1, 1), 1)
+    (grad_w,) = torch.autograd.grad(y.sum(), [w])
+    torch.testing.assert_close(grad_w, torch.autograd.grad(F.conv2d(x, w, None, 1, 1).sum(), [w])[0])
+
+
+def test_conv2d_routes_small_cpu_maps_through_unfold_grad_only_when_training_in_fp32(monkeypatch):
+    calls = []
+    monkeypatch.setattr(gasmono.UnfoldGradConv, "apply", lambda *a: calls.append(a) or F.conv2d(
+        a[0], a[1], a[2], a[3], a[4], 1, a[5]))
+    conv = gasmono.Conv2d(8, 8, 3, 1, 1)
+    small, large = torch.randn(2, 8, 2, 3), torch.randn(2, 8, 16, 24)
+    conv(small)
+    assert len(calls) == 1  # a map of 6 pixels, with gradients: routed
+    conv(large)
+    with torch.no_grad():
+        conv(small)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        conv(small)
+    gasmono.use_autograd_backward(conv)
+    conv(small)
+    assert len(calls) == 1  # not for a large map, without gradients, under autocast, or in authors_mode
+
+
+def test_authors_mode_networks_keep_autograds_convolution_backward():
+    for net in (gasmono.build_depth_net("mpvit_tiny", authors_mode=True), gasmono.AlignNet(authors_mode=True)):
+        assert all(not m.unfold_grad for m in net.modules() if isinstance(m, gasmono.Conv2d))
+    assert all(m.unfold_grad for m in gasmono.AlignNet().modules() if isinstance(m, gasmono.Conv2d))

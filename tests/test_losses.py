@@ -4,6 +4,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 import losses
 
@@ -220,3 +221,10 @@ def test_evaluate_depths_perfect_scaled_and_cropped():
     assert losses.evaluate_depths(zip(gts, bad), 0.1, 10.0, median_scaling=False)["abs_rel"] > 0
     with pytest.raises(ValueError, match="no test image"):
         losses.evaluate_depths([], 0.1, 10.0)
+
+
+def test_window_means_equal_monodepth2s_avg_pool():
+    maps = torch.rand(2, 15, 10, 12, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    torch.testing.assert_close(losses.window_means(maps), F.avg_pool2d(maps, 3, 1), rtol=1e-12, atol=1e-12)
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # the SSIM statistics keep the images' precision
+        assert losses.window_means(maps.float()).dtype == torch.float32
