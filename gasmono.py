@@ -78,7 +78,6 @@ TORCHVISION_CLASSIFIER_PREFIX = "fc."  # torchvision resnet18's ImageNet classif
 METADATA_KEYS = ("height", "width", "use_stereo")  # Monodepth2 stores these in encoder.pth
 FOLDER_NAMES = ("encoder", "depth", "trans_encoder", "trans", "pose_encoder", "pose")  # GasMono model folder
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}  # --precision: autocast dtype
-UNFOLD_GRAD_MAX_PIXELS = 6  # ours, measured (benchmarks/README.md, "Training speed"): Conv2d's routing
 AUTHORS_NET = "mpvit_small_authors"  # --benchmark: mpvit_small in authors_mode, the released forward
 
 MPVIT_SIZES = {  # MPViT (Lee et al. 2022) model variants: the published sizes
@@ -115,75 +114,6 @@ def count_parameters(module):
     return sum(p.numel() for p in module.parameters())
 
 
-class UnfoldGradConv(torch.autograd.Function):
-    """conv2d (dilation 1, zero padding) whose backward is matrix products over the unfolded input.
-
-    Why: on a CPU, oneDNN's convolution backward on maps of a few pixels with many channels (ResNet-18's last
-    stage in AlignNet and PoseNet: 512 channels at 2x3 pixels) took many times its forward in the training
-    step, while these products cost about the forward's arithmetic (benchmarks/README.md, "Training speed").
-    What it equals: autograd's gradients of F.conv2d, summed in another order (fp32 rounding). With y = W * x,
-    cols = unfold(x) (B,G,C/G*k*k,L) and dy (B,G,O/G,L), per group g:
-        dL/dW_g = sum_b dy_bg cols_bg^T,   dL/dx = fold(W_g^T dy_bg),   dL/db = sum_{b,l} dy.
-    """
-
-    @staticmethod
-    def forward(ctx, x, weight, bias, stride, padding, groups):
-        ctx.save_for_backward(x, weight)
-        ctx.conf = stride, padding, groups
-        return F.conv2d(x, weight, bias, stride, padding, 1, groups)  # (B,O,h,w)
-
-    @staticmethod
-    def backward(ctx, grad):
-        x, weight = ctx.saved_tensors
-        stride, padding, groups = ctx.conf
-        (B, C, H, W), (O, _, kh, kw) = x.shape, weight.shape
-        dy = grad.reshape(B, groups, O // groups, -1)  # (B,G,O/G,L)
-        w = weight.reshape(groups, O // groups, -1)  # (G,O/G,C/G*k*k)
-        grad_x = grad_w = grad_b = None
-        if ctx.needs_input_grad[0]:
-            cols = torch.einsum("gok,bgol->bgkl", w, dy).reshape(B, C * kh * kw, -1)  # (B,C*k*k,L)
-            grad_x = F.fold(cols, (H, W), (kh, kw), padding=padding, stride=stride)  # (B,C,H,W)
-        if ctx.needs_input_grad[1]:
-            cols = F.unfold(x, (kh, kw), padding=padding, stride=stride).reshape(B, groups, -1, dy.shape[-1])
-            grad_w = torch.einsum("bgol,bgkl->gok", dy, cols).reshape(weight.shape)  # (O,C/G,k,k)
-        if ctx.needs_input_grad[2]:
-            grad_b = grad.sum((0, 2, 3))  # (O,)
-        return grad_x, grad_w, grad_b, None, None, None
-
-
-class Conv2d(nn.Conv2d):
-    """nn.Conv2d (same parameters and state-dict names) that trains through UnfoldGradConv where that measured
-    faster: in fp32 on a CPU, for output maps of at most UNFOLD_GRAD_MAX_PIXELS pixels. Elsewhere, on CUDA, under
-    autocast, and in `authors_mode` networks (`use_autograd_backward`), it is nn.Conv2d exactly."""
-
-    unfold_grad = True
-
-    def _conv_forward(self, x, weight, bias):
-        if self.unfold_grad and unfold_grad_pays(x, self):
-            return UnfoldGradConv.apply(x, weight, bias, self.stride, self.padding, self.groups)
-        return super()._conv_forward(x, weight, bias)
-
-
-def unfold_grad_pays(x, conv):
-    """Whether conv's backward on input x (B,C,H,W) goes through UnfoldGradConv (Conv2d's docstring)."""
-    if x.device.type != "cpu" or not torch.is_grad_enabled() or torch.is_autocast_enabled("cpu"):
-        return False
-    if conv.padding_mode != "zeros" or conv.dilation != (1, 1) or isinstance(conv.padding, str):
-        return False
-    out_h = (x.shape[2] + 2 * conv.padding[0] - conv.kernel_size[0]) // conv.stride[0] + 1
-    out_w = (x.shape[3] + 2 * conv.padding[1] - conv.kernel_size[1]) // conv.stride[1] + 1
-    return out_h * out_w <= UNFOLD_GRAD_MAX_PIXELS
-
-
-def use_autograd_backward(module):
-    """Every Conv2d of `module` trains through autograd's own convolution backward (authors_mode: the released
-    networks' speed as well as their output). Returns module."""
-    for m in module.modules():
-        if isinstance(m, Conv2d):
-            m.unfold_grad = False
-    return module
-
-
 class DropPath(nn.Module):
     """Stochastic depth (Huang et al. 2016): drop a sample's residual branch with probability p in training."""
 
@@ -208,14 +138,14 @@ class BasicBlock(nn.Module):
 
     def __init__(self, c_in, c_out, stride):
         super().__init__()
-        self.conv1 = Conv2d(c_in, c_out, 3, stride, 1, bias=False)
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
         self.bn1 = nn.BatchNorm2d(c_out)
         self.relu = nn.ReLU(inplace=True)
-        self.conv2 = Conv2d(c_out, c_out, 3, 1, 1, bias=False)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
         self.bn2 = nn.BatchNorm2d(c_out)
         self.downsample = None
         if stride != 1 or c_in != c_out:
-            self.downsample = nn.Sequential(Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out))
+            self.downsample = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out))
 
     def forward(self, x):
         identity = x if self.downsample is None else self.downsample(x)
@@ -228,7 +158,7 @@ class ResNet18(nn.Module):
 
     def __init__(self, in_channels=3):
         super().__init__()
-        self.conv1 = Conv2d(in_channels, 64, 7, 2, 3, bias=False)
+        self.conv1 = nn.Conv2d(in_channels, 64, 7, 2, 3, bias=False)
         self.bn1 = nn.BatchNorm2d(64)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
@@ -283,7 +213,7 @@ class ConvBN(nn.Module):
 
     def __init__(self, c_in, c_out, kernel=1, stride=1, act=False):
         super().__init__()
-        self.conv = Conv2d(c_in, c_out, kernel, stride, kernel // 2, bias=False)
+        self.conv = nn.Conv2d(c_in, c_out, kernel, stride, kernel // 2, bias=False)
         self.bn = nn.BatchNorm2d(c_out)
         self.act_layer = nn.Hardswish() if act else nn.Identity()
         nn.init.normal_(self.conv.weight, 0.0, math.sqrt(2.0 / (kernel * kernel * c_out)))
@@ -297,8 +227,8 @@ class DWConvBN(nn.Module):
 
     def __init__(self, channels, kernel, stride):
         super().__init__()
-        self.dwconv = Conv2d(channels, channels, kernel, stride, (kernel - 1) // 2, groups=channels, bias=False)
-        self.pwconv = Conv2d(channels, channels, 1, bias=False)
+        self.dwconv = nn.Conv2d(channels, channels, kernel, stride, (kernel - 1) // 2, groups=channels, bias=False)
+        self.pwconv = nn.Conv2d(channels, channels, 1, bias=False)
         self.bn = nn.BatchNorm2d(channels)
         self.act = nn.Hardswish()
         for conv in (self.dwconv, self.pwconv):  # MPViT: N(0, 2 / (k*k*c_out))
@@ -335,7 +265,7 @@ class ConvPosEnc(nn.Module):
 
     def __init__(self, dim, kernel=3):
         super().__init__()
-        self.proj = Conv2d(dim, dim, kernel, 1, kernel // 2, groups=dim)
+        self.proj = nn.Conv2d(dim, dim, kernel, 1, kernel // 2, groups=dim)
 
     def forward(self, x, size):
         B, N, C = x.shape
@@ -352,7 +282,7 @@ class ConvRelPosEnc(nn.Module):
             raise ValueError(f"crpe windows {windows} cover {sum(windows.values())} heads, not {num_heads}")
         self.channel_splits = [heads * head_dim for heads in windows.values()]
         self.conv_list = nn.ModuleList(
-            Conv2d(c, c, w, padding=w // 2, groups=c) for w, c in zip(windows, self.channel_splits))
+            nn.Conv2d(c, c, w, padding=w // 2, groups=c) for w, c in zip(windows, self.channel_splits))
 
     def forward(self, q, v, size):
         B, h, N, Ch = q.shape
@@ -442,7 +372,7 @@ class InvertedResidual(nn.Module):
     def __init__(self, channels):
         super().__init__()
         self.conv1 = ConvBN(channels, channels, act=True)
-        self.dwconv = Conv2d(channels, channels, 3, 1, 1, groups=channels, bias=False)
+        self.dwconv = nn.Conv2d(channels, channels, 3, 1, 1, groups=channels, bias=False)
         self.norm = nn.BatchNorm2d(channels)
         self.act = nn.Hardswish()
         self.conv2 = ConvBN(channels, channels)
@@ -523,7 +453,7 @@ class Conv3x3(nn.Module):
     def __init__(self, c_in, c_out):
         super().__init__()
         self.pad = nn.ReflectionPad2d(1)
-        self.conv = Conv2d(c_in, c_out, 3)
+        self.conv = nn.Conv2d(c_in, c_out, 3)
 
     def forward(self, x):
         return self.conv(self.pad(x))
@@ -548,7 +478,7 @@ class SEFusion(nn.Module):
         super().__init__()
         self.fc = nn.Sequential(nn.Linear(c_in, c_in // SE_REDUCTION, bias=False), nn.ReLU(inplace=True),
                                 nn.Linear(c_in // SE_REDUCTION, c_in, bias=False))
-        self.conv_se = Conv2d(c_in, c_out, 1)
+        self.conv_se = nn.Conv2d(c_in, c_out, 1)
 
     def forward(self, a, b):
         x = torch.cat([a, b], dim=1)  # (B,c_in,h,w)
@@ -616,8 +546,8 @@ class DepthDecoder(nn.Module):
             convs[("upconv_edge", i, 1)] = ConvBlock(dec[i], dec[i])
         for s in range(NUM_SCALES):
             convs[("dispconv", s)] = Conv3x3(dec[s], 1)
-            convs[("mask", s)] = nn.Sequential(Conv2d(dec[s], dec[s], 3, padding=1), nn.ReLU(inplace=True),
-                                               Conv2d(dec[s], 9 * 4 ** s, 1))
+            convs[("mask", s)] = nn.Sequential(nn.Conv2d(dec[s], dec[s], 3, padding=1), nn.ReLU(inplace=True),
+                                               nn.Conv2d(dec[s], 9 * 4 ** s, 1))
         return convs
 
     def forward(self, features):
@@ -686,8 +616,7 @@ def build_depth_net(name, authors_mode=False):
         raise ValueError(f"unknown depth net {name!r}; choose one of {list(DEPTH_NETS)}")
     encoder_name, convex = DEPTH_NETS[name]
     encoder = ResNetEncoder() if encoder_name == "resnet18" else MPViTEncoder(encoder_name, authors_mode)
-    net = DepthNet(encoder, DepthDecoder(encoder.num_ch_enc, convex, authors_mode))
-    return use_autograd_backward(net) if authors_mode else net
+    return DepthNet(encoder, DepthDecoder(encoder.num_ch_enc, convex, authors_mode))
 
 
 # ---------------------------------------------------------------------------
@@ -700,8 +629,8 @@ class PairHead(nn.Module):
     def __init__(self, out_channels, in_channels=RESNET_CHANNELS[-1]):
         super().__init__()
         c = POSE_HEAD_CHANNELS
-        self.net = nn.ModuleList([Conv2d(in_channels, c, 1), Conv2d(c, c, 3, 1, 1), Conv2d(c, c, 3, 1, 1),
-                                  Conv2d(c, out_channels, 1)])
+        self.net = nn.ModuleList([nn.Conv2d(in_channels, c, 1), nn.Conv2d(c, c, 3, 1, 1), nn.Conv2d(c, c, 3, 1, 1),
+                                  nn.Conv2d(c, out_channels, 1)])
 
     def forward(self, feat):
         x = feat  # (B,512,h,w)
@@ -728,9 +657,7 @@ class AlignNet(nn.Module):
         self.authors_mode, self.log_init_scale = authors_mode, math.log(init_scale)
         self.encoder = ResNetEncoder(num_input_images=2)
         self.decoder = PairHead(ALIGN_OUT_CHANNELS)
-        if authors_mode:
-            use_autograd_backward(self)
-        else:
+        if not authors_mode:
             zero_last_conv(self.decoder)
 
     def forward(self, img_t, img_s):
