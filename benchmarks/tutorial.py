@@ -1,8 +1,10 @@
 """Small helpers the tutorial notebooks share (Zhao et al., "GasMono", ICCV 2023, Table 1's rows step by step): the
 tutorial dataset rendered once and checked on reuse (rendered again when data.py's renderer changed), a Table 1 row's config, a fixed number of training batches
 through the main job's own `train.run_epoch`, held-out scoring through `train.evaluate`, and the learning
-benchmark's stored Table 1 with each row's status (`stored_table`). No model, loss or measurement of its own: the
-notebooks teach train.py's code. Table 1 itself, measured: benchmarks/learning.py.
+benchmark's stored Table 1 with each row's status (`stored_table`), and three small readings the notebooks plot
+(`depth_spread`, `pair_error`: Eq. 1 and 4 on one pair, `label_gain`: Algorithm 1's label against the prediction
+per pixel). No model or loss of its own: the notebooks teach train.py's code. Table 1 itself, measured:
+benchmarks/learning.py.
 """
 import dataclasses
 import hashlib
@@ -16,8 +18,10 @@ import numpy as np
 
 try:
     import data
+    import losses
+    import poses
     import train
-    from benchmarks import learning, provenance
+    from benchmarks import isolated, learning, provenance
 except ModuleNotFoundError as error:  # `python benchmarks/tutorial.py` puts benchmarks/, not the repo, on the path
     raise SystemExit(f"benchmarks/tutorial.py: cannot import the modules ({error}); import it from the repository "
                      f"root as `from benchmarks import tutorial`") from error
@@ -107,6 +111,29 @@ def predict_depth(depth_net, sample, cfg):
 def untrained_run(cfg):
     """A train.Run of freshly initialised networks, seeded as every trained row starts: the 0-step reference."""
     return train.build_run(cfg, train.PRESETS[cfg.preset], train.init_distributed(cfg)[2], 1)
+
+
+def depth_spread(depth):
+    """How much a depth map varies across the frame: its standard deviation over its mean (0: flat)."""
+    return float(depth.std() / depth.mean())
+
+
+def pair_error(item, T, depth_factor=1.0):
+    """Mean photometric error (Eq. 4) of a data.MonoDataset item's first source warped into its target (Eq. 1)
+    with depth_factor x its GT depth and the pose T (S,4,4), e.g. item["T_gt"] or item["T_cp"]."""
+    warped = poses.warp(item["images"][1:2], depth_factor * item["depth_gt"][None], T[:1], item["K"][None],
+                        item["inv_K"][None])  # (1,3,H,W)
+    return losses.photometric_error(warped, item["images"][:1]).mean().item()
+
+
+def label_gain(disps, best, winner, depth_gt, cfg):
+    """Per pixel, the label's AbsRel against GT minus the scale-0 prediction's (negative: the label is closer),
+    both median-scaled by the prediction's ratio as isolated.label_errors does, on the pixels a coarser scale won
+    (NaN elsewhere): disps 4 x (B,1,H,W), best (B,1,H,W), winner (B,1,H,W), depth_gt (B,1,H,W) m -> (B,1,H,W)."""
+    pred = train.to_depth(disps[0], cfg)  # (B,1,H,W)
+    ratio = isolated.median_scaled(pred, depth_gt) / pred  # (B,1,H,W), one value per image
+    rel = [(train.to_depth(d, cfg) * ratio - depth_gt).abs() / depth_gt for d in (disps[0], best)]  # (B,1,H,W) x2
+    return (rel[1] - rel[0]).masked_fill(winner == 0, float("nan"))
 
 
 POSENET_ROWS = learning.POSENET_ROWS  # PoseNet predicts R or t: no claim is read from them
