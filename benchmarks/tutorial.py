@@ -28,7 +28,8 @@ except ModuleNotFoundError as error:  # `python benchmarks/tutorial.py` puts ben
 
 RENDER_FILE = "render.json"  # the settings a dataset folder was rendered with (ours), checked on reuse
 # The tutorial notebooks' quick setting (CI): 5 training rooms (COLMAP excludes the first, almost textureless
-# one) and 2 held-out rooms, rendered once into runs/tutorial/data and shared by notebooks 02-08.
+# one) and 2 held-out rooms, rendered once into runs/tutorial/data by notebook 02 (03-08 use the learning
+# benchmark's rooms, benchmarks.learning.benchmark_data).
 TUTORIAL_RENDER = dict(scenes=7, frames=20, height=128, width=160, seed=0, test_scenes=2)
 
 
