@@ -1,30 +1,19 @@
 """Table 1 of the paper (Zhao et al., "GasMono", ICCV 2023), measured: every row a-o trained by the main job's code
-path (`train.train`, train.PRESETS) at the main job's setting (train.CPU_SETTING) on its rooms and cached COLMAP poses,
-2 seeds, scored on held-out rooms never trained on (`train.evaluate`: per-image median scaling) beside a constant
-depth map, the average training room and the untrained network. Row h is Monodepth2 again, served by row a's runs.
+(`train.train`, train.PRESETS) at its setting (train.CPU_SETTING) on its rooms and the committed COLMAP poses,
+2 seeds, scored on held-out rooms (`train.evaluate`, per-image median scaling) beside a constant depth map, the
+average training room, the untrained network and a supervised yardstick per depth net (benchmarks/yardstick.py:
+"gap closed"). Beside it: Sec. 4.2's claims as pairs of rows against the seed spread (`PAPER_CLAIMS`), rows in
+COLMAP's raw units and with noisy coarse rotations (`SECOND_TABLE`), what AlignNet's s learns per room against the
+true ratio r = |k t_cp| / |t_gt| (Sec. 3.1.1, `learned_scales`) and Optim_R's rotation errors (Sec. 3.1.2,
+`rotation_errors`). GT poses and depth serve these measurements and the yardstick only, never training.
 
-Implements, from the paper:
-  * Table 1 (`TABLE1`) with the paper's NYUv2 AbsRel beside ours (`PAPER_ABS_REL`), and the claims Sec. 4.2 draws
-    from it read as pairs of rows (`PAPER_CLAIMS`): the difference of means against the seed spread;
-  * a second table (`SECOND_TABLE`): rows b, e, g in COLMAP's raw units (`--coarse_depth 0`, the paper's setting),
-    rows k, l with the coarse rotations turned by NOISE_DEG (the inaccurate poses Optim_R exists for), and the
-    diagnostics kept from earlier studies (scale oracle, the authors' loss recipe);
-  * Sec. 3.1.1 -- what AlignNet's s learns: per training room, the median s against the true ratio
-    r = |k t_cp| / |t_gt|; consistency needs s r = D_net / D_gt, so the correlation of log s with log(1/r) across
-    rooms says how much of the per-sequence scale AlignNet learned (`learned_scales`);
-  * Sec. 3.1.2 -- what Optim_R does: the rotation error against GT of R_cp and of T_r T* (`rotation_errors`);
-  * a supervised yardstick per depth network (`SUPERVISED`, benchmarks/yardstick.py) and each row's "gap closed"
-    = (constant - row) / (constant - yardstick) of held-out AbsRel.
-GT poses are used only for these measurements, never in training; GT depth only in evaluation and the yardstick.
+The runner of every benchmark that trains jobs: `run_job` trains and measures one job; `train_jobs` runs jobs side
+by side and stores each result as soon as it is done with its provenance (benchmarks/provenance.py). A result whose
+code, data or config differs from now is stale: the tables mark it and the next run retrains it. Seeds that
+disagree (SEED_DISAGREEMENT) call a third. Settings are chosen on the validation rooms, never the test rooms.
 
-The runner of every benchmark that trains jobs (this one, lr_search, cpu_setting): `run_job` trains one job and
-measures it, `train_jobs` runs jobs side by side and stores each result as soon as it is done, with its provenance
-(commit, config, data and code fingerprints: benchmarks/provenance.py). A stored result is stale when any of them
-differs from now; the tables mark it and the next invocation retrains it. Seeds that disagree (SEED_DISAGREEMENT)
-call a third seed. Settings are chosen on the validation rooms, never on the test rooms.
-
-Numbers: one JSON per (row, seed) in --store (benchmarks/learning_runs/, committed, never weights); the tables in
---results (benchmarks/learning_results.md), its .json and plots beside it. From the repository root:
+Numbers: one JSON per (row, seed) in benchmarks/learning_runs/; the tables in benchmarks/learning_results.md, its
+.json and plots beside it. From the repository root:
     python -m benchmarks.learning                   # every row of both tables, 2 seeds: hours on 2 CPU cores
     python -m benchmarks.learning --cached_only     # the tables from the committed results, training nothing
     python -m benchmarks.learning --rows e-raw g-raw k l k-rot l-rot --results benchmarks/pose_refinement_results.md
@@ -51,9 +40,8 @@ from benchmarks import provenance, yardstick
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS_FILE = os.path.join(REPO, "benchmarks", "learning_results.md")
-# The rooms every job trains on, the same bytes on every CPU kind: the main job's renders (train.SYNTHETIC_RENDER;
-# measured byte-identical on an AVX2 EPYC and an AMX Xeon) beside COLMAP's poses of its training rooms as registered
-# once on an AMD EPYC (AVX2) and committed (COARSE_POSES): COLMAP's own output differs between CPU kinds (measured).
+# The same bytes on every CPU kind: the main job's renders (train.SYNTHETIC_RENDER: byte-identical on an AVX2 EPYC and
+# an AMX Xeon, measured) beside COLMAP's poses registered once and committed (its output differs between CPU kinds)
 BENCH_DATA = os.path.join("data", "benchmark")  # from the repository root, where `python -m benchmarks...` runs
 COARSE_POSES = os.path.join(REPO, "benchmarks", "benchmark_poses")
 COARSE_POSES_FINGERPRINT = "48413193d87c3fe00c53bd96199b79226b5d39c23e60e1ee9a0565fe5903af82"  # provenance.data_fingerprint of COARSE_POSES
@@ -62,8 +50,8 @@ RAW = {"coarse_depth": 0.0}  # COLMAP's raw units, as the paper: every sequence 
 NOISE_DEG = 1.0  # --coarse_rotation_noise_deg of the *-rot rows
 NOISY = {"coarse_rotation_noise_deg": NOISE_DEG}
 ORACLE = {"coarse_scale_oracle": True}  # diagnostic: every room's coarse translations at one scale, from GT poses
-# The yardstick's own rate: at the CPU setting's AdamW 1e-3 both yardsticks collapsed to the constant depth map in
-# every epoch (benchmarks/cpu_setting_learning.md); 1e-4 is the rate they learned at under the earlier setting.
+# At the CPU setting's AdamW 1e-3 both yardsticks collapsed to the constant depth map (cpu_setting_learning.md);
+# they learned at 1e-4 under the earlier setting
 YARDSTICK_LR = 1e-4
 TABLE1 = tuple("abcdefghijklmno")  # the paper's rows, in its order
 SAME_AS = {"h": "a"}  # Table 1 lists Monodepth2 twice (rows a and h): one set of runs serves both
@@ -76,8 +64,7 @@ ROWS = {  # name: (Table 1 preset, Config fields over the main job's, what the f
     "b-oracle": ("b", ORACLE, "every room's coarse translations at one scale (GT scale oracle)"),
     "b-oracle-m": ("b", {**ORACLE, **RAW}, "coarse translations in metres (GT scale oracle)"),
     "g-authors": ("g", {"recipe": "authors"}, "the authors' loss recipe (--recipe authors)"),
-    # the supervised yardstick: the depth net alone on GT depth, over the training items of a coarse-pose preset
-    # (those of every coarse-pose row: the frames COLMAP registered)
+    # the depth net alone on GT depth, over the items of a coarse-pose preset (the frames COLMAP registered)
     "sup-resnet18": ("b", {"depth_net": "resnet18", "learning_rate": YARDSTICK_LR},
                      "supervised on GT depth: the items of preset b"),
     "sup-mpvit_tiny": ("j", {"depth_net": "mpvit_tiny", "learning_rate": YARDSTICK_LR},
@@ -88,20 +75,16 @@ SECOND_TABLE = ("b-raw", "e-raw", "g-raw", "k-rot", "l-rot")
 DEFAULT_ROWS = tuple(n for n in TABLE1 if n not in SAME_AS) + tuple(SUPERVISED) + SECOND_TABLE
 SEEDS = (0, 1)
 THIRD_SEED = 2
-# ours: two seeds of a row disagree when their held-out AbsRel differ by more than this (about 5% of the constant's
-# 0.21 on the main job's rooms, under the smallest effect a claim of Table 1 rests on here) or fall on both sides of
-# the constant depth map; such a row gets THIRD_SEED rather than a pick.
+# ours: two seeds disagree (-> THIRD_SEED) beyond this AbsRel gap (5% of the constant's 0.21, under the smallest
+# effect a claim rests on here) or on both sides of the constant depth map
 SEED_DISAGREEMENT = 0.01
-# ours: every job at one numeric precision on every CPU kind (the main job's `auto` picks bf16 on a CPU with AMX
-# or AVX-512 bf16, fp32 elsewhere), so that results from different machines share one setting
+# ours: one precision on every CPU kind (the main job's `auto` picks bf16 where the CPU has native bf16)
 PINNED = {"precision": "fp32"}
-# config fields that may differ in a current result: where the run folder and the data lay (the data's content is
-# checked by its fingerprint)
+# where the run folder and the data lie may differ in a current result (the data's content has its fingerprint)
 UNCHECKED_FIELDS = ("log_dir", "data_path")
-# What cannot change a stored number, left out of the code fingerprint (provenance.code_fingerprint's `stop`): the
-# time estimates, the progress bar, printed lines and plots (their output is only shown or drawn), and the random
-# states kept for --resume (a benchmark run starts fresh and is never resumed, run_job). Checked by
-# tests/test_provenance.py, which trains a job with every one of them stubbed out and compares the weights.
+# What cannot change a stored number, left out of the code fingerprint: time estimates, the progress bar, printed
+# lines, plots, and the random states kept for --resume (a job never resumes). tests/test_provenance.py trains a job
+# with all of them stubbed out and compares the weights.
 NO_EFFECT = ("train.first_estimate", "train.seconds_after_epoch", "train.time_left", "train.epoch_line",
              "train.format_eta", "train.format_duration", "train.planned_batches", "train.ProgressBar",
              "train.plot_losses", "train.plot_depths", "train.save_figure", "train.metrics_table",
@@ -131,14 +114,13 @@ PAPER_CLAIMS = (
     ("o", "l", "abs_rel", "ISD (o) improves the full pose pipeline (l)"),
     ("o", "a", "abs_rel", "the full method (o) beats Monodepth2 (a)"),
 )
-# The paper's AlignNet claim in its own setting, COLMAP's raw units (its Table 1 rows b, e, g), read from the second
-# table: (better row, worse row, metric, claim); the paper's difference is that of the rows' presets.
+# The paper's AlignNet claim in its own setting, COLMAP's raw units (its rows b, e, g), read from the second table
 RAW_CLAIMS = (
     ("g-raw", "b-raw", "abs_rel", "in raw units, Optim_t (g-raw: s*t_cp+dt) repairs raw coarse poses (b-raw)"),
     ("e-raw", "b-raw", "abs_rel", "in raw units, AlignNet's scale (e-raw) improves on raw coarse poses (b-raw)"),
 )
-# Rows whose PoseNet predicts R or t: PoseNet alone, given the renderer's GT depth, does not learn these rooms' poses
-# at this budget (benchmarks/posenet_alone_results.md), so they are marked and no claim is read from them.
+# Rows whose PoseNet predicts R or t: PoseNet alone, given GT depth, does not learn these rooms' poses at this budget
+# (posenet_alone_results.md), so they are marked and no claim is read from them
 POSENET_ROWS = tuple(name for name in TABLE1 if "posenet" in (train.PRESETS[name].rotation,
                                                               train.PRESETS[name].translation))
 POSENET_MARK = "PoseNet not learned at this budget ([PoseNet alone](posenet_alone_results.md))"
@@ -153,8 +135,7 @@ def job_config(job):
 
 
 def benchmark_data(path=BENCH_DATA, coarse_poses=COARSE_POSES):
-    """BENCH_DATA, rendered where missing (into a temporary folder renamed when complete) with the committed
-    COLMAP poses copied in -> path. A folder whose coarse poses are not the committed ones is an error."""
+    """BENCH_DATA, rendered where missing with the committed COLMAP poses copied in -> path (other poses: an error)."""
     if not os.path.isfile(os.path.join(path, "train_files.txt")):
         train.remove_killed_renders(path)
         print(f"rendering the benchmark's rooms into {path} (COLMAP's poses: {coarse_poses})", flush=True)
@@ -169,8 +150,7 @@ def benchmark_data(path=BENCH_DATA, coarse_poses=COARSE_POSES):
 
 
 def run_job(job):
-    """Worker (module-level, spawn-safe): train.train one (preset, seed) with one torch thread, its output in
-    <log_dir>/<name>.out -> result dict with the final metrics, the held-out curve and AlignNet's scales."""
+    """Worker (spawn-safe): train one job, its output in <log_dir>/<name>.out -> its metrics, curves and scales."""
     name, preset, seed, log_dir, _ = job
     cfg = job_config(job)
     os.makedirs(log_dir, exist_ok=True)
@@ -213,9 +193,8 @@ def trained_nets(cfg):
 
 @torch.no_grad()
 def rotation_errors(cfg, nets=None):
-    """Relative-rotation errors against GT (degrees) on every training pair (source-major, as train.make_pairs):
-    {"coarse": the coarse R_cp the run trained with (noise included), "refined": Optim_R's composed T_r T*
-    (only for presets with Optim_R)}. nets: default the run's last checkpoint."""
+    """Rotation errors against GT (deg) of every training pair: {"coarse": R_cp as trained with (noise included),
+    "refined": Optim_R's T_r T* (presets with Optim_R)}. nets: default the run's last checkpoint."""
     preset = train.PRESETS[cfg.preset]
     nets = {name: net.eval() for name, net in (trained_nets(cfg) if nets is None else nets).items()}
     out = {"coarse": []} | ({"refined": []} if preset.optim_R else {})
@@ -245,8 +224,7 @@ def held_out_curve(cfg):
 
 @torch.no_grad()
 def learned_scales(cfg, nets=None):
-    """{room: (median AlignNet s, median true ratio r)} over SCALE_PAIRS_PER_ROOM training pairs per room.
-    nets: default the run's last checkpoint."""
+    """{room: (median AlignNet s, median true ratio r)} over SCALE_PAIRS_PER_ROOM pairs; nets: the last checkpoint's."""
     preset = train.PRESETS[cfg.preset]
     align = (trained_nets(cfg) if nets is None else nets)["align"].eval()
     dataset = train.training_set(cfg, preset)
@@ -267,13 +245,11 @@ def learned_scales(cfg, nets=None):
 
 def spread(values):
     """Relative spread std/mean of positive values."""
-    values = np.asarray(values, dtype=np.float64)
-    return float(values.std() / values.mean())
+    return float(np.std(values) / np.mean(values))
 
 
 def summary_rows(results):
-    """Per row: mean and spread (max - min) over seeds of the final held-out AbsRel and scale_std, the mean a1
-    and seconds."""
+    """Per row: mean and spread (max - min) over seeds of held-out AbsRel and scale_std, mean a1 and seconds."""
     rows = {}
     for preset in dict.fromkeys(r["preset"] for r in results):
         runs = [r for r in results if r["preset"] == preset]
@@ -293,15 +269,10 @@ def log_correlation(table):
     return float(np.corrcoef(np.log(s), -np.log(r))[0, 1]) if len(table) > 2 else float("nan")
 
 
-def row_colours(results):
-    names = list(dict.fromkeys(r["preset"] for r in results))
-    return {name: f"C{i % 10}" for i, name in enumerate(names)}
-
-
 def plot_curves(results, baselines, path):
     fig = Figure(figsize=(7, 4))
     ax = fig.subplots()
-    colours = row_colours(results)
+    colours = {name: f"C{i % 10}" for i, name in enumerate(dict.fromkeys(r["preset"] for r in results))}
     for r in results:
         steps, values = zip(*r["curve"])
         ax.plot(steps, values, marker="o", color=colours[r["preset"]], alpha=0.8,
@@ -352,9 +323,8 @@ def rotation_medians(runs):
 
 
 def gaps_closed(results, rows):
-    """{row: (constant - row) / (constant - yardstick)} of mean held-out AbsRel for each self-supervised row
-    whose depth net has a SUPERVISED row among `rows` (summary_rows) that beats the constant; None for the others
-    (a yardstick no better than a constant depth map measures no gap)."""
+    """{row: (constant - row) / (constant - yardstick)} of mean AbsRel where the row's depth net has a yardstick
+    among `rows` that beats the constant; None elsewhere (such a yardstick measures no gap)."""
     constant = results[0]["metrics"]["baselines"]["constant"]["abs_rel"]
     nets = {r["preset"]: r["depth_net"] for r in results}
     yardsticks = {nets[name]: rows[name]["abs_rel"] for name in rows
@@ -377,9 +347,7 @@ def learns(name, runs):
 
 
 def row_line(name, row, runs, constant, gap, status, paper=None, room=None):
-    """One table row: AbsRel mean and seed spread, a1, scale_std, ratio to the constant and to the average training
-    room (`room`: its AbsRel), gap closed, whether it learns, validation, AlignNet correlation, rotation errors,
-    seconds, and (Table 1) the paper's AbsRel; status marks stale results."""
+    """One table row (the cells of HEADER, then the paper's AbsRel unless paper is False, then the status)."""
     corr = " / ".join(fmt(log_correlation(r["scales"])) for r in runs if "scales" in r) or "-"
     vals = [r["val"][-1] for r in runs if r.get("val")]
     rot = rotation_medians(runs)
@@ -404,8 +372,7 @@ HEADER = ("row | meaning | seeds | AbsRel (mean) | seed spread | a1 | scale_std 
 
 
 def table(names, rows, results, constant, gaps, status, with_paper, room=None):
-    """A markdown table of the named rows that have results (row h shown from row a's runs); room: the average
-    training room's AbsRel."""
+    """A markdown table of the named rows that have results (row h from row a's runs)."""
     head = HEADER + (" | paper AbsRel (NYUv2)" if with_paper else "") + " | status"
     lines = ["| " + head + " |", "|" + "---|" * (head.count("|") + 1)]
     for name in names:
@@ -421,8 +388,7 @@ def table(names, rows, results, constant, gaps, status, with_paper, room=None):
 
 
 def claim_lines(rows, claims=PAPER_CLAIMS):
-    """Each claim (of Sec. 4.2) as a pair of rows: mean difference (worse - better: positive where ours agrees) in
-    the claim's metric against the larger seed spread of the two rows; a pair with a PoseNet row is not read."""
+    """Each claim as a pair of rows: worse - better (positive: ours agrees) against the larger seed spread."""
     lines = ["| claim (paper) | rows | ours: worse - better | larger seed spread | paper: worse - better | "
              "reading |", "|---|---|---|---|---|---|"]
     for better, worse, metric, claim in claims:
@@ -435,22 +401,21 @@ def claim_lines(rows, claims=PAPER_CLAIMS):
         paper_table = PAPER_ABS_REL if metric == "abs_rel" else PAPER_SCALE_STD
         pb, pw = (ROWS[name][0] if name in ROWS else name for name in (better, worse))  # the rows' presets
         paper = paper_table[pw] - paper_table[pb] if pw in paper_table and pb in paper_table else None
-        if better in POSENET_ROWS or worse in POSENET_ROWS:
-            lines.append(f"| {claim} | {better} vs {worse} ({metric}) | {diff:+.4f} | {fmt(noise, '.4f')} | "
-                         f"{fmt(paper, '+.3f')} | not read: PoseNet not learned at this budget |")
-            continue
-        seeds = min(b["seeds"], w["seeds"])
         side = "agrees" if diff > 0 else "opposite"
-        reading = (f"{side}, {'beyond' if abs(diff) > noise else 'within'} the seed spread" if seeds > 1
-                   else f"{side}, 1 seed: no spread yet")
-        lines.append(f"| {claim} | {better} vs {worse} ({metric}) | {diff:+.4f} | {fmt(noise if seeds > 1 else None, '.4f')} | "
+        if better in POSENET_ROWS or worse in POSENET_ROWS:
+            spread_cell, reading = fmt(noise, ".4f"), "not read: PoseNet not learned at this budget"
+        elif min(b["seeds"], w["seeds"]) > 1:
+            spread_cell = fmt(noise, ".4f")
+            reading = f"{side}, {'beyond' if abs(diff) > noise else 'within'} the seed spread"
+        else:
+            spread_cell, reading = "-", f"{side}, 1 seed: no spread yet"
+        lines.append(f"| {claim} | {better} vs {worse} ({metric}) | {diff:+.4f} | {spread_cell} | "
                      f"{fmt(paper, '+.3f')} | {reading} |")
     return lines
 
 
 def ceiling_lines(rows, results):
-    """Whether each supervised yardstick is a ceiling: above (lower AbsRel than) every self-supervised row with its
-    depth network; the rows that beat it named."""
+    """Whether each yardstick beats every self-supervised row of its depth network; those that reach it named."""
     nets = {r["preset"]: r["depth_net"] for r in results}
     lines = []
     for name, net in SUPERVISED.items():
@@ -465,15 +430,14 @@ def ceiling_lines(rows, results):
 
 
 def write_results(path, results, rows, scales, command, wall, status=None, judged_on=None):
-    """The markdown results: Table 1 (rows a-o present), the pairwise claims, the second table (every other row:
-    raw units, injected noise, diagnostics, yardsticks), the baselines, curves and AlignNet's scales.
-    status: {row: "current" or "stale: why"} (default: all current), judged on the CPU `judged_on`."""
+    """The markdown results: Table 1, the claims, the second table, the baselines, curves and AlignNet's scales.
+    status: {row: "stale: why"} (others current), judged on the CPU `judged_on`."""
     status = status or {}
     base = results[0]["metrics"]["baselines"]
     constant = base["constant"]["abs_rel"]
-    rooms = [r["metrics"]["baselines"]["average_room"]["abs_rel"] for r in results
-             if "average_room" in r["metrics"]["baselines"]]  # the same map and rooms for every run
-    room = rooms[0] if rooms else None
+    average = next((r["metrics"]["baselines"]["average_room"] for r in results  # the same map for every run
+                    if "average_room" in r["metrics"]["baselines"]), None)
+    room = average["abs_rel"] if average else None
     gaps = gaps_closed(results, rows)
     lines = [f"# Learning benchmark: Table 1, measured", "",
              f"Command: `{command}` ({wall / 60:.1f} min wall; results already current in the store are reused). "
@@ -516,8 +480,7 @@ def write_results(path, results, rows, scales, command, wall, status=None, judge
               "|---|---|---|---|"]
     untrained = {r["depth_net"]: r["metrics"]["baselines"]["untrained"] for r in results}
     fixed = [("average training room (no network: the mean median-normalised GT depth of the training frames)",
-              next(r["metrics"]["baselines"]["average_room"] for r in results
-                   if "average_room" in r["metrics"]["baselines"]))] if room else []
+              average)] if room else []
     for label, m in [("constant depth map", base["constant"])] + fixed + [(f"untrained {net}, 0 steps", m)
                                                                           for net, m in untrained.items()]:
         lines.append(f"| {label} | {m['abs_rel']:.4f} | {m['a1']:.3f} | {m['scale_std']:.3f} |")
@@ -554,8 +517,7 @@ def parse_args(argv=None):
 
 
 def current_provenance(data_path):
-    """What a result computed now would record, but its config: the code fingerprint of run_job, the data's (all of
-    it, and its renders and coarse poses apart, so that a data change says which), the CPU."""
+    """What a result computed now would record but its config: run_job's code, the data (renders and poses apart)."""
     commit, dirty = provenance.git_commit()
     parts = {"renders": provenance.data_fingerprint(data_path, skip_dirs=(poses.COLMAP_DIR,)),
              "coarse poses": provenance.data_fingerprint(os.path.join(data_path, poses.COLMAP_DIR))}
@@ -564,8 +526,7 @@ def current_provenance(data_path):
 
 
 def staleness(result, job, now):
-    """Why a stored result no longer holds for `job` under the current provenance `now` ("" when current): the
-    changed functions and constants of its code, its data, or the fields of its config."""
+    """Why a stored result no longer holds for `job` under the provenance `now`: code, data, config ("": current)."""
     recorded = result.get("provenance")
     if recorded is None:
         return "no provenance recorded"
@@ -633,8 +594,7 @@ def stored_results(jobs, store, now):
 
 
 def row_status(found):
-    """{row: "stale: why"} for the rows with a stale stored result (stored_results), a reason shared by all the
-    row's stale seeds said once, others per seed."""
+    """{row: "stale: why"} of stored_results, a reason shared by every stale seed of a row said once."""
     reasons = {}
     for (name, _, seed, _, _), result, why in found:
         if result is not None and why:
@@ -645,17 +605,15 @@ def row_status(found):
 
 
 def numbered(worker, item):
-    """(k, worker(job)) of item (k, job): the results of imap_unordered, in any order, each with its job's place."""
+    """(k, worker(job)) of item (k, job): imap_unordered's results, each with its job's place."""
     k, job = item
     return k, worker(job)
 
 
 def train_jobs(jobs, workers, now, worker=run_job):
-    """The one runner of every benchmark that trains jobs (this one, lr_search, cpu_setting): train `jobs`, [(job,
-    its result file)], `workers` at a time, one torch thread each, by `worker` (run_job, or a function of its
-    result): Table 1 and its yardsticks before the other rows, by seed, the ResNet-18 rows (half an MPViT row's
-    time) first, so that a session's budget completes the most rows. Each result is saved to its file with its
-    provenance `now` as soon as it is done, so that an interrupted benchmark resumes."""
+    """Train [(job, its result file)] by `worker` (run_job or a function of its result), `workers` at a time: Table 1
+    and its yardsticks first, by seed, ResNet-18 rows before MPViT ones (half the time). Each result is saved with
+    its provenance `now` as soon as it is done, so that an interrupted benchmark resumes."""
     todo = sorted(jobs, key=lambda item: (item[0][0] not in TABLE1 + tuple(SUPERVISED), item[0][2],
                                           train.PRESETS[item[0][1]].mpvit))
     if not todo:  # nothing to train: no worker processes to start
