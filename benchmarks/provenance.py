@@ -1,16 +1,11 @@
-"""What a benchmark result was computed from, and whether it still holds: the code of the step it ran, the data it
-ran on, the commit. A result is *stale* when its recorded fingerprints differ from the current ones.
+"""What a benchmark result was computed from: the code of the job it ran, the data, the commit, the CPU. A result
+is *stale* when its recorded fingerprints differ from the current ones (benchmarks/learning.py's store compares them).
 
-The code fingerprint (`code_fingerprint`) is a static closure: starting from entry functions (a benchmark's job
-runner), every function of this repository that the code can reach by name -- global names, attributes of our
-modules, the methods of our classes, the functions held in registries and `torch.compile` wrappers -- with a digest
-of its syntax tree (docstrings, comments and layout left out and local names replaced by their order, so documentation
-edits and renamed locals keep results current), and the value of every constant those functions read. A benchmark
-names what cannot change its numbers (the ETA, the progress bar, plots: `stop`), which is neither recorded nor
-followed, so that editing it keeps results current; a test runs a job with all of it stubbed out to check the list. It over-approximates what one run executes (a reachable function
-that a run never calls still counts), so an edit can make a result stale without touching its path, never the
-reverse. The data fingerprint (`data_fingerprint`) hashes the files of a dataset folder, coarse poses included.
-Measures nothing itself: the learning benchmark's store (benchmarks/learning.py) records and compares these.
+The code fingerprint is a static closure: from a job's entry function, every function of this repository it can
+reach by name (globals, attributes of our modules, methods of our classes, registries, `torch.compile` wrappers),
+each as a digest of its syntax tree without docstrings, comments, layout or local names, and the value of every
+constant they read. What cannot change a number (`stop`: the ETA, the progress bar, plots) is not followed. It
+over-approximates what a run executes, so an edit can stale a result without touching its path, never the reverse.
 """
 import ast
 import dataclasses
@@ -26,8 +21,8 @@ import types
 import train
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-DATA_SKIPPED = ("summary.json", "colmap.log")  # ours: COLMAP's per-sequence summary and its log (poses.COLMAP_LOG_NAME)
-# hold run times and clock readings; poses.txt holds its result
+# ours: COLMAP's per-sequence summary and log hold run times and clock readings; poses.txt holds its result
+DATA_SKIPPED = ("summary.json", "colmap.log")
 ISA_UNITS = (("amx_bf16", "AMX"), ("avx512f", "AVX-512"), ("avx2", "AVX2"))  # ours: /proc/cpuinfo flag, widest first
 CONSTANT_TYPES = (bool, int, float, complex, str, bytes, type(None))
 
@@ -46,8 +41,7 @@ def module_name(name):
 
 
 def local_names(tree):
-    """The names a function's syntax tree binds itself (its parameters, assignment and loop targets, nested
-    functions'), in order of first appearance, without those it declares global or nonlocal."""
+    """The names a function binds itself (parameters, assignment targets), in order, but global or nonlocal ones."""
     outer = {n for node in ast.walk(tree) if isinstance(node, (ast.Global, ast.Nonlocal)) for n in node.names}
     bound = [node.arg for node in ast.walk(tree) if isinstance(node, ast.arg)]
     bound += [node.id for node in ast.walk(tree) if isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store)]
@@ -55,8 +49,7 @@ def local_names(tree):
 
 
 def function_digest(function):
-    """sha1 of a function's syntax tree without docstrings, its own local names replaced by their order of first
-    appearance: comments, layout, documentation and renamed locals do not count."""
+    """sha1 of a function's syntax tree without docstrings, its local names replaced by their order of appearance."""
     tree = ast.parse(textwrap.dedent(inspect.getsource(function)))
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
@@ -100,8 +93,8 @@ def code_names(code):
 
 
 def referenced(value):
-    """The functions a module-level value leads to: itself, a compiled function's original, a partial's target,
-    the methods of one of our classes (or of an instance's class), the elements of a container."""
+    """The functions a module-level value leads to: itself, a compiled or partial function's target, the methods of
+    one of our classes (or an instance's), the elements of a container."""
     if isinstance(value, functools.partial):
         return referenced(value.func)
     if hasattr(value, "_torchdynamo_orig_callable"):  # torch.compile(f): the function dynamo traces
@@ -129,9 +122,8 @@ def stopped(key, stop):
 
 
 def code_fingerprint(entries, stop=()):
-    """{"module.qualname": digest} of every function of ours reachable from `entries`, and {"module.NAME": repr} of
-    every module-level constant (or registry) they read. The functions named in `stop` (and the methods of the
-    classes named there) are neither recorded nor followed: what cannot change a result (a benchmark's list)."""
+    """{"module.qualname": digest} of every function of ours reachable from `entries` and {"module.NAME": repr} of
+    every constant they read; the names in `stop` (and their classes' methods) are neither recorded nor followed."""
     fingerprint, stack = {}, list(entries)
     while stack:
         function = stack.pop()
@@ -157,8 +149,7 @@ def code_fingerprint(entries, stop=()):
 
 
 def data_fingerprint(root, skip_dirs=()):
-    """sha256 of every file under a dataset folder (relative path and bytes, sorted), hidden files (locks),
-    DATA_SKIPPED and the top-level folders named in skip_dirs left out."""
+    """sha256 of every file under a folder (path and bytes), but hidden ones, DATA_SKIPPED and top-level skip_dirs."""
     digest = hashlib.sha256()
     for folder, dirs, files in sorted(os.walk(root)):
         dirs.sort()
@@ -175,10 +166,8 @@ def data_fingerprint(root, skip_dirs=()):
 
 
 def machine(path="/proc/cpuinfo"):
-    """The CPU a result was computed on: its model name and widest vector unit ("AMX", "AVX-512", "AVX2" or
-    "baseline"), e.g. "Intel(R) Xeon(R) Processor, AMX"; "unknown" where /proc/cpuinfo is absent. Recorded beside
-    the data's fingerprint: the rendered rooms and COLMAP's poses differ in bytes between CPU kinds (measured: an
-    AVX2-only AMD EPYC and an AMX Intel Xeon, same code, same seeds)."""
+    """The CPU: its model name and widest vector unit, e.g. "Intel(R) Xeon(R) Processor, AMX" ("unknown" without
+    /proc/cpuinfo). COLMAP's poses differ in bytes between CPU kinds (measured: an AVX2 EPYC, an AMX Xeon)."""
     if not os.path.isfile(path):
         return "unknown"
     with open(path) as f:
