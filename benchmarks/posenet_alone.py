@@ -1,16 +1,12 @@
 """Why row a of Table 1 (Monodepth2: PoseNet predicts R and t; Zhao et al., "GasMono", ICCV 2023, Sec. 3.1) ends
-at the constant depth map on the main job's rooms: a diagnostic that trains PoseNet alone, through row a's own
-pose path (`train.estimate_pose`) and Eq. 1's warp with Eq. 4-5's auto-masked minimum reprojection
-(`train.reprojection_errors`, `losses.min_reprojection`), with the depth held fixed at
-  * the renderer's GT depth (metres): can PoseNet learn these rooms' poses at all, given the right depth?
-  * a flat depth map (the collapsed depth net's answer): how much of the photometric loss does a PoseNet explain
-    with no depth at all? Rotation moves every pixel alike at any depth; only translation needs depth (parallax).
-and the rooms' image motion split into what rotation and what translation cause (from GT depth and poses).
-Measured on the training pairs against GT: median rotation error and translation-direction error, beside the
-error of predicting no motion at all. GT is used for these measurements and as the held depth, never elsewhere.
+at the constant depth map: PoseNet trained alone through row a's pose path (`train.estimate_pose`) and Eq. 1's warp
+with Eq. 4-5's auto-masked minimum reprojection, the depth held at the renderer's GT (can PoseNet learn these rooms'
+poses at all?) or flat (how much of the loss does rotation explain with no depth?), and the rooms' image motion
+split into rotation's and translation's. Measured on training pairs against GT: the median rotation and
+translation-direction errors, beside predicting no motion. GT serves these measurements and the held depth only.
 
-Usage, from the repository root:
-    python -m benchmarks.posenet_alone        # 4 conditions: benchmarks/posenet_alone_results.md and .json
+Numbers: benchmarks/posenet_alone_results.md and .json. From the repository root:
+    python -m benchmarks.posenet_alone        # 4 conditions (held depth x AdamW rate)
     python -m benchmarks.posenet_alone --conditions gt:1e-4 --steps 2400 --every 240 --results F.md  # a curve
 """
 import argparse
@@ -52,6 +48,14 @@ def measured_pairs(dataset):
     """The first EVAL_ITEMS training items as one batch, and their pairs (train.make_pairs)."""
     batch = torch.utils.data.default_collate([dataset[i] for i in range(min(EVAL_ITEMS, len(dataset)))])
     return batch, train.make_pairs(batch, torch.device("cpu"))
+
+
+def known_poses(batch):
+    """{name: (S*B,4,4) T_{t->s}}: GT, GT rotation without translation, and no motion."""
+    T = gt_pose(batch)
+    rotation_only = T.clone()
+    rotation_only[:, :3, 3] = 0
+    return {"GT pose": T, "GT rotation, no translation": rotation_only, "no motion": torch.eye(4).expand_as(T)}
 
 
 @torch.no_grad()
@@ -111,15 +115,11 @@ def image_motion(cfg):
     batch, pairs = measured_pairs(train.training_set(cfg, train.PRESETS["a"]))
     H, W = pairs.target.shape[-2:]
     points = poses.backproject(held_depth(batch, "gt", (H, W)).repeat(2, 1, 1, 1), pairs.inv_K)  # (S*B,4,H*W)
-    T = gt_pose(batch)
-    rotation_only = T.clone()
-    rotation_only[:, :3, 3] = 0
     size = torch.tensor([W - 1, H - 1]) / 2
-    grid = {name: poses.project(points, pairs.K, pose, H, W) * size for name, pose in
-            (("full", T), ("rotation", rotation_only), ("still", torch.eye(4).expand_as(T)))}  # (S*B,H,W,2) px
-    motion = lambda a, b: float((grid[a] - grid[b]).norm(dim=-1).mean())  # noqa: E731
-    return dict(total=motion("full", "still"), rotation=motion("rotation", "still"),
-                parallax=motion("full", "rotation"))
+    full, rotation, still = (poses.project(points, pairs.K, pose, H, W) * size  # (S*B,H,W,2) px
+                             for pose in known_poses(batch).values())
+    motion = lambda a, b: float((a - b).norm(dim=-1).mean())  # noqa: E731
+    return dict(total=motion(full, still), rotation=motion(rotation, still), parallax=motion(full, rotation))
 
 
 @torch.no_grad()
@@ -128,14 +128,10 @@ def reference_losses(cfg):
     held at GT or flat and the pose known: GT, GT rotation without translation, or no motion -> {(depth, pose): loss},
     what a PoseNet's loss compares with."""
     batch, pairs = measured_pairs(train.training_set(cfg, train.PRESETS["a"]))
-    T = gt_pose(batch)  # (S*B,4,4)
-    rotation_only = T.clone()
-    rotation_only[:, :3, 3] = 0
     out = {}
     for kind in DEPTHS:
         depth = held_depth(batch, kind, pairs.target.shape[-2:])  # (B,1,H,W)
-        for name, pose in (("GT pose", T), ("GT rotation, no translation", rotation_only),
-                           ("no motion", torch.eye(4).expand_as(T))):
+        for name, pose in known_poses(batch).items():
             err = train.reprojection_errors(pairs, depth, pose, cfg)  # (B,S,H,W)
             out[f"{kind} depth, {name}"] = float(losses.min_reprojection(err, pairs.identity)[0].mean())
     return out
