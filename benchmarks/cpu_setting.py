@@ -1,29 +1,24 @@
 """The search behind train.CPU_SETTING: which learning rate, schedule, batch size and image size let the full method
 (preset o, Zhao et al., "GasMono", ICCV 2023, Sec. 4.1's networks at a CPU's budget) learn most within the main job's
-15 minutes on 2 CPU cores. Chosen on the validation rooms only.
+15 minutes on 2 CPU cores, chosen on the validation rooms. Candidates train through the learning benchmark's runner
+(learning.train_jobs) on the main job's rooms, in two stages:
+  * screen -- equal wall time (`SCREEN`): 188 batches of 8 at 64x96, and as many of the other sizes as take the same
+    time (STEP_SECONDS, measured); ISD's second iteration off, so that the axes compare at one iteration per batch;
+  * final -- the best at the main job's full budget (`full_budget`), ISD in the last epoch, 2 seeds each: their
+    validation AbsRel picks CPU_SETTING; the held-out test rooms give the final numbers.
 
-Two stages, each a set of candidates trained by the learning benchmark's runner (learning.train_jobs, learning.run_job:
-train.train, one torch thread, 2 at a time) on the main job's rooms and cached COLMAP poses:
-  * screen -- runs at equal wall time (`SCREEN`): 188 batches of 8 at 64x96, and as many batches of the other batch
-    and image sizes as take the same time (the step times measured on this machine, STEP_SECONDS); ISD's second
-    iteration off, so that the axes are compared on one iteration per batch;
-  * final -- the best candidates at the main job's full budget (`full_budget`), ISD's second iteration in the last
-    epoch, 2 seeds each: their validation AbsRel picks CPU_SETTING; the held-out test rooms give the final numbers.
-Numbers: one JSON per run in --store (benchmarks/cpu_setting_runs/, reused by the next invocation), the stage's table
-in benchmarks/cpu_setting_results.md.
-
-Usage, from the repository root:
+Numbers: one JSON per run in benchmarks/cpu_setting_runs/ (reused by the next invocation), the stage's table in
+benchmarks/cpu_setting_results.md. From the repository root:
     python -m benchmarks.cpu_setting --stage screen
     python -m benchmarks.cpu_setting --stage final --candidates b8-lr1e-3-cos b4-lr1e-4-exp --seeds 0 1
 """
 import argparse
 import os
-import sys
 
 import torch
 
 import train
-from benchmarks import learning
+from benchmarks import learning, provenance
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS_FILE = os.path.join(REPO, "benchmarks", "cpu_setting_results.md")
@@ -66,8 +61,8 @@ def full_budget(fields):
 
 
 def setting_job(job):
-    """Worker of learning.train_jobs: learning.run_job of one candidate and seed -> the result as this search keeps
-    it: the candidate's fields, the validation curve, the final validation and test metrics, batches, seconds."""
+    """Worker of learning.train_jobs: learning.run_job -> the candidate's fields, validation curve and final metrics,
+    test metrics, batches and seconds."""
     result = learning.run_job(job)
     cfg = learning.job_config(job)
     records = train.read_log(os.path.join(cfg.log_dir, cfg.model_name, "log.jsonl"))
@@ -144,8 +139,7 @@ def main(argv=None):
             for name, fields in candidates.items()]
     results = results_of(jobs, args.store, args.workers, args.cached_only)
     missing = sorted({job[0] for job in jobs} - {r["name"] for r in results})
-    command = "python -m benchmarks.cpu_setting " + " ".join(sys.argv[1:] if argv is None else argv)
-    write_table(args.results, args.stage, results, val_constant, command.strip(), missing)
+    write_table(args.results, args.stage, results, val_constant, provenance.command_line("cpu_setting", argv), missing)
     print(open(args.results).read())
 
 

@@ -36,7 +36,7 @@ import data
 import gasmono
 import poses
 import train
-from benchmarks import train_speed
+from benchmarks import provenance, train_speed
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REPORT = "gpu_check.json"  # in --out
@@ -324,8 +324,7 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     env = dict(device=args.device, torch=torch.__version__, python=platform.python_version(), cpus=train.usable_cpus(),
                load_average=os.getloadavg()[0], gpu=torch.cuda.get_device_name() if args.device == "cuda" else None)
-    report = {"command": " ".join(["python -m benchmarks.gpu_check"] + (sys.argv[1:] if argv is None else argv)),
-              "environment": env, "sections": []}
+    report = {"command": provenance.command_line("gpu_check", argv), "environment": env, "sections": []}
     start = time.time()
     with tempfile.TemporaryDirectory(prefix=".work_", dir=args.out) as work_dir:
         ctx = make_context(args, work_dir)

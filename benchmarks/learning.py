@@ -26,7 +26,6 @@ import json
 import multiprocessing
 import os
 import shutil
-import sys
 import time
 
 import numpy as np
@@ -656,10 +655,9 @@ def main(argv=None):
     results.sort(key=lambda r: (names.index(r["preset"]), r["seed"]))
     scales = {f"{r['preset']} seed {r['seed']}": r["scales"] for r in results
               if "scales" in r and r["seed"] == min(args.seeds)}
-    command = "python -m benchmarks.learning " + " ".join(sys.argv[1:] if argv is None else argv)
     stem = os.path.splitext(args.results)[0]
-    write_results(args.results, results, summary_rows(results), scales, command.strip(), time.time() - start, status,
-                  judged_on=now["machine"])
+    write_results(args.results, results, summary_rows(results), scales, provenance.command_line("learning", argv),
+                  time.time() - start, status, judged_on=now["machine"])
     train.write_json(stem + ".json", results)
     plot_curves(results, results[0]["metrics"]["baselines"], stem + "_curves.png")
     if scales:

@@ -2,17 +2,15 @@
 Table 1 (Zhao et al., "GasMono", ICCV 2023) can learn, not only the full method (preset o) it was chosen on.
 
 The groups keep the authors' optimiser structure: the depth encoder (`--depth_encoder_lr`), the depth decoder
-(`--learning_rate`), and the pose networks (`--pose_learning_rate`, `--align_learning_rate`). Each candidate trains
-rows a (PoseNet poses), b (raw coarse poses) and o (the full method) through the learning benchmark's runner
-(`learning.train_jobs` of `learning.run_job`); the supervised yardsticks get their rate apart (`YARDSTICK_CANDIDATES`).
-A candidate is scored on 40 validation rooms of their own (`VAL_RENDER`: never trained on, not the test rooms; the
-main job's 8 did not predict the test order of two candidates): the mean over its rows of validation AbsRel over the
-constant depth map's. The held-out test rooms give the final numbers only.
+(`--learning_rate`), the pose networks (`--pose_learning_rate`, `--align_learning_rate`). Each candidate trains rows
+a, b and o through the learning benchmark's runner (`learning.train_jobs`); the yardsticks get their rate apart
+(`YARDSTICK_CANDIDATES`). Scored on 40 validation rooms of their own (`VAL_RENDER`; the main job's 8 did not predict
+the test order of two candidates): the mean over rows of validation AbsRel over the constant depth map's.
+Stages: `screen` (one epoch, seed 0), `final` (3 epochs, seeds 0 and 1); with `--rows o`, `epochs4` (a fourth
+epoch) and `isd_last2` (ISD's second iteration in the last two epochs), two other ways to spend the main job's budget.
 
-Stages: `screen` (one epoch, seed 0), `final` (the CPU setting's 3 epochs, seeds 0 and 1), and two other ways to
-spend the main job's budget, run on row o with `--rows o`: `epochs4` (a fourth epoch), `isd_last2` (ISD's second
-iteration in the last two of 3 epochs). Numbers: one JSON per run in benchmarks/lr_search_runs/<stage>/<candidate>/
-(reused by the next invocation), the stage's table in benchmarks/lr_search_results.md. From the repository root:
+Numbers: one JSON per run in benchmarks/lr_search_runs/<stage>/<candidate>/ (reused by the next invocation), the
+stage's table in benchmarks/lr_search_results.md. From the repository root:
     python -m benchmarks.lr_search --stage screen
     python -m benchmarks.lr_search --stage final --candidates NAME NAME --seeds 0 1
     python -m benchmarks.lr_search --cached_only      # the table from the stored runs, training nothing
@@ -78,21 +76,17 @@ def ensure_val_rooms():
 
 
 def search_job(job):
-    """Worker of learning.train_jobs: learning.run_job, then the last checkpoint's depth net and the constant depth
-    map scored on the validation rooms (VAL_RENDER) -> result dict with "val40" and "val40_constant" (metrics) and
-    the candidate (named by the job's log folder)."""
+    """Worker of learning.train_jobs: learning.run_job, then the last checkpoint and the constant depth map scored on
+    the validation rooms (VAL_RENDER): "val40", "val40_constant"; the candidate is named by the job's log folder."""
     result = learning.run_job(job)
     result["candidate"] = next(c for c in (*CANDIDATES, *YARDSTICK_CANDIDATES) if folder_name(c) ==
                                os.path.basename(job[3]))
-    cfg = learning.job_config(job)
-    device = torch.device("cpu")
+    cfg, device = learning.job_config(job), torch.device("cpu")
     folder = train.last_checkpoint(os.path.join(cfg.log_dir, cfg.model_name, "models"))
     net = train.load_depth_net(dataclasses.replace(cfg, load_weights_folder=folder), device)
-    samples = train.eval_samples(val_config(cfg), "test", required=True)
-    result["val40"] = train.evaluate(net, samples, val_config(cfg), device)[0]
-    constant = train.ConstantDisparity()
-    result["val40_constant"] = train.evaluate(constant, train.eval_samples(val_config(cfg), "test", required=True),
-                                              val_config(cfg), device)[0]
+    for key, model in (("val40", net), ("val40_constant", train.ConstantDisparity())):
+        result[key] = train.evaluate(model, train.eval_samples(val_config(cfg), "test", required=True),
+                                     val_config(cfg), device)[0]
     return result
 
 
@@ -106,8 +100,8 @@ def result_path(stage, candidate, row, seed):
 
 
 def jobs_of(stage, candidates, seeds, rows=ROWS, threads=1):
-    """(job, stored path, candidate) for each (candidate, row, seed): the learning benchmark's job tuples, every run
-    at fp32 (learning.PINNED) in a log folder of its own."""
+    """(job, stored path, candidate) of each (candidate, row, seed): learning's jobs at learning.PINNED, a log folder
+    per candidate."""
     out = []
     for candidate in candidates:
         yard = candidate in YARDSTICK_CANDIDATES
@@ -183,9 +177,9 @@ def main(argv=None):
         learning.train_jobs(todo, args.workers, learning.current_provenance(data_path) | dict(
             val_rooms=provenance.data_fingerprint(VAL_PATH)), worker=search_job)
     text = table(args.stage, jobs)
-    command = "python -m benchmarks.lr_search " + " ".join(sys.argv[1:] if argv is None else argv)
     with open(RESULTS_FILE, "w") as f:
-        f.write(f"# Learning rate per network group ({args.stage} stage)\n\nCommand: `{command.strip()}`, from the "
+        f.write(f"# Learning rate per network group ({args.stage} stage)\n\nCommand: "
+                f"`{provenance.command_line('lr_search', argv)}`, from the "
                 f"runs stored in benchmarks/lr_search_runs/ (each records its CPU). val40: AbsRel over the constant "
                 f"depth map's on the 40 validation rooms (VAL_RENDER), what candidates are chosen on; test: the same "
                 f"on the 16 held-out test rooms.\n\n{text}\n")

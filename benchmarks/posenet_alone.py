@@ -12,7 +12,6 @@ Numbers: benchmarks/posenet_alone_results.md and .json. From the repository root
 import argparse
 import copy
 import os
-import sys
 import time
 
 import numpy as np
@@ -196,8 +195,8 @@ def main(argv=None):
             print({k: v for k, v in result.items() if k != "curve"}, flush=True)
     train.write_json(os.path.splitext(args.results)[0] + ".json", dict(motion=motion, references=references,
                                                                        results=results))
-    write_results(args.results, results, motion, references, "python -m benchmarks.posenet_alone " + " ".join(
-        sys.argv[1:] if argv is None else argv), time.time() - start)
+    write_results(args.results, results, motion, references, provenance.command_line("posenet_alone", argv),
+                  time.time() - start)
 
 
 if __name__ == "__main__":

@@ -190,3 +190,8 @@ def git_commit():
 def differences(recorded, current):
     """Keys whose values differ between two fingerprints, or that only one has (sorted)."""
     return sorted(k for k in recorded.keys() | current.keys() if recorded.get(k) != current.get(k))
+
+
+def command_line(script, argv=None):
+    """The command a benchmark ran as: `python -m benchmarks.<script>` and its arguments (default sys.argv's)."""
+    return " ".join([f"python -m benchmarks.{script}"] + (sys.argv[1:] if argv is None else list(argv)))
