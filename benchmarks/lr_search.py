@@ -81,12 +81,15 @@ def search_job(job):
     result = learning.run_job(job)
     result["candidate"] = next(c for c in (*CANDIDATES, *YARDSTICK_CANDIDATES) if folder_name(c) ==
                                os.path.basename(job[3]))
-    cfg, device = learning.job_config(job), torch.device("cpu")
+    cfg = learning.job_config(job)
+    device = torch.device("cpu")
     folder = train.last_checkpoint(os.path.join(cfg.log_dir, cfg.model_name, "models"))
     net = train.load_depth_net(dataclasses.replace(cfg, load_weights_folder=folder), device)
-    for key, model in (("val40", net), ("val40_constant", train.ConstantDisparity())):
-        result[key] = train.evaluate(model, train.eval_samples(val_config(cfg), "test", required=True),
-                                     val_config(cfg), device)[0]
+    samples = train.eval_samples(val_config(cfg), "test", required=True)
+    result["val40"] = train.evaluate(net, samples, val_config(cfg), device)[0]
+    constant = train.ConstantDisparity()
+    result["val40_constant"] = train.evaluate(constant, train.eval_samples(val_config(cfg), "test", required=True),
+                                              val_config(cfg), device)[0]
     return result
 
 
