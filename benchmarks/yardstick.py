@@ -1,14 +1,9 @@
-"""A supervised yardstick for the learning benchmark: the depth network of a Table 1 row trained on the renderer's
-GT depth instead of photometric consistency, with everything else of train.train (training items, batches, epochs,
-the loop train.run_epoch with its step train.train_batch and its epoch end train.end_epoch, AdamW and its learning-
-rate schedule, input size, checkpoints, validation and held-out evaluation): only the loss differs (`SUPERVISED_LOSS`,
-a train.Loss).
-
-Implements the scale-invariant log loss of Eigen, Puhrsch & Fergus, "Depth Map Prediction from a Single Image
-using a Multi-Scale Deep Network", NeurIPS 2014, Eq. 4, on the valid GT pixels of each training target frame.
-A diagnostic only, never a setting of train.py: GT depth is used here and in the evaluation, nowhere in training
-the self-supervised rows. Run as the learning benchmark's rows sup-resnet18 and sup-mpvit_tiny (`python -m
-benchmarks.learning --rows sup-resnet18 sup-mpvit_tiny`); its numbers land in that benchmark's store and tables.
+"""The learning benchmark's supervised yardstick: the depth network of a Table 1 row trained on the renderer's GT
+depth with everything else of train.train (items, batches, epochs, the loop train.run_epoch and its epoch end
+train.end_epoch, AdamW and its schedule, checkpoints, evaluation); only the loss differs (`SUPERVISED_LOSS`): the
+scale-invariant log loss of Eigen, Puhrsch & Fergus, "Depth Map Prediction from a Single Image using a Multi-Scale
+Deep Network", NeurIPS 2014, Eq. 4. A diagnostic, never a setting of train.py. Run as the learning benchmark's rows
+(`python -m benchmarks.learning --rows sup-resnet18 sup-mpvit_tiny`); its numbers land in that benchmark's tables.
 """
 import dataclasses
 import os
@@ -21,9 +16,8 @@ SILOG_LAMBDA = 0.5  # Eigen et al. 2014, Eq. 4: their training value, the mean o
 
 
 def silog_loss(pred, gt, valid, lam=SILOG_LAMBDA):
-    """Eigen et al.'s scale-invariant log error per image over its valid pixels, averaged over the batch:
-    pred, gt (B,1,H,W) positive depths, valid (B,1,H,W) bool -> scalar. lam = 1: invariant to a global scale of
-    pred; lam = 0: the mean squared log error."""
+    """Eigen et al.'s scale-invariant log error per image over its valid pixels, the batch's mean: pred, gt (B,1,H,W)
+    positive depths, valid (B,1,H,W) bool -> scalar. lam = 1: invariant to pred's scale; 0: mean squared log error."""
     # D(y, y*) = 1/n sum_i d_i^2 - lam / n^2 (sum_i d_i)^2,  d_i = log y_i - log y*_i over the n valid pixels
     n = valid.sum(dim=(1, 2, 3))  # (B,)
     if not bool((n > 0).all()):
@@ -34,15 +28,13 @@ def silog_loss(pred, gt, valid, lam=SILOG_LAMBDA):
 
 
 def depth_at_gt(disp, size, cfg):
-    """(B,1,h,w) sigmoid disparity of one decoder scale -> (B,1,H0,W0) float64 depth at the GT size, as
-    train.evaluate predicts: upsampled to the input size (train.full_resolution), then train.depth_at."""
+    """(B,1,h,w) sigmoid disparity of one decoder scale -> (B,1,H0,W0) float64 depth at the GT size, as evaluated."""
     full = train.full_resolution(disp, (cfg.height, cfg.width))  # (B,1,H,W)
     return torch.stack([train.depth_at(d[None], size, cfg) for d in full])[:, None]  # (B,1,H0,W0)
 
 
 def supervised_loss(disps, depth_gt, cfg):
-    """silog_loss on the GT pixels with min_depth < gt < max_depth, averaged over the decoder scales cfg.scales
-    like the self-supervised loss (train.compute_losses), each scale's depth taken at the GT size.
+    """silog_loss on the GT pixels in (min_depth, max_depth), averaged over cfg.scales as train.compute_losses.
     disps: the depth net's 4 x (B,1,h_s,w_s); depth_gt (B,1,H0,W0) metres."""
     valid = (depth_gt > cfg.min_depth) & (depth_gt < cfg.max_depth)  # (B,1,H0,W0)
     gt = depth_gt.double()
@@ -50,14 +42,12 @@ def supervised_loss(disps, depth_gt, cfg):
 
 
 def target_and_gt(batch, device, cfg):
-    """SUPERVISED_LOSS's inputs: a batch's target frames (B,3,H,W), the depth net's input in train.train, and
-    their GT depth (B,1,H0,W0)."""
+    """SUPERVISED_LOSS's inputs: a batch's target frames (B,3,H,W) and their GT depth (B,1,H0,W0)."""
     return batch["images"][:, 0].to(device), batch["depth_gt"].to(device)
 
 
 def supervised_terms(nets, preset, inputs, cfg, best=None, isd_weight=1.0):
-    """SUPERVISED_LOSS's compute: supervised_loss of the depth net on the target frames -> (loss, its logged
-    value, no ISD label)."""
+    """SUPERVISED_LOSS's compute: supervised_loss of the depth net -> (loss, its logged value, no ISD label)."""
     images, depth_gt = inputs
     loss = supervised_loss(nets["depth"](images), depth_gt, cfg)
     return loss, {"loss": loss.item()}, None
@@ -76,8 +66,7 @@ def supervised_set(cfg, preset):
 
 
 def supervised_run(cfg, preset, device):
-    """train.build_run (seeded depth net, AdamW at --learning_rate, train.set_learning_rates' schedule) of a preset that
-    builds the depth net alone, so nothing else is initialised, optimised or saved."""
+    """train.build_run of a preset that builds the depth net alone, so nothing else is initialised or optimised."""
     if preset.uses_align or preset.uses_pose:
         raise train.ConfigError(f"preset {cfg.preset} builds AlignNet or PoseNet; the supervised yardstick trains "
                                 f"the depth net alone: use a preset of coarse poses only (b, j)")
@@ -85,9 +74,8 @@ def supervised_run(cfg, preset, device):
 
 
 def train_supervised(cfg):
-    """train.train's run with the supervised loss: data prepared as there, cfg.preset's training items, the
-    run folder <log_dir>/<model_name>/ (config.json, log.jsonl, models/weights_<epoch>/, metrics.json) ->
-    the held-out test metrics with their "baselines" (constant depth map, untrained network)."""
+    """train.train's run with the supervised loss, in the same run folder layout -> the held-out test metrics with
+    their "baselines" (constant depth map, untrained network)."""
     _, world, device = train.init_distributed(cfg)
     if world > 1:
         raise train.ConfigError("the supervised yardstick runs in one process; start it without torchrun")
