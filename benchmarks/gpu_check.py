@@ -37,6 +37,7 @@ import gasmono
 import poses
 import train
 from benchmarks import provenance, train_speed
+from benchmarks.precision import train_losses
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REPORT = "gpu_check.json"  # in --out
@@ -97,19 +98,6 @@ def step_config(ctx, preset, precision="fp32", device=None, fields=None):
     return train.make_config(dict(data="synthetic", data_path=ctx.data_dir, preset=preset, precision=precision,
                                   device=(device or ctx.device).type, isd_start_epoch=0,
                                   **(ctx.profile.step if fields is None else fields)))
-
-
-def train_losses(cfg, device, batches, run=None, drop_path=True):
-    """The loss of every optimiser step of train.train_batch over `batches` (nan where skipped), from a fresh run
-    unless `run` is given -> (losses, run). drop_path=False: stochastic depth off (each device draws its own masks)."""
-    preset = train.PRESETS[cfg.preset]
-    run = run or train.build_run(cfg, preset, device, 1)
-    if not drop_path:
-        for module in (m for net in run.nets.values() for m in net.modules() if isinstance(m, gasmono.DropPath)):
-            module.eval()
-    history = [terms for batch in batches for terms in
-               train.train_batch(run.called, run.optimizer, preset, batch, cfg, 0, device, run.scaler).history]
-    return [terms["loss"] if terms else math.nan for terms in history], run
 
 
 def relative(a, b):

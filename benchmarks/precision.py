@@ -17,6 +17,7 @@ import statistics
 
 import torch
 
+import gasmono
 import train
 
 BATCH_SEED = 0  # the fixed batches (order and augmentation), the same for every case
@@ -29,20 +30,25 @@ def fixed_batches(cfg, preset, steps):
     return list(itertools.islice(itertools.cycle(loader), steps))
 
 
-def loss_curves(cfg, cases, steps, device=torch.device("cpu")):
-    """{(precision, seed): the loss of every optimiser step (nan where non-finite)} of `steps` train_batch calls,
-    every case from its seed's initialisation on the same batches."""
+def train_losses(cfg, device, batches, run=None, drop_path=True):
+    """The loss of every optimiser step of train.train_batch over `batches` (nan where skipped), from a fresh run
+    unless `run` is given -> (losses, run). drop_path=False: stochastic depth off (each device draws its own masks)."""
     preset = train.PRESETS[cfg.preset]
-    batches = fixed_batches(cfg, preset, steps)
-    curves = {}
-    for precision, seed in cases:
-        case_cfg = dataclasses.replace(cfg, precision=precision, seed=seed)
-        run = train.build_run(case_cfg, preset, device, 1)
-        curves[(precision, seed)] = [
-            terms["loss"] if terms else math.nan for batch in batches
-            for terms in train.train_batch(run.called, run.optimizer, preset, batch, case_cfg, 0, device,
-                                           run.scaler).history]
-    return curves
+    run = run or train.build_run(cfg, preset, device, 1)
+    if not drop_path:
+        for module in (m for net in run.nets.values() for m in net.modules() if isinstance(m, gasmono.DropPath)):
+            module.eval()
+    history = [terms for batch in batches for terms in
+               train.train_batch(run.called, run.optimizer, preset, batch, cfg, 0, device, run.scaler).history]
+    return [terms["loss"] if terms else math.nan for terms in history], run
+
+
+def loss_curves(cfg, cases, steps, device=torch.device("cpu")):
+    """{(precision, seed): train_losses of `steps` batches}, every case from its seed's initialisation on the same
+    batches."""
+    batches = fixed_batches(cfg, train.PRESETS[cfg.preset], steps)
+    return {(precision, seed): train_losses(dataclasses.replace(cfg, precision=precision, seed=seed), device,
+                                            batches)[0] for precision, seed in cases}
 
 
 def mean_gap(a, b):

@@ -1,13 +1,10 @@
 """Your own video end to end on a rendered room, where GT depth exists: the wall time of `train.py --data video`
 (keyframes, COLMAP with the focal estimated, training, the depth video) and the accuracy of its depth.
 
-A room of data.py's renderer is written to an .mp4 at VIDEO_FPS; its handheld camera moves 10-16 cm and turns
-2-3 degrees per frame, so a 10-20 s clip is 100-200 frames. `train.main` runs on it with the flags given after
-`--` (default: --cpu, the small-image CPU setting). Every frame's depth PNG is then scored against the renderer's
-depth with per-image median scaling (losses.evaluate_depths, the synthetic protocol), beside a constant depth map
-(under median scaling: median(gt) everywhere), as the README's tables do.
-
-Run from the repository root:
+A room of data.py's renderer is written to an .mp4 at VIDEO_FPS (its handheld camera moves 10-16 cm and turns 2-3
+degrees per frame); `train.main` runs on it with the flags after `--` (default --cpu). Every frame's depth PNG is
+scored against the renderer's depth with per-image median scaling (losses.evaluate_depths) beside a constant depth
+map. The numbers are printed (benchmarks/README.md, "Your own video", keeps the measured ones). From the root:
     python -m benchmarks.video_end_to_end [--seed 1] [--frames 150] [--size 256x320] [--out DIR] [-- TRAIN_FLAGS]
 """
 import argparse

@@ -1,16 +1,12 @@
 """Focal length from a rendered video with its intrinsics withheld, and the coarse poses it gives.
 
-Each room of data.py's renderer is written to an .mp4 (cv2.VideoWriter), its frames extracted by
-`data.extract_video` (every frame kept, --min_motion 0), and COLMAP run twice by `poses.folder_poses`: with the
-focal estimated (`poses.estimate_focal`: sweep, then bundle-adjustment refinement) and with the true
-intrinsics. Reported per room: the focal error in percent, and the median / max relative rotation error
-against GT (poses.evaluate_poses) for both runs; also COLMAP's plain self-calibration (focal refined from its
-prior 1.2 max(W, H)) as the baseline to beat.
-
-A room that COLMAP cannot register (under 70% of its frames) is reported as excluded, as training would.
-
-Run from the repository root:  python -m benchmarks.video_focal [--seeds 0 1 2] [--frames 30] [--size 256x320]
-The numbers: one printed row per room (benchmarks/README.md, "The focal estimate", keeps the measured ones).
+Each room of data.py's renderer is written to an .mp4, its frames extracted by `data.extract_video` (every frame
+kept) and COLMAP run by `poses.folder_poses` twice: with the focal estimated (`poses.estimate_focal`: sweep, then
+bundle adjustment) and with the true intrinsics. Per room: the focal error in percent and the median / max relative
+rotation error against GT of both runs, beside COLMAP's plain self-calibration (from its prior 1.2 max(W, H)), the
+baseline to beat. A room COLMAP cannot register (under 70% of its frames) is reported as excluded, as training would.
+The numbers are printed (benchmarks/README.md, "The focal estimate", keeps the measured ones). From the root:
+    python -m benchmarks.video_focal [--seeds 0 1 2] [--frames 30] [--size 256x320]
 """
 import argparse
 import os
