@@ -2,10 +2,12 @@
 (`train.train`, train.PRESETS) at its setting (train.CPU_SETTING) on its rooms and the committed COLMAP poses,
 2 seeds, scored on held-out rooms (`train.evaluate`, per-image median scaling) beside a constant depth map, the
 average training room, the untrained network and a supervised yardstick per depth net (benchmarks/yardstick.py:
-"gap closed"). Beside it: Sec. 4.2's claims as pairs of rows against the seed spread (`PAPER_CLAIMS`), rows in
-COLMAP's raw units and with noisy coarse rotations (`SECOND_TABLE`), what AlignNet's s learns per room against the
-true ratio r = |k t_cp| / |t_gt| (Sec. 3.1.1, `learned_scales`) and Optim_R's rotation errors (Sec. 3.1.2,
-`rotation_errors`). GT poses and depth serve these measurements and the yardstick only, never training.
+"gap closed").
+
+Beside it: Sec. 4.2's claims as pairs of rows against the seed spread (`PAPER_CLAIMS`), rows in COLMAP's raw units
+and with noisy coarse rotations (`SECOND_TABLE`), what AlignNet's s learns per room against the true ratio
+r = |k t_cp| / |t_gt| (Sec. 3.1.1, `learned_scales`) and Optim_R's rotation errors (Sec. 3.1.2, `rotation_errors`).
+GT poses and depth serve these measurements and the yardstick only, never training.
 
 The runner of every benchmark that trains jobs: `run_job` trains and measures one job; `train_jobs` runs jobs side
 by side and stores each result as soon as it is done with its provenance (benchmarks/provenance.py). A result whose
