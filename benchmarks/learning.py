@@ -139,7 +139,8 @@ def benchmark_data(path=BENCH_DATA, coarse_poses=COARSE_POSES):
     """BENCH_DATA, rendered where missing with the committed COLMAP poses copied in -> path (other poses: an error)."""
     if not os.path.isfile(os.path.join(path, "train_files.txt")):
         train.remove_killed_renders(path)
-        print(f"rendering the benchmark's rooms into {path} (COLMAP's poses: {coarse_poses})", flush=True)
+        print(f"rendering the benchmark's rooms into {path} (COLMAP's poses: {os.path.relpath(coarse_poses, REPO)})",
+              flush=True)
         tmp = f"{path}.tmp_{os.getpid()}"
         data.write_synthetic_dataset(tmp, **train.SYNTHETIC_RENDER)
         shutil.copytree(coarse_poses, os.path.join(tmp, poses.COLMAP_DIR))
