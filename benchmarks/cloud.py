@@ -39,7 +39,7 @@ import torch
 import data
 import poses
 import train
-from benchmarks.video_focal import write_room_video
+from benchmarks.video_end_to_end import run_clip
 
 COMPLETE_WITHIN_M = 0.05  # completeness: a GT surface point within 5 cm of the cloud is covered
 GT_VOXEL_M = 0.01  # the GT surface points are thinned to 1 cm, so that no view's overlap weighs more
@@ -151,15 +151,8 @@ def run_command(seed, stem, args, flags):
     height, width = map(int, args.size.split("x"))
     sequence = data.render_sequence(seed, args.frames, height, width)
     out = os.path.join(args.out, stem)
-    os.makedirs(out, exist_ok=True)
-    video = os.path.join(out, f"{stem}.mp4")
-    write_room_video(video, sequence)
-    argv = ["--data", "video", "--video", video, "--data_path", os.path.join(out, "videos"), "--log_dir",
-            os.path.join(out, "runs"), "--model_name", stem] + flags
-    start = time.time()
-    if train.main(argv) != 0:
-        raise SystemExit(f"train.py {' '.join(argv)} failed (its error is above)")
-    return sequence, os.path.join(out, "runs", stem), os.path.join(out, "videos", stem, stem), time.time() - start
+    seconds = run_clip(sequence, out, stem, flags)
+    return sequence, os.path.join(out, "runs", stem), os.path.join(out, "videos", stem, stem), seconds
 
 
 def run_room(k, args, flags):

@@ -32,18 +32,24 @@ def score_depth_pngs(png_dir, depths, min_depth, max_depth):
             losses.evaluate_depths(constant, min_depth, max_depth))
 
 
-def run(seed, frames, height, width, out, flags):
-    """Render, run the one command, score -> (seconds, metrics, constant's metrics)."""
-    sequence = data.render_sequence([seed, 0], frames, height, width)
+def run_clip(sequence, out, stem, flags):
+    """A rendered sequence written to <out>/<stem>.mp4 and run through `train.py --data video` with the flags given,
+    its frames in <out>/videos, its run in <out>/runs/<stem> -> the command's seconds."""
     os.makedirs(out, exist_ok=True)
-    video = os.path.join(out, f"{STEM}.mp4")
+    video = os.path.join(out, f"{stem}.mp4")
     write_room_video(video, sequence)
     argv = ["--data", "video", "--video", video, "--data_path", os.path.join(out, "videos"), "--log_dir",
-            os.path.join(out, "runs"), "--model_name", STEM] + flags
+            os.path.join(out, "runs"), "--model_name", stem] + flags
     start = time.time()
     if train.main(argv) != 0:
         raise SystemExit(f"train.py {' '.join(argv)} failed (its error is above)")
-    seconds = time.time() - start
+    return time.time() - start
+
+
+def run(seed, frames, height, width, out, flags):
+    """Render, run the one command, score -> (seconds, metrics, constant's metrics)."""
+    sequence = data.render_sequence([seed, 0], frames, height, width)
+    seconds = run_clip(sequence, out, STEM, flags)
     cfg = train.read_json(os.path.join(out, "runs", STEM, "config.json"))
     png_dir = os.path.join(out, "runs", STEM, "depth", f"{STEM}_depth")
     return (seconds, *score_depth_pngs(png_dir, sequence.depths, cfg["min_depth"], cfg["max_depth"]))
