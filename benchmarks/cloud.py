@@ -218,11 +218,18 @@ def print_table(results):
 
 
 def rooms_table(args, flags):
-    """Rooms 0 .. rooms-1, the table printed after each."""
-    results = {}
+    """Rooms 0 .. rooms-1, the table printed after each; a clip the command cannot train on (COLMAP registers too
+    little of it, as a user's video can) is named with its error and left out of the table."""
+    results, failed = {}, []
     for k in range(args.rooms):
-        results[f"room_{k}"] = run_room(k, args, flags)
+        try:
+            results[f"room_{k}"] = run_room(k, args, flags)
+        except SystemExit as error:
+            failed.append(f"room_{k}")
+            print(f"room_{k} left out: {error}", flush=True)
+            continue
         print_table(results)
+    print(f"rooms scored: {len(results)} of {args.rooms}" + (f"; left out: {', '.join(failed)}" if failed else ""))
 
 
 def write_clip(root, height, width):
