@@ -1,5 +1,6 @@
 """Point clouds of posed frames (poses.fuse_depths and its parts, train.run_cloud), against references: planes and
 rendered rooms whose geometry is known exactly, hand-computed voxel means, COLMAP's points against GT depth."""
+import argparse
 import dataclasses
 import os
 
@@ -383,3 +384,20 @@ def test_the_benchmark_recovers_a_known_similarity_and_measures_distances_and_co
     covered = bench.within(queries, cloud, 0.05)
     np.testing.assert_array_equal(covered, nearest <= 0.05)
     assert 0.2 < covered.mean() < 0.9  # both kinds of query occur
+
+
+def test_the_benchmark_names_a_clip_the_command_cannot_train_on_and_goes_on(monkeypatch, capsys):
+    from benchmarks import cloud as bench
+    scored = ({"trained": {"accuracy": 0.05, "completeness": 0.6}, "constant": {"accuracy": 0.2, "completeness": 0.1}},
+              dict(frames="140/150", minutes=1.0, focal_error=0.01, centre_fit_m=0.02, voxel_m=0.04, gt_scale_error=0.0))
+
+    def run_room(k, args, flags):
+        if k == 0:
+            raise SystemExit("train.py --data video ... failed (its error is above)")
+        return scored
+
+    monkeypatch.setattr(bench, "run_room", run_room)
+    bench.rooms_table(argparse.Namespace(rooms=2), [])
+    out = capsys.readouterr().out
+    assert "room_0 left out: train.py --data video ... failed" in out
+    assert "| room_1 | 140/150 |" in out and "rooms scored: 1 of 2; left out: room_0" in out
