@@ -814,6 +814,7 @@ DATASET_OVERRIDES = {
 # to 0.78x the constant's in 2 epochs (measured). Stored at twice the network size: COLMAP is more accurate there
 # and costs ~0.12 CPU-s per frame.
 SYNTHETIC_RENDER = dict(scenes=120, frames=12, height=128, width=192, seed=0, test_scenes=16, val_scenes=8)
+WEIGHTS_NETWORK_FIELDS = ("mpvit",)  # what training from a weights folder takes from its config.json unless given
 MODEL_FIELDS = ("preset", "depth_net", "mpvit", "height", "width", "min_depth", "max_depth", "frame_ids",
                 "scales")  # from a weights folder's config.json (evaluation, prediction), checked by --resume
 
@@ -974,8 +975,8 @@ def print_cpu_hint(cfg):
 
 
 def check_weights_network(given, weights_config):
-    """Evaluation and prediction run the network a weights folder holds: a --preset, --depth_net or --mpvit
-    that names another one is an error, not a silent switch to the folder's network."""
+    """Evaluation and prediction run the network a weights folder holds, and training from one its MPViT size: a
+    --preset, --depth_net or --mpvit that names another one is an error, not a silent switch to the folder's."""
     folder = given.get("load_weights_folder")
     for key in ("preset", "depth_net", "mpvit"):
         if key in given and key in weights_config and given[key] != weights_config[key]:
@@ -1052,7 +1053,9 @@ def parse_config(argv=None):
                           "it longer, not --steps")
     folder = given.get("load_weights_folder")
     use_folder = folder and (given.get("eval_only") or given.get("predict"))
-    weights_config = read_json(os.path.join(folder, "config.json")) if use_folder else None
+    weights_config = read_json(os.path.join(folder, "config.json")) if folder else None
+    if weights_config and not use_folder:  # training from weights: their MPViT size, the preset and sizes given
+        weights_config = {k: v for k, v in weights_config.items() if k in WEIGHTS_NETWORK_FIELDS}
     if given.get("resume"):  # the run's own settings (its config.json), under the flags given
         first = make_config(given)
         run_config = read_json(os.path.join(first.log_dir, first.model_name, "config.json"))

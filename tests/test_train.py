@@ -764,3 +764,16 @@ def test_bad_flags_and_missing_data_give_one_line_errors(argv, message, capsys, 
     assert train.main(argv + ["--log_dir", str(tmp_path)]) == 1
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+
+
+def test_training_from_a_weights_folder_takes_its_mpvit_size_and_refuses_another(tmp_path):
+    folder = tmp_path / "weights_2"
+    folder.mkdir()
+    (folder / "config.json").write_text(json.dumps({"preset": "o", "mpvit": "mpvit_tiny", "height": 64, "width": 96}))
+    video = ["--data", "video", "--video", str(tmp_path / "clip.mp4"), "--load_weights_folder", str(folder)]
+    for cpu in ([], ["--cpu"]):
+        cfg = train.parse_config(video + cpu)
+        assert (cfg.mpvit, cfg.depth_net) == ("mpvit_tiny", "mpvit_tiny")  # the network the folder holds
+    assert train.parse_config(video + ["--cpu"]).height == 64 and train.parse_config(video).height == 256
+    with pytest.raises(train.ConfigError, match="--mpvit mpvit_small, but .* holds weights of mpvit mpvit_tiny"):
+        train.parse_config(video + ["--mpvit", "mpvit_small"])
