@@ -126,7 +126,6 @@ def compare(rev, threads, repeats):
     device = torch.device("cpu")
     print(f"the main job's step (preset o, {size[3]}, {size[0]}x{size[1]}, batch {size[2]}, fp32), {repeats} steps "
           f"each after 1 warm-up, alternated with {rev}'s; CPU capability {torch.backends.cpu.get_cpu_capability()}")
-    print(f"{'threads':>7} {'ISD':>4} {rev + ' s/step':>16} {'here s/step':>12} {'speed-up':>9}")
     with tempfile.TemporaryDirectory() as folder:
         old = train_revision(rev, folder)
         torch.set_num_threads(1)
@@ -139,6 +138,7 @@ def compare(rev, threads, repeats):
         for label, grads in against.items():
             print(f"  {label}: " + ", ".join(f"{name} {ratio:.1e}"
                                              for name, ratio in gradient_difference(reference, grads).items()))
+        print(f"{'threads':>7} {'ISD':>4} {rev + ' s/step':>16} {'here s/step':>12} {'speed-up':>9}")
         for n in threads:
             torch.set_num_threads(n)
             seconds = {}

@@ -3,9 +3,11 @@ network and ends at the run's own held-out metrics, AlignNet's scale is read aga
 results file holds every row beside the constant baseline and the gap each row closes to its supervised
 yardstick; benchmarks/yardstick.py's SILog loss against NumPy, a supervised job through learning.run_job and the
 loss falling on one batch; video_end_to_end scores depth PNGs against GT; train_speed --profile profiles one step
-of preset o at 256x320 by default."""
+of preset o at 256x320 by default, and --against imports a revision beside today's modules."""
 import dataclasses
 import os
+import subprocess
+import sys
 
 import cv2
 import numpy as np
@@ -479,3 +481,19 @@ def test_the_cpu_setting_search_trains_through_the_one_runner_and_reuses_what_it
     assert os.path.getmtime(os.path.join(store, "tiny_seed0.json")) == stored
     other = job[:4] + (dict(job[4], learning_rate=5e-5),)
     assert cpu_setting.results_of([other], store, 1, cached_only=True) == [result]  # cached_only: nothing trained
+
+
+@pytest.mark.skipif(subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True).returncode != 0,
+                    reason="not a git checkout: --against reads revisions with git archive")
+def test_train_speed_imports_a_revisions_modules_beside_todays(tmp_path):
+    old = train_speed.train_revision("HEAD", str(tmp_path))
+    assert old is not train and sys.modules["train"] is train  # today's modules stay the ones imported
+    assert old.gasmono is not train.gasmono and old.losses is not train.losses
+    assert all(os.path.dirname(m.__file__) == str(tmp_path) for m in (old, old.gasmono, old.losses, old.poses))
+
+
+def test_train_speed_gradient_difference_leaves_out_rounding_noise_tensors():
+    a = {"net": [torch.tensor([1.0, -2.0]), torch.tensor([1e-9, -1e-9]), torch.tensor([0.5, 0.5])]}
+    b = {"net": [torch.tensor([1.0, -2.002]), torch.tensor([-1e-9, 1e-9]), torch.tensor([0.5, 0.5005])]}
+    # the 1e-9 tensor (under 1e-6 of the network's largest, 2) is left out; the others differ by 1e-3 of their max
+    assert train_speed.gradient_difference(a, b)["net"] == pytest.approx(1e-3, rel=1e-4)
