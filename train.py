@@ -594,23 +594,25 @@ def usable_cpus():
 
 
 # The main job's short-budget setting: synthetic rooms on 2 CPU cores in 15 minutes, rendering and COLMAP included,
-# chosen on the validation rooms by `python -m benchmarks.cpu_setting` (benchmarks/cpu_setting_results.md): small
-# images, the tiny MPViT, batch 8 at AdamW 1e-3 with 20 batches of warm-up and a cosine decay to 0, 3 epochs with
-# ISD's second iteration in the last one (the authors' code also starts ISD late, at epoch 10 of 40), no loader
+# chosen on the validation rooms by `python -m benchmarks.cpu_setting` (benchmarks/README.md, "CPU setting"): small
+# images, the tiny MPViT, batch 8 at AdamW 1e-3 with 20 batches of warm-up and a cosine decay to 0, 4 epochs with
+# Algorithm 1 at n = 1 iteration per batch (ISD's loss on from the start; the paper's n = 2 doubles a batch's cost
+# and, in the last of 4 epochs, scored no better than n = 1: validation AbsRel 0.1382 and 0.1374 against 0.1388 and
+# 0.1354 for seeds 0 and 1, while 3 epochs with n = 2 in the last, the same time, scored 0.1443 and 0.1460), no loader
 # workers (decoding small jpgs is cheap); --precision auto takes bf16 where the CPU has it natively. --cpu applies
 # it to any dataset; fine-tuning (--load_weights_folder) keeps --mpvit, the network of the weights.
 CPU_SETTING = dict(height=64, width=96, mpvit="mpvit_tiny", batch_size=8, learning_rate=1e-3, lr_schedule="cosine",
-                   warmup_steps=20, num_epochs=3, isd_start_epoch=2, num_workers=0)
-# --cpu trains a number of optimiser steps, not CPU_SETTING's 3 epochs, on any dataset; the epochs follow from the
-# batches (epochs_for_steps), and ISD's second iteration starts at CPU_SETTING's fraction of them (epoch 2 of 3). A real
-# 15 s clip of 12 batches an epoch learnt nothing at the 36 steps of 3 epochs (0.85x the constant's AbsRel) and
-# scored 0.34x at 288 steps (measured). The main job's steps: its 96 training rooms give 94 batches of 8 an epoch
-# (benchmarks/README.md, "Main job"), x CPU_SETTING's 3 epochs = 282.
+                   warmup_steps=20, num_epochs=4, isd_iters=1, isd_start_epoch=0, num_workers=0)
+# --cpu trains a number of optimiser steps, not CPU_SETTING's 4 epochs, on any dataset; the epochs follow from the
+# batches (epochs_for_steps), and ISD's iterations start at CPU_SETTING's fraction of them. A real 15 s clip of 12
+# batches an epoch learnt nothing at the 36 steps of 3 epochs (0.85x the constant's AbsRel) and scored 0.34x at 288
+# steps (measured, with n = 2 in the last third). The main job's steps: its 96 training rooms give 94 batches of 8
+# an epoch (benchmarks/README.md, "Main job"), x CPU_SETTING's 4 epochs = 376.
 MAIN_JOB_BATCHES = 94
 MAIN_JOB_STEPS = MAIN_JOB_BATCHES * CPU_SETTING["num_epochs"]
 # The steps that keep a 15 s clip within 15 minutes end to end on 2 AVX2 cores: at 288 steps that clip took 287 s
-# (frames, COLMAP) + 603 s (training, 2.1 s a step with ISD's last third) + 51 s (the depth video) = 941 s; 15 minutes
-# leave ~560 s, ~268 steps, and rounding up to whole epochs adds up to one epoch (12-15 batches).
+# (frames, COLMAP) + 603 s (training, 2.1 s a step with n = 2 in the last third) + 51 s (the depth video) = 941 s;
+# 15 minutes leave ~560 s, ~268 steps, and rounding up to whole epochs adds up to one epoch (12-15 batches).
 CLIP_STEP_LIMIT = 240
 CPU_STEPS = min(MAIN_JOB_STEPS, CLIP_STEP_LIMIT)
 GPU_SETTING_DATA = ("nyu", "7scenes", "folder", "video")  # defaults: the paper's GPU setting (Sec. 4.1, Config)
@@ -725,7 +727,7 @@ class Config:
     num_epochs: int = option(40, "epochs (Sec. 4.1: 40 on NYUv2)")
     max_steps: int = option(0, "stop after this many batches, ending that epoch early (0: no limit)")
     steps: int = option(0, "optimiser steps of the run: its epochs are ceil(steps / the batches of an epoch), "
-                           "chosen when training starts and printed, and ISD's second iteration starts at "
+                           "chosen when training starts and printed, and ISD's --isd_iters iterations start at "
                            f"{CPU_SETTING['isd_start_epoch']}/{CPU_SETTING['num_epochs']} of them (the main job's) "
                            f"unless --isd_start_epoch is given (0: --num_epochs; --cpu: {CPU_STEPS}, unless "
                            "--num_epochs is given)")
@@ -928,8 +930,8 @@ def cpu_setting(given):
 
 def epochs_for_steps(cfg, batches):
     """cfg with the epochs of its --steps budget, for epochs of `batches` batches: ceil(steps / batches) of them,
-    ISD's second iteration from CPU_SETTING's fraction of them on (2 of 3: floor(2 n / 3)) unless
-    --isd_start_epoch was given. A cfg whose epochs are set (--num_epochs given, or a resumed run's) is returned
+    ISD's --isd_iters iterations from CPU_SETTING's fraction of them on (floor(n isd_start_epoch / num_epochs))
+    unless --isd_start_epoch was given. A cfg whose epochs are set (--num_epochs given, or a resumed run's) is returned
     as it is."""
     if cfg.num_epochs is not None:
         return cfg

@@ -5,8 +5,10 @@
 Candidates train through the learning benchmark's runner (learning.train_jobs) on the main job's rooms, in two stages:
   * screen -- equal wall time (`SCREEN`): 188 batches of 8 at 64x96, and as many of the other sizes as take the same
     time (STEP_SECONDS, measured); ISD's second iteration off, so that the axes compare at one iteration per batch;
-  * final -- the best at the main job's full budget (`full_budget`), ISD in the last epoch, 2 seeds each: their
-    validation AbsRel picks CPU_SETTING; the held-out test rooms give the final numbers.
+  * final -- the best at the main job's full budget (`full_budget`), ISD in the last epoch, or a budget of their
+    own (`FINAL`), 2 seeds each: their validation AbsRel picks CPU_SETTING; the held-out test rooms give the final
+    numbers.
+Every run is fp32 (learning.PINNED), whatever `--precision auto` would pick on the CPU.
 
 Numbers: one JSON per run in benchmarks/cpu_setting_runs/ (reused by the next invocation), the stage's table in
 benchmarks/cpu_setting_results.md. From the repository root:
@@ -45,6 +47,7 @@ SCREEN = {  # name: Config fields over the main job's (preset o, mpvit_tiny); ev
     "b8-lr1e-4-exp": equal_time(8) | dict(learning_rate=1e-4, **EXPONENTIAL),
     "b8-lr3e-4-cos": equal_time(8) | dict(learning_rate=3e-4, **COSINE),
     "b8-lr1e-3-cos": equal_time(8) | dict(learning_rate=1e-3, **COSINE),
+    "b8-lr2e-3-cos": equal_time(8) | dict(learning_rate=2e-3, **COSINE),
     "b4-lr3e-4-cos": equal_time(4) | dict(learning_rate=3e-4, **COSINE),
     "b8-96x128-lr3e-4-cos": equal_time(8, 96, 128) | dict(learning_rate=3e-4, **COSINE),
 }
@@ -58,7 +61,13 @@ def full_budget(fields):
     """A screened candidate's fields at the main job's budget: FULL_EPOCHS epochs, ISD's 2 iterations in the last."""
     epochs = FULL_EPOCHS[(fields["batch_size"], fields["height"], fields["width"])]
     kept = {k: v for k, v in fields.items() if k not in ("max_steps", "num_epochs", "isd_start_epoch")}
-    return kept | dict(num_epochs=epochs, isd_start_epoch=epochs - 1)
+    return kept | dict(num_epochs=epochs, isd_iters=2, isd_start_epoch=epochs - 1)
+
+
+# Final-stage candidates of their own, over the chosen one: a 4th epoch in place of ISD's second iteration in the
+# 3rd (an ISD batch takes ~1.8 batches' time, so 4 epochs cost ~6% more), and a 4th epoch before it (~26% more)
+FINAL = {"b8-lr1e-3-cos-e4-noisd": full_budget(SCREEN["b8-lr1e-3-cos"]) | dict(num_epochs=4, **NO_ISD),
+         "b8-lr1e-3-cos-e4": full_budget(SCREEN["b8-lr1e-3-cos"]) | dict(num_epochs=4, isd_start_epoch=3)}
 
 
 def setting_job(job):
@@ -110,7 +119,8 @@ def write_table(path, stage, results, val_constant, command, missing=()):
                      f"{r['seconds']:.0f} |" + (f" {r['test']['abs_rel']:.4f} | {r['test']['a1']:.3f} |" if test
                                                else "") + f" {fields_text(r['fields'])} |")
     if missing:
-        lines += ["", "Not run: " + ", ".join(f"{name} ({fields_text(SCREEN.get(name, {}))})" for name in missing)]
+        lines += ["", "Not run: " + ", ".join(f"{name} ({fields_text(SCREEN.get(name, FINAL.get(name, {})))})"
+                                             for name in missing)]
     old = open(path).read() if os.path.isfile(path) else "# CPU setting search (train.CPU_SETTING)\n\n"
     head, _, tail = old.partition(f"## Stage {stage}\n")
     rest = tail[tail.find("\n## "):] if "\n## " in tail else ""
@@ -121,8 +131,9 @@ def write_table(path, stage, results, val_constant, command, missing=()):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--stage", choices=STAGES, default="screen")
-    parser.add_argument("--candidates", nargs="+", choices=tuple(SCREEN), help="screen: the candidates to run "
-                        "(default all); final: the screened candidates to run at the full budget")
+    parser.add_argument("--candidates", nargs="+", choices=tuple(SCREEN) + tuple(FINAL),
+                        help="screen: the candidates to run (default all); final: the screened candidates to run at "
+                        "the full budget, or FINAL's")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--workers", type=int, default=2, help="runs trained at once, one torch thread each")
     parser.add_argument("--log_dir", default=os.path.join(REPO, "runs", "cpu_setting"), help="the runs' folders")
@@ -131,13 +142,16 @@ def main(argv=None):
     parser.add_argument("--cached_only", action="store_true", help="train nothing: the table of the finished runs")
     args = parser.parse_args(argv)
     names = args.candidates or list(SCREEN)
-    candidates = {name: SCREEN[name] for name in names} if args.stage == "screen" else \
-        {f"{name}-full": full_budget(SCREEN[name]) for name in names}
+    if args.stage == "screen":
+        candidates = {name: SCREEN[name] for name in names if name in SCREEN}
+    else:
+        candidates = {name: FINAL[name] for name in names if name in FINAL} | \
+            {f"{name}-full": full_budget(SCREEN[name]) for name in names if name in SCREEN}
     cfg = train.make_config(dict(log_dir=args.log_dir))
     train.prepare_data(cfg, train.FULL)  # render, COLMAP: once
     val_constant = train.baselines(cfg, "val", torch.device("cpu"))["constant"]
-    jobs = [(name, "o", seed, args.log_dir, dict(fields, data_path=MAIN_DATA)) for seed in args.seeds
-            for name, fields in candidates.items()]
+    jobs = [(name, "o", seed, args.log_dir, {**learning.PINNED, **fields, "data_path": MAIN_DATA})
+            for seed in args.seeds for name, fields in candidates.items()]
     results = results_of(jobs, args.store, args.workers, args.cached_only)
     missing = sorted({job[0] for job in jobs} - {r["name"] for r in results})
     write_table(args.results, args.stage, results, val_constant, provenance.command_line("cpu_setting", argv), missing)

@@ -51,8 +51,8 @@ RAW = {"coarse_depth": 0.0}  # COLMAP's raw units, as the paper: every sequence 
 NOISE_DEG = 1.0  # --coarse_rotation_noise_deg of the *-rot rows
 NOISY = {"coarse_rotation_noise_deg": NOISE_DEG}
 ORACLE = {"coarse_scale_oracle": True}  # diagnostic: every room's coarse translations at one scale, from GT poses
-# At the CPU setting's AdamW 1e-3 both yardsticks collapsed to the constant depth map (cpu_setting_learning.md);
-# they learned at 1e-4 under the earlier setting
+# Chosen on the 40 validation rooms at the CPU setting's 4 epochs between 1e-4 and 3e-4, 2 seeds: 1e-4 for both depth
+# nets (lr_search_results.md, "The yardsticks' rate"); at 1e-3 both collapsed to the constant depth map
 YARDSTICK_LR = 1e-4
 TABLE1 = tuple("abcdefghijklmno")  # the paper's rows, in its order
 SAME_AS = {"h": "a"}  # Table 1 lists Monodepth2 twice (rows a and h): one set of runs serves both

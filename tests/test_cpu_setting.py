@@ -40,11 +40,11 @@ def test_training_logs_the_scheduled_rate_of_every_group(tmp_path):
     net = torch.nn.Linear(2, 1)
     optimizer = torch.optim.AdamW([{"params": [net.weight], "lr": 1e-3, "initial_lr": 1e-3},
                                    {"params": [net.bias], "lr": 2e-3, "initial_lr": 2e-3}])
-    cfg = train.make_config(dict(lr_schedule="cosine", warmup_steps=2, log_dir=str(tmp_path)))
+    cfg = train.make_config(dict(lr_schedule="cosine", warmup_steps=2, num_epochs=3, log_dir=str(tmp_path)))
     run = train.Run({}, {}, optimizer)
     seen = []
     for run.step in range(6):
-        train.set_learning_rates(run, cfg, batches_per_epoch=2)  # the synthetic default's 3 epochs: 6 batches
+        train.set_learning_rates(run, cfg, batches_per_epoch=2)  # 3 epochs: 6 batches
         seen.append([g["lr"] for g in optimizer.param_groups])
     for step, (a, b) in enumerate(seen):
         factor = train.learning_rate_factor("cosine", 0, step, 6, cfg.lr_gamma, 2)

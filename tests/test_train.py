@@ -62,7 +62,7 @@ def write_fake_colmap(root, scene, factor):
 
 def tiny_config(root, log_dir, **overrides):
     values = dict(data_path=root, height=SIZE, width=SIZE, batch_size=2, num_epochs=1, num_workers=0,
-                  log_dir=str(log_dir), isd_start_epoch=0)
+                  log_dir=str(log_dir), isd_iters=2, isd_start_epoch=0)  # Algorithm 1 at the paper's n = 2
     values.update(overrides)
     return train.make_config(values)
 
@@ -242,7 +242,7 @@ def test_isd_carries_the_previous_best_across_iterations(root, tmp_path):
 
 
 def test_isd_schedule_start_and_ramp():
-    cfg = train.make_config(dict(isd_start_epoch=2, isd_ramp_epochs=4))
+    cfg = train.make_config(dict(isd_iters=2, isd_start_epoch=2, isd_ramp_epochs=4))
     schedule = [train.isd_schedule(cfg, train.PRESETS["o"], epoch) for epoch in range(6)]
     assert schedule == [(1, 0.0), (1, 0.25), (2, 0.5), (2, 0.75), (2, 1.0), (2, 1.0)]
     assert train.isd_schedule(cfg, train.PRESETS["l"], 5) == (1, 0.0)
@@ -412,7 +412,7 @@ def test_constant_baseline_is_the_median_of_the_ground_truth(trained):
 
 
 def test_a_step_budget_trains_its_epochs_saves_them_and_a_resumed_run_keeps_them(root, tmp_path, capsys):
-    """4 training items in batches of 2: --steps 5 -> ceil(5 / 2) = 3 epochs, ISD from epoch 2 (0-based); the
+    """4 training items in batches of 2: --steps 5 -> ceil(5 / 2) = 3 epochs, ISD from epoch 0 (CPU_SETTING's); the
     run's config.json and checkpoints hold them. Resumed after its first epoch with batches of 1 (4 an epoch, which
     would choose 2 epochs), the run keeps its 3."""
     argv = ["--data_path", root, "--height", str(SIZE), "--width", str(SIZE), "--batch_size", "2", "--num_workers",
@@ -422,7 +422,7 @@ def test_a_step_budget_trains_its_epochs_saves_them_and_a_resumed_run_keeps_them
     assert "--steps 5: 3 epochs x 2 batches = 6 steps (--num_epochs N to choose the epochs)" in printed
     folder = tmp_path / "budget"
     saved = train.read_json(str(folder / "config.json"))
-    assert (saved["steps"], saved["num_epochs"], saved["isd_start_epoch"]) == (5, 3, 2)
+    assert (saved["steps"], saved["num_epochs"], saved["isd_start_epoch"]) == (5, 3, 0)
     assert train.read_json(str(folder / "models" / "weights_0" / "config.json")) == saved
     assert train.main(argv + ["--resume", "--max_steps", "0", "--batch_size", "1"]) == 0
     assert "--steps" not in capsys.readouterr().out  # nothing chosen again
@@ -685,14 +685,16 @@ def test_without_a_gpu_the_paper_setting_prints_the_cpu_flags():
     assert train.cpu_hint(train.parse_config([]), cuda=False) is None  # synthetic: already the CPU setting
 
 
-@pytest.mark.parametrize("batches, epochs, isd_start", [
-    (94, 3, 2),  # the main job's 94 batches an epoch: its own 3 epochs, ISD's second iteration in the last
-    (12, 20, 13),  # a 15 s clip of 12 batches: 240 steps, ISD's 2 iterations in the last third (7 of 20 epochs)
-    (15, 16, 10), (240, 1, 0), (500, 1, 0), (120, 2, 1), (119, 3, 2),
+@pytest.mark.parametrize("batches, epochs", [
+    (94, 3),  # the main job's 94 batches an epoch: 240 steps in 3 epochs
+    (12, 20),  # a 15 s clip of 12 batches: 240 steps in 20 epochs
+    (15, 16), (240, 1), (500, 1), (120, 2), (119, 3),
 ])
-def test_a_step_budget_chooses_the_epochs_and_isds_last_third(batches, epochs, isd_start):
-    """Reference: ceil(240 / batches) epochs, so that at least the budget is trained; ISD from floor(2 n / 3), as
-    the main job's epoch 2 of 3."""
+def test_a_step_budget_chooses_the_epochs_and_isds_start(batches, epochs):
+    """Reference: ceil(240 / batches) epochs, so that at least the budget is trained; ISD's iterations from
+    CPU_SETTING's fraction of them, floor(n isd_start_epoch / num_epochs): from the start, as the main job's."""
+    isd_start = epochs * train.CPU_SETTING["isd_start_epoch"] // train.CPU_SETTING["num_epochs"]
+    assert isd_start == 0
     assert train.CPU_STEPS == 240
     cfg = train.make_config(dict(data="video", video="clip.mp4", cpu=True))
     assert (cfg.steps, cfg.num_epochs, cfg.isd_start_epoch) == (train.CPU_STEPS, None, None)  # chosen at training
@@ -706,20 +708,20 @@ def test_a_step_budget_chooses_the_epochs_and_isds_last_third(batches, epochs, i
 
 
 def test_cpu_gives_every_small_dataset_the_main_jobs_steps_and_num_epochs_given_wins():
-    assert train.MAIN_JOB_STEPS == train.MAIN_JOB_BATCHES * train.CPU_SETTING["num_epochs"] == 282
+    assert train.MAIN_JOB_STEPS == train.MAIN_JOB_BATCHES * train.CPU_SETTING["num_epochs"] == 376
     assert train.CPU_STEPS == min(train.MAIN_JOB_STEPS, train.CLIP_STEP_LIMIT)
     for flags in (["--data", "video", "--video", "clip.mp4"], ["--data", "folder", "--data_path", "frames"],
                   ["--data", "nyu", "--data_path", "nyu"], ["--data", "synthetic"]):
         cfg = train.parse_config(flags + ["--cpu"])
         assert (cfg.steps, cfg.num_epochs, cfg.isd_start_epoch) == (train.CPU_STEPS, None, None), flags
         epochs = train.parse_config(flags + ["--cpu", "--num_epochs", "5"])
-        assert (epochs.steps, epochs.num_epochs, epochs.isd_start_epoch) == (0, 5, 2), flags  # CPU_SETTING's ISD
+        assert (epochs.steps, epochs.num_epochs, epochs.isd_start_epoch) == (0, 5, 0), flags  # CPU_SETTING's ISD
         steps = train.parse_config(flags + ["--steps", "100"])
         assert (steps.steps, steps.num_epochs) == (100, None), flags
-    # the main job's rooms at --cpu: their 94 batches give the main job's own epochs
+    # the main job's rooms at --cpu: CPU_STEPS (a 15 s clip's cap) in their 94 batches an epoch, 3 epochs of the
+    # main job's 4
     main = train.epochs_for_steps(train.parse_config(["--cpu"]), train.MAIN_JOB_BATCHES)
-    assert (main.num_epochs, main.isd_start_epoch) == (train.CPU_SETTING["num_epochs"],
-                                                       train.CPU_SETTING["isd_start_epoch"])
+    assert (main.num_epochs, main.isd_start_epoch) == (3, train.CPU_SETTING["isd_start_epoch"])
 
 
 def test_the_main_job_and_the_benchmark_jobs_keep_their_epochs():
@@ -727,11 +729,11 @@ def test_the_main_job_and_the_benchmark_jobs_keep_their_epochs():
     epochs, no step budget."""
     from benchmarks import learning
     main = train.parse_config([])
-    assert (main.steps, main.num_epochs, main.isd_start_epoch) == (0, 3, 2)
+    assert (main.steps, main.num_epochs, main.isd_start_epoch, main.isd_iters) == (0, 4, 0, 1)
     for name, (preset, fields, _) in learning.ROWS.items():
         cfg = learning.job_config((name, preset, 0, "runs", fields))
         expected = train.CPU_SETTING | train.RECIPE_OVERRIDES[cfg.recipe]
-        assert (cfg.steps, cfg.num_epochs, cfg.isd_start_epoch) == (0, 3, expected["isd_start_epoch"]), name
+        assert (cfg.steps, cfg.num_epochs, cfg.isd_start_epoch) == (0, 4, expected["isd_start_epoch"]), name
 
 
 @pytest.mark.parametrize("argv, message", [
