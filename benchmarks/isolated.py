@@ -1,58 +1,33 @@
-"""Each step of GasMono (Zhao et al., "GasMono", ICCV 2023) trained alone, with the rest held at a known-good state
-(the renderer's GT depth, COLMAP or GT poses), measured by the one quantity the step exists to improve. The
-experiments of tutorial notebooks 05-08, on the main job's rooms (train.py's default synthetic dataset):
-
-  * Sec. 3.1.1, Eq. 2 (Optim_t) -- AlignNet alone, depth held at GT depth in metres, coarse poses in COLMAP's raw
-    units, trained by the Eq. 5 reconstruction loss with t* = s t_cp + dt (`train_align`, `align_loss`): its s per
-    room should be 1/r, r the room's COLMAP/GT translation ratio (`benchmarks.learning.learned_scales`); and the
-    reconstruction error of s_0, of the true scale and of the trained scale-and-shift or shift-only variants
-    (`reconstruction_errors`);
-  * Sec. 3.1.2 (Optim_R) -- the residual PoseNet alone, depth at GT, T* = [R_cp | k t_cp] with the GT scale k
-    (train.py's --coarse_scale_oracle) and the coarse rotations turned by --coarse_rotation_noise_deg
-    (`train_residual`, `residual_loss`): the composed T_r T*'s rotation error against GT (`rotation_errors`);
-  * Sec. 3.2.1 (convex upsampling, RAFT's) -- the decoder's mask head alone, on GT disparity averaged to 1/f of the
-    image and the image itself, trained to upsample it (`MaskNet`, `train_mask`), against bilinear upsampling, in a
-    band around depth discontinuities and away from them (`upsampling_errors`, `mask_entropy`);
-  * Algorithm 1 (ISD) -- on a briefly trained depth network, the label d_best (`losses.isd_select`) against GT on
-    the pixels where a coarser scale wins (`isd_label`, `label_errors`), and L_ISD (Eq. 7) steps towards it
-    (`distil`).
-
-GT depth and GT poses train nothing in train.py; here they hold the other parts fixed, and measure.
-
-The residual PoseNet at other rates and budgets than notebook 06's, from the repository root:
+"""Optim_R's residual PoseNet (Zhao et al., "GasMono", ICCV 2023, Sec. 3.1.2) trained alone, the rest held at a
+known-good state: the depth at the renderer's GT, T* = [R_cp | k t_cp] with the GT scale k (train.py's
+--coarse_scale_oracle) and the coarse rotations turned by --coarse_rotation_noise_deg. Measured: the composed
+T_r T*'s rotation error against GT (`rotation_errors`) beside the coarse one, at AdamW rates and budgets other than
+notebook 06's (which imports these functions, as notebooks/tutorial.py does the shared ones). GT depth and poses
+train nothing in train.py; here they hold the other parts fixed, and measure. From the repository root:
     python -m benchmarks.isolated --runs 1e-3:240 1e-2:160     # -> benchmarks/residual_posenet_results.json
 """
 import argparse
 import dataclasses
 import os
-import sys
 import time
 
 import numpy as np
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
 
-import data
-import gasmono
 import losses
 import poses
 import train
 from benchmarks import provenance
 
-ALIGN_STEPS = 120  # ours: AlignNet batches per seed in notebook 05 (2-3 min on one shared core)
 RESIDUAL_STEPS = 80  # ours: residual-PoseNet batches per run in notebook 06 (about 1.5 min on one shared core)
 EVAL_BATCH = 8  # training items per forward pass when measuring
+RESIDUAL_RESULTS = os.path.join(provenance.REPO, "benchmarks", "residual_posenet_results.json")
 
 
 def gt_depth(batch, size):
     """The renderer's depth of the target frames, nearest-sampled to the network size: (B,1,H0,W0) -> (B,1,H,W) m."""
     return F.interpolate(batch["depth_gt"], size, mode="nearest")
-
-
-def per_pair(values, num_sources):
-    """Per-item values (B,...) repeated source-major, as train.make_pairs stacks the pairs -> (S*B,...)."""
-    return values.repeat(num_sources, *([1] * (values.dim() - 1)))
 
 
 def reconstruction(pairs, depth, T, cfg):
@@ -88,72 +63,6 @@ def measured_batches(cfg):
     dataset = train.training_set(cfg, train.PRESETS[cfg.preset])
     return torch.utils.data.DataLoader(dataset, batch_size=EVAL_BATCH)
 
-
-# ---------------------------------------------------------------------------
-# Optim_t (Sec. 3.1.1, Eq. 2): AlignNet alone on GT depth
-# ---------------------------------------------------------------------------
-
-def align_config(preset="g", seed=0, **fields):
-    """Row `preset`'s train.Config on the main job's rooms in COLMAP's raw units (--coarse_depth 0: s_0 is
-    train.RAW_UNITS_ALIGN_INIT_SCALE), one torch thread."""
-    return train.make_config(dict(preset=preset, seed=seed, coarse_depth=0.0, threads=1, **fields))
-
-
-def align_loss(align, preset, cfg):
-    """loss_fn of AlignNet alone: Eq. 5 with T* of Eq. 2 (train.estimate_pose) and the target's GT depth."""
-    def loss_fn(pairs, batch):
-        T, _ = train.estimate_pose({"align": align}, preset, pairs)  # (S*B,4,4)
-        return reconstruction(pairs, gt_depth(batch, pairs.target.shape[-2:]), T, cfg)
-    return loss_fn
-
-
-def train_align(cfg, steps=ALIGN_STEPS):
-    """AlignNet of cfg.preset (e: scale, f: shift, g: both) trained alone on GT depth -> (train.Run, losses)."""
-    preset = train.PRESETS[cfg.preset]
-    train.prepare_data(cfg, preset)
-    run = train.build_run(cfg, preset, torch.device("cpu"), 1)  # seeded; the depth net is built but unused
-    return run, train_alone(run, cfg, align_loss(run.nets["align"], preset, cfg), steps)
-
-
-@torch.no_grad()
-def reconstruction_errors(cfg, variants, max_batches=None):
-    """Mean Eq. 5 error on GT depth over the training items, for each {name: f(pairs, batch) -> T (S*B,4,4)}."""
-    totals = dict.fromkeys(variants, 0.0)
-    batches = 0
-    for batch in measured_batches(cfg):
-        pairs = train.make_pairs(batch, torch.device("cpu"))
-        depth = gt_depth(batch, pairs.target.shape[-2:])  # (B,1,H,W)
-        for name, pose in variants.items():
-            totals[name] += reconstruction(pairs, depth, pose(pairs, batch), cfg).item()
-        batches += 1
-        if batches == max_batches:
-            break
-    return {name: total / batches for name, total in totals.items()}
-
-
-def scaled_pose(scales):
-    """Variant of reconstruction_errors: [R_cp | s t_cp] with s from {room: s} (Eq. 2, dt = 0)."""
-    def pose(pairs, batch):
-        s = torch.tensor([[scales[scene]] for scene in batch["scene"]], dtype=pairs.T_cp.dtype)  # (B,1)
-        return poses.refine_translation(pairs.T_cp, per_pair(s, len(pairs.T_cp) // len(s)),
-                                        torch.zeros_like(pairs.T_cp[:, :3, 3]))
-    return pose
-
-
-def align_pose(align, preset):
-    """Variant of reconstruction_errors: T* of a trained AlignNet (train.estimate_pose)."""
-    return lambda pairs, batch: train.estimate_pose({"align": align.eval()}, preset, pairs)[0]
-
-
-def true_scales(cfg):
-    """{room: 1/r}: train.oracle_scales in metres (--coarse_depth 0), the scale that makes s t_cp metric."""
-    dataset = train.training_set(cfg, train.PRESETS[cfg.preset])
-    return train.oracle_scales(cfg, sorted({scene for scene, _, _ in dataset.lines}))
-
-
-# ---------------------------------------------------------------------------
-# Optim_R (Sec. 3.1.2): the residual PoseNet alone on GT depth and metric T*
-# ---------------------------------------------------------------------------
 
 RESIDUAL_PRESET = train.Preset("R_cp, k t_cp (GT scale) + Optim_R", mpvit=False, rotation="coarse",
                                translation="coarse", optim_R=True)  # ours: row l without AlignNet
@@ -229,189 +138,6 @@ def rotation_errors(cfg, pose_net=None, max_batches=None):
     return {key: torch.cat(values).numpy() for key, values in out.items() if values}
 
 
-# ---------------------------------------------------------------------------
-# Convex upsampling (Sec. 3.2.1, RAFT): the decoder's mask head alone on GT disparity
-# ---------------------------------------------------------------------------
-
-MASK_SCALE_INDEX = 3  # ours: the decoder's coarsest scale, factor 2^3 = 8 (its largest upsampling)
-MASK_SIZE = (128, 192)  # ours: the renderer's stored size, so that image and GT depth align pixel for pixel
-MASK_STEPS = 1000  # ours: mask-head batches per seed in notebook 07 (at 300 it was worse than bilinear off edges: measured)
-MASK_LR = 1e-3  # ours: AdamW rate of the mask head (the CPU setting's --learning_rate)
-EDGE_LOG_STEP = 0.1  # ours: a depth discontinuity is a |log depth| step above 0.1 (10%) between adjacent pixels
-EDGE_BAND_PX = 4  # ours: the band is the discontinuities dilated by f/2 = 4 px, the reach of a coarse cell
-
-
-def mask_items(split, data_path=None, size=MASK_SIZE):
-    """data.MonoDataset of a split's target frames at `size` (no sources, no augmentation), of train.py's default
-    synthetic dataset (rendered where missing) or the one at data_path."""
-    cfg = train.make_config(dict(preset="a", height=size[0], width=size[1], threads=1)
-                            | ({"data_path": data_path} if data_path else {}))
-    train.render_if_missing(cfg)
-    lines = data.read_split(os.path.join(cfg.data_path, f"{split}_files.txt"))
-    return data.MonoDataset(cfg.data_path, lines, *size, frame_ids=(0,))
-
-
-def coarse_disparity(depth, factor):
-    """GT depth (B,1,H,W) m -> (disparity (B,1,H,W) over its per-image mean, the same area-averaged to 1/factor)."""
-    disp = 1 / depth  # (B,1,H,W)
-    disp = disp / disp.mean((2, 3), keepdim=True)
-    return disp, F.avg_pool2d(disp, factor)  # (B,1,H,W), (B,1,H/f,W/f)
-
-
-class MaskNet(nn.Module):
-    """The convex mask of decoder scale s from the image and the coarse disparity: the image as f x f patches
-    (pixel_unshuffle) and log disparity, projected by one 1x1 conv to the scale's decoder channels, into the
-    decoder's own mask head (gasmono.DepthDecoder.convs[("mask", s)]), times gasmono.MASK_SCALE as there."""
-
-    def __init__(self, scale=MASK_SCALE_INDEX):
-        super().__init__()
-        self.factor = 2 ** scale
-        channels = gasmono.DECODER_CHANNELS[scale]
-        self.project = nn.Conv2d(3 * self.factor ** 2 + 1, channels, 1)
-        self.head = gasmono.DepthDecoder(gasmono.RESNET_CHANNELS).convs[("mask", scale)]
-
-    def forward(self, image, coarse):
-        """image (B,3,H,W), coarse disparity (B,1,H/f,W/f) -> mask logits (B,9 f^2,H/f,W/f)."""
-        x = torch.cat([F.pixel_unshuffle(image, self.factor), coarse.log()], 1)  # (B,3f^2+1,h,w)
-        return gasmono.MASK_SCALE * self.head(F.relu(self.project(x)))
-
-
-def convex(mask_net, image, coarse):
-    """gasmono.convex_upsample of the coarse disparity with the learned mask -> (B,1,H,W)."""
-    return gasmono.convex_upsample(coarse, mask_net(image, coarse), mask_net.factor)
-
-
-def bilinear(coarse, size):
-    """The baseline: bilinear upsampling of the coarse disparity (B,1,h,w) to `size` -> (B,1,H,W)."""
-    return F.interpolate(coarse, size, mode="bilinear", align_corners=False)
-
-
-def train_mask(seed, items, steps=MASK_STEPS, batch_size=8):
-    """MaskNet trained alone on `items` (mask_items) by L1 to the full-resolution GT disparity -> (MaskNet, losses)."""
-    train.seed_everything(seed)
-    mask_net = MaskNet()
-    optimizer = torch.optim.AdamW(mask_net.parameters(), lr=MASK_LR)
-    loader = torch.utils.data.DataLoader(items, batch_size=batch_size, shuffle=True, drop_last=True,
-                                         generator=torch.Generator().manual_seed(seed))
-    history = []
-    while len(history) < steps:
-        for batch in loader:
-            disp, coarse = coarse_disparity(batch["depth_gt"], mask_net.factor)
-            loss = (convex(mask_net, batch["images"][:, 0], coarse) - disp).abs().mean()
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            history.append(loss.item())
-            if len(history) == steps:
-                break
-    return mask_net.eval(), history
-
-
-def edge_band(depth, band=EDGE_BAND_PX, step=EDGE_LOG_STEP):
-    """Pixels within `band` px of a depth discontinuity (a |log depth| step above `step` between neighbours, both
-    of them marked): (B,1,H,W) -> bool."""
-    log_depth = depth.log()
-    step_x = (log_depth[..., :, 1:] - log_depth[..., :, :-1]).abs() > step  # (B,1,H,W-1)
-    step_y = (log_depth[..., 1:, :] - log_depth[..., :-1, :]).abs() > step  # (B,1,H-1,W)
-    edges = torch.zeros_like(depth, dtype=torch.bool)
-    edges[..., :, 1:] |= step_x
-    edges[..., :, :-1] |= step_x
-    edges[..., 1:, :] |= step_y
-    edges[..., :-1, :] |= step_y
-    return F.max_pool2d(edges.float(), 2 * band + 1, 1, band) > 0
-
-
-def mask_entropy(logits, factor):
-    """Normalised entropy of convex_upsample's 9 weights at every fine pixel (1: uniform blur, 0: one
-    neighbour): logits (B,9 f^2,h,w) -> (B,1,h f,w f)."""
-    B, _, h, w = logits.shape
-    weights = torch.softmax(logits.reshape(B, 9, factor * factor, h, w), dim=1)  # (B,9,f^2,h,w)
-    entropy = -(weights * weights.clamp_min(1e-12).log()).sum(1) / np.log(9)  # (B,f^2,h,w)
-    return F.pixel_shuffle(entropy, factor)  # (B,1,H,W)
-
-
-@torch.no_grad()
-def upsampling_errors(mask_net, items, max_batches=None):
-    """AbsRel of depth (1 / upsampled disparity against 1 / GT disparity) in the edge band and away from it, for
-    bilinear, the uniform convex mask (zero logits) and the learned one, and the learned mask's mean entropy in
-    each region -> {method: {"edge": .., "flat": ..}}."""
-    sums, counts = {}, {"edge": 0, "flat": 0}
-    for index, batch in enumerate(torch.utils.data.DataLoader(items, batch_size=EVAL_BATCH)):
-        image, f = batch["images"][:, 0], mask_net.factor
-        disp, coarse = coarse_disparity(batch["depth_gt"], f)
-        logits = mask_net(image, coarse)
-        up = {"bilinear": bilinear(coarse, disp.shape[-2:]), "uniform convex": gasmono.convex_upsample(
-            coarse, torch.zeros_like(logits), f), "learned convex": gasmono.convex_upsample(coarse, logits, f)}
-        values = {name: (disp / u - 1).abs() for name, u in up.items()} | {"entropy": mask_entropy(logits, f)}
-        band = edge_band(batch["depth_gt"])
-        for region, where in (("edge", band), ("flat", ~band)):
-            counts[region] += int(where.sum())
-            for name, value in values.items():
-                sums.setdefault(name, {"edge": 0.0, "flat": 0.0})[region] += float(value[where].sum())
-        if index + 1 == max_batches:
-            break
-    return {name: {region: total / counts[region] for region, total in regions.items()}
-            for name, regions in sums.items()}
-
-
-# ---------------------------------------------------------------------------
-# ISD (Algorithm 1, Eq. 7): the label d_best of a briefly trained depth network against GT
-# ---------------------------------------------------------------------------
-
-def median_scaled(depth, gt):
-    """Per image, depth x median(gt) / median(depth) (the evaluation's median scaling): (B,1,H,W) x2."""
-    ratio = gt.flatten(1).median(1)[0] / depth.flatten(1).median(1)[0]  # (B,)
-    return depth * ratio[:, None, None, None]
-
-
-@torch.no_grad()
-def isd_label(nets, preset, pairs, cfg):
-    """Algorithm 1, rows 6-14, as train.compute_losses picks it: the full-resolution disparities of every scale,
-    the label (losses.isd_select on train.scale_terms' error maps) and which scale won each pixel."""
-    out = train.forward(nets, preset, pairs, cfg)
-    errors = [train.scale_terms(pairs, out.native[s], out.full[s], out.T, out.T_R, cfg, s).isd_error
-              for s in cfg.scales]  # (B,1,H,W) each
-    disps = [out.full[s] for s in cfg.scales]  # (B,1,H,W) each
-    best, _ = losses.isd_select(disps, errors)
-    winner = torch.stack([d == best for d in disps]).float().argmax(0)  # (B,1,H,W) first scale equal to the label
-    return disps, best, winner
-
-
-def label_errors(disps, best, winner, depth_gt, cfg):
-    """AbsRel against GT of the scale-0 prediction and of the label, median-scaled alike (the prediction's
-    ratio), on the pixels where a coarser scale won -> (prediction, label, share of those pixels)."""
-    pred = train.to_depth(disps[0], cfg)  # (B,1,H,W)
-    ratio = median_scaled(pred, depth_gt) / pred  # (B,1,H,W), one value per image
-    coarser = winner > 0
-    rel = {name: ((train.to_depth(d, cfg) * ratio - depth_gt).abs() / depth_gt)[coarser]
-           for name, d in (("prediction", disps[0]), ("label", best))}
-    return rel["prediction"].mean().item(), rel["label"].mean().item(), coarser.float().mean().item()
-
-
-def full_disparities(depth_net, images):
-    """The depth net's 4 disparities at the input size (train.full_resolution): (B,3,H,W) -> 4 x (B,1,H,W)."""
-    return [train.full_resolution(d, images.shape[-2:]) for d in depth_net(images)]
-
-
-def distil(depth_net, disps_best, images, steps, lr):
-    """`steps` AdamW steps of L_ISD alone (Eq. 7, averaged over the 4 scales as train.compute_losses) towards
-    the fixed labels (B,1,H,W) of a batch's target frames (B,3,H,W), in the network's current mode (eval: batch
-    norm at the running statistics the label was computed with) -> the L_ISD of every step."""
-    optimizer = torch.optim.AdamW(depth_net.parameters(), lr=lr)
-    history = []
-    for _ in range(steps):
-        disps = full_disparities(depth_net, images)  # 4 x (B,1,H,W)
-        loss = sum(losses.isd_loss(d, disps_best) for d in disps) / len(disps)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        history.append(loss.item())
-    return history
-
-
-RESIDUAL_RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "residual_posenet_results.json")
-
-
 def main(argv=None):
     """The residual PoseNet alone at other rates and budgets than notebook 06's: one residual_curve per
     RATE:STEPS, written to --out (JSON, a list) with the command and the CPU."""
@@ -423,11 +149,11 @@ def main(argv=None):
     parser.add_argument("--out", default=RESIDUAL_RESULTS)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    command = "python -m benchmarks.isolated " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = provenance.command_line("isolated", argv)
     results = []
     for run in args.runs:
         rate, steps = run.split(":")
-        results.append(dict(residual_curve(float(rate), int(steps), args.seed, args.noise_deg), command=command.strip(),
+        results.append(dict(residual_curve(float(rate), int(steps), args.seed, args.noise_deg), command=command,
                             machine=provenance.machine()))
         print(f"rate {rate}, {steps} batches: median rotation error {results[-1]['coarse']:.3f} deg coarse, "
               f"{results[-1]['refined']:.3f} deg with T_r; T_r's own {results[-1]['residual']:.4f} deg", flush=True)

@@ -17,7 +17,8 @@ import torch
 import data
 import poses
 import train
-from benchmarks import learning, provenance, train_speed, tutorial, video_end_to_end, yardstick
+from benchmarks import learning, provenance, train_speed, video_end_to_end, yardstick
+from notebooks import tutorial
 
 SIZE = 64
 

@@ -1,7 +1,7 @@
-"""The isolated experiments of notebooks 05-08 (benchmarks/isolated.py) measure their quantity: the true scale
-reconstructs better than s_0 (Eq. 2), the rotation noise Optim_R corrects is there and an identity T_r keeps it
-(Sec. 3.1.2), a learned convex mask beats bilinear at depth edges (Sec. 3.2.1), and L_ISD moves a prediction towards
-its label (Eq. 7). Tiny rooms, CPU, a few seconds each."""
+"""The isolated experiments of notebooks 05-08 (notebooks/tutorial.py, benchmarks/isolated.py) measure their
+quantity: the true scale reconstructs better than s_0 (Eq. 2), the rotation noise Optim_R corrects is there and an
+identity T_r keeps it (Sec. 3.1.2), a learned convex mask beats bilinear at depth edges (Sec. 3.2.1), and L_ISD
+moves a prediction towards its label (Eq. 7). Tiny rooms, CPU, a few seconds each."""
 import numpy as np
 import pytest
 import torch
@@ -11,6 +11,7 @@ import gasmono
 import poses
 import train
 from benchmarks import isolated
+from notebooks import tutorial
 
 SIZE = 64
 COLMAP_UNITS = {"scene_000": 3.0, "scene_001": 5.0}  # fake COLMAP: GT poses times a per-room factor r
@@ -39,21 +40,21 @@ def small(root):
 def test_true_scale_reconstructs_better_than_s0(root):
     """Eq. 2 with GT depth: s = 1/r per room gives a lower reconstruction error than s_0 and than a shift-free
     wrong scale; true_scales recovers 1/r."""
-    cfg = isolated.align_config("g", **small(root))
-    true = isolated.true_scales(cfg)
+    cfg = tutorial.align_config("g", **small(root))
+    true = tutorial.true_scales(cfg)
     assert true == pytest.approx({scene: 1 / r for scene, r in COLMAP_UNITS.items()}, rel=1e-4)
-    errors = isolated.reconstruction_errors(cfg, {"s0": isolated.scaled_pose(dict.fromkeys(true, cfg.align_init_scale)),
-                                                  "true": isolated.scaled_pose(true),
-                                                  "raw": isolated.scaled_pose(dict.fromkeys(true, 1.0))})
+    errors = tutorial.reconstruction_errors(cfg, {"s0": tutorial.scaled_pose(dict.fromkeys(true, cfg.align_init_scale)),
+                                                  "true": tutorial.scaled_pose(true),
+                                                  "raw": tutorial.scaled_pose(dict.fromkeys(true, 1.0))})
     assert errors["true"] < 0.8 * errors["s0"] and errors["true"] < 0.8 * errors["raw"]
 
 
 def test_untrained_alignnet_is_s0(root):
     """Before training, T* of AlignNet (train.estimate_pose) reconstructs exactly as s_0 t_cp."""
-    cfg = isolated.align_config("g", **small(root))
+    cfg = tutorial.align_config("g", **small(root))
     align = gasmono.AlignNet(init_scale=cfg.align_init_scale)
-    errors = isolated.reconstruction_errors(cfg, {"net": isolated.align_pose(align, train.PRESETS["g"]),
-                                                  "s0": isolated.scaled_pose(dict.fromkeys(COLMAP_UNITS, 0.01))})
+    errors = tutorial.reconstruction_errors(cfg, {"net": tutorial.align_pose(align, train.PRESETS["g"]),
+                                                  "s0": tutorial.scaled_pose(dict.fromkeys(COLMAP_UNITS, 0.01))})
     assert errors["net"] == pytest.approx(errors["s0"], rel=1e-5)
 
 
@@ -95,18 +96,18 @@ def test_a_residual_curve_traces_the_rotation_of_every_batch(root):
 def test_edge_band_and_uniform_entropy():
     depth = torch.ones(1, 1, 16, 16)
     depth[..., 8:] = 2.0  # a vertical depth step between columns 7 and 8
-    band = isolated.edge_band(depth, band=2)
+    band = tutorial.edge_band(depth, band=2)
     assert band[0, 0, 0].tolist() == [False] * 5 + [True] * 6 + [False] * 5
-    entropy = isolated.mask_entropy(torch.zeros(1, 9 * 4, 4, 4), 2)
+    entropy = tutorial.mask_entropy(torch.zeros(1, 9 * 4, 4, 4), 2)
     torch.testing.assert_close(entropy, torch.ones(1, 1, 8, 8))
 
 
 def test_learned_mask_beats_bilinear_at_edges(root):
     """A few dozen steps of the mask head alone on 64x64 rooms: the learned convex upsampling has a lower error
     than bilinear in the edge band, and its entropy there is below uniform."""
-    items = isolated.mask_items("train", root, (SIZE, SIZE))
-    mask_net, history = isolated.train_mask(0, items, steps=40, batch_size=4)
-    scores = isolated.upsampling_errors(mask_net, items)
+    items = tutorial.mask_items("train", root, (SIZE, SIZE))
+    mask_net, history = tutorial.train_mask(0, items, steps=40, batch_size=4)
+    scores = tutorial.upsampling_errors(mask_net, items)
     assert history[-1] < history[0]
     assert scores["learned convex"]["edge"] < scores["bilinear"]["edge"]
     assert scores["entropy"]["edge"] < 0.95
@@ -119,7 +120,7 @@ def test_label_errors_on_the_pixels_a_coarser_scale_wins():
     scaled = 1 / gt  # scaled disparity; sigmoid disparity d with min + (max - min) d = 1 / depth
     exact = (scaled - 1 / cfg.max_depth) / (1 / cfg.min_depth - 1 / cfg.max_depth)
     wrong = exact.flip(-1)
-    pred, label, share = isolated.label_errors([wrong, exact], exact, torch.ones_like(gt, dtype=torch.long), gt, cfg)
+    pred, label, share = tutorial.label_errors([wrong, exact], exact, torch.ones_like(gt, dtype=torch.long), gt, cfg)
     assert share == 1.0 and label < 1e-4 < pred
 
 
@@ -128,6 +129,6 @@ def test_distillation_moves_the_prediction_to_its_label():
     depth_net = gasmono.build_depth_net("resnet18")
     images = torch.rand(2, 3, SIZE, SIZE)
     with torch.no_grad():
-        label = isolated.full_disparities(depth_net.eval(), images)[0].flip(-1)  # (2,1,H,W) another map
-    history = isolated.distil(depth_net.eval(), label, images, steps=6, lr=1e-5)
+        label = tutorial.full_disparities(depth_net.eval(), images)[0].flip(-1)  # (2,1,H,W) another map
+    history = tutorial.distil(depth_net.eval(), label, images, steps=6, lr=1e-5)
     assert history[-1] < 0.7 * history[0]

@@ -1,4 +1,4 @@
-"""The readings the tutorial notebooks plot (benchmarks/tutorial.py): a depth map's spread, one pair's photometric
+"""The readings the tutorial notebooks plot (notebooks/tutorial.py): a depth map's spread, one pair's photometric
 error (Eq. 1, 4) and Algorithm 1's label against the prediction per pixel, each against a reference."""
 import numpy as np
 import pytest
@@ -7,7 +7,7 @@ import torch
 import data
 import losses
 import train
-from benchmarks import isolated, tutorial
+from notebooks import tutorial
 
 SIZE = 64
 
@@ -31,7 +31,7 @@ def test_pair_error_without_motion_is_the_unwarped_error(tmp_path):
 
 
 def test_label_gain_averages_to_label_errors():
-    """Its mean over the coarser-won pixels is isolated.label_errors' label - prediction; NaN where scale 0 won."""
+    """Its mean over the coarser-won pixels is tutorial.label_errors' label - prediction; NaN where scale 0 won."""
     cfg = train.make_config(dict(preset="g", height=SIZE, width=SIZE))
     torch.manual_seed(0)
     gt = 1.0 + 3.0 * torch.rand(2, 1, SIZE, SIZE)  # (2,1,H,W) metres
@@ -39,7 +39,7 @@ def test_label_gain_averages_to_label_errors():
     winner = torch.randint(0, 4, (2, 1, SIZE, SIZE))  # (2,1,H,W)
     best = torch.stack(disps).gather(0, winner[None])[0]  # (2,1,H,W) the winning scale's disparity
     gain = tutorial.label_gain(disps, best, winner, gt, cfg)
-    pred, label, share = isolated.label_errors(disps, best, winner, gt, cfg)
+    pred, label, share = tutorial.label_errors(disps, best, winner, gt, cfg)
     assert torch.isnan(gain[winner == 0]).all() and not torch.isnan(gain[winner > 0]).any()
     assert gain[winner > 0].mean().item() == pytest.approx(label - pred, abs=1e-5)
     assert share == pytest.approx((winner > 0).float().mean().item())
