@@ -1,25 +1,15 @@
 """Point clouds of rendered clips against their true surfaces, through the command a user runs on a video
-(`train.py --data video --video FILE --cpu`, ending in train.run_cloud): the trained model's cloud, the GT depth's
-(the floor: what COLMAP's poses and the fusion allow) and a constant depth map's (the ceiling to beat).
+(`train.py --data video --video FILE --cpu`, ending in train.run_cloud). Rows: the trained model's cloud.ply, the
+same depth maps fused otherwise (VARIANTS), the renderer's GT depth (the floor: what COLMAP's poses and the fusion
+allow) and a constant depth map (the ceiling to beat). Rooms: the renderer's seeds [ROOM_SEED, k], none trained on,
+each a 15 s clip of CLIP_FRAMES frames. A cloud is taken into the GT frame by the similarity that best maps COLMAP's
+camera centres onto the GT ones (`similarity`), then scored in metres: accuracy, the median distance of its points to
+the room's faces (`distance_to_room`, exact); completeness, the share of GT surface points (`gt_surface`) within
+COMPLETE_WITHIN_M of it (`within`). `--clip` times the fusion alone instead (`write_clip`: the renderer's GT standing
+in for COLMAP's files), on GT depth at each --depth_sizes, each in a fresh process (`fuse_gt`).
 
-Rooms: data.py's renderer, seeds [ROOM_SEED, k] (the main job's are [0, i]: none was trained on), each rendered
-along its handheld path as a 15 s clip (CLIP_FRAMES frames, every one a keyframe at 10-16 cm per frame) in an .mp4.
-The command extracts the keyframes, runs COLMAP with the focal estimated, fine-tunes the --weights given and writes
-<run>/cloud.ply. Rows: "trained", that cloud.ply; "trained, ..." (VARIANTS), the same depth maps (train.cloud_views
-of the run's last checkpoint) fused otherwise; "GT depth", the renderer's depth of the keyframes at the network's
-size; "constant", a constant depth map; the last two through poses.fuse_depths' defaults. A cloud is taken into
-the GT frame by the similarity that best maps COLMAP's camera centres onto the GT ones (`similarity`: Umeyama 1991,
-least squares), then scored in metres:
-  accuracy      the median distance from its points to the room's true surface: the faces of its boxes
-                (data.Room, drawn again from the room's seed), computed exactly (`distance_to_room`);
-  completeness  the share of the GT surface points (the keyframes' GT depth back-projected with the GT poses,
-                thinned to GT_VOXEL_M, SURFACE_SAMPLES drawn at random) within COMPLETE_WITHIN_M of it (`within`).
-
-`--clip` times the fusion of a 15 s clip instead (`write_clip`: the renderer's GT standing in for COLMAP's files,
-as the fusion is what is timed), on the GT depth at each --depth_sizes, each in a fresh process that prints its time
-and peak memory (`fuse_gt`); the rooms' runs print train.run_cloud's, the depth network's included.
-
-Run from the repository root:
+Numbers: printed (benchmarks/README.md, "Your video as a 3D point cloud of the room", keeps the measured ones).
+From the repository root:
     python -m benchmarks.cloud --weights W [--rooms 5] [--size 256x320] [--out DIR] [-- TRAIN_FLAGS]
     python -m benchmarks.cloud --clip [--depth_sizes 64x96 256x320] [--size 128x192] [--out DIR]
 """
@@ -145,20 +135,14 @@ def fused_points(views, **options):
         return None
 
 
-def run_command(seed, stem, args, flags):
-    """A room's clip rendered, written to <out>/<stem>/<stem>.mp4 and run through `train.py --data video` with the
-    flags given -> (the sequence, the run's folder, the keyframes' folder, the command's seconds)."""
-    height, width = map(int, args.size.split("x"))
-    sequence = data.render_sequence(seed, args.frames, height, width)
-    out = os.path.join(args.out, stem)
-    seconds = run_clip(sequence, out, stem, flags)
-    return sequence, os.path.join(out, "runs", stem), os.path.join(out, "videos", stem, stem), seconds
-
-
 def run_room(k, args, flags):
-    """One room through the user's command (`run_command`), then its rows -> ({row: scores}, facts)."""
+    """One room's clip through the user's command (video_end_to_end.run_clip: <out>/<stem>/), then its rows ->
+    ({row: scores}, facts)."""
     seed, stem = [ROOM_SEED, k], f"room_{k}"
-    sequence, run_dir, frames_dir, seconds = run_command(seed, stem, args, flags)
+    sequence = data.render_sequence(seed, args.frames, *map(int, args.size.split("x")))
+    seconds = run_clip(sequence, os.path.join(args.out, stem), stem, flags)
+    run_dir = os.path.join(args.out, stem, "runs", stem)
+    frames_dir = os.path.join(args.out, stem, "videos", stem, stem)
     cfg = train.parse_config(["--predict", frames_dir, "--load_weights_folder",
                               train.last_checkpoint(os.path.join(run_dir, "models")), "--out", run_dir])
     names, views, _ = train.cloud_views(train.load_depth_net(cfg, torch.device("cpu")), frames_dir, cfg,

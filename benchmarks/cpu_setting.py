@@ -1,12 +1,9 @@
 """The search behind train.CPU_SETTING: which learning rate, schedule, batch size and image size let the full method
-(preset o, Zhao et al., "GasMono", ICCV 2023, Sec. 4.1's networks at a CPU's budget) learn most within the main job's
-15 minutes on 2 CPU cores, chosen on the validation rooms.
+(preset o, Zhao et al., "GasMono", ICCV 2023) learn most within the main job's 15 minutes on 2 CPU cores.
 
-Candidates train through the learning benchmark's runner (learning.train_jobs) on the main job's rooms, in two stages:
-  * screen -- equal wall time (`SCREEN`): 188 batches of 8 at 64x96, and as many of the other sizes as take the same
-    time (STEP_SECONDS, measured); ISD's second iteration off, so that the axes compare at one iteration per batch;
-  * final -- the best at the main job's full budget (`full_budget`), ISD in the last epoch, 2 seeds each: their
-    validation AbsRel picks CPU_SETTING; the held-out test rooms give the final numbers.
+Candidates train through the learning benchmark's runner on the main job's rooms, chosen on its validation rooms:
+`screen` at equal wall time (`SCREEN`, from the measured STEP_SECONDS; ISD's second iteration off), then `final`,
+the best at the main job's full budget (`full_budget`), 2 seeds each; the held-out test rooms give the final numbers.
 
 Numbers: one JSON per run in benchmarks/cpu_setting_runs/ (reused by the next invocation), the stage's table in
 benchmarks/cpu_setting_results.md. From the repository root:

@@ -1,14 +1,12 @@
 """The first GPU check: one command that proves train.py's CUDA path on one GPU in under 8 minutes.
 
-What a first GPU run must prove, a section each, every check pass, fail or "skipped: reason":
-  * parity -- presets a, b, g and o in fp32 (train.train_batch, TF32 and stochastic depth off) give the CPU's loss
-    before any update (PARITY_RTOL) and after one AdamW update (PARITY_TRAINED_RTOL);
+A section each, every check pass, fail or "skipped: reason":
+  * parity -- presets a, b, g and o in fp32 (TF32 and stochastic depth off) give the CPU's loss before any update
+    (PARITY_RTOL) and after one AdamW update (PARITY_TRAINED_RTOL);
   * speed -- steps per second of preset o at the paper's setting (Sec. 4.1: batch 12, 256x320, MPViT-small) in fp32,
-    bf16 and fp16 (finite losses), beside the authors' networks (gasmono's authors_mode=True), alternated; peak GPU
-    memory;
-  * ddp -- `torchrun --nproc_per_node 1` (NCCL on CUDA, gloo on the CPU) trains two steps of preset o under
-    DistributedDataParallel to the losses of the same steps without it;
-  * main job -- `python train.py` at the CPU setting on rooms rendered and registered by COLMAP (the data section)
+    bf16 and fp16, beside the authors' networks (gasmono's authors_mode), alternated; peak GPU memory;
+  * ddp -- `torchrun --nproc_per_node 1` trains two steps of preset o under DDP to the losses without it;
+  * main job -- `python train.py` at the CPU setting, on rooms rendered and registered by COLMAP (the data section),
     learns (validation AbsRel LEARN_MIN_FALL under the untrained network's); its checkpoint gives the CPU's depth.
 --quick: the same code at tiny sizes. Numbers: <out>/gpu_check.json (default runs/gpu_check), rewritten after each
 section, so that a run stopped at a time limit keeps what it measured; exit code 1 when a check fails.

@@ -1,18 +1,14 @@
 """Table 1 of the paper (Zhao et al., "GasMono", ICCV 2023), measured: every row a-o trained by the main job's code
-(`train.train`, train.PRESETS) at its setting (train.CPU_SETTING) on its rooms and the committed COLMAP poses,
-2 seeds, scored on held-out rooms (`train.evaluate`, per-image median scaling) beside a constant depth map, the
-average training room, the untrained network and a supervised yardstick per depth net (benchmarks/yardstick.py:
-"gap closed").
+(`train.train`) at train.CPU_SETTING on its rooms and the committed COLMAP poses, 2 seeds, scored on held-out rooms
+(`train.evaluate`) beside a constant depth map, the average training room, the untrained network and a supervised
+yardstick per depth net (benchmarks/yardstick.py: "gap closed"); Sec. 4.2's claims as pairs of rows against the seed
+spread (`PAPER_CLAIMS`); rows in COLMAP's raw units and with noisy rotations (`SECOND_TABLE`); AlignNet's s per room
+against the true ratio (`learned_scales`) and Optim_R's rotation errors (`rotation_errors`). GT serves these
+measurements and the yardstick only, never training.
 
-Beside it: Sec. 4.2's claims as pairs of rows against the seed spread (`PAPER_CLAIMS`), rows in COLMAP's raw units
-and with noisy coarse rotations (`SECOND_TABLE`), what AlignNet's s learns per room against the true ratio
-r = |k t_cp| / |t_gt| (Sec. 3.1.1, `learned_scales`) and Optim_R's rotation errors (Sec. 3.1.2, `rotation_errors`).
-GT poses and depth serve these measurements and the yardstick only, never training.
-
-The runner of every benchmark that trains jobs: `run_job` trains and measures one job; `train_jobs` runs jobs side
-by side and stores each result as soon as it is done with its provenance (benchmarks/provenance.py). A result whose
-code, data or config differs from now is stale: the tables mark it and the next run retrains it. Seeds that
-disagree (SEED_DISAGREEMENT) call a third. Settings are chosen on the validation rooms, never the test rooms.
+The runner of every benchmark that trains jobs: `run_job` trains and measures one job; `train_jobs` runs jobs side by
+side and stores each result with its provenance (benchmarks/provenance.py). A stale result (its code, data or config
+differs from now) is marked and retrained; seeds that disagree (SEED_DISAGREEMENT) call a third.
 
 Numbers: one JSON per (row, seed) in benchmarks/learning_runs/; the tables in benchmarks/learning_results.md, its
 .json and plots beside it. From the repository root:
@@ -45,7 +41,6 @@ RESULTS_FILE = os.path.join(REPO, "benchmarks", "learning_results.md")
 # an AMX Xeon, measured) beside COLMAP's poses registered once and committed (its output differs between CPU kinds)
 BENCH_DATA = os.path.join("data", "benchmark")  # from the repository root, where `python -m benchmarks...` runs
 COARSE_POSES = os.path.join(REPO, "benchmarks", "benchmark_poses")
-COARSE_POSES_FINGERPRINT = "48413193d87c3fe00c53bd96199b79226b5d39c23e60e1ee9a0565fe5903af82"  # provenance.data_fingerprint of COARSE_POSES
 STORE = os.path.join(REPO, "benchmarks", "learning_runs")  # one committed JSON per finished (row, seed)
 RAW = {"coarse_depth": 0.0}  # COLMAP's raw units, as the paper: every sequence at its own arbitrary scale
 NOISE_DEG = 1.0  # --coarse_rotation_noise_deg of the *-rot rows
@@ -559,15 +554,6 @@ def staleness(result, job, now):
 
 def result_path(store, name, seed):
     return os.path.join(store, f"{name}_seed{seed}.json")
-
-
-def load_store(store=STORE):
-    """Every result in a store (sorted by row as in ROWS, then seed), each with its row's meaning."""
-    results = [train.read_json(os.path.join(store, name)) for name in sorted(os.listdir(store))
-               if name.endswith(".json")] if os.path.isdir(store) else []
-    order = list(ROWS)
-    results.sort(key=lambda r: (order.index(r["preset"]) if r["preset"] in order else len(order), r["seed"]))
-    return [dict(r, meaning=row_meaning(r["preset"])) for r in results]
 
 
 def third_seeds(jobs, store):

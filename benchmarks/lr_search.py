@@ -1,13 +1,11 @@
-"""The learning rate of each network group at the CPU setting (train.CPU_SETTING), searched so that every row of
-Table 1 (Zhao et al., "GasMono", ICCV 2023) can learn, not only the full method (preset o) it was chosen on.
+"""The learning rate of each network group at the CPU setting, searched so that every row of Table 1 (Zhao et al.,
+"GasMono", ICCV 2023) can learn, not only the full method it was chosen on.
 
-The groups keep the authors' optimiser structure: the depth encoder (`--depth_encoder_lr`), the depth decoder
-(`--learning_rate`), the pose networks (`--pose_learning_rate`, `--align_learning_rate`). Each candidate trains rows
-a, b and o through the learning benchmark's runner (`learning.train_jobs`); the yardsticks get their rate apart
-(`YARDSTICK_CANDIDATES`). Scored on 40 validation rooms of their own (`VAL_RENDER`; the main job's 8 did not predict
-the test order of two candidates): the mean over rows of validation AbsRel over the constant depth map's.
-Stages: `screen` (one epoch, seed 0), `final` (3 epochs, seeds 0 and 1); with `--rows o`, `epochs4` (a fourth
-epoch) and `isd_last2` (ISD's second iteration in the last two epochs), two other ways to spend the main job's budget.
+The groups are the authors': the depth encoder (`--depth_encoder_lr`), the decoder (`--learning_rate`), the pose
+networks (`--pose_learning_rate`, `--align_learning_rate`). Each candidate trains rows a, b and o through the learning
+benchmark's runner, the yardsticks at rates of their own (`YARDSTICK_CANDIDATES`); the score is the mean over rows of
+validation AbsRel over the constant depth map's, on 40 validation rooms of their own (`VAL_RENDER`: the main job's 8
+did not predict the test order of two candidates). Stages: `STAGES`.
 
 Numbers: one JSON per run in benchmarks/lr_search_runs/<stage>/<candidate>/ (reused by the next invocation), the
 stage's table in benchmarks/lr_search_results.md. From the repository root:

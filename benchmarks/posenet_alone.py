@@ -1,9 +1,8 @@
-"""Why row a of Table 1 (Monodepth2: PoseNet predicts R and t; Zhao et al., "GasMono", ICCV 2023, Sec. 3.1) ends
-at the constant depth map: PoseNet trained alone through row a's pose path (`train.estimate_pose`) and Eq. 1's warp
-with Eq. 4-5's auto-masked minimum reprojection, the depth held at the renderer's GT (can PoseNet learn these rooms'
-poses at all?) or flat (how much of the loss does rotation explain with no depth?), and the rooms' image motion
-split into rotation's and translation's. Measured on training pairs against GT: the median rotation and
-translation-direction errors, beside predicting no motion. GT serves these measurements and the held depth only.
+"""Why row a of Table 1 (Monodepth2: PoseNet predicts R and t; Zhao et al., "GasMono", ICCV 2023) ends at the
+constant depth map: PoseNet trained alone through row a's pose path (`train.estimate_pose`) and Eq. 5's
+reconstruction, the depth held at the renderer's GT (can PoseNet learn these rooms' poses at all?) or flat (how much
+of the loss does rotation explain?), and the rooms' image motion split into rotation's and translation's. Measured on
+training pairs against GT: the median rotation and translation-direction errors, beside predicting no motion.
 
 Numbers: benchmarks/posenet_alone_results.md and .json. From the repository root:
     python -m benchmarks.posenet_alone        # 4 conditions (held depth x AdamW rate)

@@ -1,13 +1,10 @@
 """Accuracy parity of --precision: loss curves of the full method (preset o) in bf16 autocast beside fp32.
 
-The question: does a short CPU training run in bf16 have a loss curve within the seed noise of fp32? Every
-case trains from its seed's initialisation on the same fixed batches (so the batches add no noise); the seed
-noise is the gap between the fp32 curves of two seeds, and bf16 is compared with fp32 of the same seed. Every
-optimiser step counts, ISD's 2 iterations per batch included (Algorithm 1).
-
-Run from the repository root:  python -m benchmarks.precision [--steps 20] [--seeds 0 1]
-(the default synthetic rooms of `python train.py`, rendered and registered by COLMAP when missing). The numbers: the
-loss of every step per case and the mean gaps, printed (benchmarks/README.md keeps the measured ones).
+Does a short CPU run in bf16 have a loss curve within the seed noise of fp32? Every case trains from its seed's
+initialisation on the same fixed batches; the seed noise is the gap between the fp32 curves of two seeds, and bf16
+is compared with fp32 of the same seed, every optimiser step counted (ISD's 2 iterations per batch included). On the
+main job's rooms (rendered and registered where missing). Numbers: printed (benchmarks/README.md, "Accuracy of bf16",
+keeps the measured ones). From the repository root:  python -m benchmarks.precision [--steps 20] [--seeds 0 1]
 """
 import argparse
 import dataclasses

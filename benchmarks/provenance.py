@@ -3,9 +3,9 @@ is *stale* when its recorded fingerprints differ from the current ones (benchmar
 
 The code fingerprint is a static closure: from a job's entry function, every function of this repository it can
 reach by name (globals, attributes of our modules, methods of our classes, registries, `torch.compile` wrappers),
-each as a digest of its syntax tree without docstrings, comments, layout or local names, and the value of every
-constant they read. What cannot change a number (`stop`: the ETA, the progress bar, plots) is not followed. It
-over-approximates what a run executes, so an edit can stale a result without touching its path, never the reverse.
+each as a digest of its syntax tree without docstrings, comments or local names, and the value of every constant
+they read; what cannot change a number (`stop`) is not followed. It over-approximates what a run executes: an edit
+can stale a result without touching its path, never the reverse.
 """
 import ast
 import dataclasses

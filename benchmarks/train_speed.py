@@ -1,22 +1,16 @@
 """Seconds per training step of Table 1's presets, as ratios to Monodepth2 (preset a) in fp32, and a profile.
 
-One step is train.train_batch on one batch: every forward, loss, backward and AdamW step of it, so
-ISD presets (m, n, o) count their n = 2 iterations (Algorithm 1), at each --precision (autocast), and with
---tuned also with train.py's --channels_last --compile_loss. Inputs are random images with the synthetic
-rooms' intrinsics and small random coarse poses, so no dataset is needed. The steps of all cases run in turn
-(A B A B ...), so that a load change on a shared machine hits all alike. --profile instead prints
-torch.profiler's top operators by self time in one step of preset o (the full method), at each --sizes
-(default 256x320) and --precision, with --tuned's speed options when given.
-
---against REV times the main job's step (preset o, mpvit_tiny, 64x96, batch 8, fp32: train.CPU_SETTING) of this
-checkout against git revision REV's, both imported into one process (REV's modules from `git archive`) and
-stepped in turn, at each --threads, without ISD (1 iteration a batch) and with its n = 2; the epoch-weighted
-ratio weights them as the main job's epochs do (two plain epochs, then one ISD epoch).
-
-Run from the repository root:  python -m benchmarks.train_speed [--sizes 128x160 256x320] [--presets a i o]
-                                   [--precision fp32 bf16] [--tuned]
-                               python -m benchmarks.train_speed --profile [--precision bf16] [--tuned]
-                               python -m benchmarks.train_speed --against f014d27 [--threads 1 2] [--repeats 9]
+A step is train.train_batch on one batch of random images (the synthetic rooms' intrinsics, small random coarse
+poses): every forward, loss, backward and AdamW step, ISD presets (m, n, o) with their n = 2 iterations (Algorithm
+1), at each --precision, with --tuned also with train.py's speed options (TUNED); all cases stepped in turn (A B A B
+...), so that a load change on a shared machine hits all alike. --profile: torch.profiler's top operators in one step
+of preset o and its arithmetic bound. --against REV: the main job's step (train.CPU_SETTING) against git revision
+REV's, both imported into one process and stepped in turn, without and with ISD, with their gradients compared;
+the epoch-weighted ratio weights them as the main job's epochs do. Numbers: printed (benchmarks/README.md, "Training
+speed" and "Speed", keeps the measured ones). From the repository root:
+    python -m benchmarks.train_speed [--sizes 128x160 256x320] [--presets a i o] [--precision fp32 bf16] [--tuned]
+    python -m benchmarks.train_speed --profile [--precision bf16] [--tuned]
+    python -m benchmarks.train_speed --against f014d27 [--threads 1 2] [--repeats 9]
 """
 import argparse
 import importlib.util

@@ -1,10 +1,10 @@
 """Your own video end to end on a rendered room, where GT depth exists: the wall time of `train.py --data video`
 (keyframes, COLMAP with the focal estimated, training, the depth video) and the accuracy of its depth.
 
-A room of data.py's renderer is written to an .mp4 at VIDEO_FPS (its handheld camera moves 10-16 cm and turns 2-3
-degrees per frame); `train.main` runs on it with the flags after `--` (default --cpu). Every frame's depth PNG is
-scored against the renderer's depth with per-image median scaling (losses.evaluate_depths) beside a constant depth
-map. The numbers are printed (benchmarks/README.md, "Your own video", keeps the measured ones). From the root:
+A room of data.py's renderer is written to an .mp4 (`write_room_video`) and `train.main` runs on it with the flags
+after `--` (default --cpu); every frame's depth PNG is scored against the renderer's depth with per-image median
+scaling beside a constant depth map. Numbers: printed (benchmarks/README.md, "Your own video", keeps the measured
+ones). From the repository root:
     python -m benchmarks.video_end_to_end [--seed 1] [--frames 150] [--size 256x320] [--out DIR] [-- TRAIN_FLAGS]
 """
 import argparse
@@ -12,14 +12,25 @@ import os
 import tempfile
 import time
 
+import cv2
+import numpy as np
 import torch
 
 import data
 import losses
 import train
-from benchmarks.video_focal import VIDEO_FPS, write_room_video
 
 STEM = "room"  # the video's name: its run writes <log_dir>/<model_name>/depth/room_depth/<frame:06d>.png
+VIDEO_FPS = 10  # ours: a 15 s clip is 150 frames
+
+
+def write_room_video(path, sequence):
+    """A rendered sequence -> .mp4 at VIDEO_FPS."""
+    height, width = sequence.images.shape[1:3]
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), VIDEO_FPS, (width, height))
+    for rgb in sequence.images:
+        writer.write(np.ascontiguousarray(rgb[..., ::-1]))
+    writer.release()
 
 
 def score_depth_pngs(png_dir, depths, min_depth, max_depth):

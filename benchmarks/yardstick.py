@@ -1,9 +1,8 @@
 """The learning benchmark's supervised yardstick: the depth network of a Table 1 row trained on the renderer's GT
-depth with everything else of train.train (items, batches, epochs, the loop train.run_epoch and its epoch end
-train.end_epoch, AdamW and its schedule, checkpoints, evaluation); only the loss differs (`SUPERVISED_LOSS`): the
-scale-invariant log loss of Eigen, Puhrsch & Fergus, "Depth Map Prediction from a Single Image using a Multi-Scale
-Deep Network", NeurIPS 2014, Eq. 4. A diagnostic, never a setting of train.py. Run as the learning benchmark's rows
-(`python -m benchmarks.learning --rows sup-resnet18 sup-mpvit_tiny`); its numbers land in that benchmark's tables.
+depth with everything else of train.train (items, batches, epochs, train.run_epoch and train.end_epoch, AdamW and its
+schedule, checkpoints, evaluation); only the loss differs (`SUPERVISED_LOSS`): the scale-invariant log loss of Eigen,
+Puhrsch & Fergus, NeurIPS 2014, Eq. 4. A diagnostic, never a setting of train.py. Its numbers land in the learning
+benchmark's tables: `python -m benchmarks.learning --rows sup-resnet18 sup-mpvit_tiny`.
 """
 import dataclasses
 import os

@@ -403,6 +403,16 @@ POSENET_ROWS = learning.POSENET_ROWS  # PoseNet predicts R or t: no claim is rea
 POSENET_NOTE = "PoseNet not learned at this budget"  # learning.POSENET_MARK without its link
 
 
+def load_store(store=learning.STORE):
+    """Every result in the learning benchmark's store (sorted by row as in learning.ROWS, then seed), each with its
+    row's meaning."""
+    results = [train.read_json(os.path.join(store, name)) for name in sorted(os.listdir(store))
+               if name.endswith(".json")] if os.path.isdir(store) else []
+    order = list(learning.ROWS)
+    results.sort(key=lambda r: (order.index(r["preset"]) if r["preset"] in order else len(order), r["seed"]))
+    return [dict(r, meaning=learning.row_meaning(r["preset"])) for r in results]
+
+
 def table_status(md_path):
     """{row: status} from the status column of every table in the learning benchmark's markdown (learning.
     write_results: "current" or "stale: why"); {} when the file is missing."""

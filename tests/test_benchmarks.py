@@ -21,6 +21,8 @@ from benchmarks import learning, provenance, train_speed, video_end_to_end, yard
 from notebooks import tutorial
 
 SIZE = 64
+# provenance.data_fingerprint of the committed benchmarks/benchmark_poses/ (COLMAP on an AVX2 EPYC)
+COARSE_POSES_FINGERPRINT = "48413193d87c3fe00c53bd96199b79226b5d39c23e60e1ee9a0565fe5903af82"
 
 
 @pytest.fixture(scope="module")
@@ -120,10 +122,10 @@ def test_tutorial_dataset_is_rendered_once_and_checked_on_reuse(tmp_path, monkey
 def test_load_store_reads_every_result_in_row_order(tmp_path):
     for name, seed in (("o", 0), ("a", 1), ("a", 0)):
         train.write_json(learning.result_path(str(tmp_path), name, seed), dict(fake_result(name, "resnet18", 0.2), seed=seed))
-    results = learning.load_store(str(tmp_path))
+    results = tutorial.load_store(str(tmp_path))
     assert [(r["preset"], r["seed"]) for r in results] == [("a", 0), ("a", 1), ("o", 0)]
     assert results[2]["meaning"] == train.PRESETS["o"].meaning
-    assert learning.load_store(str(tmp_path / "none")) == []
+    assert tutorial.load_store(str(tmp_path / "none")) == []
 
 
 def test_video_end_to_end_scores_depth_pngs_against_the_renderer(tmp_path):
@@ -440,8 +442,8 @@ def test_the_benchmark_rooms_are_the_renders_beside_the_committed_coarse_poses(t
 
 def test_the_committed_coarse_poses_cover_every_training_room_unchanged():
     """benchmarks/benchmark_poses holds COLMAP's poses of every training room of the main job as registered on an AMD
-    EPYC (AVX2), unchanged (its fingerprint, recorded in learning.COARSE_POSES_FINGERPRINT)."""
-    assert provenance.data_fingerprint(learning.COARSE_POSES) == learning.COARSE_POSES_FINGERPRINT
+    EPYC (AVX2), unchanged (its fingerprint, recorded in COARSE_POSES_FINGERPRINT)."""
+    assert provenance.data_fingerprint(learning.COARSE_POSES) == COARSE_POSES_FINGERPRINT
     assert len(os.listdir(learning.COARSE_POSES)) == train.SYNTHETIC_RENDER["scenes"] - \
         train.SYNTHETIC_RENDER["test_scenes"] - train.SYNTHETIC_RENDER["val_scenes"]  # every training room
 
