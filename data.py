@@ -304,6 +304,17 @@ def sample_room(rng):
 # Ray casting and shading
 # ---------------------------------------------------------------------------
 
+def distance_to_room(points, room):
+    """Distance (N,) of points (N,3) metres to the nearest face of a rendered room (Room: box 0 the room's
+    inside, then its boxes): outside a box the distance to it, inside the distance to its nearest face."""
+    distances = []
+    for lo, hi in zip(room.lo, room.hi):
+        outside = np.linalg.norm(np.maximum(np.maximum(lo - points, points - hi), 0), axis=1)  # (N,)
+        inside = np.minimum(points - lo, hi - points).min(1)  # (N,)
+        distances.append(np.where(outside > 0, outside, inside))
+    return np.min(distances, 0)
+
+
 def cast_rays(origin, dirs, lo, hi):
     """Nearest hit of rays o + t d inside the room (object 0) among boxes (objects 1..).
 

@@ -171,6 +171,19 @@ def camera_centres(E):
     return -np.einsum("nji,nj->ni", E[:, :3, :3], E[:, :3, 3])
 
 
+def align_similarity(src, dst):
+    """Umeyama (1991): the scale s, rotation R (3,3) and translation t (3,) minimising sum |dst - (s R src + t)|^2,
+    src, dst (N,3) -> (s, R, t)."""
+    mu_src, mu_dst = src.mean(0), dst.mean(0)
+    a, b = src - mu_src, dst - mu_dst  # (N,3)
+    U, S, Vt = np.linalg.svd(b.T @ a / len(src))  # the cross-covariance (3,3)
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U) * np.linalg.det(Vt))  # a rotation, not a reflection
+    R = U @ D @ Vt
+    s = np.trace(np.diag(S) @ D) / (a ** 2).sum(1).mean()
+    return s, R, mu_dst - s * R @ mu_src
+
+
 def relative_pose(E_t, E_s):
     """E_{t->s} = E_s E_t^-1 (Sec. 3.1): maps target-camera points to source-camera points."""
     return compose(E_s, invert_pose(E_t))
@@ -388,6 +401,31 @@ def consistent_views(depths, Ks, Es, index, neighbours, tolerance):
     for j in others:
         counts[valid] += depth_agrees(world, np.asarray(depths[j], dtype=np.float64), Ks[j], Es[j], tolerance)
     return counts.reshape(depth.shape)
+
+
+def within_radius(queries, points, radius):
+    """(N,) bool: a point of `points` (M,3) lies within `radius` of the query (N,3), exactly. The points are put in
+    cubes of side `radius`; a query's candidates are the points of the 27 cubes around its own."""
+    queries, points = np.asarray(queries, np.float64), np.asarray(points, np.float64)
+    origin = np.minimum(queries.min(0), points.min(0)) - radius
+    query_cells, point_cells = (np.floor((x - origin) / radius).astype(np.int64) for x in (queries, points))
+    dims = np.maximum(query_cells.max(0), point_cells.max(0)) + 2  # (3,) with room for the +1 neighbours
+
+    def key(cells):  # (N,3) -> (N,)
+        return (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+
+    order = np.argsort(key(point_cells), kind="stable")
+    keys = key(point_cells)[order]  # (M,) sorted
+    covered = np.zeros(len(queries), bool)
+    for offset in itertools.product((-1, 0, 1), repeat=3):
+        cell = key(query_cells + offset)  # (N,)
+        start, end = np.searchsorted(keys, cell, "left"), np.searchsorted(keys, cell, "right")
+        counts = end - start  # (N,) candidates of each query in this cube
+        query = np.repeat(np.arange(len(queries)), counts)
+        candidate = order[np.repeat(start - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())]
+        close = ((queries[query] - points[candidate]) ** 2).sum(1) <= radius ** 2
+        covered[query[close]] = True
+    return covered
 
 
 def voxel_thin(points, colours, size, weights=None):

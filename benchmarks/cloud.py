@@ -3,10 +3,10 @@
 same depth maps fused otherwise (VARIANTS), the renderer's GT depth (the floor: what COLMAP's poses and the fusion
 allow) and a constant depth map (the ceiling to beat). Rooms: the renderer's seeds [ROOM_SEED, k], none trained on,
 each a 15 s clip of CLIP_FRAMES frames. A cloud is taken into the GT frame by the similarity that best maps COLMAP's
-camera centres onto the GT ones (`similarity`), then scored in metres: accuracy, the median distance of its points to
-the room's faces (`distance_to_room`, exact); completeness, the share of GT surface points (`gt_surface`) within
-COMPLETE_WITHIN_M of it (`within`). `--clip` times the fusion alone instead (`write_clip`: the renderer's GT standing
-in for COLMAP's files), on GT depth at each --depth_sizes, each in a fresh process (`fuse_gt`).
+camera centres onto the GT ones (poses.align_similarity), then scored in metres: accuracy, the median distance of
+its points to the room's faces (data.distance_to_room); completeness, the share of GT surface points (`gt_surface`)
+within COMPLETE_WITHIN_M of it (poses.within_radius). `--clip` times the fusion alone instead (`write_clip`: the
+renderer's GT standing in for COLMAP's files), on GT depth at each --depth_sizes, each in a fresh process.
 
 Numbers: printed (benchmarks/README.md, "Your video as a 3D point cloud of the room", keeps the measured ones).
 From the repository root:
@@ -14,7 +14,6 @@ From the repository root:
     python -m benchmarks.cloud --clip [--depth_sizes 64x96 256x320] [--size 128x192] [--out DIR]
 """
 import argparse
-import itertools
 import multiprocessing
 import os
 import pathlib
@@ -47,55 +46,6 @@ VARIANTS = {"trained, scale per keyframe": dict(scale_window=poses.SCALE_WINDOW)
             "trained, no edge mask": dict(max_incidence_deg=90)}
 
 
-def similarity(src, dst):
-    """Umeyama (1991): the scale s, rotation R (3,3) and translation t (3,) minimising sum |dst - (s R src + t)|^2,
-    src, dst (N,3) -> (s, R, t)."""
-    mu_src, mu_dst = src.mean(0), dst.mean(0)
-    a, b = src - mu_src, dst - mu_dst  # (N,3)
-    U, S, Vt = np.linalg.svd(b.T @ a / len(src))  # the cross-covariance (3,3)
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U) * np.linalg.det(Vt))  # a rotation, not a reflection
-    R = U @ D @ Vt
-    s = np.trace(np.diag(S) @ D) / (a ** 2).sum(1).mean()
-    return s, R, mu_dst - s * R @ mu_src
-
-
-def distance_to_room(points, room):
-    """Distance (N,) of points (N,3) metres to the nearest face of a rendered room (data.Room: box 0 the room's
-    inside, then its boxes): outside a box the distance to it, inside the distance to its nearest face."""
-    distances = []
-    for lo, hi in zip(room.lo, room.hi):
-        outside = np.linalg.norm(np.maximum(np.maximum(lo - points, points - hi), 0), axis=1)  # (N,)
-        inside = np.minimum(points - lo, hi - points).min(1)  # (N,)
-        distances.append(np.where(outside > 0, outside, inside))
-    return np.min(distances, 0)
-
-
-def within(queries, points, radius):
-    """(N,) bool: a point of `points` (M,3) lies within `radius` of the query (N,3), exactly. The points are put in
-    cubes of side `radius`; a query's candidates are the points of the 27 cubes around its own."""
-    queries, points = np.asarray(queries, np.float64), np.asarray(points, np.float64)
-    origin = np.minimum(queries.min(0), points.min(0)) - radius
-    query_cells, point_cells = (np.floor((x - origin) / radius).astype(np.int64) for x in (queries, points))
-    dims = np.maximum(query_cells.max(0), point_cells.max(0)) + 2  # (3,) with room for the +1 neighbours
-
-    def key(cells):  # (N,3) -> (N,)
-        return (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
-
-    order = np.argsort(key(point_cells), kind="stable")
-    keys = key(point_cells)[order]  # (M,) sorted
-    covered = np.zeros(len(queries), bool)
-    for offset in itertools.product((-1, 0, 1), repeat=3):
-        cell = key(query_cells + offset)  # (N,)
-        start, end = np.searchsorted(keys, cell, "left"), np.searchsorted(keys, cell, "right")
-        counts = end - start  # (N,) candidates of each query in this cube
-        query = np.repeat(np.arange(len(queries)), counts)
-        candidate = order[np.repeat(start - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())]
-        close = ((queries[query] - points[candidate]) ** 2).sum(1) <= radius ** 2
-        covered[query[close]] = True
-    return covered
-
-
 def gt_surface(sequence, indices, room):
     """The GT surface points (N,3) metres of a clip: the GT depth of the frames `indices`, back-projected with the
     GT poses and intrinsics, thinned to GT_VOXEL_M, SURFACE_SAMPLES of them drawn at random. Checked against the
@@ -103,7 +53,7 @@ def gt_surface(sequence, indices, room):
     parts = []
     for index in indices:
         points = poses.depth_to_world(sequence.depths[index], sequence.K, sequence.poses[index])  # (H*W,3)
-        off = distance_to_room(points, room).max()
+        off = data.distance_to_room(points, room).max()
         if off > ON_SURFACE_M:
             raise SystemExit(f"frame {index}: its GT depth lies up to {off:.3f} m off data.Room's faces: not the room "
                              f"the renderer drew")
@@ -122,8 +72,9 @@ def score(points, to_gt, room, surface):
         return None
     s, R, t = to_gt
     points = s * points.astype(np.float64) @ R.T + t  # (N,3) metres
-    return dict(accuracy=float(np.median(distance_to_room(points, room))),
-                completeness=float(within(surface, points, COMPLETE_WITHIN_M).mean()), points=len(points))
+    covered = poses.within_radius(surface, points, COMPLETE_WITHIN_M)  # (M,)
+    return dict(accuracy=float(np.median(data.distance_to_room(points, room))), completeness=float(covered.mean()),
+                points=len(points))
 
 
 def fused_points(views, **options):
@@ -151,7 +102,7 @@ def run_room(k, args, flags):
     indices = [index[name] for name in names]
     colmap_centres = poses.camera_centres(np.stack([v.E for v in views]))
     gt_centres = poses.camera_centres(sequence.poses[indices])
-    to_gt = similarity(colmap_centres, gt_centres)
+    to_gt = poses.align_similarity(colmap_centres, gt_centres)
     fit = colmap_centres * to_gt[0] @ to_gt[1].T + to_gt[2] - gt_centres
     room = data.sample_room(np.random.default_rng(seed))  # render_sequence's first draw
     surface = gt_surface(sequence, indices, room)

@@ -112,17 +112,6 @@ def test_pixels_near_a_depth_edge_are_dropped_so_that_no_point_flies_between_the
     assert poses.depth_edge_mask(slanted, view.K[0, 0]).all()
 
 
-def distance_to_room(points, room):
-    """Distance (N,) of points (N,3) metres to the nearest surface of a rendered room (data.Room: box 0 the room's
-    inside, then its boxes): outside a box the distance to it, inside the distance to its nearest face."""
-    distances = []
-    for lo, hi in zip(room.lo, room.hi):
-        outside = np.linalg.norm(np.maximum(np.maximum(lo - points, points - hi), 0), axis=1)  # (N,)
-        inside = np.minimum(points - lo, hi - points).min(1)  # (N,)
-        distances.append(np.where(outside > 0, outside, inside))
-    return np.min(distances, 0)
-
-
 def gt_view(sequence, frame, unit=COLMAP_UNIT):
     """DepthView of a rendered frame with its GT depth and pose, in a frame `unit` x the GT world (as COLMAP's
     arbitrary scale); its COLMAP-like points: every SPARSE_STRIDE-th pixel at its depth in that unit."""
@@ -145,7 +134,8 @@ def test_two_views_of_a_room_with_gt_depth_and_poses_fuse_to_points_that_agree_w
     views = [gt_view(sequence, 0), gt_view(sequence, 4)]  # about 50 cm and 10 degrees apart
     fused = poses.fuse_depths(views, min_views=1)
     assert fused.scale == pytest.approx(COLMAP_UNIT, rel=1e-6)
-    assert np.quantile(distance_to_room(fused.points / COLMAP_UNIT, geometry), 0.99) < fused.voxel / COLMAP_UNIT / 2
+    off = data.distance_to_room(fused.points / COLMAP_UNIT, geometry)  # (N,) metres
+    assert np.quantile(off, 0.99) < fused.voxel / COLMAP_UNIT / 2
     first, second = (poses.fuse_depths([view], min_views=0) for view in views)
     assert first.voxel == pytest.approx(fused.voxel, rel=0.05)  # the same voxel within the sparse points' medians
     # the first view's points that the second camera sees (in its image, at its GT depth)
@@ -163,7 +153,7 @@ def test_two_views_of_a_room_with_gt_depth_and_poses_fuse_to_points_that_agree_w
 
 def off_the_room(cloud, geometry):
     """The share of a cloud's points (in COLMAP_UNIT x metres) farther than a voxel from the room's faces."""
-    return (distance_to_room(cloud.points / COLMAP_UNIT, geometry) > cloud.voxel / COLMAP_UNIT).mean()
+    return (data.distance_to_room(cloud.points / COLMAP_UNIT, geometry) > cloud.voxel / COLMAP_UNIT).mean()
 
 
 def gt_depths(views):
@@ -187,7 +177,8 @@ def test_two_views_with_gt_depth_and_poses_agree_wherever_one_sees_the_others_po
     fused = poses.fuse_depths(views, min_views=1, neighbours=1)
     back = poses.consistent_views(depths, Ks, Es, 1, 1, poses.DEPTH_TOLERANCE)  # view 1's pixels that view 0 sees
     assert fused.consistent_kept == agree.sum() + (back >= 1).sum() and fused.kept > 0.8 * fused.pixels
-    assert np.quantile(distance_to_room(fused.points / COLMAP_UNIT, geometry), 0.99) < fused.voxel / COLMAP_UNIT / 2
+    off = data.distance_to_room(fused.points / COLMAP_UNIT, geometry)  # (N,) metres
+    assert np.quantile(off, 0.99) < fused.voxel / COLMAP_UNIT / 2
 
 
 def test_a_view_with_wrong_depth_is_dropped_where_it_is_wrong(room):
@@ -365,12 +356,11 @@ def test_a_folder_without_colmap_files_names_the_command_that_writes_them(room, 
         train.cloud_inputs(str(frames))
 
 
-def test_the_benchmark_recovers_a_known_similarity_and_measures_distances_and_coverage_exactly():
-    from benchmarks import cloud as bench
+def test_the_benchmarks_geometry_recovers_a_known_similarity_and_measures_distances_and_coverage_exactly():
     rng = np.random.default_rng(4)
     src = rng.normal(size=(12, 3))
     R = random_pose(rng)[:3, :3]
-    s, R_fit, t = bench.similarity(src, 0.37 * src @ R.T + [1.0, -2.0, 0.5])
+    s, R_fit, t = poses.align_similarity(src, 0.37 * src @ R.T + [1.0, -2.0, 0.5])
     assert s == pytest.approx(0.37, rel=1e-9) and np.allclose(R_fit, R, atol=1e-9) and np.allclose(t, [1, -2, 0.5])
     room = data.Room(lo=np.array([[0.0, 0, 0], [1, 1, 0]]), hi=np.array([[4.0, 3, 2.5], [2, 2, 1]]), textures=[],
                      light=np.zeros(3))
@@ -378,10 +368,10 @@ def test_the_benchmark_recovers_a_known_similarity_and_measures_distances_and_co
                        [1.5, 1.5, 1.3],  # 0.3 m above the box's top
                        [1.5, 1.5, 0.8],  # inside the box, 0.2 m below its top
                        [2.5, 2.5, 1.5]])  # 0.5 m from the wall y = 3, 0.87 m from the box's nearest corner
-    np.testing.assert_allclose(bench.distance_to_room(points, room), [0.5, 0.3, 0.2, 0.5], atol=1e-12)
+    np.testing.assert_allclose(data.distance_to_room(points, room), [0.5, 0.3, 0.2, 0.5], atol=1e-12)
     cloud, queries = rng.uniform(0, 1, (5000, 3)), rng.uniform(-0.2, 1.2, (2000, 3))
     nearest = torch.cdist(torch.from_numpy(queries), torch.from_numpy(cloud)).min(1).values.numpy()  # (2000,)
-    covered = bench.within(queries, cloud, 0.05)
+    covered = poses.within_radius(queries, cloud, 0.05)
     np.testing.assert_array_equal(covered, nearest <= 0.05)
     assert 0.2 < covered.mean() < 0.9  # both kinds of query occur
 
