@@ -1,15 +1,13 @@
 """Point clouds of rendered clips against their true surfaces, through the command a user runs on a video
 (`train.py --data video --video FILE --cpu`, ending in train.run_cloud). Rows: the trained model's cloud.ply, the
-same depth maps fused otherwise (VARIANTS), the renderer's GT depth (the floor: what COLMAP's poses and the fusion
-allow) and a constant depth map (the ceiling to beat). Rooms: the renderer's seeds [ROOM_SEED, k], none trained on,
-each a 15 s clip of CLIP_FRAMES frames. A cloud is taken into the GT frame by the similarity that best maps COLMAP's
-camera centres onto the GT ones (poses.align_similarity), then scored in metres: accuracy, the median distance of
-its points to the room's faces (data.distance_to_room); completeness, the share of GT surface points (`gt_surface`)
-within COMPLETE_WITHIN_M of it (poses.within_radius). `--clip` times the fusion alone instead (`write_clip`: the
-renderer's GT standing in for COLMAP's files), on GT depth at each --depth_sizes, each in a fresh process.
+same depth maps fused otherwise (VARIANTS), the renderer's GT depth (the floor) and a constant depth map (the ceiling
+to beat), on rooms of seeds [ROOM_SEED, k], none trained on, each a 15 s clip. A cloud is taken into the GT frame by
+the similarity that best maps COLMAP's camera centres onto the GT ones (poses.align_similarity), then scored in
+metres: accuracy, the median distance of its points to the room's faces (data.distance_to_room); completeness, the
+share of GT surface points (`gt_surface`) within COMPLETE_WITHIN_M of it (poses.within_radius). `--clip` times the
+fusion alone instead, on GT depth at each --depth_sizes (`write_clip`: the renderer's GT standing in for COLMAP's).
 
 Numbers: printed (benchmarks/README.md, "Your video as a 3D point cloud of the room", keeps the measured ones).
-From the repository root:
     python -m benchmarks.cloud --weights W [--rooms 5] [--size 256x320] [--out DIR] [-- TRAIN_FLAGS]
     python -m benchmarks.cloud --clip [--depth_sizes 64x96 256x320] [--size 128x192] [--out DIR]
 """
@@ -33,7 +31,6 @@ from benchmarks.video_end_to_end import run_clip
 COMPLETE_WITHIN_M = 0.05  # completeness: a GT surface point within 5 cm of the cloud is covered
 GT_VOXEL_M = 0.01  # the GT surface points are thinned to 1 cm, so that no view's overlap weighs more
 SURFACE_SAMPLES = 20000  # of them, completeness counts this many drawn at random: a standard error under 0.4%
-ON_SURFACE_M = 0.005  # a check of the reference: GT depth back-projected with GT poses lies on data.Room's faces
 ROOM_SEED = 49  # the rooms: renderer seeds [49, k], k = 0, 1, ...
 CLIP_FRAMES = 150  # 15 s at 10 fps, every frame a keyframe (a handheld 15 s clip kept 100-200 here)
 CLIP_SEED = 7  # --clip: the room rendered
@@ -46,17 +43,13 @@ VARIANTS = {"trained, scale per keyframe": dict(scale_window=poses.SCALE_WINDOW)
             "trained, no edge mask": dict(max_incidence_deg=90)}
 
 
-def gt_surface(sequence, indices, room):
+def gt_surface(sequence, indices):
     """The GT surface points (N,3) metres of a clip: the GT depth of the frames `indices`, back-projected with the
-    GT poses and intrinsics, thinned to GT_VOXEL_M, SURFACE_SAMPLES of them drawn at random. Checked against the
-    reference first: every back-projected point lies within ON_SURFACE_M of data.Room's faces."""
+    GT poses and intrinsics (on data.Room's faces: tests/test_cloud.py), thinned to GT_VOXEL_M, SURFACE_SAMPLES of
+    them drawn at random."""
     parts = []
     for index in indices:
         points = poses.depth_to_world(sequence.depths[index], sequence.K, sequence.poses[index])  # (H*W,3)
-        off = data.distance_to_room(points, room).max()
-        if off > ON_SURFACE_M:
-            raise SystemExit(f"frame {index}: its GT depth lies up to {off:.3f} m off data.Room's faces: not the room "
-                             f"the renderer drew")
         parts.append(poses.voxel_thin(points, np.zeros_like(points), GT_VOXEL_M))
     points, colours, weights = (np.concatenate(arrays) for arrays in zip(*parts))
     surface = poses.voxel_thin(points, colours, GT_VOXEL_M, weights)[0]  # (M,3)
@@ -105,7 +98,7 @@ def run_room(k, args, flags):
     to_gt = poses.align_similarity(colmap_centres, gt_centres)
     fit = colmap_centres * to_gt[0] @ to_gt[1].T + to_gt[2] - gt_centres
     room = data.sample_room(np.random.default_rng(seed))  # render_sequence's first draw
-    surface = gt_surface(sequence, indices, room)
+    surface = gt_surface(sequence, indices)
     size = views[0].depth.shape
     gt_views = [v._replace(depth=cv2.resize(sequence.depths[i], size[::-1], interpolation=cv2.INTER_NEAREST))
                 for v, i in zip(views, indices)]

@@ -8,10 +8,9 @@ A section each, every check pass, fail or "skipped: reason":
   * ddp -- `torchrun --nproc_per_node 1` trains two steps of preset o under DDP to the losses without it;
   * main job -- `python train.py` at the CPU setting, on rooms rendered and registered by COLMAP (the data section),
     learns (validation AbsRel LEARN_MIN_FALL under the untrained network's); its checkpoint gives the CPU's depth.
---quick: the same code at tiny sizes. Numbers: <out>/gpu_check.json (default runs/gpu_check), rewritten after each
-section, so that a run stopped at a time limit keeps what it measured; exit code 1 when a check fails.
+Numbers: <out>/gpu_check.json (default runs/gpu_check), rewritten after each section; exit code 1 when a check fails.
     python -m benchmarks.gpu_check                          # one GPU, <= 8 min
-    python -m benchmarks.gpu_check --device cpu --quick     # the dry run on a CPU, < 3 min (tests/test_gpu_check.py)
+    python -m benchmarks.gpu_check --device cpu --quick     # the same code at tiny sizes on a CPU, < 3 min (a test)
 """
 import argparse
 import contextlib
@@ -37,7 +36,6 @@ import train
 from benchmarks import provenance, train_speed
 from benchmarks.precision import train_losses
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REPORT = "gpu_check.json"  # in --out
 CPU = torch.device("cpu")
 PARITY_PRESETS = ("a", "b", "g", "o")  # Monodepth2, raw coarse poses, Eq. 2, the full method
@@ -221,7 +219,7 @@ def ddp_section(ctx):
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "1", "-m",
                "benchmarks.gpu_check", "--ddp_worker", path, "--device", ctx.device.type, "--out", ctx.out,
                "--threads", str(ctx.threads)] + (["--quick"] if ctx.profile is QUICK else [])
-    done = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=DDP_TIMEOUT_S,
+    done = subprocess.run(command, cwd=provenance.REPO, capture_output=True, text=True, timeout=DDP_TIMEOUT_S,
                           env=dict(os.environ, OMP_NUM_THREADS=str(ctx.threads or torch.get_num_threads())))
     if done.returncode:
         errors = [line for line in done.stderr.splitlines() if "Error: " in line] or done.stderr.splitlines()[-1:]

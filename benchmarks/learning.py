@@ -1,14 +1,10 @@
 """Table 1 of the paper (Zhao et al., "GasMono", ICCV 2023), measured: every row a-o trained by the main job's code
 (`train.train`) at train.CPU_SETTING on its rooms and the committed COLMAP poses, 2 seeds, scored on held-out rooms
-(`train.evaluate`) beside a constant depth map, the average training room, the untrained network and a supervised
-yardstick per depth net (benchmarks/yardstick.py: "gap closed"); Sec. 4.2's claims as pairs of rows against the seed
-spread (`PAPER_CLAIMS`); rows in COLMAP's raw units and with noisy rotations (`SECOND_TABLE`); AlignNet's s per room
-against the true ratio (`learned_scales`) and Optim_R's rotation errors (`rotation_errors`). GT serves these
-measurements and the yardstick only, never training.
-
-The runner of every benchmark that trains jobs: `run_job` trains and measures one job; `train_jobs` runs jobs side by
-side and stores each result with its provenance (benchmarks/provenance.py). A stale result (its code, data or config
-differs from now) is marked and retrained; seeds that disagree (SEED_DISAGREEMENT) call a third.
+beside a constant depth map, the average training room, the untrained network and a supervised yardstick per depth
+net (benchmarks/yardstick.py); Sec. 4.2's claims against the seed spread (`PAPER_CLAIMS`); rows in raw units and with
+noisy rotations (`SECOND_TABLE`); AlignNet's s per room (`learned_scales`), Optim_R's rotations (`rotation_errors`).
+It is also the runner of every benchmark that trains jobs: `run_job` trains and measures one job, `train_jobs` stores
+each result with its provenance (benchmarks/provenance.py), and a stale result is marked and retrained.
 
 Numbers: one JSON per (row, seed) in benchmarks/learning_runs/; the tables in benchmarks/learning_results.md, its
 .json and plots beside it. From the repository root:
@@ -35,7 +31,7 @@ import poses
 import train
 from benchmarks import provenance, yardstick
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = provenance.REPO
 RESULTS_FILE = os.path.join(REPO, "benchmarks", "learning_results.md")
 # The same bytes on every CPU kind: the main job's renders (train.SYNTHETIC_RENDER: byte-identical on an AVX2 EPYC and
 # an AMX Xeon, measured) beside COLMAP's poses registered once and committed (its output differs between CPU kinds)
@@ -46,9 +42,7 @@ RAW = {"coarse_depth": 0.0}  # COLMAP's raw units, as the paper: every sequence 
 NOISE_DEG = 1.0  # --coarse_rotation_noise_deg of the *-rot rows
 NOISY = {"coarse_rotation_noise_deg": NOISE_DEG}
 ORACLE = {"coarse_scale_oracle": True}  # diagnostic: every room's coarse translations at one scale, from GT poses
-# At the CPU setting's AdamW 1e-3 both yardsticks collapsed to the constant depth map (cpu_setting_learning.md);
-# they learned at 1e-4 under the earlier setting
-YARDSTICK_LR = 1e-4
+YARDSTICK_LR = 1e-4  # at the CPU setting's 1e-3 both yardsticks collapsed to the constant (cpu_setting_learning.md)
 TABLE1 = tuple("abcdefghijklmno")  # the paper's rows, in its order
 SAME_AS = {"h": "a"}  # Table 1 lists Monodepth2 twice (rows a and h): one set of runs serves both
 ROWS = {  # name: (Table 1 preset, Config fields over the main job's, what the fields change)
@@ -74,10 +68,8 @@ THIRD_SEED = 2
 # ours: two seeds disagree (-> THIRD_SEED) beyond this AbsRel gap (5% of the constant's 0.21, under the smallest
 # effect a claim rests on here) or on both sides of the constant depth map
 SEED_DISAGREEMENT = 0.01
-# ours: one precision on every CPU kind (the main job's `auto` picks bf16 where the CPU has native bf16)
-PINNED = {"precision": "fp32"}
-# where the run folder and the data lie may differ in a current result (the data's content has its fingerprint)
-UNCHECKED_FIELDS = ("log_dir", "data_path")
+PINNED = {"precision": "fp32"}  # ours: one precision on every CPU kind (train.py's auto picks bf16 on native bf16)
+UNCHECKED_FIELDS = ("log_dir", "data_path")  # may differ in a current result (the data has its own fingerprint)
 # What cannot change a stored number, left out of the code fingerprint: time estimates, the progress bar, printed
 # lines, plots, and the random states kept for --resume (a job never resumes). tests/test_provenance.py trains a job
 # with all of them stubbed out and compares the weights.
@@ -493,24 +485,7 @@ def write_results(path, results, rows, scales, command, wall, status=None, judge
         lines += ["", f"Spread (std/mean) across rooms: r {spread([r for _, r in scale_table.values()]):.3f}, "
                       f"s {spread([s for s, _ in scale_table.values()]):.3f}, s r {spread(s_r):.3f}; correlation of "
                       f"log s with log(1/r) {fmt(log_correlation(scale_table))}."]
-    with open(path, "w") as f:
-        f.write("\n".join(lines) + "\n")
-
-
-def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--rows", nargs="+", default=list(DEFAULT_ROWS), choices=tuple(ROWS) + tuple(SAME_AS),
-                        help="rows to train (h: row a's runs): " + "; ".join(
-                            f"{k} = preset {p}{', ' + n if n else ''}" for k, (p, _, n) in ROWS.items()))
-    parser.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
-    parser.add_argument("--workers", type=int, default=2, help="runs trained at once, one torch thread each")
-    parser.add_argument("--log_dir", default=os.path.join(REPO, "runs", "learning"), help="the runs' folders")
-    parser.add_argument("--store", default=STORE, help="one result JSON per (row, seed), with its provenance")
-    parser.add_argument("--cached_only", action="store_true",
-                        help="train nothing: write the tables from the results in --store (stale ones marked)")
-    parser.add_argument("--results", default=RESULTS_FILE, help="Markdown tables; the raw results go beside it "
-                                                                "(.json), the plots too (.png)")
-    return parser.parse_args(argv)
+    poses.atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def current_provenance(data_path):
@@ -615,7 +590,19 @@ def train_jobs(jobs, workers, now, worker=run_job):
 
 
 def main(argv=None):
-    args = parse_args(argv)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--rows", nargs="+", default=list(DEFAULT_ROWS), choices=tuple(ROWS) + tuple(SAME_AS),
+                        help="rows to train (h: row a's runs): " + "; ".join(
+                            f"{k} = preset {p}{', ' + n if n else ''}" for k, (p, _, n) in ROWS.items()))
+    parser.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
+    parser.add_argument("--workers", type=int, default=2, help="runs trained at once, one torch thread each")
+    parser.add_argument("--log_dir", default=os.path.join(REPO, "runs", "learning"), help="the runs' folders")
+    parser.add_argument("--store", default=STORE, help="one result JSON per (row, seed), with its provenance")
+    parser.add_argument("--cached_only", action="store_true",
+                        help="train nothing: write the tables from the results in --store (stale ones marked)")
+    parser.add_argument("--results", default=RESULTS_FILE, help="Markdown tables; the raw results go beside it "
+                                                                "(.json), the plots too (.png)")
+    args = parser.parse_args(argv)
     start = time.time()
     cfg = train.make_config(dict(log_dir=args.log_dir, data_path=benchmark_data()))
     now = current_provenance(cfg.data_path)
@@ -635,11 +622,9 @@ def main(argv=None):
         jobs += extra
     jobs += [job for job in third_seeds(jobs, args.store) if job not in jobs]
     found = stored_results(jobs, args.store, now)
-    results = [result for _, result, _ in found if result is not None]
+    results = [dict(result, meaning=row_meaning(result["preset"])) for _, result, _ in found if result is not None]
     if not results:
         raise SystemExit(f"no result of {args.rows} in {args.store}")
-    for result in results:
-        result["meaning"] = row_meaning(result["preset"])
     status = row_status(found)
     results.sort(key=lambda r: (names.index(r["preset"]), r["seed"]))
     scales = {f"{r['preset']} seed {r['seed']}": r["scales"] for r in results

@@ -1,11 +1,8 @@
 """The learning rate of each network group at the CPU setting, searched so that every row of Table 1 (Zhao et al.,
-"GasMono", ICCV 2023) can learn, not only the full method it was chosen on.
-
-The groups are the authors': the depth encoder (`--depth_encoder_lr`), the decoder (`--learning_rate`), the pose
-networks (`--pose_learning_rate`, `--align_learning_rate`). Each candidate trains rows a, b and o through the learning
-benchmark's runner, the yardsticks at rates of their own (`YARDSTICK_CANDIDATES`); the score is the mean over rows of
-validation AbsRel over the constant depth map's, on 40 validation rooms of their own (`VAL_RENDER`: the main job's 8
-did not predict the test order of two candidates). Stages: `STAGES`.
+"GasMono", ICCV 2023) can learn: the depth encoder (`--depth_encoder_lr`), the decoder (`--learning_rate`) and the
+pose networks (`--pose_learning_rate`, `--align_learning_rate`), as the authors group them. Each candidate trains rows
+a, b and o through the learning benchmark's runner, the yardsticks their own (`YARDSTICK_CANDIDATES`), scored by the
+mean over rows of validation AbsRel over the constant depth map's on 40 validation rooms of their own (`VAL_RENDER`).
 
 Numbers: one JSON per run in benchmarks/lr_search_runs/<stage>/<candidate>/ (reused by the next invocation), the
 stage's table in benchmarks/lr_search_results.md. From the repository root:
@@ -25,14 +22,14 @@ import data
 import train
 from benchmarks import learning, provenance
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-STORE = os.path.join(REPO, "benchmarks", "lr_search_runs")
-RESULTS_FILE = os.path.join(REPO, "benchmarks", "lr_search_results.md")
+STORE = os.path.join(provenance.REPO, "benchmarks", "lr_search_runs")
+RESULTS_FILE = os.path.join(provenance.REPO, "benchmarks", "lr_search_results.md")
 LOG_DIR = os.path.join("runs", "lr_search")
-# ours: the validation rooms a candidate is chosen on: 40 rooms of the main job's renderer and size from seed 1 (the
-# main job's rooms are seed 0), written as one training room and 40 "test" rooms so that train.eval_samples reads them
+# ours: the validation rooms a candidate is chosen on (the main job's 8 did not predict the test order of two
+# candidates): 40 rooms of the main job's renderer and size from seed 1 (the main job's are seed 0), written as one
+# training room and 40 "test" rooms so that train.eval_samples reads them
 VAL_RENDER = dict(train.SYNTHETIC_RENDER, scenes=41, seed=1, test_scenes=40, val_scenes=0)
-VAL_PATH = os.path.join(REPO, "data", "lr_search_val")
+VAL_PATH = os.path.join(provenance.REPO, "data", "lr_search_val")
 ROWS = ("a", "b", "o")  # chosen on together: PoseNet poses, raw coarse poses, the full method
 STAGES = {"screen": dict(num_epochs=1, isd_start_epoch=1),  # one epoch, no ISD 2nd iteration
           "final": {},  # the CPU setting's own epochs
@@ -56,12 +53,6 @@ CANDIDATES = {  # name: (encoder, decoder, pose networks) AdamW rates
     "1e-3/1e-3/1e-4": rates(1e-3, 1e-3, 1e-4),  # the authors' structure: the pose networks at a rate of their own
 }
 YARDSTICK_CANDIDATES = {f"sup {lr:g}": dict(learning_rate=lr) for lr in (1e-4, 3e-4)}
-YARDSTICK_ROWS = tuple(learning.SUPERVISED)
-
-
-def val_config(cfg):
-    """The run's config reading VAL_PATH's rooms (its "test" split)."""
-    return dataclasses.replace(cfg, data_path=VAL_PATH)
 
 
 def ensure_val_rooms():
@@ -83,11 +74,9 @@ def search_job(job):
     device = torch.device("cpu")
     folder = train.last_checkpoint(os.path.join(cfg.log_dir, cfg.model_name, "models"))
     net = train.load_depth_net(dataclasses.replace(cfg, load_weights_folder=folder), device)
-    samples = train.eval_samples(val_config(cfg), "test", required=True)
-    result["val40"] = train.evaluate(net, samples, val_config(cfg), device)[0]
-    constant = train.ConstantDisparity()
-    result["val40_constant"] = train.evaluate(constant, train.eval_samples(val_config(cfg), "test", required=True),
-                                              val_config(cfg), device)[0]
+    val = dataclasses.replace(cfg, data_path=VAL_PATH)  # VAL_RENDER's rooms: its "test" split
+    for key, model in (("val40", net), ("val40_constant", train.ConstantDisparity())):
+        result[key] = train.evaluate(model, train.eval_samples(val, "test", required=True), val, device)[0]
     return result
 
 
@@ -108,7 +97,7 @@ def jobs_of(stage, candidates, seeds, rows=ROWS, threads=1):
         yard = candidate in YARDSTICK_CANDIDATES
         fields = (YARDSTICK_CANDIDATES if yard else CANDIDATES)[candidate]
         for seed in seeds:
-            for row in YARDSTICK_ROWS if yard else rows:
+            for row in learning.SUPERVISED if yard else rows:
                 preset, row_fields = learning.ROWS[row][:2]
                 log_dir = os.path.join(LOG_DIR, stage, folder_name(candidate))
                 job = (row, preset, seed, log_dir, {**learning.PINNED, **row_fields, **STAGES[stage], **fields,
@@ -150,7 +139,7 @@ def table(stage, jobs):
     return "\n".join(lines)
 
 
-def parse_args(argv=None):
+def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--stage", choices=tuple(STAGES), default="screen")
     parser.add_argument("--candidates", nargs="+", default=None,
@@ -163,11 +152,7 @@ def parse_args(argv=None):
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run (1: 2 runs side by side on 2 "
                                                                  "cores; 2: one run at a time with --workers 1)")
     parser.add_argument("--cached_only", action="store_true")
-    return parser.parse_args(argv)
-
-
-def main(argv=None):
-    args = parse_args(argv)
+    args = parser.parse_args(argv)
     candidates = args.candidates or tuple(CANDIDATES) + tuple(YARDSTICK_CANDIDATES)
     seeds = args.seeds or ((0,) if args.stage == "screen" else (0, 1))
     jobs = jobs_of(args.stage, candidates, seeds, args.rows, args.threads)

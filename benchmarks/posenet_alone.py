@@ -22,8 +22,7 @@ import poses
 import train
 from benchmarks import learning, provenance
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-RESULTS_FILE = os.path.join(REPO, "benchmarks", "posenet_alone_results.md")
+RESULTS_FILE = os.path.join(provenance.REPO, "benchmarks", "posenet_alone_results.md")
 STEPS = 360  # ours: 3 epochs of the main job's 960 items at batch 8, row a's budget at the CPU setting
 EVAL_ITEMS = 240  # ours: training items whose pairs are scored against GT (a quarter of them)
 DEPTHS = ("gt", "flat")
@@ -153,14 +152,13 @@ def write_results(path, results, motion, references, command, seconds):
         lines.append(f"| {r['depth']} | {r['rate']:g} | {r['seed']} | {r['steps']} | {r['before']['rotation']:.2f} | "
                      f"{r['after']['rotation']:.2f} | {r['after'].get('rotation_batch_stats', float('nan')):.2f} | "
                      f"{r['after'].get('predicted', float('nan')):.2f} | {r['after']['still']:.2f} | "
-                     f"{r['before']['direction']:.1f} | "
-                     f"{r['after']['direction']:.1f} | {r['loss_first']:.4f} | {r['loss_last']:.4f} |")
+                     f"{r['before']['direction']:.1f} | {r['after']['direction']:.1f} | {r['loss_first']:.4f} | "
+                     f"{r['loss_last']:.4f} |")
     for r in (r for r in results if r["curve"]):
         lines += ["", f"Learning curve, {r['depth']} depth, AdamW {r['rate']:g}, seed {r['seed']}:", "",
                   "| batches | photometric loss | rotation err | t-direction err |", "|---|---|---|---|"]
         lines += [f"| {c['step']} | {c['loss']:.4f} | {c['rotation']:.2f} | {c['direction']:.1f} |" for c in r["curve"]]
-    with open(path, "w") as f:
-        f.write("\n".join(lines) + "\n")
+    poses.atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def condition(text):

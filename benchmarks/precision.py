@@ -2,9 +2,9 @@
 
 Does a short CPU run in bf16 have a loss curve within the seed noise of fp32? Every case trains from its seed's
 initialisation on the same fixed batches; the seed noise is the gap between the fp32 curves of two seeds, and bf16
-is compared with fp32 of the same seed, every optimiser step counted (ISD's 2 iterations per batch included). On the
-main job's rooms (rendered and registered where missing). Numbers: printed (benchmarks/README.md, "Accuracy of bf16",
-keeps the measured ones). From the repository root:  python -m benchmarks.precision [--steps 20] [--seeds 0 1]
+is compared with fp32 of the same seed, every optimiser step counted (ISD's 2 iterations per batch included), on the
+main job's rooms. Numbers: printed (benchmarks/README.md, "Accuracy of bf16", keeps the measured ones).
+    python -m benchmarks.precision [--steps 20] [--seeds 0 1]
 """
 import argparse
 import dataclasses

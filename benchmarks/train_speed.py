@@ -1,13 +1,10 @@
 """Seconds per training step of Table 1's presets, as ratios to Monodepth2 (preset a) in fp32, and a profile.
 
-A step is train.train_batch on one batch of random images (the synthetic rooms' intrinsics, small random coarse
-poses): every forward, loss, backward and AdamW step, ISD presets (m, n, o) with their n = 2 iterations (Algorithm
-1), at each --precision, with --tuned also with train.py's speed options (TUNED); all cases stepped in turn (A B A B
-...), so that a load change on a shared machine hits all alike. --profile: torch.profiler's top operators in one step
-of preset o and its arithmetic bound. --against REV: the main job's step (train.CPU_SETTING) against git revision
-REV's, both imported into one process and stepped in turn, without and with ISD, with their gradients compared;
-the epoch-weighted ratio weights them as the main job's epochs do. Numbers: printed (benchmarks/README.md, "Training
-speed" and "Speed", keeps the measured ones). From the repository root:
+A step is train.train_batch on one batch of random images: every forward, loss, backward and AdamW step, ISD presets
+(m, n, o) with their n = 2 iterations, at each --precision (--tuned: also with TUNED), all cases stepped in turn (A B
+A B ...). --profile: torch.profiler's top operators in one step of preset o, and its arithmetic bound. --against REV:
+the main job's step (train.CPU_SETTING) against git revision REV's in one process, without and with ISD, their
+gradients compared. Numbers: printed (benchmarks/README.md, "Training speed" and "Speed", keeps the measured ones).
     python -m benchmarks.train_speed [--sizes 128x160 256x320] [--presets a i o] [--precision fp32 bf16] [--tuned]
     python -m benchmarks.train_speed --profile [--precision bf16] [--tuned]
     python -m benchmarks.train_speed --against f014d27 [--threads 1 2] [--repeats 9]
@@ -55,7 +52,8 @@ def random_batch(batch_size, height, width, num_sources, gen):
 
 def training_step(key, height, width, batch_size, mpvit, precision, device, tuned=False, isd=True, trainer=train):
     """(step, depth net name): step() runs train_batch of preset `key` on one fixed random batch, ISD presets
-    with n = 2 iterations (isd) or 1; `trainer` is the train module to run (train_revision's for another one)."""
+    with n = 2 iterations (isd) or 1, and returns the networks; `trainer` is the train module to run
+    (train_revision's for another one)."""
     cfg = trainer.make_config(dict(preset=key, height=height, width=width, batch_size=batch_size, mpvit=mpvit,
                                    precision=precision, device=device.type, isd_start_epoch=0 if isd else 1,
                                    **(TUNED if tuned else {})))
@@ -65,6 +63,7 @@ def training_step(key, height, width, batch_size, mpvit, precision, device, tune
 
     def step():
         trainer.train_batch(run.called, run.optimizer, preset, batch, cfg, 0, device, run.scaler)
+        return run.nets
 
     return step, cfg.depth_net
 
@@ -90,12 +89,8 @@ def train_revision(rev, folder):
 def step_gradients(trainer, size, device):
     """{network: its parameters' gradients} after one step (no ISD) of the main job's step by a train module,
     from the seed and random batch every call shares."""
-    cfg = trainer.make_config(dict(preset="o", height=size[0], width=size[1], batch_size=size[2], mpvit=size[3],
-                                   precision="fp32", device=device.type, isd_start_epoch=1))
-    run = trainer.build_run(cfg, trainer.PRESETS["o"], device, 1)
-    batch = random_batch(size[2], size[0], size[1], len(cfg.frame_ids) - 1, torch.Generator().manual_seed(0))
-    trainer.train_batch(run.called, run.optimizer, trainer.PRESETS["o"], batch, cfg, 0, device, run.scaler)
-    return {name: [p.grad for p in net.parameters() if p.grad is not None] for name, net in run.nets.items()}
+    step, _ = training_step("o", *size, "fp32", device, isd=False, trainer=trainer)
+    return {name: [p.grad for p in net.parameters() if p.grad is not None] for name, net in step().items()}
 
 
 def gradient_difference(grads_a, grads_b):

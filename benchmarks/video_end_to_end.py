@@ -3,8 +3,7 @@
 
 A room of data.py's renderer is written to an .mp4 (`write_room_video`) and `train.main` runs on it with the flags
 after `--` (default --cpu); every frame's depth PNG is scored against the renderer's depth with per-image median
-scaling beside a constant depth map. Numbers: printed (benchmarks/README.md, "Your own video", keeps the measured
-ones). From the repository root:
+scaling beside a constant depth map. Numbers: printed (benchmarks/README.md, "Your own video", keeps them).
     python -m benchmarks.video_end_to_end [--seed 1] [--frames 150] [--size 256x320] [--out DIR] [-- TRAIN_FLAGS]
 """
 import argparse
@@ -57,15 +56,6 @@ def run_clip(sequence, out, stem, flags):
     return time.time() - start
 
 
-def run(seed, frames, height, width, out, flags):
-    """Render, run the one command, score -> (seconds, metrics, constant's metrics)."""
-    sequence = data.render_sequence([seed, 0], frames, height, width)
-    seconds = run_clip(sequence, out, STEM, flags)
-    cfg = train.read_json(os.path.join(out, "runs", STEM, "config.json"))
-    png_dir = os.path.join(out, "runs", STEM, "depth", f"{STEM}_depth")
-    return (seconds, *score_depth_pngs(png_dir, sequence.depths, cfg["min_depth"], cfg["max_depth"]))
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seed", type=int, default=1)
@@ -76,9 +66,14 @@ def main(argv=None):
     args = parser.parse_args(argv)
     height, width = map(int, args.size.split("x"))
     out = args.out or tempfile.mkdtemp(prefix="video_end_to_end_")
-    seconds, metrics, constant = run(args.seed, args.frames, height, width, out, args.flags or ["--cpu"])
+    flags = args.flags or ["--cpu"]
+    sequence = data.render_sequence([args.seed, 0], args.frames, height, width)
+    seconds = run_clip(sequence, out, STEM, flags)
+    cfg = train.read_json(os.path.join(out, "runs", STEM, "config.json"))
+    png_dir = os.path.join(out, "runs", STEM, "depth", f"{STEM}_depth")
+    metrics, constant = score_depth_pngs(png_dir, sequence.depths, cfg["min_depth"], cfg["max_depth"])
     print(f"room seed {args.seed}, {args.frames} frames ({args.frames / VIDEO_FPS:.0f} s at {VIDEO_FPS} fps), "
-          f"{height}x{width}, flags {' '.join(args.flags or ['--cpu'])}: {seconds / 60:.1f} min end to end; {out}")
+          f"{height}x{width}, flags {' '.join(flags)}: {seconds / 60:.1f} min end to end; {out}")
     print(train.metrics_table(metrics, {"constant": constant}))
 
 

@@ -3,9 +3,10 @@ their own: they call train.py's code, so the notebooks teach what the main job r
 
   * the tutorial dataset, rendered once and checked on reuse (`ensure_dataset`); a Table 1 row's config, a number of
     training batches through `train.run_epoch` (`train_steps`) and held-out scoring through `train.evaluate`;
-  * each step trained alone with the rest held at the renderer's GT (notebooks 05, 07, 08; notebook 06's residual
-    PoseNet is benchmarks/isolated.py's): Optim_t's AlignNet (Sec. 3.1.1, Eq. 2), the convex upsampling's mask head
-    (Sec. 3.2.1, RAFT's) against bilinear at depth edges, and ISD's label d_best against GT (Algorithm 1, Eq. 7);
+  * each step trained alone with the rest held at the renderer's GT (notebooks 05-08; benchmarks/isolated.py runs
+    notebook 06's at other rates): Optim_t's AlignNet (Sec. 3.1.1, Eq. 2), Optim_R's residual PoseNet (Sec. 3.1.2),
+    the convex upsampling's mask head (Sec. 3.2.1, RAFT's) against bilinear at depth edges, and ISD's label d_best
+    against GT (Algorithm 1, Eq. 7);
   * the learning benchmark's stored Table 1 with each row's status (`stored_table`) and the paper's claims read
     from it (`read_claims`), for notebooks 03, 04 and 09.
 
@@ -28,7 +29,7 @@ import gasmono
 import losses
 import poses
 import train
-from benchmarks import isolated, learning, provenance
+from benchmarks import learning, provenance
 
 # ---------------------------------------------------------------------------
 # The tutorial dataset, and a Table 1 row trained and scored by train.py's code
@@ -136,6 +137,52 @@ def pair_error(item, T, depth_factor=1.0):
 
 
 # ---------------------------------------------------------------------------
+# Each step alone, the rest held at the renderer's GT: the shared loop and measurement
+# ---------------------------------------------------------------------------
+
+EVAL_BATCH = 8  # training items per forward pass when measuring
+
+
+def gt_depth(batch, size):
+    """The renderer's depth of the target frames, nearest-sampled to the network size: (B,1,H0,W0) -> (B,1,H,W) m."""
+    return F.interpolate(batch["depth_gt"], size, mode="nearest")
+
+
+def reconstruction(pairs, depth, T, cfg):
+    """Eq. 5 with the auto-mask: mean over pixels of the min over sources (and unwarped sources) of Eq. 4 -> ()."""
+    return losses.min_reprojection(train.reprojection_errors(pairs, depth, T, cfg), pairs.identity)[0].mean()
+
+
+def train_alone(run, cfg, loss_fn, steps):
+    """`steps` AdamW batches of loss_fn(pairs, batch) -> () over train.training_set's items, with train.py's
+    optimiser, learning-rate schedule (train.set_learning_rates) and shuffling (train.train_loader); only the
+    networks loss_fn uses get a gradient. Returns the loss of every batch."""
+    cfg = dataclasses.replace(cfg, max_steps=steps)
+    dataset = train.training_set(cfg, train.PRESETS[cfg.preset])
+    history = []
+    while run.step < steps:
+        loader = train.train_loader(dataset, cfg, run.epoch, 0, 1)
+        for batch in loader:
+            train.set_learning_rates(run, cfg, len(loader))
+            loss = loss_fn(train.make_pairs(batch, torch.device("cpu")), batch)
+            run.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            run.optimizer.step()
+            history.append(loss.item())
+            run.step += 1
+            if run.step >= steps:
+                break
+        run.epoch += 1
+    return history
+
+
+def measured_batches(cfg):
+    """The training items in fixed order, EVAL_BATCH at a time (colour augmentation as in training)."""
+    dataset = train.training_set(cfg, train.PRESETS[cfg.preset])
+    return torch.utils.data.DataLoader(dataset, batch_size=EVAL_BATCH)
+
+
+# ---------------------------------------------------------------------------
 # Optim_t (Sec. 3.1.1, Eq. 2): AlignNet alone on GT depth
 # ---------------------------------------------------------------------------
 
@@ -157,7 +204,7 @@ def align_loss(align, preset, cfg):
     """loss_fn of AlignNet alone: Eq. 5 with T* of Eq. 2 (train.estimate_pose) and the target's GT depth."""
     def loss_fn(pairs, batch):
         T, _ = train.estimate_pose({"align": align}, preset, pairs)  # (S*B,4,4)
-        return isolated.reconstruction(pairs, isolated.gt_depth(batch, pairs.target.shape[-2:]), T, cfg)
+        return reconstruction(pairs, gt_depth(batch, pairs.target.shape[-2:]), T, cfg)
     return loss_fn
 
 
@@ -166,7 +213,7 @@ def train_align(cfg, steps=ALIGN_STEPS):
     preset = train.PRESETS[cfg.preset]
     train.prepare_data(cfg, preset)
     run = train.build_run(cfg, preset, torch.device("cpu"), 1)  # seeded; the depth net is built but unused
-    return run, isolated.train_alone(run, cfg, align_loss(run.nets["align"], preset, cfg), steps)
+    return run, train_alone(run, cfg, align_loss(run.nets["align"], preset, cfg), steps)
 
 
 @torch.no_grad()
@@ -174,11 +221,11 @@ def reconstruction_errors(cfg, variants, max_batches=None):
     """Mean Eq. 5 error on GT depth over the training items, for each {name: f(pairs, batch) -> T (S*B,4,4)}."""
     totals = dict.fromkeys(variants, 0.0)
     batches = 0
-    for batch in isolated.measured_batches(cfg):
+    for batch in measured_batches(cfg):
         pairs = train.make_pairs(batch, torch.device("cpu"))
-        depth = isolated.gt_depth(batch, pairs.target.shape[-2:])  # (B,1,H,W)
+        depth = gt_depth(batch, pairs.target.shape[-2:])  # (B,1,H,W)
         for name, pose in variants.items():
-            totals[name] += isolated.reconstruction(pairs, depth, pose(pairs, batch), cfg).item()
+            totals[name] += reconstruction(pairs, depth, pose(pairs, batch), cfg).item()
         batches += 1
         if batches == max_batches:
             break
@@ -203,6 +250,71 @@ def true_scales(cfg):
     """{room: 1/r}: train.oracle_scales in metres (--coarse_depth 0), the scale that makes s t_cp metric."""
     dataset = train.training_set(cfg, train.PRESETS[cfg.preset])
     return train.oracle_scales(cfg, sorted({scene for scene, _, _ in dataset.lines}))
+
+
+# ---------------------------------------------------------------------------
+# Optim_R (Sec. 3.1.2): the residual PoseNet alone on GT depth and metric T*
+# ---------------------------------------------------------------------------
+
+RESIDUAL_STEPS = 80  # ours: residual-PoseNet batches per run in notebook 06 (about 1.5 min on one shared core)
+RESIDUAL_PRESET = train.Preset("R_cp, k t_cp (GT scale) + Optim_R", mpvit=False, rotation="coarse",
+                               translation="coarse", optim_R=True)  # ours: row l without AlignNet
+
+
+def residual_config(seed=0, noise_deg=1.0, **fields):
+    """train.Config of row b's items (coarse poses) with the translations at the GT scale in metres
+    (--coarse_scale_oracle, --coarse_depth 0) and the coarse rotations turned by noise_deg; one torch thread."""
+    return train.make_config(dict(preset="b", seed=seed, coarse_depth=0.0, coarse_scale_oracle=True,
+                                  coarse_rotation_noise_deg=noise_deg, threads=1, **fields))
+
+
+def refined_pose(pose_net, pairs, batch):
+    """T_r T* of Optim_R (train.residual_pose) with T* = T_cp and I~_t warped with the GT depth -> (S*B,4,4)."""
+    warped = train.warp_sources(pairs, gt_depth(batch, pairs.target.shape[-2:]), pairs.T_cp)  # (S*B,3,H,W)
+    return train.residual_pose(pose_net, warped, pairs.target_rep, pairs.T_cp)
+
+
+def residual_loss(pose_net, cfg, trace=None):
+    """loss_fn of the residual PoseNet alone: Eq. 5 with T_r T* and the GT depth. With `trace` ({"residual": [],
+    "refined": []}), each batch also appends the medians over its pairs of T_r's own rotation angle and of T_r T*'s
+    rotation error against GT, in degrees, as the network is in training."""
+    def loss_fn(pairs, batch):
+        T_R = refined_pose(pose_net, pairs, batch)  # (S*B,4,4)
+        if trace is not None:
+            R, R_gt = T_R[:, :3, :3].detach().double(), batch["T_gt"].transpose(0, 1).reshape(-1, 4, 4)[:, :3, :3]
+            trace["residual"].append(poses.rotation_error_deg(R, pairs.T_cp[:, :3, :3].double()).median().item())
+            trace["refined"].append(poses.rotation_error_deg(R, R_gt.double()).median().item())
+        return reconstruction(pairs, gt_depth(batch, pairs.target.shape[-2:]), T_R, cfg)
+    return loss_fn
+
+
+def train_residual(cfg, steps=RESIDUAL_STEPS):
+    """Optim_R's PoseNet (zero-initialised last layer: T_r = I at the start) trained alone -> (PoseNet, losses,
+    trace: per batch, the median rotation of T_r and of T_r T*'s error against GT, residual_loss's)."""
+    train.prepare_data(cfg, RESIDUAL_PRESET)
+    run = train.build_run(cfg, RESIDUAL_PRESET, torch.device("cpu"), 1)  # seeded
+    trace = {"residual": [], "refined": []}
+    history = train_alone(run, cfg, residual_loss(run.nets["pose"], cfg, trace), steps)
+    return run.nets["pose"], history, trace
+
+
+@torch.no_grad()
+def rotation_errors(cfg, pose_net=None, max_batches=None):
+    """Relative-rotation error against GT (deg) of the training pairs (the first max_batches x EVAL_BATCH items,
+    default all), source-major as benchmarks.learning.rotation_errors: {"coarse": R_cp (noise included),
+    "refined": T_r T*'s, "residual": T_r's own rotation angle}."""
+    out = {"coarse": [], "refined": [], "residual": []}
+    for index, batch in enumerate(measured_batches(cfg)):
+        if index == max_batches:
+            break
+        pairs = train.make_pairs(batch, torch.device("cpu"))
+        R_gt = batch["T_gt"].transpose(0, 1).reshape(-1, 4, 4)[:, :3, :3].double()  # (S*B,3,3)
+        out["coarse"].append(poses.rotation_error_deg(pairs.T_cp[:, :3, :3].double(), R_gt))
+        if pose_net is not None:
+            T_R = refined_pose(pose_net.eval(), pairs, batch)  # (S*B,4,4)
+            out["refined"].append(poses.rotation_error_deg(T_R[:, :3, :3].double(), R_gt))
+            out["residual"].append(poses.rotation_error_deg(T_R[:, :3, :3].double(), pairs.T_cp[:, :3, :3].double()))
+    return {key: torch.cat(values).numpy() for key, values in out.items() if values}
 
 
 # ---------------------------------------------------------------------------
@@ -312,7 +424,7 @@ def upsampling_errors(mask_net, items, max_batches=None):
     bilinear, the uniform convex mask (zero logits) and the learned one, and the learned mask's mean entropy in
     each region -> {method: {"edge": .., "flat": ..}}."""
     sums, counts = {}, {"edge": 0, "flat": 0}
-    for index, batch in enumerate(torch.utils.data.DataLoader(items, batch_size=isolated.EVAL_BATCH)):
+    for index, batch in enumerate(torch.utils.data.DataLoader(items, batch_size=EVAL_BATCH)):
         image, f = batch["images"][:, 0], mask_net.factor
         disp, coarse = coarse_disparity(batch["depth_gt"], f)
         logits = mask_net(image, coarse)

@@ -129,6 +129,18 @@ def room():
     return data.render_sequence(seed, 5, H, W), data.sample_room(np.random.default_rng(seed))  # render's own draw
 
 
+ON_SURFACE_M = 0.005  # the cloud benchmark's reference: GT depth back-projected with GT poses lies on the faces
+
+
+def test_gt_depth_back_projected_with_gt_poses_lies_on_the_rooms_faces(room):
+    """What benchmarks/cloud.py's reference rests on: data.sample_room drawn from a room's seed is the room
+    render_sequence drew, and its GT depth and poses put every pixel on its faces."""
+    sequence, geometry = room
+    for depth, E in zip(sequence.depths, sequence.poses):
+        points = poses.depth_to_world(depth, sequence.K, E)  # (H*W,3) metres
+        assert data.distance_to_room(points, geometry).max() < ON_SURFACE_M
+
+
 def test_two_views_of_a_room_with_gt_depth_and_poses_fuse_to_points_that_agree_within_a_voxel(room):
     sequence, geometry = room
     views = [gt_view(sequence, 0), gt_view(sequence, 4)]  # about 50 cm and 10 degrees apart

@@ -61,11 +61,11 @@ def test_untrained_alignnet_is_s0(root):
 def test_rotation_noise_is_measured_and_an_identity_residual_keeps_it(root):
     """With the fake COLMAP poses (= GT rotations) the coarse error is ~0; 1 degree of noise on every frame gives
     relative errors between 0 and 2 degrees; T_r = I (untrained residual PoseNet) composes to the coarse pose."""
-    clean = isolated.rotation_errors(isolated.residual_config(noise_deg=0.0, **small(root)))
+    clean = tutorial.rotation_errors(tutorial.residual_config(noise_deg=0.0, **small(root)))
     assert np.median(clean["coarse"]) < 0.01
-    cfg = isolated.residual_config(noise_deg=1.0, **small(root))
+    cfg = tutorial.residual_config(noise_deg=1.0, **small(root))
     pose_net = gasmono.PoseNet(residual=True)
-    noisy = isolated.rotation_errors(cfg, pose_net)
+    noisy = tutorial.rotation_errors(cfg, pose_net)
     assert 0.3 < np.median(noisy["coarse"]) < 2.0
     np.testing.assert_allclose(noisy["refined"], noisy["coarse"], atol=1e-6)
 
@@ -75,10 +75,10 @@ def test_rotation_noise_raises_the_residual_loss(root):
     rotations is worse than through the exact ones."""
     losses = {}
     for noise in (0.0, 1.0):
-        cfg = isolated.residual_config(noise_deg=noise, **small(root))
-        loss_fn = isolated.residual_loss(gasmono.PoseNet(residual=True), cfg)
+        cfg = tutorial.residual_config(noise_deg=noise, **small(root))
+        loss_fn = tutorial.residual_loss(gasmono.PoseNet(residual=True), cfg)
         torch.manual_seed(0)  # the same colour augmentation of the same items for both
-        batch = next(iter(isolated.measured_batches(cfg)))
+        batch = next(iter(tutorial.measured_batches(cfg)))
         with torch.no_grad():
             losses[noise] = loss_fn(train.make_pairs(batch, torch.device("cpu")), batch).item()
     assert losses[1.0] > losses[0.0] * 1.1
