@@ -85,10 +85,6 @@ def folder_name(candidate):
     return candidate.replace("/", "_").replace(" ", "_")
 
 
-def result_path(stage, candidate, row, seed):
-    return os.path.join(STORE, stage, folder_name(candidate), f"{row}_seed{seed}.json")
-
-
 def jobs_of(stage, candidates, seeds, rows=ROWS, threads=1):
     """(job, stored path, candidate) of each (candidate, row, seed): learning's jobs at learning.PINNED, a log folder
     per candidate."""
@@ -102,7 +98,8 @@ def jobs_of(stage, candidates, seeds, rows=ROWS, threads=1):
                 log_dir = os.path.join(LOG_DIR, stage, folder_name(candidate))
                 job = (row, preset, seed, log_dir, {**learning.PINNED, **row_fields, **STAGES[stage], **fields,
                                                     "threads": threads})
-                out.append((job, result_path(stage, candidate, row, seed), candidate))
+                path = os.path.join(STORE, stage, folder_name(candidate), f"{row}_seed{seed}.json")
+                out.append((job, path, candidate))
     return out
 
 
