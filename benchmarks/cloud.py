@@ -1,30 +1,17 @@
 """Point clouds of rendered clips against their true surfaces, through the command a user runs on a video
-(`train.py --data video --video FILE --cpu`, ending in train.run_cloud): the trained model's cloud, the GT depth's
-(the floor: what COLMAP's poses and the fusion allow) and a constant depth map's (the ceiling to beat).
+(`train.py --data video --video FILE --cpu`, ending in train.run_cloud). Rows: the trained model's cloud.ply, the
+same depth maps fused otherwise (VARIANTS), the renderer's GT depth (the floor) and a constant depth map (the ceiling
+to beat), on rooms of seeds [ROOM_SEED, k], none trained on, each a 15 s clip. A cloud is taken into the GT frame by
+the similarity that best maps COLMAP's camera centres onto the GT ones (poses.align_similarity), then scored in
+metres: accuracy, the median distance of its points to the room's faces (data.distance_to_room); completeness, the
+share of GT surface points (`gt_surface`) within COMPLETE_WITHIN_M of it (poses.within_radius). `--clip` times the
+fusion alone instead, on GT depth at each --depth_sizes (`write_clip`: the renderer's GT standing in for COLMAP's).
 
-Rooms: data.py's renderer, seeds [ROOM_SEED, k] (the main job's are [0, i]: none was trained on), each rendered
-along its handheld path as a 15 s clip (CLIP_FRAMES frames, every one a keyframe at 10-16 cm per frame) in an .mp4.
-The command extracts the keyframes, runs COLMAP with the focal estimated, fine-tunes the --weights given and writes
-<run>/cloud.ply. Rows: "trained", that cloud.ply; "trained, ..." (VARIANTS), the same depth maps (train.cloud_views
-of the run's last checkpoint) fused otherwise; "GT depth", the renderer's depth of the keyframes at the network's
-size; "constant", a constant depth map; the last two through poses.fuse_depths' defaults. A cloud is taken into
-the GT frame by the similarity that best maps COLMAP's camera centres onto the GT ones (`similarity`: Umeyama 1991,
-least squares), then scored in metres:
-  accuracy      the median distance from its points to the room's true surface: the faces of its boxes
-                (data.Room, drawn again from the room's seed), computed exactly (`distance_to_room`);
-  completeness  the share of the GT surface points (the keyframes' GT depth back-projected with the GT poses,
-                thinned to GT_VOXEL_M, SURFACE_SAMPLES drawn at random) within COMPLETE_WITHIN_M of it (`within`).
-
-`--clip` times the fusion of a 15 s clip instead (`write_clip`: the renderer's GT standing in for COLMAP's files,
-as the fusion is what is timed), on the GT depth at each --depth_sizes, each in a fresh process that prints its time
-and peak memory (`fuse_gt`); the rooms' runs print train.run_cloud's, the depth network's included.
-
-Run from the repository root:
+Numbers: printed (benchmarks/README.md, "Your video as a 3D point cloud of the room", keeps the measured ones).
     python -m benchmarks.cloud --weights W [--rooms 5] [--size 256x320] [--out DIR] [-- TRAIN_FLAGS]
     python -m benchmarks.cloud --clip [--depth_sizes 64x96 256x320] [--size 128x192] [--out DIR]
 """
 import argparse
-import itertools
 import multiprocessing
 import os
 import pathlib
@@ -44,7 +31,6 @@ from benchmarks.video_end_to_end import run_clip
 COMPLETE_WITHIN_M = 0.05  # completeness: a GT surface point within 5 cm of the cloud is covered
 GT_VOXEL_M = 0.01  # the GT surface points are thinned to 1 cm, so that no view's overlap weighs more
 SURFACE_SAMPLES = 20000  # of them, completeness counts this many drawn at random: a standard error under 0.4%
-ON_SURFACE_M = 0.005  # a check of the reference: GT depth back-projected with GT poses lies on data.Room's faces
 ROOM_SEED = 49  # the rooms: renderer seeds [49, k], k = 0, 1, ...
 CLIP_FRAMES = 150  # 15 s at 10 fps, every frame a keyframe (a handheld 15 s clip kept 100-200 here)
 CLIP_SEED = 7  # --clip: the room rendered
@@ -57,66 +43,13 @@ VARIANTS = {"trained, scale per keyframe": dict(scale_window=poses.SCALE_WINDOW)
             "trained, no edge mask": dict(max_incidence_deg=90)}
 
 
-def similarity(src, dst):
-    """Umeyama (1991): the scale s, rotation R (3,3) and translation t (3,) minimising sum |dst - (s R src + t)|^2,
-    src, dst (N,3) -> (s, R, t)."""
-    mu_src, mu_dst = src.mean(0), dst.mean(0)
-    a, b = src - mu_src, dst - mu_dst  # (N,3)
-    U, S, Vt = np.linalg.svd(b.T @ a / len(src))  # the cross-covariance (3,3)
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U) * np.linalg.det(Vt))  # a rotation, not a reflection
-    R = U @ D @ Vt
-    s = np.trace(np.diag(S) @ D) / (a ** 2).sum(1).mean()
-    return s, R, mu_dst - s * R @ mu_src
-
-
-def distance_to_room(points, room):
-    """Distance (N,) of points (N,3) metres to the nearest face of a rendered room (data.Room: box 0 the room's
-    inside, then its boxes): outside a box the distance to it, inside the distance to its nearest face."""
-    distances = []
-    for lo, hi in zip(room.lo, room.hi):
-        outside = np.linalg.norm(np.maximum(np.maximum(lo - points, points - hi), 0), axis=1)  # (N,)
-        inside = np.minimum(points - lo, hi - points).min(1)  # (N,)
-        distances.append(np.where(outside > 0, outside, inside))
-    return np.min(distances, 0)
-
-
-def within(queries, points, radius):
-    """(N,) bool: a point of `points` (M,3) lies within `radius` of the query (N,3), exactly. The points are put in
-    cubes of side `radius`; a query's candidates are the points of the 27 cubes around its own."""
-    queries, points = np.asarray(queries, np.float64), np.asarray(points, np.float64)
-    origin = np.minimum(queries.min(0), points.min(0)) - radius
-    query_cells, point_cells = (np.floor((x - origin) / radius).astype(np.int64) for x in (queries, points))
-    dims = np.maximum(query_cells.max(0), point_cells.max(0)) + 2  # (3,) with room for the +1 neighbours
-
-    def key(cells):  # (N,3) -> (N,)
-        return (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
-
-    order = np.argsort(key(point_cells), kind="stable")
-    keys = key(point_cells)[order]  # (M,) sorted
-    covered = np.zeros(len(queries), bool)
-    for offset in itertools.product((-1, 0, 1), repeat=3):
-        cell = key(query_cells + offset)  # (N,)
-        start, end = np.searchsorted(keys, cell, "left"), np.searchsorted(keys, cell, "right")
-        counts = end - start  # (N,) candidates of each query in this cube
-        query = np.repeat(np.arange(len(queries)), counts)
-        candidate = order[np.repeat(start - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())]
-        close = ((queries[query] - points[candidate]) ** 2).sum(1) <= radius ** 2
-        covered[query[close]] = True
-    return covered
-
-
-def gt_surface(sequence, indices, room):
+def gt_surface(sequence, indices):
     """The GT surface points (N,3) metres of a clip: the GT depth of the frames `indices`, back-projected with the
-    GT poses and intrinsics, thinned to GT_VOXEL_M, SURFACE_SAMPLES of them drawn at random. Checked against the
-    reference first: every back-projected point lies within ON_SURFACE_M of data.Room's faces."""
+    GT poses and intrinsics (on data.Room's faces: tests/test_cloud.py), thinned to GT_VOXEL_M, SURFACE_SAMPLES of
+    them drawn at random."""
     parts = []
     for index in indices:
         points = poses.depth_to_world(sequence.depths[index], sequence.K, sequence.poses[index])  # (H*W,3)
-        off = distance_to_room(points, room).max()
-        if off > ON_SURFACE_M:
-            raise SystemExit(f"frame {index}: its GT depth lies up to {off:.3f} m off data.Room's faces: not the room "
-                             f"the renderer drew")
         parts.append(poses.voxel_thin(points, np.zeros_like(points), GT_VOXEL_M))
     points, colours, weights = (np.concatenate(arrays) for arrays in zip(*parts))
     surface = poses.voxel_thin(points, colours, GT_VOXEL_M, weights)[0]  # (M,3)
@@ -132,8 +65,9 @@ def score(points, to_gt, room, surface):
         return None
     s, R, t = to_gt
     points = s * points.astype(np.float64) @ R.T + t  # (N,3) metres
-    return dict(accuracy=float(np.median(distance_to_room(points, room))),
-                completeness=float(within(surface, points, COMPLETE_WITHIN_M).mean()), points=len(points))
+    covered = poses.within_radius(surface, points, COMPLETE_WITHIN_M)  # (M,)
+    return dict(accuracy=float(np.median(data.distance_to_room(points, room))), completeness=float(covered.mean()),
+                points=len(points))
 
 
 def fused_points(views, **options):
@@ -145,20 +79,14 @@ def fused_points(views, **options):
         return None
 
 
-def run_command(seed, stem, args, flags):
-    """A room's clip rendered, written to <out>/<stem>/<stem>.mp4 and run through `train.py --data video` with the
-    flags given -> (the sequence, the run's folder, the keyframes' folder, the command's seconds)."""
-    height, width = map(int, args.size.split("x"))
-    sequence = data.render_sequence(seed, args.frames, height, width)
-    out = os.path.join(args.out, stem)
-    seconds = run_clip(sequence, out, stem, flags)
-    return sequence, os.path.join(out, "runs", stem), os.path.join(out, "videos", stem, stem), seconds
-
-
 def run_room(k, args, flags):
-    """One room through the user's command (`run_command`), then its rows -> ({row: scores}, facts)."""
+    """One room's clip through the user's command (video_end_to_end.run_clip: <out>/<stem>/), then its rows ->
+    ({row: scores}, facts)."""
     seed, stem = [ROOM_SEED, k], f"room_{k}"
-    sequence, run_dir, frames_dir, seconds = run_command(seed, stem, args, flags)
+    sequence = data.render_sequence(seed, args.frames, *map(int, args.size.split("x")))
+    seconds = run_clip(sequence, os.path.join(args.out, stem), stem, flags)
+    run_dir = os.path.join(args.out, stem, "runs", stem)
+    frames_dir = os.path.join(args.out, stem, "videos", stem, stem)
     cfg = train.parse_config(["--predict", frames_dir, "--load_weights_folder",
                               train.last_checkpoint(os.path.join(run_dir, "models")), "--out", run_dir])
     names, views, _ = train.cloud_views(train.load_depth_net(cfg, torch.device("cpu")), frames_dir, cfg,
@@ -167,10 +95,10 @@ def run_room(k, args, flags):
     indices = [index[name] for name in names]
     colmap_centres = poses.camera_centres(np.stack([v.E for v in views]))
     gt_centres = poses.camera_centres(sequence.poses[indices])
-    to_gt = similarity(colmap_centres, gt_centres)
+    to_gt = poses.align_similarity(colmap_centres, gt_centres)
     fit = colmap_centres * to_gt[0] @ to_gt[1].T + to_gt[2] - gt_centres
     room = data.sample_room(np.random.default_rng(seed))  # render_sequence's first draw
-    surface = gt_surface(sequence, indices, room)
+    surface = gt_surface(sequence, indices)
     size = views[0].depth.shape
     gt_views = [v._replace(depth=cv2.resize(sequence.depths[i], size[::-1], interpolation=cv2.INTER_NEAREST))
                 for v, i in zip(views, indices)]

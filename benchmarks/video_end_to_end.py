@@ -1,10 +1,9 @@
 """Your own video end to end on a rendered room, where GT depth exists: the wall time of `train.py --data video`
 (keyframes, COLMAP with the focal estimated, training, the depth video) and the accuracy of its depth.
 
-A room of data.py's renderer is written to an .mp4 at VIDEO_FPS (its handheld camera moves 10-16 cm and turns 2-3
-degrees per frame); `train.main` runs on it with the flags after `--` (default --cpu). Every frame's depth PNG is
-scored against the renderer's depth with per-image median scaling (losses.evaluate_depths) beside a constant depth
-map. The numbers are printed (benchmarks/README.md, "Your own video", keeps the measured ones). From the root:
+A room of data.py's renderer is written to an .mp4 (`write_room_video`) and `train.main` runs on it with the flags
+after `--` (default --cpu); every frame's depth PNG is scored against the renderer's depth with per-image median
+scaling beside a constant depth map. Numbers: printed (benchmarks/README.md, "Your own video", keeps them).
     python -m benchmarks.video_end_to_end [--seed 1] [--frames 150] [--size 256x320] [--out DIR] [-- TRAIN_FLAGS]
 """
 import argparse
@@ -12,14 +11,25 @@ import os
 import tempfile
 import time
 
+import cv2
+import numpy as np
 import torch
 
 import data
 import losses
 import train
-from benchmarks.video_focal import VIDEO_FPS, write_room_video
 
 STEM = "room"  # the video's name: its run writes <log_dir>/<model_name>/depth/room_depth/<frame:06d>.png
+VIDEO_FPS = 10  # ours: a 15 s clip is 150 frames
+
+
+def write_room_video(path, sequence):
+    """A rendered sequence -> .mp4 at VIDEO_FPS."""
+    height, width = sequence.images.shape[1:3]
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), VIDEO_FPS, (width, height))
+    for rgb in sequence.images:
+        writer.write(np.ascontiguousarray(rgb[..., ::-1]))
+    writer.release()
 
 
 def score_depth_pngs(png_dir, depths, min_depth, max_depth):
@@ -46,15 +56,6 @@ def run_clip(sequence, out, stem, flags):
     return time.time() - start
 
 
-def run(seed, frames, height, width, out, flags):
-    """Render, run the one command, score -> (seconds, metrics, constant's metrics)."""
-    sequence = data.render_sequence([seed, 0], frames, height, width)
-    seconds = run_clip(sequence, out, STEM, flags)
-    cfg = train.read_json(os.path.join(out, "runs", STEM, "config.json"))
-    png_dir = os.path.join(out, "runs", STEM, "depth", f"{STEM}_depth")
-    return (seconds, *score_depth_pngs(png_dir, sequence.depths, cfg["min_depth"], cfg["max_depth"]))
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seed", type=int, default=1)
@@ -65,9 +66,14 @@ def main(argv=None):
     args = parser.parse_args(argv)
     height, width = map(int, args.size.split("x"))
     out = args.out or tempfile.mkdtemp(prefix="video_end_to_end_")
-    seconds, metrics, constant = run(args.seed, args.frames, height, width, out, args.flags or ["--cpu"])
+    flags = args.flags or ["--cpu"]
+    sequence = data.render_sequence([args.seed, 0], args.frames, height, width)
+    seconds = run_clip(sequence, out, STEM, flags)
+    cfg = train.read_json(os.path.join(out, "runs", STEM, "config.json"))
+    png_dir = os.path.join(out, "runs", STEM, "depth", f"{STEM}_depth")
+    metrics, constant = score_depth_pngs(png_dir, sequence.depths, cfg["min_depth"], cfg["max_depth"])
     print(f"room seed {args.seed}, {args.frames} frames ({args.frames / VIDEO_FPS:.0f} s at {VIDEO_FPS} fps), "
-          f"{height}x{width}, flags {' '.join(args.flags or ['--cpu'])}: {seconds / 60:.1f} min end to end; {out}")
+          f"{height}x{width}, flags {' '.join(flags)}: {seconds / 60:.1f} min end to end; {out}")
     print(train.metrics_table(metrics, {"constant": constant}))
 
 
