@@ -826,6 +826,7 @@ AUTHORS_RECIPE = dict(  # --recipe authors: their run.sh and trainer.py at 8a4c1
     beta=1.0,  # the Optim_R reconstruction unweighted (trainer.py:506)
     disparity_smoothness=1e-4,  # run.sh
     isd_weight=0.2,  # run.sh --wpp 0.2
+    isd_iters=2,  # trainer.py:220-223: two iterations per batch from epoch 10 on (the paper's n = 2)
     isd_start_epoch=10,  # trainer.py:220-223: one iteration per batch before epoch 10
     isd_ramp_epochs=20,  # trainer.py:520-523: mu * epoch / 20 before epoch 20
     learning_rate=1e-4,  # trainer.py:104: every network but the depth encoder

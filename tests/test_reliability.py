@@ -1025,8 +1025,9 @@ def test_25_the_write_check_leaves_nothing_and_names_a_file_in_the_way(tmp_path)
 # 26. SIGKILL inside a checkpoint file, a log line or a step: the folder stays readable, --resume finishes the same
 
 KILL_RUN = ["--height", str(SIZE), "--width", str(SIZE), "--batch_size", "2", "--num_epochs", "2", "--num_workers",
-            "0", "--preset", "m", "--threads", "1", "--isd_start_epoch", "0", "--model_name", "run", "--device", "cpu"]
-# preset m (MPViT-tiny, PoseNet, ISD): no coarse poses, and the most random and optimiser state to resume
+            "0", "--preset", "m", "--threads", "1", "--isd_iters", "2", "--isd_start_epoch", "0", "--model_name", "run",
+            "--device", "cpu"]
+# preset m (MPViT-tiny, PoseNet, ISD's 2 iterations): no coarse poses, and the most random and optimiser state to resume
 WALL_TIME_KEYS = ("seconds", "time_left")  # log record fields that are clock readings, different in every run
 STEP_KILL_S = 0.5  # ours: a step of KILL_RUN takes 0.5-1 s here, so the kill falls inside the step it is armed in
 
