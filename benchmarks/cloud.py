@@ -2,10 +2,12 @@
 (`train.py --data video --video FILE --cpu`, ending in train.run_cloud): the trained model's cloud, the GT depth's
 (the floor: what COLMAP's poses and the fusion allow) and a constant depth map's (the ceiling to beat).
 
-Rooms: data.py's renderer, seeds [ROOM_SEED, k] (the main job's are [0, i]: none was trained on), each rendered
-along its handheld path as a 15 s clip (CLIP_FRAMES frames, every one a keyframe at 10-16 cm per frame) in an .mp4.
-The command extracts the keyframes, runs COLMAP with the focal estimated, fine-tunes the --weights given and writes
-<run>/cloud.ply. Rows: "trained", that cloud.ply; "trained, ..." (VARIANTS), the same depth maps (train.cloud_views
+Rooms: data.py's renderer, seeds [ROOM_SEED, k] (the main job's are [0, i]: none was trained on), each filmed as a
+15 s clip at 30 fps (`render_clip`) in an .mp4: the camera walks around the room at 0.3-0.5 m/s, pointed at its
+middle and panning about it, as a person films a room (`clip_poses`). The command extracts the keyframes (every
+2-4th frame here, 3-4 cm apart), runs COLMAP with the focal estimated, fine-tunes the --weights given and writes
+<run>/cloud.ply. (data.py's training path, 10-16 cm and 2-3 degrees per frame along walls 1 m away, made clips
+COLMAP could not reconstruct: plain walls filling the view, stripes repeating, benchmarks/README.md.) Rows: "trained", that cloud.ply; "trained, ..." (VARIANTS), the same depth maps (train.cloud_views
 of the run's last checkpoint) fused otherwise; "GT depth", the renderer's depth of the keyframes at the network's
 size; "constant", a constant depth map; the last two through poses.fuse_depths' defaults. A cloud is taken into
 the GT frame by the similarity that best maps COLMAP's camera centres onto the GT ones (`similarity`: Umeyama 1991,
@@ -46,7 +48,15 @@ GT_VOXEL_M = 0.01  # the GT surface points are thinned to 1 cm, so that no view'
 SURFACE_SAMPLES = 20000  # of them, completeness counts this many drawn at random: a standard error under 0.4%
 ON_SURFACE_M = 0.005  # a check of the reference: GT depth back-projected with GT poses lies on data.Room's faces
 ROOM_SEED = 49  # the rooms: renderer seeds [49, k], k = 0, 1, ...
-CLIP_FRAMES = 150  # 15 s at 10 fps, every frame a keyframe (a handheld 15 s clip kept 100-200 here)
+CLIP_FPS = 30  # the rooms' clips: a phone's frame rate ...
+CLIP_SECONDS = 15  # ... for 15 s
+WALK_SPEED_RANGE = (0.3, 0.5)  # m/s, a clip's mean: a person filming as they walk (handheld cameras: 0.3-1 m/s)
+WALK_RADIUS_RANGE = (0.6, 1.0)  # the walk's ellipse: its semi-axes as shares of the room's half-extents less
+# data.WALL_MARGIN (so the camera keeps that far from the walls and at least 0.6 x it from the middle)
+PAN_DEG = 20.0  # the view swings about the room's middle by this (std): the person looks around
+HAND_PERIODS_S = (3.0, 10.0)  # periods of the hand's slow signals (speed, pan, pitch, roll, bob)
+PITCH_RANGE_DEG = (-15.0, -5.0)  # a clip's mean pitch: across the room and down at its floor
+CLIP_FRAMES = 150  # --clip: the keyframes of a 15 s clip (the rooms' clips kept 1xx-1xx)
 CLIP_SEED = 7  # --clip: the room rendered
 CLIP_UNIT = 2.5  # --clip: units per metre of the GT poses standing in for COLMAP's (an arbitrary unit)
 CLIP_POINTS = 400  # --clip: COLMAP-like points per frame (COLMAP triangulated 60-90 per 128x192 frame here)
@@ -145,13 +155,65 @@ def fused_points(views, **options):
         return None
 
 
+def hand_signal(rng, frames):
+    """A slow signal (F,) of a CLIP_FPS clip, zero-mean and of unit std: data.smooth_signal's sum of sinusoids, with
+    periods HAND_PERIODS_S (data.SIGNAL_PERIODS, 20-80 frames, would be 0.7-2.7 s at 30 fps: a shaking hand)."""
+    t = np.arange(frames)[:, None] / CLIP_FPS  # (F,1) seconds
+    periods = rng.uniform(*HAND_PERIODS_S, data.SIGNAL_COMPONENTS)
+    phases = rng.uniform(0, 2 * np.pi, data.SIGNAL_COMPONENTS)
+    return np.sin(2 * np.pi * t / periods + phases).sum(1) / np.sqrt(data.SIGNAL_COMPONENTS / 2)
+
+
+def walk_centres(rng, size, frames):
+    """Camera centres (F,3) of a walk along an ellipse about the middle of a room of `size` (3,), at a clip's
+    WALK_SPEED_RANGE varied by data.SPEED_VARIATION, at a hand's height that bobs by data.BOB_M."""
+    half = size[:2] / 2 - data.WALL_MARGIN  # (2,)
+    axes = half * rng.uniform(*WALK_RADIUS_RANGE, 2)  # (2,)
+    theta = np.linspace(0, 2 * np.pi, data.PATH_SAMPLES)
+    curve = size[:2] / 2 + axes * np.stack([np.cos(theta), np.sin(theta)], 1)  # (S,2)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))])  # (S,)
+    speed = rng.uniform(*WALK_SPEED_RANGE) / CLIP_FPS * (1 + data.SPEED_VARIATION * np.tanh(hand_signal(rng, frames)))
+    direction = 1.0 if rng.random() < 0.5 else -1.0
+    s = (rng.uniform(0, arc[-1]) + direction * np.concatenate([[0.0], np.cumsum(speed[1:])])) % arc[-1]  # (F,)
+    z = rng.uniform(*data.CAMERA_HEIGHT_RANGE) + data.BOB_M * np.tanh(hand_signal(rng, frames))  # (F,)
+    return np.stack([np.interp(s, arc, curve[:, 0]), np.interp(s, arc, curve[:, 1]), z], 1)
+
+
+def clip_poses(rng, size, frames):
+    """cam_from_world poses (F,4,4) of a person filming a room of `size` (3,) as they walk (`walk_centres`): the
+    camera points at the room's middle, panned by PAN_DEG, pitched by a clip's PITCH_RANGE_DEG and jittered by
+    data.PITCH_AMPLITUDE_DEG, rolled by data.ROLL_AMPLITUDE_DEG."""
+    centres = walk_centres(rng, size, frames)  # (F,3)
+    to_middle = size[:2] / 2 - centres[:, :2]  # (F,2)
+    yaw = np.arctan2(to_middle[:, 1], to_middle[:, 0]) + np.deg2rad(PAN_DEG) * hand_signal(rng, frames)  # (F,)
+    pitch = np.deg2rad(rng.uniform(*PITCH_RANGE_DEG) + data.PITCH_AMPLITUDE_DEG * hand_signal(rng, frames))  # (F,)
+    roll = np.deg2rad(data.ROLL_AMPLITUDE_DEG * hand_signal(rng, frames))  # (F,)
+    E = np.tile(np.eye(4), (frames, 1, 1))  # (F,4,4)
+    E[:, :3, :3] = data.world_from_camera(yaw, pitch, roll).transpose(0, 2, 1)  # R = R_wc^T
+    E[:, :3, 3] = -np.einsum("fij,fj->fi", E[:, :3, :3], centres)  # t = -R c
+    return E
+
+
+def render_clip(seed, frames, height, width):
+    """A room of data.py's renderer (data.sample_room: the seed's first draw, as in data.render_sequence) filmed
+    along `clip_poses` -> data.SyntheticSequence of `frames` frames at height x width."""
+    rng = np.random.default_rng(seed)
+    room = data.sample_room(rng)
+    E = clip_poses(rng, room.size, frames)  # (F,4,4)
+    K = data.synthetic_intrinsics(height, width)
+    views = [data.render_frame(room, E[i], K, height, width) for i in range(frames)]
+    return data.SyntheticSequence(np.stack([rgb for rgb, _ in views]), np.stack([depth for _, depth in views]), E, K,
+                                  room.size.copy())
+
+
 def run_command(seed, stem, args, flags):
-    """A room's clip rendered, written to <out>/<stem>/<stem>.mp4 and run through `train.py --data video` with the
-    flags given -> (the sequence, the run's folder, the keyframes' folder, the command's seconds)."""
+    """A room's clip rendered (`render_clip`), written to <out>/<stem>/<stem>.mp4 at CLIP_FPS and run through
+    `train.py --data video` with the flags given -> (the sequence, the run's folder, the keyframes' folder, the
+    command's seconds)."""
     height, width = map(int, args.size.split("x"))
-    sequence = data.render_sequence(seed, args.frames, height, width)
+    sequence = render_clip(seed, args.frames, height, width)
     out = os.path.join(args.out, stem)
-    seconds = run_clip(sequence, out, stem, flags)
+    seconds = run_clip(sequence, out, stem, flags, CLIP_FPS)
     return sequence, os.path.join(out, "runs", stem), os.path.join(out, "videos", stem, stem), seconds
 
 
@@ -169,7 +231,7 @@ def run_room(k, args, flags):
     gt_centres = poses.camera_centres(sequence.poses[indices])
     to_gt = similarity(colmap_centres, gt_centres)
     fit = colmap_centres * to_gt[0] @ to_gt[1].T + to_gt[2] - gt_centres
-    room = data.sample_room(np.random.default_rng(seed))  # render_sequence's first draw
+    room = data.sample_room(np.random.default_rng(seed))  # render_clip's first draw
     surface = gt_surface(sequence, indices, room)
     size = views[0].depth.shape
     gt_views = [v._replace(depth=cv2.resize(sequence.depths[i], size[::-1], interpolation=cv2.INTER_NEAREST))
@@ -181,7 +243,7 @@ def run_room(k, args, flags):
     gt_scale = poses.sparse_depth_scale([v.depth for v in gt_views], [v.sparse for v in gt_views])[0]
     voxel = poses.VOXEL_FRACTION * np.median(np.concatenate([v.sparse[:, 2] for v in views]))
     focal = train.cloud_inputs(frames_dir)[1][0, 0]
-    facts = dict(frames=f"{len(names)}/{args.frames}", minutes=seconds / 60, focal_error=focal / sequence.K[0, 0] - 1,
+    facts = dict(frames=f"{len(names)}/{len(index)}", minutes=seconds / 60, focal_error=focal / sequence.K[0, 0] - 1,
                  centre_fit_m=float(np.sqrt((fit ** 2).sum(1).mean())), voxel_m=voxel * to_gt[0],
                  gt_scale_error=gt_scale * to_gt[0] - 1)  # units per metre x metres per unit
     return {row: score(p, to_gt, room, surface) for row, p in points.items()}, facts
@@ -200,7 +262,7 @@ def median(results, row, measure):
 def print_table(results):
     """Markdown: one line per room, then the medians over rooms and where the model beat the constant."""
     rows = list(next(iter(results.values()))[0])
-    print("\n| room | keyframes | command (min) | focal error | centre fit | GT scale step | voxel | " + " | ".join(
+    print("\n| room | keyframes posed/kept | command (min) | focal error | centre fit | GT scale step | voxel | " + " | ".join(
         f"{row}: accuracy (m) / completeness" for row in rows) + " |")
     print("|---" * (7 + len(rows)) + "|")
     for stem, (scores, facts) in results.items():
@@ -298,7 +360,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--weights", help="a models/weights_N folder of a synthetic run, fine-tuned on each room")
     parser.add_argument("--rooms", type=int, default=5, help="rooms rendered and scored")
-    parser.add_argument("--frames", type=int, default=CLIP_FRAMES, help="frames of each clip")
+    parser.add_argument("--frames", type=int, default=CLIP_FPS * CLIP_SECONDS,
+                        help=f"frames of each room's clip, at {CLIP_FPS} fps")
     parser.add_argument("--clip", action="store_true", help="time the fusion of a 15 s clip instead")
     parser.add_argument("--size", help="rendered HxW (default: 256x320, --clip 128x192)")
     parser.add_argument("--depth_sizes", nargs="*", default=["64x96", "256x320"],

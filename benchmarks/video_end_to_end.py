@@ -32,12 +32,12 @@ def score_depth_pngs(png_dir, depths, min_depth, max_depth):
             losses.evaluate_depths(constant, min_depth, max_depth))
 
 
-def run_clip(sequence, out, stem, flags):
-    """A rendered sequence written to <out>/<stem>.mp4 and run through `train.py --data video` with the flags given,
-    its frames in <out>/videos, its run in <out>/runs/<stem> -> the command's seconds."""
+def run_clip(sequence, out, stem, flags, fps=VIDEO_FPS):
+    """A rendered sequence written to <out>/<stem>.mp4 at `fps` and run through `train.py --data video` with the
+    flags given, its frames in <out>/videos, its run in <out>/runs/<stem> -> the command's seconds."""
     os.makedirs(out, exist_ok=True)
     video = os.path.join(out, f"{stem}.mp4")
-    write_room_video(video, sequence)
+    write_room_video(video, sequence, fps)
     argv = ["--data", "video", "--video", video, "--data_path", os.path.join(out, "videos"), "--log_dir",
             os.path.join(out, "runs"), "--model_name", stem] + flags
     start = time.time()

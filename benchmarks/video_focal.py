@@ -21,10 +21,10 @@ import poses
 VIDEO_FPS = 10  # any: extraction keeps every frame here
 
 
-def write_room_video(path, sequence):
-    """A rendered sequence -> .mp4 at VIDEO_FPS."""
+def write_room_video(path, sequence, fps=VIDEO_FPS):
+    """A rendered sequence -> .mp4 at `fps` frames per second."""
     height, width = sequence.images.shape[1:3]
-    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), VIDEO_FPS, (width, height))
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
     for rgb in sequence.images:
         writer.write(np.ascontiguousarray(rgb[..., ::-1]))
     writer.release()
