@@ -7,11 +7,12 @@ Rooms: data.py's renderer, seeds [ROOM_SEED, k] (the main job's are [0, i]: none
 middle and panning about it, as a person films a room (`clip_poses`). The command extracts the keyframes (every
 2-4th frame here, 3-4 cm apart), runs COLMAP with the focal estimated, fine-tunes the --weights given and writes
 <run>/cloud.ply. (data.py's training path, 10-16 cm and 2-3 degrees per frame along walls 1 m away, made clips
-COLMAP could not reconstruct: plain walls filling the view, stripes repeating, benchmarks/README.md.) Rows: "trained", that cloud.ply; "trained, ..." (VARIANTS), the same depth maps (train.cloud_views
-of the run's last checkpoint) fused otherwise; "GT depth", the renderer's depth of the keyframes at the network's
-size; "constant", a constant depth map; the last two through poses.fuse_depths' defaults. A cloud is taken into
-the GT frame by the similarity that best maps COLMAP's camera centres onto the GT ones (`similarity`: Umeyama 1991,
-least squares), then scored in metres:
+COLMAP could not reconstruct: plain walls filling the view, stripes repeating; benchmarks/README.md.)
+Rows: "trained", that cloud.ply; "trained, ..." (VARIANTS), the same depth maps (train.cloud_views of the run's last
+checkpoint) fused otherwise; "GT depth", the renderer's depth of the keyframes at the network's size; "constant", a
+constant depth map; the last two through poses.fuse_depths' defaults. A cloud is taken into the GT frame by the
+similarity that best maps COLMAP's camera centres onto the GT ones (`similarity`: Umeyama 1991, least squares), then
+scored in metres:
   accuracy      the median distance from its points to the room's true surface: the faces of its boxes
                 (data.Room, drawn again from the room's seed), computed exactly (`distance_to_room`);
   completeness  the share of the GT surface points (the keyframes' GT depth back-projected with the GT poses,
@@ -262,8 +263,8 @@ def median(results, row, measure):
 def print_table(results):
     """Markdown: one line per room, then the medians over rooms and where the model beat the constant."""
     rows = list(next(iter(results.values()))[0])
-    print("\n| room | keyframes posed/kept | command (min) | focal error | centre fit | GT scale step | voxel | " + " | ".join(
-        f"{row}: accuracy (m) / completeness" for row in rows) + " |")
+    print("\n| room | keyframes posed/kept | command (min) | focal error | centre fit | GT scale step | voxel | "
+          + " | ".join(f"{row}: accuracy (m) / completeness" for row in rows) + " |")
     print("|---" * (7 + len(rows)) + "|")
     for stem, (scores, facts) in results.items():
         print(f"| {stem} | {facts['frames']} | {facts['minutes']:.1f} | {100 * facts['focal_error']:+.1f}% | "

@@ -401,3 +401,25 @@ def test_the_benchmark_names_a_clip_the_command_cannot_train_on_and_goes_on(monk
     out = capsys.readouterr().out
     assert "room_0 left out: train.py --data video ... failed" in out
     assert "| room_1 | 140/150 |" in out and "rooms scored: 1 of 2; left out: room_0" in out
+
+
+def test_the_benchmark_films_the_room_it_scores_against_walking_as_a_hand_does():
+    """render_clip draws data.sample_room first, so the room the benchmark scores against (drawn again from the seed)
+    is the one filmed: the GT depth of its frames lies on that room's faces. The camera walks at a person's pace,
+    keeps data.WALL_MARGIN from the walls and points at the room's middle within 3 x PAN_DEG."""
+    from benchmarks import cloud as bench
+    seed, frames = [bench.ROOM_SEED, 0], 2 * bench.CLIP_FPS  # 2 s
+    sequence = bench.render_clip(seed, frames, 24, 32)
+    room = data.sample_room(np.random.default_rng(seed))
+    on_room = [bench.distance_to_room(poses.depth_to_world(d, sequence.K, E), room).max()
+               for d, E in zip(sequence.depths, sequence.poses)]
+    assert max(on_room) < 1e-3
+    centres = poses.camera_centres(sequence.poses)  # (F,3)
+    speed = np.linalg.norm(np.diff(centres, axis=0), axis=1) * bench.CLIP_FPS  # (F-1,) m/s
+    low, high = bench.WALK_SPEED_RANGE
+    assert low * (1 - data.SPEED_VARIATION) <= speed.min() and speed.max() <= high * (1 + data.SPEED_VARIATION)
+    assert (centres[:, :2] >= data.WALL_MARGIN).all() and (centres[:, :2] <= room.size[:2] - data.WALL_MARGIN).all()
+    forward = sequence.poses[:, 2, :3]  # (F,3) the camera's z axis in the world
+    to_middle = room.size[:2] / 2 - centres[:, :2]  # (F,2)
+    cos = (forward[:, :2] * to_middle).sum(1) / np.linalg.norm(forward[:, :2], axis=1) / np.linalg.norm(to_middle, 1)
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 3 * bench.PAN_DEG
