@@ -421,5 +421,6 @@ def test_the_benchmark_films_the_room_it_scores_against_walking_as_a_hand_does()
     assert (centres[:, :2] >= data.WALL_MARGIN).all() and (centres[:, :2] <= room.size[:2] - data.WALL_MARGIN).all()
     forward = sequence.poses[:, 2, :3]  # (F,3) the camera's z axis in the world
     to_middle = room.size[:2] / 2 - centres[:, :2]  # (F,2)
-    cos = (forward[:, :2] * to_middle).sum(1) / np.linalg.norm(forward[:, :2], axis=1) / np.linalg.norm(to_middle, 1)
+    lengths = np.linalg.norm(forward[:, :2], axis=1) * np.linalg.norm(to_middle, axis=1)  # (F,)
+    cos = (forward[:, :2] * to_middle).sum(1) / lengths  # (F,)
     assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 3 * bench.PAN_DEG
