@@ -56,7 +56,8 @@ WALK_RADIUS_RANGE = (0.6, 1.0)  # the walk's ellipse: its semi-axes as shares of
 # data.WALL_MARGIN (so the camera keeps that far from the walls and at least 0.6 x it from the middle)
 PAN_DEG = 20.0  # the view swings about the room's middle by this (std): the person looks around
 HAND_PERIODS_S = (3.0, 10.0)  # periods of the hand's slow signals (speed, pan, pitch, roll, bob)
-PITCH_RANGE_DEG = (-15.0, -5.0)  # a clip's mean pitch: across the room and down at its floor
+PITCH_RANGE_DEG = (-25.0, -15.0)  # a clip's mean pitch: down at the floor and the boxes (a plain far wall above
+# them: at -5 to -15 degrees the end of room 4's clip showed it alone, over a strip of floor, and COLMAP lost the path)
 CLIP_FRAMES = 150  # --clip: the keyframes of a 15 s clip (the rooms' clips kept 146-159)
 CLIP_SEED = 7  # --clip: the room rendered
 CLIP_UNIT = 2.5  # --clip: units per metre of the GT poses standing in for COLMAP's (an arbitrary unit)
