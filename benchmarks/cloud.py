@@ -4,8 +4,8 @@
 
 Rooms: data.py's renderer, seeds [ROOM_SEED, k] (the main job's are [0, i]: none was trained on), each filmed as a
 15 s clip at 30 fps (`render_clip`) in an .mp4: the camera walks around the room at 0.3-0.5 m/s, pointed at its
-middle and panning about it, as a person films a room (`clip_poses`). The command extracts the keyframes (every
-2-4th frame here, 3-4 cm apart), runs COLMAP with the focal estimated, fine-tunes the --weights given and writes
+middle and down at its floor, panning about it, as a person films a room (`clip_poses`). The command extracts the keyframes (every
+2-3rd frame here, 3-4 cm apart), runs COLMAP with the focal estimated, fine-tunes the --weights given and writes
 <run>/cloud.ply. (data.py's training path, 10-16 cm and 2-3 degrees per frame along walls 1 m away, made clips
 COLMAP could not reconstruct: plain walls filling the view, stripes repeating; benchmarks/README.md.)
 Rows: "trained", that cloud.ply; "trained, ..." (VARIANTS), the same depth maps (train.cloud_views of the run's last
@@ -58,7 +58,7 @@ PAN_DEG = 20.0  # the view swings about the room's middle by this (std): the per
 HAND_PERIODS_S = (3.0, 10.0)  # periods of the hand's slow signals (speed, pan, pitch, roll, bob)
 PITCH_RANGE_DEG = (-25.0, -15.0)  # a clip's mean pitch: down at the floor and the boxes (a plain far wall above
 # them: at -5 to -15 degrees the end of room 4's clip showed it alone, over a strip of floor, and COLMAP lost the path)
-CLIP_FRAMES = 150  # --clip: the keyframes of a 15 s clip (the rooms' clips kept 146-159)
+CLIP_FRAMES = 150  # --clip: the keyframes of a 15 s clip (the rooms' clips kept 143-184)
 CLIP_SEED = 7  # --clip: the room rendered
 CLIP_UNIT = 2.5  # --clip: units per metre of the GT poses standing in for COLMAP's (an arbitrary unit)
 CLIP_POINTS = 400  # --clip: COLMAP-like points per frame (COLMAP triangulated 60-90 per 128x192 frame here)
