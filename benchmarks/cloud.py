@@ -6,8 +6,8 @@ Rooms: data.py's renderer, seeds [ROOM_SEED, k] (the main job's are [0, i]: none
 15 s clip at 30 fps (`render_clip`) in an .mp4: the camera walks around the room at 0.3-0.5 m/s, pointed at its
 middle and down at its floor, panning about it, as a person films a room (`clip_poses`). The command extracts the
 keyframes (every 2-3rd frame here, 3-4 cm apart), runs COLMAP with the focal estimated, fine-tunes the --weights
-given and writes <run>/cloud.ply. (data.py's training path, 10-16 cm and 2-3 degrees per frame along walls 1 m away, made clips
-COLMAP could not reconstruct: plain walls filling the view, stripes repeating; benchmarks/README.md.)
+given and writes <run>/cloud.ply. (data.py's training path, 10-16 cm and 2-3 degrees per frame along walls 1 m
+away, made clips COLMAP could not reconstruct: plain walls filling the view, stripes repeating; benchmarks/README.md.)
 Rows: "trained", that cloud.ply; "trained, ..." (VARIANTS), the same depth maps (train.cloud_views of the run's last
 checkpoint) fused otherwise; "GT depth", the renderer's depth of the keyframes at the network's size; "constant", a
 constant depth map; the last two through poses.fuse_depths' defaults. A cloud is taken into the GT frame by the
