@@ -58,7 +58,7 @@ PAN_DEG = 20.0  # the view swings about the room's middle by this (std): the per
 HAND_PERIODS_S = (3.0, 10.0)  # periods of the hand's slow signals (speed, pan, pitch, roll, bob)
 PITCH_RANGE_DEG = (-25.0, -15.0)  # a clip's mean pitch: down at the floor and the boxes (a plain far wall above
 # them: at -5 to -15 degrees the end of room 4's clip showed it alone, over a strip of floor, and COLMAP lost the path)
-CLIP_FRAMES = 150  # --clip: the keyframes of a 15 s clip (the rooms' clips kept 143-184)
+CLIP_FRAMES = 150  # --clip: the keyframes of a 15 s clip (the rooms' clips kept 143-180)
 CLIP_SEED = 7  # --clip: the room rendered
 CLIP_UNIT = 2.5  # --clip: units per metre of the GT poses standing in for COLMAP's (an arbitrary unit)
 CLIP_POINTS = 400  # --clip: COLMAP-like points per frame (COLMAP triangulated 60-90 per 128x192 frame here)
