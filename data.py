@@ -113,6 +113,16 @@ SIGNAL_PERIODS = (20.0, 80.0)  # periods (frames) of the smooth random signals d
 SIGNAL_COMPONENTS = 3
 RATE_CALIBRATION_STEPS = 3  # fixed-point steps scaling the yaw rate to the target mean rotation
 FOCAL_FRACTION = 0.8  # fx = fy = 0.8 W (NYUv2: fx = 0.81 W, the authors' normalised K)
+# --- a room filmed as a person films it (render_clip: the point-cloud benchmark's clips) ---
+CLIP_FPS = 30  # a phone's frame rate
+CLIP_SECONDS = 15
+WALK_SPEED_RANGE = (0.3, 0.5)  # m/s, a clip's mean: a person filming as they walk (handheld cameras: 0.3-1 m/s)
+WALK_RADIUS_RANGE = (0.6, 1.0)  # the walk's ellipse: its semi-axes as shares of the room's half-extents less
+# WALL_MARGIN (so the camera keeps that far from the walls and at least 0.6 x it from the middle)
+PAN_DEG = 20.0  # the view swings about the room's middle by this (std): the person looks around
+HAND_PERIODS_S = (3.0, 10.0)  # periods of the hand's slow signals (speed, pan, pitch, roll, bob)
+PITCH_RANGE_DEG = (-25.0, -15.0)  # a clip's mean pitch: down at the floor and the boxes (a plain far wall above
+# them: at -5 to -15 degrees the end of one clip showed it alone, over a strip of floor, and COLMAP lost the path)
 MIP_LEVELS = 7  # texture pyramid levels for anti-aliasing (footprints up to 64 texels per pixel)
 MIN_INCIDENCE_COS = 0.05  # caps the footprint growth at grazing angles
 RAY_EPS = 1e-9  # replaces zero ray components in the slab test
@@ -503,6 +513,45 @@ def sample_trajectory(rng, size, frames):
     return E
 
 
+def hand_signal(rng, frames):
+    """A slow signal (F,) of a CLIP_FPS clip, zero-mean and of unit std: smooth_signal's sum of sinusoids, with
+    periods HAND_PERIODS_S (SIGNAL_PERIODS, 20-80 frames, would be 0.7-2.7 s at 30 fps: a shaking hand)."""
+    t = np.arange(frames)[:, None] / CLIP_FPS  # (F,1) seconds
+    periods = rng.uniform(*HAND_PERIODS_S, SIGNAL_COMPONENTS)
+    phases = rng.uniform(0, 2 * np.pi, SIGNAL_COMPONENTS)
+    return np.sin(2 * np.pi * t / periods + phases).sum(1) / np.sqrt(SIGNAL_COMPONENTS / 2)
+
+
+def walk_centres(rng, size, frames):
+    """Camera centres (F,3) of a walk along an ellipse about the middle of a room of `size` (3,), at a clip's
+    WALK_SPEED_RANGE varied by SPEED_VARIATION, at a hand's height that bobs by BOB_M."""
+    half = size[:2] / 2 - WALL_MARGIN  # (2,)
+    axes = half * rng.uniform(*WALK_RADIUS_RANGE, 2)  # (2,)
+    theta = np.linspace(0, 2 * np.pi, PATH_SAMPLES)
+    curve = size[:2] / 2 + axes * np.stack([np.cos(theta), np.sin(theta)], 1)  # (S,2)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))])  # (S,)
+    speed = rng.uniform(*WALK_SPEED_RANGE) / CLIP_FPS * (1 + SPEED_VARIATION * np.tanh(hand_signal(rng, frames)))
+    direction = 1.0 if rng.random() < 0.5 else -1.0
+    s = (rng.uniform(0, arc[-1]) + direction * np.concatenate([[0.0], np.cumsum(speed[1:])])) % arc[-1]  # (F,)
+    z = rng.uniform(*CAMERA_HEIGHT_RANGE) + BOB_M * np.tanh(hand_signal(rng, frames))  # (F,)
+    return np.stack([np.interp(s, arc, curve[:, 0]), np.interp(s, arc, curve[:, 1]), z], 1)
+
+
+def clip_poses(rng, size, frames):
+    """cam_from_world poses (F,4,4) of a person filming a room of `size` (3,) as they walk (`walk_centres`): the
+    camera points at the room's middle, panned by PAN_DEG, pitched by a clip's PITCH_RANGE_DEG and jittered by
+    PITCH_AMPLITUDE_DEG, rolled by ROLL_AMPLITUDE_DEG."""
+    centres = walk_centres(rng, size, frames)  # (F,3)
+    to_middle = size[:2] / 2 - centres[:, :2]  # (F,2)
+    yaw = np.arctan2(to_middle[:, 1], to_middle[:, 0]) + np.deg2rad(PAN_DEG) * hand_signal(rng, frames)  # (F,)
+    pitch = np.deg2rad(rng.uniform(*PITCH_RANGE_DEG) + PITCH_AMPLITUDE_DEG * hand_signal(rng, frames))  # (F,)
+    roll = np.deg2rad(ROLL_AMPLITUDE_DEG * hand_signal(rng, frames))  # (F,)
+    E = np.tile(np.eye(4), (frames, 1, 1))  # (F,4,4)
+    E[:, :3, :3] = world_from_camera(yaw, pitch, roll).transpose(0, 2, 1)  # R = R_wc^T
+    E[:, :3, 3] = -np.einsum("fij,fj->fi", E[:, :3, :3], centres)  # t = -R c
+    return E
+
+
 # ---------------------------------------------------------------------------
 # Sequences and the on-disk dataset
 # ---------------------------------------------------------------------------
@@ -533,6 +582,18 @@ def render_sequence(seed, frames, height, width):
     images = np.stack([rgb for rgb, _ in views])  # (F,H,W,3)
     depths = np.stack([depth for _, depth in views])  # (F,H,W)
     return SyntheticSequence(images, depths, E, K, room.size.copy())
+
+
+def render_clip(seed, frames, height, width):
+    """A room of render_sequence's (sample_room: the seed's first draw) filmed as a person films it, along
+    `clip_poses` at CLIP_FPS -> SyntheticSequence of `frames` frames at height x width."""
+    rng = np.random.default_rng(seed)
+    room = sample_room(rng)
+    E = clip_poses(rng, room.size, frames)  # (F,4,4)
+    K = synthetic_intrinsics(height, width)
+    views = [render_frame(room, E[i], K, height, width) for i in range(frames)]
+    return SyntheticSequence(np.stack([rgb for rgb, _ in views]), np.stack([depth for _, depth in views]), E, K,
+                             room.size.copy())
 
 
 def image_name(frame):

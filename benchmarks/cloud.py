@@ -1,11 +1,11 @@
 """Point clouds of rendered clips against their true surfaces, through the command a user runs on a video
 (`train.py --data video --video FILE --cpu`, ending in train.run_cloud). Rows: the trained model's cloud.ply, the
 same depth maps fused otherwise (VARIANTS), the renderer's GT depth (the floor) and a constant depth map (the ceiling
-to beat), on rooms of seeds [ROOM_SEED, k], none trained on, each a 15 s clip. A cloud is taken into the GT frame by
-the similarity that best maps COLMAP's camera centres onto the GT ones (poses.align_similarity), then scored in
-metres: accuracy, the median distance of its points to the room's faces (data.distance_to_room); completeness, the
-share of GT surface points (`gt_surface`) within COMPLETE_WITHIN_M of it (poses.within_radius). `--clip` times the
-fusion alone instead, on GT depth at each --depth_sizes (`write_clip`: the renderer's GT standing in for COLMAP's).
+to beat), on rooms of seeds [ROOM_SEED, k], none trained on, each filmed as a person films a room (data.render_clip).
+A cloud is taken into the GT frame by the similarity that best maps COLMAP's camera centres onto the GT ones
+(poses.align_similarity), then scored in metres: accuracy, the median distance of its points to the room's faces
+(data.distance_to_room); completeness, the share of GT surface points (`gt_surface`) within COMPLETE_WITHIN_M of it
+(poses.within_radius). `--clip` times the fusion alone, on GT depth at each --depth_sizes (`write_clip`).
 
 Numbers: printed (benchmarks/README.md, "Your video as a 3D point cloud of the room", keeps the measured ones).
     python -m benchmarks.cloud --weights W [--rooms 5] [--size 256x320] [--out DIR] [-- TRAIN_FLAGS]
@@ -32,7 +32,7 @@ COMPLETE_WITHIN_M = 0.05  # completeness: a GT surface point within 5 cm of the 
 GT_VOXEL_M = 0.01  # the GT surface points are thinned to 1 cm, so that no view's overlap weighs more
 SURFACE_SAMPLES = 20000  # of them, completeness counts this many drawn at random: a standard error under 0.4%
 ROOM_SEED = 49  # the rooms: renderer seeds [49, k], k = 0, 1, ...
-CLIP_FRAMES = 150  # 15 s at 10 fps, every frame a keyframe (a handheld 15 s clip kept 100-200 here)
+CLIP_FRAMES = 150  # --clip: the keyframes of a 15 s clip (the rooms' clips kept 143-180)
 CLIP_SEED = 7  # --clip: the room rendered
 CLIP_UNIT = 2.5  # --clip: units per metre of the GT poses standing in for COLMAP's (an arbitrary unit)
 CLIP_POINTS = 400  # --clip: COLMAP-like points per frame (COLMAP triangulated 60-90 per 128x192 frame here)
@@ -83,8 +83,8 @@ def run_room(k, args, flags):
     """One room's clip through the user's command (video_end_to_end.run_clip: <out>/<stem>/), then its rows ->
     ({row: scores}, facts)."""
     seed, stem = [ROOM_SEED, k], f"room_{k}"
-    sequence = data.render_sequence(seed, args.frames, *map(int, args.size.split("x")))
-    seconds = run_clip(sequence, os.path.join(args.out, stem), stem, flags)
+    sequence = data.render_clip(seed, args.frames, *map(int, args.size.split("x")))
+    seconds = run_clip(sequence, os.path.join(args.out, stem), stem, flags, data.CLIP_FPS)
     run_dir = os.path.join(args.out, stem, "runs", stem)
     frames_dir = os.path.join(args.out, stem, "videos", stem, stem)
     cfg = train.parse_config(["--predict", frames_dir, "--load_weights_folder",
@@ -97,7 +97,7 @@ def run_room(k, args, flags):
     gt_centres = poses.camera_centres(sequence.poses[indices])
     to_gt = poses.align_similarity(colmap_centres, gt_centres)
     fit = colmap_centres * to_gt[0] @ to_gt[1].T + to_gt[2] - gt_centres
-    room = data.sample_room(np.random.default_rng(seed))  # render_sequence's first draw
+    room = data.sample_room(np.random.default_rng(seed))  # render_clip's first draw
     surface = gt_surface(sequence, indices)
     size = views[0].depth.shape
     gt_views = [v._replace(depth=cv2.resize(sequence.depths[i], size[::-1], interpolation=cv2.INTER_NEAREST))
@@ -109,7 +109,7 @@ def run_room(k, args, flags):
     gt_scale = poses.sparse_depth_scale([v.depth for v in gt_views], [v.sparse for v in gt_views])[0]
     voxel = poses.VOXEL_FRACTION * np.median(np.concatenate([v.sparse[:, 2] for v in views]))
     focal = train.cloud_inputs(frames_dir)[1][0, 0]
-    facts = dict(frames=f"{len(names)}/{args.frames}", minutes=seconds / 60, focal_error=focal / sequence.K[0, 0] - 1,
+    facts = dict(frames=f"{len(names)}/{len(index)}", minutes=seconds / 60, focal_error=focal / sequence.K[0, 0] - 1,
                  centre_fit_m=float(np.sqrt((fit ** 2).sum(1).mean())), voxel_m=voxel * to_gt[0],
                  gt_scale_error=gt_scale * to_gt[0] - 1)  # units per metre x metres per unit
     return {row: score(p, to_gt, room, surface) for row, p in points.items()}, facts
@@ -128,8 +128,8 @@ def median(results, row, measure):
 def print_table(results):
     """Markdown: one line per room, then the medians over rooms and where the model beat the constant."""
     rows = list(next(iter(results.values()))[0])
-    print("\n| room | keyframes | command (min) | focal error | centre fit | GT scale step | voxel | " + " | ".join(
-        f"{row}: accuracy (m) / completeness" for row in rows) + " |")
+    print("\n| room | keyframes posed/kept | command (min) | focal error | centre fit | GT scale step | voxel | "
+          + " | ".join(f"{row}: accuracy (m) / completeness" for row in rows) + " |")
     print("|---" * (7 + len(rows)) + "|")
     for stem, (scores, facts) in results.items():
         print(f"| {stem} | {facts['frames']} | {facts['minutes']:.1f} | {100 * facts['focal_error']:+.1f}% | "
@@ -226,7 +226,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--weights", help="a models/weights_N folder of a synthetic run, fine-tuned on each room")
     parser.add_argument("--rooms", type=int, default=5, help="rooms rendered and scored")
-    parser.add_argument("--frames", type=int, default=CLIP_FRAMES, help="frames of each clip")
+    parser.add_argument("--frames", type=int, default=data.CLIP_FPS * data.CLIP_SECONDS,
+                        help=f"frames of each room's clip, at {data.CLIP_FPS} fps")
     parser.add_argument("--clip", action="store_true", help="time the fusion of a 15 s clip instead")
     parser.add_argument("--size", help="rendered HxW (default: 256x320, --clip 128x192)")
     parser.add_argument("--depth_sizes", nargs="*", default=["64x96", "256x320"],
