@@ -154,12 +154,13 @@ def test_silog_loss_against_numpy_reference():
     valid = gt > 0  # image 0: 3 valid pixels, image 1: 4
     d = [np.log(p[m] / g[m]) for p, g, m in zip(pred.numpy(), gt.numpy(), valid.numpy())]
     reference = lambda lam: np.mean([np.mean(x ** 2) - lam * np.mean(x) ** 2 for x in d])
-    assert yardstick.silog_loss(pred, gt, valid).item() == pytest.approx(reference(0.5), rel=1e-6)
-    assert yardstick.SILOG_LAMBDA == 0.5
+    assert yardstick.silog_loss(pred, gt, valid, lam=0.5).item() == pytest.approx(reference(0.5), rel=1e-6)
     by_hand = np.log(2) ** 2 / 3 - 0.5 * (np.log(2) / 3) ** 2  # image 0 alone
-    assert yardstick.silog_loss(pred[:1], gt[:1], valid[:1]).item() == pytest.approx(by_hand, rel=1e-6)
-    assert yardstick.silog_loss(7.0 * pred, gt, valid, lam=1.0).item() == pytest.approx(
-        yardstick.silog_loss(pred, gt, valid, lam=1.0).item(), abs=1e-6)
+    assert yardstick.silog_loss(pred[:1], gt[:1], valid[:1], lam=0.5).item() == pytest.approx(by_hand, rel=1e-6)
+    assert yardstick.SILOG_LAMBDA == 1.0  # the default: invariant to pred's scale, as median-scaled evaluation
+    assert yardstick.silog_loss(pred, gt, valid).item() == pytest.approx(reference(1.0), rel=1e-6)
+    assert yardstick.silog_loss(7.0 * pred, gt, valid).item() == pytest.approx(
+        yardstick.silog_loss(pred, gt, valid).item(), abs=1e-6)
     assert yardstick.silog_loss(pred, gt, valid, lam=0.0).item() == pytest.approx(
         np.mean([np.mean(x ** 2) for x in d]), rel=1e-6)
     with pytest.raises(ValueError, match="no valid GT pixel"):
