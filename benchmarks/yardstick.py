@@ -1,7 +1,7 @@
 """The learning benchmark's supervised yardstick: the depth network of a Table 1 row trained on the renderer's GT
 depth with everything else of train.train (items, batches, epochs, train.run_epoch and train.end_epoch, AdamW and its
-schedule, checkpoints, evaluation); only the loss differs (`SUPERVISED_LOSS`): the scale-invariant log loss of Eigen,
-Puhrsch & Fergus, NeurIPS 2014, Eq. 4, at lambda = 1 (`SILOG_LAMBDA`). A diagnostic, never a setting of train.py.
+schedule, checkpoints, evaluation); only the loss differs (`SUPERVISED_LOSS`): Eigen et al.'s (NeurIPS 2014) Eq. 4 at
+lambda 1 (0.5 spent the gradient on the metric scale: benchmarks/README.md). A diagnostic, never a setting of train.py.
 Its numbers land in the learning benchmark's tables: `python -m benchmarks.learning --rows sup-resnet18 sup-mpvit_tiny`.
 """
 import dataclasses
@@ -11,10 +11,7 @@ import torch
 
 import train
 
-# Eigen et al. 2014, Eq. 4 at lambda = 1: invariant to the prediction's scale, which the evaluation's median scaling
-# discards too. Their training value 0.5 spent ~95% of the first gradient on the metric scale (loss 3.4 against
-# 0.036 at initialisation) and drove the sigmoid disparity to its floor (0.02 at 3 m); benchmarks/README.md
-SILOG_LAMBDA = 1.0
+SILOG_LAMBDA = 1.0  # Eigen et al. 2014, Eq. 4 at lambda 1: scale-invariant, as the median-scaled evaluation
 
 
 def silog_loss(pred, gt, valid, lam=SILOG_LAMBDA):
