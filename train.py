@@ -49,7 +49,6 @@ import json
 import math
 import os
 import random
-import resource
 import shutil
 import sys
 import time
@@ -2188,6 +2187,11 @@ def check_video_written(tmp, path, count, video):
 
 CLOUD_NAME = "cloud.ply"  # <out>/cloud.ply; --data video: <log_dir>/<model_name>/cloud.ply
 CLOUD_PICTURE = "cloud.png"  # beside it: the cloud from above and from the first camera
+# ours: the cloud's depth scale, one per keyframe (poses.fuse_depths' scale_window): closer to the true surface than
+# one scale per video in 4 of 5 rendered handheld clips (benchmarks/cloud.py: median 9.9 cm against 10.1 cm)
+CLOUD_SCALE_WINDOW = poses.SCALE_WINDOW
+PROC_STATUS = "/proc/self/status"  # Linux: VmRSS (held now) and VmHWM (peak) resident memory, in kB (proc(5))
+PROC_CLEAR_REFS = "/proc/self/clear_refs"  # Linux: writing 5 resets VmHWM to VmRSS (proc(5))
 CLOUD_VIEW_ZOOM = 2  # ours: the first camera's view is drawn at twice the depth map's size
 TOP_VIEW_PIXELS = 480  # ours: the longer side of the view from above
 MAX_SPLAT_PX = 4  # ours: a point is drawn as a square of its voxel's projected size, 1 to 4 pixels
@@ -2328,32 +2332,60 @@ def cloud_report(cloud):
                    f"edges; {cloud.kept / cloud.pixels:.1%} both, fused")
 
 
+def resident_mb(field):
+    """This process's resident memory in MB from /proc/self/status: "VmRSS" now, "VmHWM" its peak; None off Linux."""
+    try:
+        with open(PROC_STATUS) as f:
+            kilobytes = next(int(line.split()[1]) for line in f if line.startswith(field + ":"))
+    except (OSError, StopIteration):
+        return None
+    return kilobytes / 1024
+
+
+def reset_peak_memory():
+    """The peak resident memory (VmHWM) reset to what the process holds now, so that it measures what follows ->
+    the MB held now, or None where the kernel offers no reset (not Linux)."""
+    try:
+        with open(PROC_CLEAR_REFS, "w") as f:
+            f.write("5")
+    except OSError:
+        return None
+    return resident_mb("VmRSS")
+
+
 def run_cloud(cfg, device, frames_dir, out):
     """The frames of a folder with COLMAP poses (`cloud_inputs`) fused into one coloured point cloud in COLMAP's
-    frame and unit (poses.fuse_depths of the network's depth: one scale per folder, the median ratio of COLMAP's
-    points' depths to the predicted depth at their pixels; a pixel kept where neighbouring keyframes see its point
-    at the same depth and away from depth edges) -> (<out>/cloud.ply, <out>/cloud.png). Frames without a pose are
-    skipped and named; prints the scale, the pixels kept, the voxel, the time and the peak memory."""
+    frame and unit (poses.fuse_depths of the network's depth: a scale per keyframe, the running median of each
+    frame's median ratio of COLMAP's points' depths to the predicted depth at their pixels; a pixel kept where
+    neighbouring keyframes see its point at the same depth and away from depth edges) -> (<out>/cloud.ply,
+    <out>/cloud.png). Frames without a pose are skipped and named; prints the scale, the pixels kept, the voxel,
+    the time and the memory it held beyond what the process held before (training's, in --data video)."""
+    held_mb = reset_peak_memory()
     start = time.time()
     names, views, skipped = cloud_views(load_depth_net(cfg, device), frames_dir, cfg, device)
     network_s = time.time() - start
     if skipped:
         print(f"cloud: {len(skipped)} of {len(names) + len(skipped)} frames have no COLMAP pose and are skipped: "
               + ", ".join(skipped), flush=True)
-    cloud = poses.fuse_depths(views)
+    try:
+        cloud = poses.fuse_depths(views, scale_window=CLOUD_SCALE_WINDOW)
+    except poses.InputError as error:
+        raise poses.InputError(f"{frames_dir}: {error}") from None
     fusion_s = time.time() - start - network_s
     path, picture = os.path.join(out, CLOUD_NAME), os.path.join(out, CLOUD_PICTURE)
     poses.write_ply(path, cloud.points, cloud.colours, comments=(
         f"gasmono: {len(views)} frames of {frames_dir} fused in COLMAP's frame and unit",
         f"depth scale {cloud.scale:.6g}, voxel {cloud.voxel:.6g}"))
     plot_cloud(cloud, views, names[0], picture)
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+    peak_mb = resident_mb("VmHWM")
+    memory = (f"peak memory {peak_mb - held_mb:.0f} MB beyond the {held_mb:.0f} MB the process held before"
+              if held_mb is not None and peak_mb is not None else
+              "peak memory not measured (it needs Linux's /proc/self/clear_refs)")
     scale, kept = cloud_report(cloud)
     print(kept, flush=True)
     print(f"cloud: {len(cloud.points)} points from {len(views)} frames; {scale}; voxel {cloud.voxel:.4g} COLMAP units "
           f"(1/{1 / poses.VOXEL_FRACTION:.0f} of the median point depth); {time.time() - start:.1f} s ({network_s:.1f} "
-          f"s of it the depth network, {fusion_s:.1f} s the fusion); peak memory of this process {peak_mb:.0f} MB",
-          flush=True)
+          f"s of it the depth network, {fusion_s:.1f} s the fusion); {memory}", flush=True)
     return path, picture
 
 

@@ -36,7 +36,7 @@ CLIP_FRAMES = 150  # --clip: the keyframes of a 15 s clip (the rooms' clips kept
 CLIP_SEED = 7  # --clip: the room rendered
 CLIP_UNIT = 2.5  # --clip: units per metre of the GT poses standing in for COLMAP's (an arbitrary unit)
 CLIP_POINTS = 400  # --clip: COLMAP-like points per frame (COLMAP triangulated 60-90 per 128x192 frame here)
-VARIANTS = {"trained, scale per keyframe": dict(scale_window=poses.SCALE_WINDOW),
+VARIANTS = {"trained, one scale per video": dict(scale_window=None),  # the rows below: the command's scale per keyframe
             "trained, own scale per frame": dict(scale_window=1),
             "trained, no multi-view check": dict(min_views=0),
             "trained, COLMAP's check": dict(min_views=4, tolerance=0.01),  # StereoFusionOptions' defaults
@@ -103,9 +103,10 @@ def run_room(k, args, flags):
     gt_views = [v._replace(depth=cv2.resize(sequence.depths[i], size[::-1], interpolation=cv2.INTER_NEAREST))
                 for v, i in zip(views, indices)]
     points = {"trained": poses.read_ply(os.path.join(run_dir, train.CLOUD_NAME))[0]}
-    points |= {row: fused_points(views, **options) for row, options in VARIANTS.items()}
+    points |= {row: fused_points(views, **({"scale_window": train.CLOUD_SCALE_WINDOW} | options))
+               for row, options in VARIANTS.items()}
     points |= {"GT depth": fused_points(gt_views), "constant": fused_points([v._replace(depth=np.ones(size))
-                                                                            for v in views])}
+                                                                            for v in views])}  # one scale per video
     gt_scale = poses.sparse_depth_scale([v.depth for v in gt_views], [v.sparse for v in gt_views])[0]
     voxel = poses.VOXEL_FRACTION * np.median(np.concatenate([v.sparse[:, 2] for v in views]))
     focal = train.cloud_inputs(frames_dir)[1][0, 0]

@@ -326,13 +326,39 @@ def test_a_frame_without_a_pose_is_skipped_with_a_note_naming_it(room, weights, 
     cloud, picture = train.run_cloud(cfg, torch.device("cpu"), str(frames), str(tmp_path / "out"))
     printed = capsys.readouterr().out
     assert "1 of 5 frames have no COLMAP pose and are skipped: 000002.jpg" in printed
-    assert "points from 4 frames; depth x " in printed and "peak memory" in printed and "s the fusion)" in printed
+    assert "points from 4 frames; depth x " in printed and " per keyframe (" in printed and "s the fusion)" in printed
+    assert " MB beyond the " in printed and " MB the process held before" in printed
     check = (f"cloud: of {4 * H * W} pixels, ", f" seen at their depth (within {poses.DEPTH_TOLERANCE:.0%}) by "
              f"{poses.MIN_CONSISTENT_VIEWS} or more of the keyframes {poses.CHECK_NEIGHBOURS} or fewer away along the "
              f"path; ", " away from depth edges; ", " both, fused\n")
     assert all(part in printed for part in check), printed
     points, colours = poses.read_ply(cloud)
     assert len(points) > 1000 and colours.dtype == np.uint8 and os.path.getsize(picture) > 10_000
+
+
+def test_the_command_fuses_with_a_scale_per_keyframe(room, weights, tmp_path):
+    """run_cloud's PLY is poses.fuse_depths of the network's views with CLOUD_SCALE_WINDOW, not with one scale."""
+    sequence, _ = room
+    frames = write_posed_folder(tmp_path, sequence)
+    folder, cfg = weights
+    cfg = dataclasses.replace(cfg, load_weights_folder=folder)
+    points = poses.read_ply(train.run_cloud(cfg, torch.device("cpu"), str(frames), str(tmp_path / "out"))[0])[0]
+    views = train.cloud_views(train.load_depth_net(cfg, torch.device("cpu")), str(frames), cfg, torch.device("cpu"))[1]
+    per_keyframe = poses.fuse_depths(views, scale_window=train.CLOUD_SCALE_WINDOW)
+    np.testing.assert_allclose(points, per_keyframe.points, atol=1e-5)
+    assert np.ptp(per_keyframe.scales) > 0  # the untrained net's scale varies from frame to frame, so the two differ
+    assert len(poses.fuse_depths(views).points) != len(points)
+
+
+@pytest.mark.skipif(not os.path.exists(train.PROC_CLEAR_REFS), reason="the peak's reset needs Linux's /proc")
+def test_the_peak_memory_after_a_reset_measures_what_follows():
+    held = train.reset_peak_memory()
+    block = np.ones(200 * 2 ** 20 // 8)  # 200 MB, touched
+    peak = train.resident_mb("VmHWM")
+    del block
+    assert 190 < peak - held < 260
+    held = train.reset_peak_memory()
+    assert train.resident_mb("VmHWM") - held < 10  # the 200 MB freed: the reset forgets them
 
 
 def test_predict_with_cloud_writes_the_depth_and_the_cloud_of_a_posed_folder(room, weights, tmp_path, capsys):
