@@ -8,7 +8,7 @@ A cloud is taken into the GT frame by the similarity that best maps COLMAP's cam
 (poses.within_radius). `--clip` times the fusion alone, on GT depth at each --depth_sizes (`write_clip`).
 
 Numbers: printed (benchmarks/README.md, "Your video as a 3D point cloud of the room", keeps the measured ones).
-    python -m benchmarks.cloud --weights W [--rooms 5] [--size 256x320] [--out DIR] [-- TRAIN_FLAGS]
+    python -m benchmarks.cloud --weights W [--rooms 5] [--first_room 0] [--size 256x320] [--out DIR] [-- TRAIN_FLAGS]
     python -m benchmarks.cloud --clip [--depth_sizes 64x96 256x320] [--size 128x192] [--out DIR]
 """
 import argparse
@@ -147,10 +147,10 @@ def print_table(results):
 
 
 def rooms_table(args, flags):
-    """Rooms 0 .. rooms-1, the table printed after each; a clip the command cannot train on (COLMAP registers too
+    """Rooms first_room .. first_room + rooms - 1, the table printed after each; a clip the command cannot train on (COLMAP registers too
     little of it, as a user's video can) is named with its error and left out of the table."""
     results, failed = {}, []
-    for k in range(args.rooms):
+    for k in range(args.first_room, args.first_room + args.rooms):
         try:
             results[f"room_{k}"] = run_room(k, args, flags)
         except SystemExit as error:
@@ -227,6 +227,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--weights", help="a models/weights_N folder of a synthetic run, fine-tuned on each room")
     parser.add_argument("--rooms", type=int, default=5, help="rooms rendered and scored")
+    parser.add_argument("--first_room", type=int, default=0,
+                        help="the first room's k (seeds [ROOM_SEED, k]): rooms 5 and on validate a setting, 0-4 report")
     parser.add_argument("--frames", type=int, default=data.CLIP_FPS * data.CLIP_SECONDS,
                         help=f"frames of each room's clip, at {data.CLIP_FPS} fps")
     parser.add_argument("--clip", action="store_true", help="time the fusion of a 15 s clip instead")

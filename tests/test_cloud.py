@@ -425,7 +425,7 @@ def test_the_benchmark_names_a_clip_the_command_cannot_train_on_and_goes_on(monk
         return scored
 
     monkeypatch.setattr(bench, "run_room", run_room)
-    bench.rooms_table(argparse.Namespace(rooms=2), [])
+    bench.rooms_table(argparse.Namespace(rooms=2, first_room=0), [])
     out = capsys.readouterr().out
     assert "room_0 left out: train.py --data video ... failed" in out
     assert "| room_1 | 140/150 |" in out and "rooms scored: 1 of 2; left out: room_0" in out
