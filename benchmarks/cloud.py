@@ -26,12 +26,11 @@ import torch
 import data
 import poses
 import train
-from benchmarks.video_end_to_end import run_clip
+from benchmarks.video_end_to_end import ROOM_SEED, run_clip
 
 COMPLETE_WITHIN_M = 0.05  # completeness: a GT surface point within 5 cm of the cloud is covered
 GT_VOXEL_M = 0.01  # the GT surface points are thinned to 1 cm, so that no view's overlap weighs more
 SURFACE_SAMPLES = 20000  # of them, completeness counts this many drawn at random: a standard error under 0.4%
-ROOM_SEED = 49  # the rooms: renderer seeds [49, k], k = 0, 1, ...
 CLIP_FRAMES = 150  # --clip: the keyframes of a 15 s clip (the rooms' clips kept 143-180)
 CLIP_SEED = 7  # --clip: the room rendered
 CLIP_UNIT = 2.5  # --clip: units per metre of the GT poses standing in for COLMAP's (an arbitrary unit)
@@ -147,8 +146,8 @@ def print_table(results):
 
 
 def rooms_table(args, flags):
-    """Rooms first_room .. first_room + rooms - 1, the table printed after each; a clip the command cannot train on (COLMAP registers too
-    little of it, as a user's video can) is named with its error and left out of the table."""
+    """Rooms first_room .. first_room + rooms - 1, the table printed after each; a clip the command cannot train on
+    (COLMAP registers too little of it, as a user's video can) is named with its error and left out of the table."""
     results, failed = {}, []
     for k in range(args.first_room, args.first_room + args.rooms):
         try:
