@@ -3,6 +3,7 @@ the depth video (train.py --predict FILE.mp4), training on folders, the one comm
 fine-tuning a weights folder with it."""
 import dataclasses
 import os
+import warnings
 
 import cv2
 import numpy as np
@@ -413,3 +414,29 @@ def test_fine_tuning_a_weights_folder_on_a_video_trains_and_writes_its_depth_vid
     tuned = parameters(run / "models" / "weights_0" / "encoder.pth")
     change = max((tuned[k] - loaded[k]).abs().max().item() for k in loaded)
     assert 0 < change < 0.01  # 3 AdamW steps of 1e-4 from the loaded weights, not from a fresh initialisation
+
+
+
+def test_keyframes_whose_depth_falls_outside_the_range_are_named_in_a_warning(tmp_path):
+    """Two parts of a reconstruction 8x apart in scale (as COLMAP's global mapper made of a fast pan): the one factor
+    of coarse_scales asks the smaller part's frames for under min_depth, and the warning names them; one scale along
+    the whole path warns nothing."""
+    cfg = train.make_config(dict(data="video", video="clip.mp4"))
+    rng = np.random.default_rng(0)
+    names = [data.image_name(i) for i in range(20)]
+    broken = [rng.uniform(2.0, 4.0, 50) * (1.0 if i < 12 else 1 / 8) for i in range(20)]  # (50,) each, COLMAP units
+    for case, depths in (("broken", broken), ("one_scale", [rng.uniform(2.0, 4.0, 50) for _ in names])):
+        out_dir = tmp_path / case
+        out_dir.mkdir()
+        sparse = {n: np.column_stack([rng.uniform(0, W, 50), rng.uniform(0, H, 50), z]) for n, z in zip(names, depths)}
+        poses.write_sparse_depths(str(out_dir / poses.SPARSE_NAME), sparse)
+        summary = {"median_point_depth": float(np.median(np.concatenate(depths)))}
+        with warnings.catch_warnings(record=True) as record:
+            warnings.simplefilter("always")
+            train.warn_depths_out_of_range(cfg, str(out_dir), summary, "FRAMES")
+        messages = [str(w.message) for w in record]
+        if case == "one_scale":
+            assert messages == []
+        else:
+            assert len(messages) == 1 and f"8 of 20 keyframes ({names[12]} .. {names[19]})" in messages[0]
+            assert "--mapper incremental" in messages[0] and "outside --min_depth 0.1 .. --max_depth 10" in messages[0]
