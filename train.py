@@ -2375,7 +2375,7 @@ def run_cloud(cfg, device, frames_dir, out):
     path, picture = os.path.join(out, CLOUD_NAME), os.path.join(out, CLOUD_PICTURE)
     poses.write_ply(path, cloud.points, cloud.colours, comments=(
         f"gasmono: {len(views)} frames of {frames_dir} fused in COLMAP's frame and unit",
-        f"depth scale {cloud.scale:.6g}, voxel {cloud.voxel:.6g}"))
+        f"depth scale {cloud.scales.min():.6g} to {cloud.scales.max():.6g} per keyframe, voxel {cloud.voxel:.6g}"))
     plot_cloud(cloud, views, names[0], picture)
     peak_mb = resident_mb("VmHWM")
     memory = (f"peak memory {peak_mb - held_mb:.0f} MB beyond the {held_mb:.0f} MB the process held before"
