@@ -2681,20 +2681,22 @@ def video_poses(cfg, root, stem, frames_dir):
     print(f"coarse poses: {os.path.join(out_dir, poses.POSES_NAME)}, {summary['frames_registered']}/"
           f"{summary['frames']} frames; focal {focal['focal']:.1f} px ({focal['source']}) in "
           f"{os.path.join(out_dir, poses.INTRINSICS_NAME)}", flush=True)
-    warn_depths_out_of_range(cfg, out_dir, summary, frames_dir)
+    warn_depths_out_of_range(cfg, root, stem, frames_dir)
 
 
-def warn_depths_out_of_range(cfg, out_dir, summary, frames_dir):
+def warn_depths_out_of_range(cfg, root, stem, frames_dir):
     """A warning naming the keyframes whose COLMAP points lie so far from the sequence's median depth that the one
     factor of `coarse_scales` asks training for a depth outside (min_depth, max_depth) there: the disparity head
     cannot give it, and a reconstruction whose scale changes along the path does this (benchmarks/README.md: two
     scales 8x apart after a fast pan, and the depth stuck at min_depth)."""
-    if not cfg.coarse_depth:
+    factors = coarse_scales(dataclasses.replace(cfg, data_path=root), [stem])  # {} in COLMAP's raw units
+    if not factors:
         return
+    out_dir = poses.scene_output_dir(root, stem, cfg.colmap_dir)
     sparse = poses.read_sparse_depths(os.path.join(out_dir, poses.SPARSE_NAME))  # {name: (M,3) u v z}
     names = sorted(name for name in sparse if len(sparse[name]))
-    asked = np.array([np.median(sparse[n][:, 2]) for n in names]) * cfg.coarse_depth / summary["median_point_depth"]
-    outside = [n for n, depth in zip(names, asked) if not cfg.min_depth < depth < cfg.max_depth]  # (F,) metres
+    asked = np.array([np.median(sparse[n][:, 2]) for n in names]) * factors[stem]  # (F,) metres
+    outside = [n for n, depth in zip(names, asked) if not cfg.min_depth < depth < cfg.max_depth]
     if outside:
         warnings.warn(f"{os.path.join(out_dir, poses.POSES_NAME)}: {len(outside)} of {len(names)} keyframes ("
                       f"{outside[0]} .. {outside[-1]}) see COLMAP's points at a median depth that training's one "

@@ -416,7 +416,6 @@ def test_fine_tuning_a_weights_folder_on_a_video_trains_and_writes_its_depth_vid
     assert 0 < change < 0.01  # 3 AdamW steps of 1e-4 from the loaded weights, not from a fresh initialisation
 
 
-
 def test_keyframes_whose_depth_falls_outside_the_range_are_named_in_a_warning(tmp_path):
     """Two parts of a reconstruction 8x apart in scale (as COLMAP's global mapper made of a fast pan): the one factor
     of coarse_scales asks the smaller part's frames for under min_depth, and the warning names them; one scale along
@@ -426,14 +425,16 @@ def test_keyframes_whose_depth_falls_outside_the_range_are_named_in_a_warning(tm
     names = [data.image_name(i) for i in range(20)]
     broken = [rng.uniform(2.0, 4.0, 50) * (1.0 if i < 12 else 1 / 8) for i in range(20)]  # (50,) each, COLMAP units
     for case, depths in (("broken", broken), ("one_scale", [rng.uniform(2.0, 4.0, 50) for _ in names])):
-        out_dir = tmp_path / case
-        out_dir.mkdir()
+        root = tmp_path / case
+        out_dir = root / poses.COLMAP_DIR / "clip"
+        out_dir.mkdir(parents=True)
         sparse = {n: np.column_stack([rng.uniform(0, W, 50), rng.uniform(0, H, 50), z]) for n, z in zip(names, depths)}
         poses.write_sparse_depths(str(out_dir / poses.SPARSE_NAME), sparse)
-        summary = {"median_point_depth": float(np.median(np.concatenate(depths)))}
+        train.write_json(str(out_dir / poses.SUMMARY_NAME),
+                         {"median_point_depth": float(np.median(np.concatenate(depths)))})
         with warnings.catch_warnings(record=True) as record:
             warnings.simplefilter("always")
-            train.warn_depths_out_of_range(cfg, str(out_dir), summary, "FRAMES")
+            train.warn_depths_out_of_range(cfg, str(root), "clip", "FRAMES")
         messages = [str(w.message) for w in record]
         if case == "one_scale":
             assert messages == []
