@@ -9,7 +9,8 @@ Implements, from the paper (Zhao et al., "GasMono", ICCV 2023):
   * pose-error metrics used to judge coarse poses against ground truth;
   * ours, beyond the paper -- depth maps of posed frames fused into one coloured point cloud in COLMAP's frame
     (`fuse_depths`: one scale per sequence from COLMAP's points, `sparse_depth_scale`, or one per keyframe smoothed
-    along the path, `keyframe_depth_scales`; the multi-view depth check of COLMAP's stereo fusion,
+    along the path, `keyframe_depth_scales`, refined per pixel by a field fitted to the keyframe's points,
+    `scale_field`; the multi-view depth check of COLMAP's stereo fusion,
     `consistent_views`; `depth_edge_mask`, `depth_to_world`, `voxel_thin`), written as binary PLY (`write_ply`,
     `read_ply`);
   * Sec. 3.1 and 4.1 -- COLMAP coarse poses for every training sequence (`run_colmap`, `run_dataset`):
@@ -277,10 +278,11 @@ def translation_direction_error_deg(t_a, t_b):
 # ---------------------------------------------------------------------------
 # Each frame's depth is brought into COLMAP's unit, by one scale for the whole sequence (`sparse_depth_scale`: the
 # median ratio of COLMAP's triangulated points' depths to the depth map at their pixels) or by one per keyframe
-# (`keyframe_depth_scales`: each frame's median ratio, then a running median along the camera path); its pixels
-# near depth edges dropped (`depth_edge_mask`), and those whose point too few neighbouring keyframes see at the
-# same depth (`consistent_views`, the check of COLMAP's stereo fusion); back-projected (`backproject`) and placed by
-# the frame's cam_from_world pose (`camera_to_world`); the frames' points are then thinned to one per voxel
+# (`keyframe_depth_scales`: each frame's median ratio, then a running median along the camera path), and then per
+# pixel by the ratios of the points near it (`scale_field`); its pixels near depth edges dropped
+# (`depth_edge_mask`), and those whose point too few neighbouring keyframes see at the same depth
+# (`consistent_views`, the check of COLMAP's stereo fusion); back-projected (`backproject`) and placed by the
+# frame's cam_from_world pose (`camera_to_world`); the frames' points are then thinned to one per voxel
 # (`voxel_thin`). `fuse_depths` does all of it; `write_ply` / `read_ply` store the result.
 
 # ours: a pixel is dropped where its depth changes, to any of its 8 neighbours, faster than on a plane seen at 80
@@ -292,11 +294,12 @@ MAX_INCIDENCE_DEG = 80.0
 # view, agrees with it where that view's depth at the pixel it falls on (nearest) is within a relative tolerance of
 # the point's depth there; the point is kept where enough other views agree. COLMAP's defaults, for multi-view
 # stereo depth, are 4 other views (min_num_pixels = 5: the pixel and 4 others) within 1% (max_depth_error = 0.01).
-# ours: 2 other views within 2%, looser, for a network's depth: each frame is predicted alone, so two views of a
-# wall differ by a few percent where two multi-view stereo maps agree within one; 2% is 5 cm at 2.5 m.
-# benchmarks/cloud.py compares both settings on a trained model's clouds.
-MIN_CONSISTENT_VIEWS = 2
-DEPTH_TOLERANCE = 0.02  # |d_j(q) - z_j| / z_j
+# ours: 3 other views within 1%, chosen with the scale field (below) on benchmarks/cloud.py's validation rooms 5
+# and 6: once each keyframe's depth follows COLMAP's points, views of a wall agree within 1% where the network is
+# right, and the check drops where it is not (2 views within 2%, the setting without the field: 0.8-3.4 cm worse,
+# 4-6 points more complete; COLMAP's 4 views: 0.2-0.7 cm better, 2-4 points less complete).
+MIN_CONSISTENT_VIEWS = 3
+DEPTH_TOLERANCE = 0.01  # |d_j(q) - z_j| / z_j
 # ours: the views checked are the keyframes nearest along the path, 10 on each side (COLMAP checks the 50 images
 # sharing most sparse points, check_num_images = 50, of a photo collection; a clip's overlap is its neighbours)
 CHECK_NEIGHBOURS = 10
@@ -305,6 +308,18 @@ CHECK_NEIGHBOURS = 10
 # in scale where a mean would blur it. Whether the network's scale varies from frame to frame (then the frames' own
 # ratios win) or COLMAP's points are too few per frame (then one scale does) is benchmarks/cloud.py's to measure.
 SCALE_WINDOW = 3
+# ours: a network predicts each frame alone, and its error varies over the image (a wall a few percent too near on
+# one side, a box too far); COLMAP's points (hundreds per keyframe) measure it where they fall. `scale_field` takes
+# the keyframe's scale to a field: at each pixel the Gaussian-weighted mean of the log ratios of the points near it,
+# shrunk towards the keyframe's scale by SCALE_FIELD_PRIOR points' worth of weight, so that a pixel far from every
+# point keeps the keyframe's scale. Sigma, a fraction of the map's width, and the prior were chosen on
+# benchmarks/cloud.py's validation rooms 5 and 6 (sigma 1.5-4 px of the CPU setting's 96 px map, prior 0.5-2: 2 px
+# and 0.5 were best in both rooms; at 3 views within 1%, accuracy 7.5 -> 3.3 cm and 6.3 -> 2.0 cm against a scale
+# per keyframe alone, completeness 70 -> 82% and 69 -> 86%).
+SCALE_FIELD_SIGMA = 1 / 48  # 2 px of a 96 px wide depth map
+SCALE_FIELD_PRIOR = 0.5  # in points: the weight a point at the pixel itself has
+OUTLIER_MADS = 3.0  # ours: a point whose log ratio is over 3 robust sigmas from its keyframe's median is left out
+MAD_TO_SIGMA = 1.4826  # the median absolute deviation x this = a Gaussian's standard deviation
 # ours: the voxel's side, as a fraction of the median depth of COLMAP's points: 1/77, one pixel there of the CPU
 # setting's depth map (96 px wide, focal 0.8 x 96 = 76.8 px): 3.9 cm for a room seen from 3 m. At the paper's 320 px
 # a pixel-sized voxel kept 9 million points of a 15 s clip and needed 2.8 GB; this one keeps the CPU setting's count.
@@ -329,6 +344,8 @@ class Cloud(NamedTuple):
     scale: float  # COLMAP units per unit of the depth maps, one for the sequence (`sparse_depth_scale`)
     scales: np.ndarray  # (F,) the scale each view's depth was multiplied by (all `scale`, or per keyframe)
     scale_window: int | None  # per keyframe: the keyframes of its running median (None: `scale` for all)
+    scale_sigma: float | None  # per pixel: `scale_field`'s sigma, a fraction of the width (None: no field)
+    field_range: tuple  # the field's 5th and 95th percentiles over all pixels, relative to the keyframe's scale
     sparse_points: int  # COLMAP observations that fixed the scale
     voxel: float  # voxel side, COLMAP units
     pixels: int  # depth pixels of all frames
@@ -452,15 +469,20 @@ def voxel_thin(points, colours, size, weights=None):
     return mean(points), mean(np.asarray(colours, dtype=np.float64)), total
 
 
-def depth_ratios(depth, uvz):
+def observed_ratios(depth, uvz):
     """z / depth at the nearest pixel of each COLMAP observation: depth (H,W), uvz (M,3) u v z in its pixels ->
-    (M',) ratios of the observations inside the map, on a pixel with depth, with z > 0."""
+    (rows, columns, ratios), each (M',), of the observations inside the map, on a pixel with depth, with z > 0."""
     H, W = depth.shape
     u, v = np.round(uvz[:, 0]).astype(np.int64), np.round(uvz[:, 1]).astype(np.int64)  # (M,)
     inside = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (uvz[:, 2] > 0)
     d = depth[v[inside], u[inside]]  # (M',)
     usable = np.isfinite(d) & (d > 0)
-    return uvz[inside, 2][usable] / d[usable]
+    return v[inside][usable], u[inside][usable], uvz[inside, 2][usable] / d[usable]
+
+
+def depth_ratios(depth, uvz):
+    """`observed_ratios`' ratios alone: depth (H,W), uvz (M,3) -> (M',)."""
+    return observed_ratios(depth, uvz)[2]
 
 
 def sparse_depth_scale(depths, sparse):
@@ -493,22 +515,54 @@ def keyframe_depth_scales(depths, sparse, window=SCALE_WINDOW):
     return scales, sum(len(r) for r in ratios)
 
 
+def gaussian_weights(n, sigma):
+    """(n,n) exp(-(i - j)^2 / (2 sigma^2)): the weight a point at index j has at index i along one image axis."""
+    i = np.arange(n, dtype=np.float64)
+    return np.exp(-(i[:, None] - i[None, :]) ** 2 / (2 * sigma ** 2))
+
+
+def scale_field(depth, uvz, scale, sigma_px, prior=SCALE_FIELD_PRIOR, outlier_mads=OUTLIER_MADS):
+    """A keyframe's scale per pixel, from its COLMAP observations (`observed_ratios`): depth (H,W), uvz (M,3) u v z,
+    the keyframe's scale -> (H,W) factors. With r_i = log(z_i / d(p_i)) and w_i(p) = exp(-|p - p_i|^2 / (2 sigma^2)):
+        log s(p) = log scale + sum_i w_i(p) (r_i - log scale) / (sum_i w_i(p) + prior)
+    (a separable Gaussian, `gaussian_weights`); observations over outlier_mads robust sigmas from the frame's median
+    log ratio are left out. Far from every observation s(p) -> scale; a dense patch of them -> their mean there."""
+    H, W = depth.shape
+    rows, cols, ratios = observed_ratios(depth, uvz)  # (M',)
+    if not len(ratios):
+        return np.full((H, W), float(scale))
+    logs = np.log(ratios)
+    centre = np.median(logs)
+    inlier = np.abs(logs - centre) <= outlier_mads * MAD_TO_SIGMA * np.median(np.abs(logs - centre))
+    sums, counts = np.zeros((H, W)), np.zeros((H, W))
+    np.add.at(sums, (rows[inlier], cols[inlier]), logs[inlier] - math.log(scale))
+    np.add.at(counts, (rows[inlier], cols[inlier]), 1.0)
+    along_v, along_u = gaussian_weights(H, sigma_px), gaussian_weights(W, sigma_px)  # (H,H), (W,W)
+    offset = (along_v @ sums @ along_u) / (along_v @ counts @ along_u + prior)  # (H,W) log(s(p) / scale)
+    return scale * np.exp(offset)
+
+
 def fuse_depths(views, voxel_fraction=VOXEL_FRACTION, max_incidence_deg=MAX_INCIDENCE_DEG,
                 min_views=MIN_CONSISTENT_VIEWS, tolerance=DEPTH_TOLERANCE, neighbours=CHECK_NEIGHBOURS,
-                scale_window=None):
-    """Depth maps of one sequence, in path order -> one Cloud in COLMAP's frame and unit: the depths times one
-    scale (`sparse_depth_scale`), or times a scale per keyframe smoothed over `scale_window` keyframes
-    (`keyframe_depth_scales`); pixels near depth edges dropped (`depth_edge_mask`; max_incidence_deg 90: none),
-    and pixels whose point fewer than min_views of the views at most `neighbours` keyframes away see within
-    `tolerance` of their depth (`consistent_views`; min_views 0: none); back-projected and placed by each view's
-    pose (`depth_to_world`), thinned to voxels of voxel_fraction x the median COLMAP point depth (`voxel_thin`:
-    each view first, then all of them, so memory holds one view's points at a time)."""
+                scale_window=SCALE_WINDOW, scale_sigma=SCALE_FIELD_SIGMA):
+    """Depth maps of one sequence, in path order -> one Cloud in COLMAP's frame and unit: the depths times a scale
+    per keyframe smoothed over `scale_window` keyframes (`keyframe_depth_scales`; None: one scale for the sequence,
+    `sparse_depth_scale`), taken per pixel to a field fitted to the keyframe's COLMAP points (`scale_field`, sigma
+    scale_sigma x the map's width; None: no field); pixels near depth edges dropped (`depth_edge_mask`;
+    max_incidence_deg 90: none), and pixels whose point fewer than min_views of the views at most `neighbours`
+    keyframes away see within `tolerance` of their depth (`consistent_views`; min_views 0: none); back-projected
+    and placed by each view's pose (`depth_to_world`), thinned to voxels of voxel_fraction x the median COLMAP
+    point depth (`voxel_thin`: each view first, then all of them, so memory holds one view's points at a time)."""
     if not views:
         raise InputError("no frame to fuse: none has a COLMAP pose")
     scale, used = sparse_depth_scale([v.depth for v in views], [v.sparse for v in views])
     scales = (np.full(len(views), scale) if scale_window is None else
               keyframe_depth_scales([v.depth for v in views], [v.sparse for v in views], scale_window)[0])  # (F,)
-    depths = [np.asarray(v.depth, dtype=np.float64) * s for v, s in zip(views, scales)]  # [(H,W)] COLMAP units
+    depths = [np.asarray(v.depth, dtype=np.float64) for v in views]  # [(H,W)]
+    fields = [np.full(d.shape, s) if scale_sigma is None else scale_field(d, v.sparse, s, scale_sigma * d.shape[1])
+              for v, d, s in zip(views, depths, scales)]  # [(H,W)] COLMAP units per unit of the depth maps
+    field_range = tuple(np.percentile(np.concatenate([(f / s).ravel() for f, s in zip(fields, scales)]), [5, 95]))
+    depths = [d * f for d, f in zip(depths, fields)]  # [(H,W)] COLMAP units
     voxel = voxel_fraction * float(np.median(np.concatenate([v.sparse[:, 2] for v in views])))
     Ks, Es = [v.K for v in views], [v.E for v in views]
     parts, pixels, kept, edge_kept, consistent_kept = [], 0, 0, 0, 0
@@ -528,7 +582,8 @@ def fuse_depths(views, voxel_fraction=VOXEL_FRACTION, max_incidence_deg=MAX_INCI
     points, colours, weights = (np.concatenate(arrays) for arrays in zip(*parts))
     points, colours, _ = voxel_thin(points, colours, voxel, weights)
     return Cloud(points.astype(np.float32), np.clip(np.round(colours), 0, 255).astype(np.uint8), scale, scales,
-                 scale_window, used, voxel, pixels, kept, edge_kept, consistent_kept, min_views, tolerance, neighbours)
+                 scale_window, scale_sigma, field_range, used, voxel, pixels, kept, edge_kept, consistent_kept,
+                 min_views, tolerance, neighbours)
 
 
 def ply_bytes(points, colours, comments=()):

@@ -2187,9 +2187,6 @@ def check_video_written(tmp, path, count, video):
 
 CLOUD_NAME = "cloud.ply"  # <out>/cloud.ply; --data video: <log_dir>/<model_name>/cloud.ply
 CLOUD_PICTURE = "cloud.png"  # beside it: the cloud from above and from the first camera
-# ours: the cloud's depth scale, one per keyframe (poses.fuse_depths' scale_window): closer to the true surface than
-# one scale per video in 4 of 5 rendered handheld clips (benchmarks/cloud.py: median 9.9 cm against 10.1 cm)
-CLOUD_SCALE_WINDOW = poses.SCALE_WINDOW
 PROC_STATUS = "/proc/self/status"  # Linux: VmRSS (held now) and VmHWM (peak) resident memory, in kB (proc(5))
 PROC_CLEAR_REFS = "/proc/self/clear_refs"  # Linux: writing 5 resets VmHWM to VmRSS (proc(5))
 CLOUD_VIEW_ZOOM = 2  # ours: the first camera's view is drawn at twice the depth map's size
@@ -2325,6 +2322,10 @@ def cloud_report(cloud):
         scale = (f"depth x {cloud.scales.min():.4g} to {cloud.scales.max():.4g} per keyframe (each frame's median "
                  f"ratio of COLMAP points' depths to the predicted depth, a running median over "
                  f"{cloud.scale_window}; one for the video: {cloud.scale:.4g})")
+    if cloud.scale_sigma is not None:
+        scale += (f", per pixel x {cloud.field_range[0]:.3g} to {cloud.field_range[1]:.3g} of it (5th-95th "
+                  f"percentile; the ratios of the points near it, a Gaussian of sigma 1/{1 / cloud.scale_sigma:.0f} "
+                  f"of the width)")
     check = (f"{cloud.consistent_kept / cloud.pixels:.1%} seen at their depth (within {cloud.tolerance:.0%}) by "
              f"{cloud.min_views} or more of the keyframes {cloud.neighbours} or fewer away along the path"
              if cloud.min_views else "no multi-view check")
@@ -2356,8 +2357,9 @@ def reset_peak_memory():
 def run_cloud(cfg, device, frames_dir, out):
     """The frames of a folder with COLMAP poses (`cloud_inputs`) fused into one coloured point cloud in COLMAP's
     frame and unit (poses.fuse_depths of the network's depth: a scale per keyframe, the running median of each
-    frame's median ratio of COLMAP's points' depths to the predicted depth at their pixels; a pixel kept where
-    neighbouring keyframes see its point at the same depth and away from depth edges) -> (<out>/cloud.ply,
+    frame's median ratio of COLMAP's points' depths to the predicted depth at their pixels, refined per pixel by
+    the ratios of the points near it; a pixel kept where neighbouring keyframes see its point at the same depth
+    and away from depth edges) -> (<out>/cloud.ply,
     <out>/cloud.png). Frames without a pose are skipped and named; prints the scale, the pixels kept, the voxel,
     the time and the memory it held beyond what the process held before (training's, in --data video)."""
     held_mb = reset_peak_memory()
@@ -2368,14 +2370,15 @@ def run_cloud(cfg, device, frames_dir, out):
         print(f"cloud: {len(skipped)} of {len(names) + len(skipped)} frames have no COLMAP pose and are skipped: "
               + ", ".join(skipped), flush=True)
     try:
-        cloud = poses.fuse_depths(views, scale_window=CLOUD_SCALE_WINDOW)
+        cloud = poses.fuse_depths(views)
     except poses.InputError as error:
         raise poses.InputError(f"{frames_dir}: {error}") from None
     fusion_s = time.time() - start - network_s
     path, picture = os.path.join(out, CLOUD_NAME), os.path.join(out, CLOUD_PICTURE)
     poses.write_ply(path, cloud.points, cloud.colours, comments=(
         f"gasmono: {len(views)} frames of {frames_dir} fused in COLMAP's frame and unit",
-        f"depth scale {cloud.scales.min():.6g} to {cloud.scales.max():.6g} per keyframe, voxel {cloud.voxel:.6g}"))
+        f"depth scale {cloud.scales.min():.6g} to {cloud.scales.max():.6g} per keyframe, x {cloud.field_range[0]:.4g} "
+        f"to {cloud.field_range[1]:.4g} per pixel (5th-95th percentile), voxel {cloud.voxel:.6g}"))
     plot_cloud(cloud, views, names[0], picture)
     peak_mb = resident_mb("VmHWM")
     memory = (f"peak memory {peak_mb - held_mb:.0f} MB beyond the {held_mb:.0f} MB the process held before"

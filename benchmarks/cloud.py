@@ -1,7 +1,9 @@
 """Point clouds of rendered clips against their true surfaces, through the command a user runs on a video
 (`train.py --data video --video FILE --cpu`, ending in train.run_cloud). Rows: the trained model's cloud.ply, the
 same depth maps fused otherwise (VARIANTS), the renderer's GT depth (the floor) and a constant depth map (the ceiling
-to beat), on rooms of seeds [ROOM_SEED, k], none trained on, each filmed as a person films a room (data.render_clip).
+to beat), both fused as the command fuses (a constant's cloud, taken per pixel to COLMAP's points by the scale
+field, is those points spread over the image: the network has to beat that), on rooms of seeds [ROOM_SEED, k],
+none trained on, each filmed as a person films a room (data.render_clip).
 A cloud is taken into the GT frame by the similarity that best maps COLMAP's camera centres onto the GT ones
 (poses.align_similarity), then scored in metres: accuracy, the median distance of its points to the room's faces
 (data.distance_to_room); completeness, the share of GT surface points (`gt_surface`) within COMPLETE_WITHIN_M of it
@@ -35,10 +37,14 @@ CLIP_FRAMES = 150  # --clip: the keyframes of a 15 s clip (the rooms' clips kept
 CLIP_SEED = 7  # --clip: the room rendered
 CLIP_UNIT = 2.5  # --clip: units per metre of the GT poses standing in for COLMAP's (an arbitrary unit)
 CLIP_POINTS = 400  # --clip: COLMAP-like points per frame (COLMAP triangulated 60-90 per 128x192 frame here)
-VARIANTS = {"trained, one scale per video": dict(scale_window=None),  # the rows below: the command's scale per keyframe
-            "trained, own scale per frame": dict(scale_window=1),
+# the rows below the command's: its depth maps fused otherwise (poses.fuse_depths' options; the rest as the command)
+VARIANTS = {"trained, no scale field": dict(scale_sigma=None),
+            "trained, 2 views within 2%": dict(min_views=2, tolerance=0.02),
+            "trained, neither (a scale per keyframe, 2 views within 2%)": dict(scale_sigma=None, min_views=2,
+                                                                              tolerance=0.02),
+            "trained, one scale per video, no field": dict(scale_window=None, scale_sigma=None),
+            "trained, COLMAP's check (4 views within 1%)": dict(min_views=4, tolerance=0.01),  # StereoFusionOptions
             "trained, no multi-view check": dict(min_views=0),
-            "trained, COLMAP's check": dict(min_views=4, tolerance=0.01),  # StereoFusionOptions' defaults
             "trained, no edge mask": dict(max_incidence_deg=90)}
 
 
@@ -102,10 +108,9 @@ def run_room(k, args, flags):
     gt_views = [v._replace(depth=cv2.resize(sequence.depths[i], size[::-1], interpolation=cv2.INTER_NEAREST))
                 for v, i in zip(views, indices)]
     points = {"trained": poses.read_ply(os.path.join(run_dir, train.CLOUD_NAME))[0]}
-    points |= {row: fused_points(views, **({"scale_window": train.CLOUD_SCALE_WINDOW} | options))
-               for row, options in VARIANTS.items()}
+    points |= {row: fused_points(views, **options) for row, options in VARIANTS.items()}
     points |= {"GT depth": fused_points(gt_views), "constant": fused_points([v._replace(depth=np.ones(size))
-                                                                            for v in views])}  # one scale per video
+                                                                            for v in views])}  # as the command fuses
     gt_scale = poses.sparse_depth_scale([v.depth for v in gt_views], [v.sparse for v in gt_views])[0]
     voxel = poses.VOXEL_FRACTION * np.median(np.concatenate([v.sparse[:, 2] for v in views]))
     focal = train.cloud_inputs(frames_dir)[1][0, 0]

@@ -16,6 +16,7 @@ import train
 H, W = 64, 96  # tiny renders, at the network size of the run test
 COLMAP_UNIT = 2.5  # the sequences' "COLMAP" frame of the GT-posed tests: the GT world scaled by this
 SPARSE_STRIDE = 8  # GT-posed tests: one COLMAP-like point every 8 pixels
+GT_TOLERANCE = 0.02  # GT-posed tests: the nearest pixel's GT depth on a 64x96 map of slanted walls is within 2%
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
@@ -179,15 +180,15 @@ def test_two_views_with_gt_depth_and_poses_agree_wherever_one_sees_the_others_po
     sequence, geometry = room
     views = [gt_view(sequence, 0), gt_view(sequence, 1)]
     depths, Ks, Es = gt_depths(views)
-    counts = poses.consistent_views(depths, Ks, Es, 0, 1, poses.DEPTH_TOLERANCE)  # (H,W)
+    counts = poses.consistent_views(depths, Ks, Es, 0, 1, GT_TOLERANCE)  # (H,W)
     cam = poses.depth_to_world(depths[0], Ks[0], Es[0]) @ Es[1][:3, :3].T + Es[1][:3, 3]  # (H*W,3) in view 1
     uv = np.round(cam[:, :2] / cam[:, 2:] * [Ks[1][0, 0], Ks[1][1, 1]] + [Ks[1][0, 2], Ks[1][1, 2]])  # (H*W,2)
     inside = (cam[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
     agree = counts.reshape(-1) == 1
     assert counts.max() == 1 and not (agree & ~inside).any() and inside.mean() > 0.8
     assert agree.sum() > 0.98 * inside.sum()
-    fused = poses.fuse_depths(views, min_views=1, neighbours=1)
-    back = poses.consistent_views(depths, Ks, Es, 1, 1, poses.DEPTH_TOLERANCE)  # view 1's pixels that view 0 sees
+    fused = poses.fuse_depths(views, min_views=1, neighbours=1, tolerance=GT_TOLERANCE)
+    back = poses.consistent_views(depths, Ks, Es, 1, 1, GT_TOLERANCE)  # view 1's pixels that view 0 sees
     assert fused.consistent_kept == agree.sum() + (back >= 1).sum() and fused.kept > 0.8 * fused.pixels
     off = data.distance_to_room(fused.points / COLMAP_UNIT, geometry)  # (N,) metres
     assert np.quantile(off, 0.99) < fused.voxel / COLMAP_UNIT / 2
@@ -202,12 +203,13 @@ def test_a_view_with_wrong_depth_is_dropped_where_it_is_wrong(room):
     wrong[:, :W // 2] *= 1.15
     views[2] = views[2]._replace(depth=wrong)
     depths, Ks, Es = gt_depths(views)
-    counts = poses.consistent_views(depths, Ks, Es, 2, 3, poses.DEPTH_TOLERANCE)  # (H,W)
+    counts = poses.consistent_views(depths, Ks, Es, 2, 3, GT_TOLERANCE)  # (H,W)
     assert (counts[:, :W // 2] >= 2).mean() < 0.01 and (counts[:, W // 2:] >= 2).mean() > 0.8
-    checked, unchecked = (poses.fuse_depths(views, min_views=views_needed) for views_needed in (2, 0))
+    checked, unchecked = (poses.fuse_depths(views, min_views=needed, tolerance=GT_TOLERANCE, scale_sigma=None)
+                          for needed in (2, 0))  # no scale field: it would take the wrong half to its right points
     assert checked.scale == pytest.approx(COLMAP_UNIT, rel=1e-6)  # 3 of 4 views' points see the GT unit
     assert off_the_room(checked, geometry) < 0.005 and off_the_room(unchecked, geometry) > 0.05
-    assert checked.min_views == 2 and checked.tolerance == poses.DEPTH_TOLERANCE
+    assert checked.min_views == 2 and checked.tolerance == GT_TOLERANCE
     assert checked.kept <= min(checked.consistent_kept, checked.edge_kept) and checked.kept < 0.9 * checked.pixels
 
 
@@ -240,10 +242,64 @@ def test_fusing_two_views_with_their_own_scales_puts_both_on_the_room(room):
     sequence, geometry = room
     views = [gt_view(sequence, 0), gt_view(sequence, 1)]
     views = [view._replace(depth=view.depth / factor) for view, factor in zip(views, (2.0, 3.0))]
-    own = poses.fuse_depths(views, min_views=0, scale_window=1)
+    own = poses.fuse_depths(views, min_views=0, scale_window=1, scale_sigma=None)
     np.testing.assert_allclose(own.scales, [2 * COLMAP_UNIT, 3 * COLMAP_UNIT], rtol=1e-6)
-    one = poses.fuse_depths(views, min_views=0)
+    one = poses.fuse_depths(views, min_views=0, scale_window=None, scale_sigma=None)
     assert off_the_room(own, geometry) < 0.005 and off_the_room(one, geometry) > 0.3
+
+
+def test_the_scale_field_at_a_lone_point_is_its_ratio_shrunk_by_the_prior():
+    """Reference by hand: one observation, ratio r at pixel p: log s(p) = log scale + (log r - log scale) / (1 + prior)
+    there, and at distance d the weight exp(-d^2 / (2 sigma^2)) in place of 1."""
+    depth = np.full((H, W), 2.0)
+    sparse = np.array([[40.0, 20.0, 2.0 * 3.3]])  # ratio 3.3 at (u, v) = (40, 20)
+    field = poses.scale_field(depth, sparse, 3.0, 2.0, prior=0.5)  # (H,W)
+    assert field[20, 40] == pytest.approx(3.0 * np.exp(np.log(3.3 / 3.0) / 1.5), rel=1e-12)
+    w = np.exp(-(3 ** 2 + 4 ** 2) / (2 * 2.0 ** 2))  # (u, v) = (43, 24): 5 pixels away
+    assert field[24, 43] == pytest.approx(3.0 * np.exp(w * np.log(3.3 / 3.0) / (w + 0.5)), rel=1e-12)
+    assert field[60, 0] == pytest.approx(3.0, rel=1e-12)  # far from the point: the keyframe's scale
+    assert (poses.scale_field(depth, sparse[:0], 3.0, 2.0) == 3.0).all()  # no point: the keyframe's scale
+
+
+def test_the_scale_field_recovers_a_known_scale_across_the_image_and_leaves_out_outliers():
+    """Reference: depth maps that are COLMAP's depth / (3 exp(0.2 (x - 1/2))), x = u / W, known at every other pixel;
+    the field recovers the factor within its prior's pull (sum w ~ 2 pi sigma^2 / 4 per pixel, against 0.5) away
+    from the image's sides, and 10% of the points off by x 0.2-5 (mismatches) change nothing."""
+    rng = np.random.default_rng(6)
+    depth = rng.uniform(1, 4, (H, W))
+    v, u = np.mgrid[0:H:2, 0:W:2]
+    truth = 3.0 * np.exp(0.2 * (np.arange(W) / W - 0.5))  # (W,) the factor per column
+    sparse = np.column_stack([u.ravel(), v.ravel(), (truth[u] * depth[v, u]).ravel()])  # (M,3)
+    sigma = poses.SCALE_FIELD_SIGMA * W
+    field = poses.scale_field(depth, sparse, 3.0, sigma)  # (H,W)
+    inner = slice(int(3 * sigma), -int(3 * sigma))
+    np.testing.assert_allclose(field[inner, inner], np.broadcast_to(truth, (H, W))[inner, inner], rtol=0.01)
+    assert np.abs(field[inner, inner] / truth[inner] - 1).max() < 0.1 * np.abs(truth[inner] / 3.0 - 1).max()
+    wrong = sparse.copy()
+    bad = rng.choice(len(wrong), len(wrong) // 10, replace=False)
+    wrong[bad, 2] *= rng.choice([0.2, 5.0], len(bad))
+    np.testing.assert_allclose(poses.scale_field(depth, wrong, 3.0, sigma), poses.scale_field(
+        depth, np.delete(sparse, bad, 0), 3.0, sigma), rtol=1e-12)
+
+
+def test_a_depth_map_wrong_across_the_image_is_put_on_the_room_by_its_scale_field(room):
+    """Two GT views whose depth maps are off by a factor growing from 0.85 to 1.15 across the image, COLMAP's points
+    right at every pixel: with the scale field their points lie on the room's faces and the views agree; with a
+    scale per keyframe alone they do not."""
+    sequence, geometry = room
+    tilt = np.linspace(0.85, 1.15, W)  # (W,)
+    views = []
+    for frame in (0, 1):
+        view = gt_view(sequence, frame)
+        v, u = np.mgrid[:H, :W]
+        sparse = np.column_stack([u.ravel(), v.ravel(), COLMAP_UNIT * view.depth.ravel()])  # (H*W,3)
+        views.append(view._replace(depth=view.depth * tilt, sparse=sparse))
+    field, plain = (poses.fuse_depths(views, min_views=0, scale_sigma=sigma)
+                    for sigma in (poses.SCALE_FIELD_SIGMA, None))
+    assert off_the_room(field, geometry) < 0.01 and off_the_room(plain, geometry) > 0.3
+    assert field.field_range[0] < 0.9 and field.field_range[1] > 1.1  # it undid the tilt, per pixel
+    checked = poses.fuse_depths(views, neighbours=1, min_views=1)
+    assert checked.kept > 0.7 * checked.pixels
 
 
 def test_a_ply_written_and_read_back_gives_the_same_points_and_colours(tmp_path):
@@ -336,18 +392,20 @@ def test_a_frame_without_a_pose_is_skipped_with_a_note_naming_it(room, weights, 
     assert len(points) > 1000 and colours.dtype == np.uint8 and os.path.getsize(picture) > 10_000
 
 
-def test_the_command_fuses_with_a_scale_per_keyframe(room, weights, tmp_path):
-    """run_cloud's PLY is poses.fuse_depths of the network's views with CLOUD_SCALE_WINDOW, not with one scale."""
+def test_the_command_fuses_with_a_scale_field_per_keyframe(room, weights, tmp_path):
+    """run_cloud's PLY is poses.fuse_depths of the network's views, a scale field per keyframe (its defaults), not
+    one scale per keyframe alone."""
     sequence, _ = room
     frames = write_posed_folder(tmp_path, sequence)
     folder, cfg = weights
     cfg = dataclasses.replace(cfg, load_weights_folder=folder)
     points = poses.read_ply(train.run_cloud(cfg, torch.device("cpu"), str(frames), str(tmp_path / "out"))[0])[0]
     views = train.cloud_views(train.load_depth_net(cfg, torch.device("cpu")), str(frames), cfg, torch.device("cpu"))[1]
-    per_keyframe = poses.fuse_depths(views, scale_window=train.CLOUD_SCALE_WINDOW)
-    np.testing.assert_allclose(points, per_keyframe.points, atol=1e-5)
-    assert np.ptp(per_keyframe.scales) > 0  # the untrained net's scale varies from frame to frame, so the two differ
-    assert len(poses.fuse_depths(views).points) != len(points)
+    fused = poses.fuse_depths(views)
+    np.testing.assert_allclose(points, fused.points, atol=1e-5)
+    assert fused.scale_window == poses.SCALE_WINDOW and fused.scale_sigma == poses.SCALE_FIELD_SIGMA
+    assert np.ptp(fused.scales) > 0 and fused.field_range[1] / fused.field_range[0] > 1.01  # an untrained net's
+    assert len(poses.fuse_depths(views, scale_sigma=None).points) != len(points)
 
 
 @pytest.mark.skipif(not os.path.exists(train.PROC_CLEAR_REFS), reason="the peak's reset needs Linux's /proc")
