@@ -480,16 +480,11 @@ def observed_ratios(depth, uvz):
     return v[inside][usable], u[inside][usable], uvz[inside, 2][usable] / d[usable]
 
 
-def depth_ratios(depth, uvz):
-    """`observed_ratios`' ratios alone: depth (H,W), uvz (M,3) -> (M',)."""
-    return observed_ratios(depth, uvz)[2]
-
-
 def sparse_depth_scale(depths, sparse):
     """One scale for a sequence: the median over every COLMAP observation of z / depth at its pixel (nearest
     pixel). depths: [(H,W)], sparse: [(M,3) u v z] in those depth maps' pixels -> (scale, observations used).
     COLMAP units per unit of the depth maps; observations outside a map or on a pixel without depth are left out."""
-    ratios = [depth_ratios(depth, uvz) for depth, uvz in zip(depths, sparse)]
+    ratios = [observed_ratios(depth, uvz)[2] for depth, uvz in zip(depths, sparse)]
     ratios = np.concatenate(ratios) if ratios else np.zeros(0)
     if not len(ratios):
         raise InputError("no COLMAP point falls on a pixel with depth: the depth maps and the sparse points do not "
@@ -499,10 +494,10 @@ def sparse_depth_scale(depths, sparse):
 
 def keyframe_depth_scales(depths, sparse, window=SCALE_WINDOW):
     """One scale per keyframe, smoothed along the path: each frame's median z / depth of its COLMAP observations
-    (`depth_ratios`), then the median of those over the `window` frames centred on it (fewer at the ends; frames
+    (`observed_ratios`), then the median of those over the `window` frames centred on it (fewer at the ends; frames
     without an observation left out). depths [(H,W)], sparse [(M,3)] in path order -> ((F,) scales, observations
     used)."""
-    ratios = [depth_ratios(depth, uvz) for depth, uvz in zip(depths, sparse)]
+    ratios = [observed_ratios(depth, uvz)[2] for depth, uvz in zip(depths, sparse)]
     per_frame = np.array([np.median(r) if len(r) else np.nan for r in ratios])  # (F,)
     half = window // 2
     windows = [per_frame[max(0, i - half):i + half + 1] for i in range(len(per_frame))]
