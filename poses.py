@@ -315,7 +315,8 @@ SCALE_WINDOW = 3
 # point keeps the keyframe's scale. Sigma, a fraction of the map's width, and the prior were chosen on
 # benchmarks/cloud.py's validation rooms 5 and 6 (sigma 1.5-4 px of the CPU setting's 96 px map, prior 0.5-2: 2 px
 # and 0.5 were best in both rooms; at 3 views within 1%, accuracy 7.5 -> 3.3 cm and 6.3 -> 2.0 cm against a scale
-# per keyframe alone, completeness 70 -> 82% and 69 -> 86%).
+# per keyframe alone, completeness 70 -> 82% and 69 -> 86%; on validation rooms 8 and 9, tried after, still the
+# most accurate of sigma 1/48-1/24 x prior 0.5-8).
 SCALE_FIELD_SIGMA = 1 / 48  # 2 px of a 96 px wide depth map
 SCALE_FIELD_PRIOR = 0.5  # in points: the weight a point at the pixel itself has
 OUTLIER_MADS = 3.0  # ours: a point whose log ratio is over 3 robust sigmas from its keyframe's median is left out
