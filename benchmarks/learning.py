@@ -520,7 +520,7 @@ def staleness(result, job, now):
             [] if where == now.get("machine") else
             [f"rendered and registered on {where or 'a CPU not recorded'}; this CPU: {now.get('machine')}"])
         reasons.append("data" + (f" ({'; '.join(notes)})" if notes else ""))
-    changed = [name for name in provenance.differences(recorded["code"], now["code"])
+    changed = [name for name in provenance.code_differences(recorded["code"], now["code"])
                if not provenance.stopped(name, NO_EFFECT)]
     if changed:
         reasons.append(f"code ({len(changed)}: " + ", ".join(changed[:3]) + (", ..." if len(changed) > 3 else "") + ")")

@@ -3,8 +3,8 @@ is *stale* when its recorded fingerprints differ from the current ones (benchmar
 
 The code fingerprint is a static closure: from a job's entry function, every function of this repository it can
 reach by name (globals, attributes of our modules, methods of our classes, registries, `torch.compile` wrappers),
-each as a digest of its syntax tree without docstrings, comments or local names, and the value of every constant
-they read; what cannot change a number (`stop`) is not followed. It over-approximates what a run executes: an edit
+each as a digest of its syntax tree without docstrings, comments or local names, the values of its default
+arguments and the value of every constant they read; what cannot change a number (`stop`) is not followed. It over-approximates what a run executes: an edit
 can stale a result without touching its path, never the reverse.
 """
 import ast
@@ -25,6 +25,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA_SKIPPED = ("summary.json", "colmap.log")
 ISA_UNITS = (("amx_bf16", "AMX"), ("avx512f", "AVX-512"), ("avx2", "AVX2"))  # ours: /proc/cpuinfo flag, widest first
 CONSTANT_TYPES = (bool, int, float, complex, str, bytes, type(None))
+DEFAULTS = ".__defaults__"  # ours: "<function key>.__defaults__" holds the values of its default arguments
 
 
 def ours(module_name):
@@ -83,6 +84,21 @@ def stable_repr(value):
     return type(value).__qualname__  # an object (a device, a compiled graph...): only its kind
 
 
+def default_values(function):
+    """A function's default argument values, positional then keyword-only: `def f(x, alpha=SSIM_WEIGHT)` reads
+    SSIM_WEIGHT when its module loads, not in its code, so only the value tells that the constant changed."""
+    keyword = function.__kwdefaults__ or {}
+    return tuple(function.__defaults__ or ()) + tuple(keyword[name] for name in sorted(keyword))
+
+
+def code_differences(recorded, current):
+    """`differences` of two code fingerprints; one recorded before default arguments were (2026-12-25: no key ends
+    in DEFAULTS) is compared without them, its functions' digests still naming each default's expression."""
+    if not any(key.endswith(DEFAULTS) for key in recorded):
+        current = {key: value for key, value in current.items() if not key.endswith(DEFAULTS)}
+    return differences(recorded, current)
+
+
 def code_names(code):
     """Every global or attribute name a code object and its nested functions, lambdas and comprehensions use."""
     names = set(code.co_names)
@@ -132,6 +148,10 @@ def code_fingerprint(entries, stop=()):
         if key in fingerprint or not ours(function.__module__) or generated or stopped(key, stop):
             continue
         fingerprint[key] = function_digest(function)
+        defaults = default_values(function)
+        if defaults:
+            fingerprint[key + DEFAULTS] = stable_repr(defaults)
+            stack += [found for value in defaults for found in referenced(value)]
         names = code_names(function.__code__)
         scope = function.__globals__
         values = [(f"{module_name(function.__module__)}.{n}", scope[n]) for n in names if n in scope]

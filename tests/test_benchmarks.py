@@ -398,6 +398,8 @@ def test_what_cannot_change_a_result_stales_none_and_the_training_step_does(tmp_
     assert learning.staleness(result, job, dict(now, code={"train.train": "1", "losses.ssim": "1"})) == ""
     assert learning.staleness(result, job, dict(now, code={**code, "train.format_eta": "2"})) == ""
     assert learning.staleness(result, job, dict(now, code={**code, "losses.ssim": "2"})) == "code (1: losses.ssim)"
+    defaults = {**code, "losses.ssim" + provenance.DEFAULTS: "(0.85,)"}  # recorded before defaults were: not compared
+    assert learning.staleness(result, job, dict(now, code=defaults)) == ""
 
 
 def test_every_job_trains_at_the_pinned_precision_on_any_cpu(monkeypatch):

@@ -41,6 +41,25 @@ def job(x):
     return REGISTRY["net"]().forward(x) + helper_mod.double(x)  # a comment
 '''
 
+DEFAULTS_HELPER = '''
+FACTOR = 3.0  # read only as a default argument
+
+
+def triple(x):
+    return 3 * x
+
+
+def scaled(x, factor=FACTOR, *, then=triple):
+    return then(factor * x)
+'''
+DEFAULTS_JOB = '''
+import helper_mod
+
+
+def job(x):
+    return helper_mod.scaled(x)
+'''
+
 
 @pytest.fixture
 def modules(tmp_path, monkeypatch):
@@ -77,6 +96,22 @@ def test_code_fingerprint_follows_the_job_and_ignores_documentation(modules):
     assert provenance.differences(base, constant) == ["helper_mod.SCALE"]
     method = modules(helper_mod=HELPER.replace("return double(x)", "return -double(x)"))
     assert provenance.differences(base, method) == ["helper_mod.Net.forward"]
+
+
+def test_a_constant_read_only_as_a_default_argument_is_fingerprinted(modules):
+    """`def scaled(x, factor=FACTOR)` reads FACTOR when its module loads, not in its code: the default's value is
+    recorded, a function given as a default is followed, and a fingerprint recorded before defaults were is
+    compared without them (code_differences)."""
+    base = modules(helper_mod=DEFAULTS_HELPER, job_mod=DEFAULTS_JOB)
+    assert "helper_mod.FACTOR" not in base and "helper_mod.triple" in base
+    changed = modules(helper_mod=DEFAULTS_HELPER.replace("FACTOR = 3.0", "FACTOR = 4.0"))
+    assert provenance.differences(base, changed) == ["helper_mod.scaled" + provenance.DEFAULTS]
+    followed = modules(helper_mod=DEFAULTS_HELPER.replace("return 3 * x", "return 4 * x"))
+    assert provenance.differences(base, followed) == ["helper_mod.triple"]
+    before = {key: value for key, value in base.items() if not key.endswith(provenance.DEFAULTS)}
+    assert provenance.code_differences(before, changed) == []
+    assert provenance.code_differences(base, changed) == ["helper_mod.scaled" + provenance.DEFAULTS]
+    assert provenance.code_differences(before, followed) == ["helper_mod.triple"]
 
 
 def test_data_fingerprint_follows_the_files_but_not_colmaps_summary(tmp_path):
