@@ -9,6 +9,8 @@ their own: they call train.py's code, so the notebooks teach what the main job r
     against GT (Algorithm 1, Eq. 7);
   * the learning benchmark's stored Table 1 with each row's status (`stored_table`) and the paper's claims read
     from it (`read_claims`), for notebooks 03, 04 and 09.
+  * the point cloud of a video (notebook 10): a rendered clip's keyframes with a network-like depth and COLMAP-like
+    points and poses (`network_like_views`), fused by poses.fuse_depths and scored as benchmarks/cloud.py scores.
 
 Import it from the repository root: `from notebooks import tutorial`. Table 1 itself, measured: benchmarks/learning.py.
 """
@@ -29,6 +31,7 @@ import gasmono
 import losses
 import poses
 import train
+from benchmarks import cloud as cloud_benchmark
 from benchmarks import learning, provenance
 
 # ---------------------------------------------------------------------------
@@ -619,3 +622,63 @@ def read_claims(table):
             reading += " (stale results)"
         readings.append((claim, pair, diff, noise, reading))
     return readings
+
+
+# ---------------------------------------------------------------------------
+# The room as a point cloud (notebook 10): train.run_cloud's fusion, poses.fuse_depths, on a rendered clip
+# ---------------------------------------------------------------------------
+
+CLOUD_UNIT = 2.5  # ours: COLMAP-like units per metre (a video's reconstruction has a unit of its own)
+CLOUD_POINTS = 300  # ours: COLMAP-like points per 64x96 keyframe (COLMAP triangulated 548-2458 per 256x320 one)
+CLOUD_POINT_NOISE = 0.006  # ours: their relative depth scatter (COLMAP's within a frame: 0.3-0.8%, benchmarks/README.md)
+NETWORK_SCALE_SPREAD = 0.05  # ours: a network's depth unit wanders from frame to frame, log std
+NETWORK_ERROR = 0.08  # ours: ... and within a frame, a smooth log error up to this (a wall too near on one side)
+ERROR_BUMP_SIGMA = 0.2  # ours: the error's bump, a Gaussian of this fraction of the width
+
+
+def smooth_error(rng, height, width):
+    """(H,W) a network-like log-depth error of at most NETWORK_ERROR: a random tilt plus a Gaussian bump."""
+    v, u = np.mgrid[:height, :width] / width  # (H,W) in widths
+    centre = rng.uniform([0, 0], [height / width, 1])
+    bump = np.exp(-((v - centre[0]) ** 2 + (u - centre[1]) ** 2) / (2 * ERROR_BUMP_SIGMA ** 2))
+    field = rng.normal() * (u - u.mean()) + rng.normal() * (v - v.mean()) + rng.normal() * bump  # (H,W)
+    return NETWORK_ERROR * field / np.abs(field).max()
+
+
+def network_like_views(sequence, keyframes, seed):
+    """poses.DepthView of each keyframe of a rendered clip as the video path gets them, with what goes wrong
+    there: the GT pose and CLOUD_POINTS COLMAP-like points (GT depth x (1 + CLOUD_POINT_NOISE noise)) in
+    CLOUD_UNIT units per metre, and the depth a network predicts: GT x a unit of its own (NETWORK_SCALE_SPREAD)
+    x exp(`smooth_error`)."""
+    rng = np.random.default_rng(seed)
+    H, W = sequence.depths.shape[1:]
+    views = []
+    for index in keyframes:
+        gt = sequence.depths[index]  # (H,W) metres
+        depth = gt * np.exp(rng.normal() * NETWORK_SCALE_SPREAD + smooth_error(rng, H, W))  # (H,W) its own unit
+        u, v = rng.integers(0, W, CLOUD_POINTS), rng.integers(0, H, CLOUD_POINTS)  # (M,)
+        z = CLOUD_UNIT * gt[v, u] * (1 + CLOUD_POINT_NOISE * rng.normal(size=CLOUD_POINTS))  # (M,)
+        E = sequence.poses[index].copy()  # (4,4) cam_from_world, metres
+        E[:3, 3] *= CLOUD_UNIT
+        views.append(poses.DepthView(sequence.images[index], depth, sequence.K, E, np.column_stack([u, v, z])))
+    return views
+
+
+def with_wrong_patch(view, centre, radius, factor):
+    """A view whose depth is `factor` x itself in a disk (a wrong object) with no COLMAP point in it (a plain
+    surface: nothing to match) -> (the view, (H,W) bool disk)."""
+    H, W = view.depth.shape
+    v, u = np.mgrid[:H, :W]
+    disk = (v - centre[0]) ** 2 + (u - centre[1]) ** 2 <= radius ** 2  # (H,W)
+    su, sv = np.round(view.sparse[:, 0]).astype(int), np.round(view.sparse[:, 1]).astype(int)
+    outside = ~disk[np.clip(sv, 0, H - 1), np.clip(su, 0, W - 1)]  # (M,)
+    return view._replace(depth=np.where(disk, view.depth * factor, view.depth), sparse=view.sparse[outside]), disk
+
+
+def cloud_scores(cloud, sequence, keyframes, seed):
+    """benchmarks/cloud.py's scores of a fused cloud against the rendered room: accuracy (median distance to its
+    faces, m) and completeness (its GT surface within 5 cm), after the similarity of the camera centres."""
+    centres = poses.camera_centres(sequence.poses[keyframes])  # (F,3) metres
+    to_gt = poses.align_similarity(centres * CLOUD_UNIT, centres)
+    room = data.sample_room(np.random.default_rng(seed))  # render_clip's first draw
+    return cloud_benchmark.score(cloud.points, to_gt, room, cloud_benchmark.gt_surface(sequence, keyframes))

@@ -1,11 +1,13 @@
 """The readings the tutorial notebooks plot (notebooks/tutorial.py): a depth map's spread, one pair's photometric
-error (Eq. 1, 4) and Algorithm 1's label against the prediction per pixel, each against a reference."""
+error (Eq. 1, 4), Algorithm 1's label against the prediction per pixel, and notebook 10's clip views and cloud
+scores, each against a reference."""
 import numpy as np
 import pytest
 import torch
 
 import data
 import losses
+import poses
 import train
 from notebooks import tutorial
 
@@ -43,3 +45,53 @@ def test_label_gain_averages_to_label_errors():
     assert torch.isnan(gain[winner == 0]).all() and not torch.isnan(gain[winner > 0]).any()
     assert gain[winner > 0].mean().item() == pytest.approx(label - pred, abs=1e-5)
     assert share == pytest.approx((winner > 0).float().mean().item())
+
+
+def clip_and_views(frames=12, every=3):
+    """A short rendered clip at 32x48 and its keyframes as notebook 10 degrades them."""
+    sequence = data.render_clip([0, 3], frames, 32, 48)
+    keyframes = np.arange(0, frames, every)
+    return sequence, keyframes, tutorial.network_like_views(sequence, keyframes, seed=0)
+
+
+def test_network_like_views_put_colmaps_points_and_poses_in_its_unit_and_the_depth_off_by_a_smooth_field():
+    """Reference: the renderer's GT depth and poses. Each point's z is CLOUD_UNIT x GT depth at its pixel within
+    4 sigma of its noise; the pose's translation is CLOUD_UNIT x GT's; the depth's log ratio to GT, less its
+    median, stays within twice NETWORK_ERROR (the field's range)."""
+    sequence, keyframes, views = clip_and_views()
+    for view, index in zip(views, keyframes):
+        gt = sequence.depths[index]  # (H,W) metres
+        u, v = view.sparse[:, 0].astype(int), view.sparse[:, 1].astype(int)
+        ratio = view.sparse[:, 2] / (tutorial.CLOUD_UNIT * gt[v, u])  # (M,)
+        assert len(ratio) == tutorial.CLOUD_POINTS and np.abs(ratio - 1).max() < 4 * tutorial.CLOUD_POINT_NOISE
+        np.testing.assert_allclose(view.E[:3, 3], tutorial.CLOUD_UNIT * sequence.poses[index][:3, 3])
+        np.testing.assert_array_equal(view.E[:3, :3], sequence.poses[index][:3, :3])
+        log_error = np.log(view.depth / gt)  # (H,W)
+        assert np.ptp(log_error) <= 2 * tutorial.NETWORK_ERROR + 1e-9 and np.ptp(log_error) > 0
+
+
+def test_a_wrong_patch_scales_the_disk_alone_and_takes_its_points_away():
+    _, _, views = clip_and_views()
+    view = views[0]
+    wrong, disk = tutorial.with_wrong_patch(view, centre=(16, 24), radius=6, factor=0.75)
+    np.testing.assert_array_equal(wrong.depth[disk], 0.75 * view.depth[disk])
+    np.testing.assert_array_equal(wrong.depth[~disk], view.depth[~disk])
+    u, v = np.round(view.sparse[:, 0]).astype(int), np.round(view.sparse[:, 1]).astype(int)
+    inside = disk[v, u]  # (M,)
+    assert inside.any() and len(wrong.sparse) == (~inside).sum()
+    np.testing.assert_array_equal(wrong.sparse, view.sparse[~inside])
+
+
+def test_cloud_scores_put_gt_depth_on_the_rooms_faces():
+    """GT depth with exact points, fused and scored by benchmarks/cloud.py's measures: within a centimetre of the
+    true faces; with the points 20% too far (the depth then 1.2x what the poses' baselines say), far from them."""
+    sequence, keyframes, views = clip_and_views()
+    exact = [v._replace(depth=sequence.depths[i], sparse=np.column_stack([v.sparse[:, :2], tutorial.CLOUD_UNIT
+             * sequence.depths[i][v.sparse[:, 1].astype(int), v.sparse[:, 0].astype(int)]]))
+             for v, i in zip(views, keyframes)]
+    truth = tutorial.cloud_scores(poses.fuse_depths(exact, min_views=1), sequence, keyframes, [0, 3])
+    assert truth["accuracy"] < 0.01 and truth["completeness"] > 0.5
+    far = [v._replace(sparse=v.sparse * [1, 1, 1.2]) for v in exact]  # COLMAP's points 20% too far
+    off = tutorial.cloud_scores(poses.fuse_depths(far, min_views=0, scale_sigma=None, scale_window=None),
+                                sequence, keyframes, [0, 3])
+    assert off["accuracy"] > 5 * truth["accuracy"]
