@@ -4,8 +4,8 @@ is *stale* when its recorded fingerprints differ from the current ones (benchmar
 The code fingerprint is a static closure: from a job's entry function, every function of this repository it can
 reach by name (globals, attributes of our modules, methods of our classes, registries, `torch.compile` wrappers),
 each as a digest of its syntax tree without docstrings, comments or local names, the values of its default
-arguments and the value of every constant they read; what cannot change a number (`stop`) is not followed. It over-approximates what a run executes: an edit
-can stale a result without touching its path, never the reverse.
+arguments and the value of every constant they read; what cannot change a number (`stop`) is not followed. It
+over-approximates what a run executes: an edit can stale a result without touching its path, never the reverse.
 """
 import ast
 import dataclasses
@@ -138,8 +138,9 @@ def stopped(key, stop):
 
 
 def code_fingerprint(entries, stop=()):
-    """{"module.qualname": digest} of every function of ours reachable from `entries` and {"module.NAME": repr} of
-    every constant they read; the names in `stop` (and their classes' methods) are neither recorded nor followed."""
+    """{"module.qualname": digest} of every function of ours reachable from `entries`, {"module.qualname" + DEFAULTS:
+    repr} of its default arguments' values and {"module.NAME": repr} of every constant they read; the names in `stop`
+    (and their classes' methods) are neither recorded nor followed."""
     fingerprint, stack = {}, list(entries)
     while stack:
         function = stack.pop()

@@ -630,7 +630,7 @@ def read_claims(table):
 
 CLOUD_UNIT = 2.5  # ours: COLMAP-like units per metre (a video's reconstruction has a unit of its own)
 CLOUD_POINTS = 300  # ours: COLMAP-like points per 64x96 keyframe (COLMAP triangulated 548-2458 per 256x320 one)
-CLOUD_POINT_NOISE = 0.006  # ours: their relative depth scatter (COLMAP's within a frame: 0.3-0.8%, benchmarks/README.md)
+CLOUD_POINT_NOISE = 0.006  # ours: their relative depth scatter (COLMAP's within a frame: 0.3-0.8%, measured)
 NETWORK_SCALE_SPREAD = 0.05  # ours: a network's depth unit wanders from frame to frame, log std
 NETWORK_ERROR = 0.08  # ours: ... and within a frame, a smooth log error up to this (a wall too near on one side)
 ERROR_BUMP_SIGMA = 0.2  # ours: the error's bump, a Gaussian of this fraction of the width
