@@ -56,8 +56,8 @@ def clip_and_views(frames=12, every=3):
 
 def test_network_like_views_put_colmaps_points_and_poses_in_its_unit_and_the_depth_off_by_a_smooth_field():
     """Reference: the renderer's GT depth and poses. Each point's z is CLOUD_UNIT x GT depth at its pixel within
-    4 sigma of its noise; the pose's translation is CLOUD_UNIT x GT's; the depth's log ratio to GT, less its
-    median, stays within twice NETWORK_ERROR (the field's range)."""
+    4 sigma of its noise; the pose's translation is CLOUD_UNIT x GT's; the depth's log ratio to GT spans at most
+    2 NETWORK_ERROR (the frame's own unit is one factor, the smooth error at most NETWORK_ERROR either way)."""
     sequence, keyframes, views = clip_and_views()
     for view, index in zip(views, keyframes):
         gt = sequence.depths[index]  # (H,W) metres
