@@ -3,7 +3,7 @@
 A step is train.train_batch on one batch of random images: every forward, loss, backward and AdamW step, ISD presets
 (m, n, o) with their n = 2 iterations, at each --precision (--tuned: also with TUNED), all cases stepped in turn (A B
 A B ...). --profile: torch.profiler's top operators in one step of preset o, and its arithmetic bound. --against REV:
-the main job's step (train.CPU_SETTING) against git revision REV's in one process, without and with ISD, their
+the main job's step (train.CPU_SETTING) against git revision REV's in one process, at n = 1 and 2, their
 gradients compared. Numbers: printed (benchmarks/README.md, "Training speed" and "Speed", keeps the measured ones).
     python -m benchmarks.train_speed [--sizes 128x160 256x320] [--presets a i o] [--precision fp32 bf16] [--tuned]
     python -m benchmarks.train_speed --profile [--precision bf16] [--tuned]
@@ -34,6 +34,7 @@ GEMM_SIZE = 2048  # ours: the matrix product whose rate bounds a step's (large e
 TIMED_SIZES = ["128x160", "256x320"]  # HEIGHTxWIDTH timed by default
 PROFILE_SIZES = ["256x320"]  # profiled by default (--profile)
 TUNED = dict(channels_last=True, compile_loss=True)  # --tuned: train.py's speed options
+PAPER_ISD_ITERS = 2  # Sec. 4.1: Algorithm 1's n, the ISD presets' iterations per batch when timed
 NEGLIGIBLE_GRADIENT = 1e-6  # ours: a tensor's gradient below this x its network's largest is rounding noise
 MODULES = ("poses", "gasmono", "losses", "data", "train")  # the project's modules, each importing only earlier ones
 
@@ -50,12 +51,14 @@ def random_batch(batch_size, height, width, num_sources, gen):
             "scene": ["random"] * batch_size, "frame": torch.zeros(batch_size, dtype=torch.long)}
 
 
-def training_step(key, height, width, batch_size, mpvit, precision, device, tuned=False, isd=True, trainer=train):
+def training_step(key, height, width, batch_size, mpvit, precision, device, tuned=False, iterations=PAPER_ISD_ITERS,
+                  trainer=train):
     """(step, depth net name): step() runs train_batch of preset `key` on one fixed random batch, ISD presets
-    with n = 2 iterations (isd) or 1, and returns the networks; `trainer` is the train module to run
-    (train_revision's for another one)."""
+    with Algorithm 1's n = `iterations` (given explicitly, so that every trainer runs the same work whatever its
+    dataset defaults), and returns the networks; `trainer` is the train module to run (train_revision's for
+    another one)."""
     cfg = trainer.make_config(dict(preset=key, height=height, width=width, batch_size=batch_size, mpvit=mpvit,
-                                   precision=precision, device=device.type, isd_start_epoch=0 if isd else 1,
+                                   precision=precision, device=device.type, isd_iters=iterations, isd_start_epoch=0,
                                    **(TUNED if tuned else {})))
     preset = trainer.PRESETS[key]
     run = trainer.build_run(cfg, preset, device, 1)
@@ -87,9 +90,9 @@ def train_revision(rev, folder):
 
 
 def step_gradients(trainer, size, device):
-    """{network: its parameters' gradients} after one step (no ISD) of the main job's step by a train module,
-    from the seed and random batch every call shares."""
-    step, _ = training_step("o", *size, "fp32", device, isd=False, trainer=trainer)
+    """{network: its parameters' gradients} after one step (one iteration of Algorithm 1) of the main job's step
+    by a train module, from the seed and random batch every call shares."""
+    step, _ = training_step("o", *size, "fp32", device, iterations=1, trainer=trainer)
     return {name: [p.grad for p in net.parameters() if p.grad is not None] for name, net in step().items()}
 
 
@@ -107,14 +110,18 @@ def gradient_difference(grads_a, grads_b):
 
 def compare(rev, threads, repeats):
     """Seconds per step of the main job's step (train.CPU_SETTING, preset o, fp32) here and at `rev`, alternated,
-    at each thread count, without and with ISD; prints them and the epoch-weighted ratio rev / here."""
+    at each thread count, at 1 and 2 iterations of Algorithm 1 (and the setting's n), each given to both revisions;
+    prints them and the ratio rev / here weighted by the setting's epochs (1 iteration before isd_start_epoch, n
+    from it)."""
     setting = train.CPU_SETTING
     size = (setting["height"], setting["width"], setting["batch_size"], setting["mpvit"])
     plain_epochs = setting["isd_start_epoch"]
     isd_epochs = setting["num_epochs"] - plain_epochs
+    counts = sorted({1, PAPER_ISD_ITERS, setting["isd_iters"]})  # iterations per batch timed
     device = torch.device("cpu")
     print(f"the main job's step (preset o, {size[3]}, {size[0]}x{size[1]}, batch {size[2]}, fp32), {repeats} steps "
-          f"each after 1 warm-up, alternated with {rev}'s; CPU capability {torch.backends.cpu.get_cpu_capability()}")
+          f"each after 1 warm-up, alternated with {rev}'s; CPU capability {torch.backends.cpu.get_cpu_capability()}; "
+          f"the setting: {plain_epochs} epochs at n = 1, {isd_epochs} at n = {setting['isd_iters']}")
     with tempfile.TemporaryDirectory() as folder:
         old = train_revision(rev, folder)
         torch.set_num_threads(1)
@@ -131,14 +138,14 @@ def compare(rev, threads, repeats):
         for n in threads:
             torch.set_num_threads(n)
             seconds = {}
-            for isd in (False, True):
-                steps = [training_step("o", *size, "fp32", device, isd=isd, trainer=t)[0] for t in (old, train)]
+            for count in counts:
+                steps = [training_step("o", *size, "fp32", device, iterations=count, trainer=t)[0]
+                         for t in (old, train)]
                 (old_s, _), (new_s, _) = gasmono.alternated_times(steps, repeats, device)
-                seconds[isd] = old_s, new_s
-                print(f"{n:>7} {'n=2' if isd else 'no':>4} {old_s:>16.3f} {new_s:>12.3f} {old_s / new_s:>8.2f}x",
-                      flush=True)
-            weighted = [(plain_epochs * seconds[False][k] + isd_epochs * seconds[True][k]) / setting["num_epochs"]
-                        for k in (0, 1)]
+                seconds[count] = old_s, new_s
+                print(f"{n:>7} {f'n={count}':>4} {old_s:>16.3f} {new_s:>12.3f} {old_s / new_s:>8.2f}x", flush=True)
+            weighted = [(plain_epochs * seconds[1][k] + isd_epochs * seconds[setting["isd_iters"]][k])
+                        / setting["num_epochs"] for k in (0, 1)]
             print(f"{n:>7} {'epoch-weighted':>17} {weighted[0]:>8.3f} {weighted[1]:>12.3f} "
                   f"{weighted[0] / weighted[1]:>8.2f}x", flush=True)
 
@@ -193,7 +200,8 @@ def main(argv=None):
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     parser.add_argument("--tuned", action="store_true", help="also time every case with " + ", ".join(TUNED))
     parser.add_argument("--against", metavar="REV", help="instead: the main job's step here against git revision "
-                        "REV's, alternated in one process, at each --threads, without and with ISD")
+                        "REV's, alternated in one process, at each --threads, at n = 1 and 2 iterations of "
+                        "Algorithm 1")
     parser.add_argument("--threads", nargs="+", type=int, default=[1, 2], help="torch threads of --against")
     parser.add_argument("--profile", action="store_true", help="instead of timing: torch.profiler's top operators "
                         "by self time in one step of preset o per size and precision (with --tuned: "

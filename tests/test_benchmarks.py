@@ -3,7 +3,8 @@ network and ends at the run's own held-out metrics, AlignNet's scale is read aga
 results file holds every row beside the constant baseline and the gap each row closes to its supervised
 yardstick; benchmarks/yardstick.py's SILog loss against NumPy, a supervised job through learning.run_job and the
 loss falling on one batch; video_end_to_end scores depth PNGs against GT; train_speed --profile profiles one step
-of preset o at 256x320 by default, and --against imports a revision beside today's modules."""
+of preset o at 256x320 by default and runs the iterations of Algorithm 1 it is given, and --against imports a
+revision beside today's modules."""
 import dataclasses
 import os
 import subprocess
@@ -503,3 +504,14 @@ def test_train_speed_gradient_difference_leaves_out_rounding_noise_tensors():
     b = {"net": [torch.tensor([1.0, -2.002]), torch.tensor([-1e-9, 1e-9]), torch.tensor([0.5, 0.5005])]}
     # the 1e-9 tensor (under 1e-6 of the network's largest, 2) is left out; the others differ by 1e-3 of their max
     assert train_speed.gradient_difference(a, b)["net"] == pytest.approx(1e-3, rel=1e-4)
+
+
+@pytest.mark.parametrize("iterations", [1, 2])
+def test_train_speed_steps_run_the_iterations_asked_whatever_the_datasets_defaults(monkeypatch, iterations):
+    calls = []
+    monkeypatch.setattr(train, "train_batch", lambda nets, opt, preset, batch, cfg, epoch, *rest: calls.append(
+        train.isd_schedule(cfg, preset, epoch)[0]))
+    step, _ = train_speed.training_step("o", 64, 96, 1, "mpvit_tiny", "fp32", torch.device("cpu"),
+                                        iterations=iterations)
+    step()
+    assert calls == [iterations]  # --data synthetic's own n (train.CPU_SETTING) does not replace the one timed
