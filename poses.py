@@ -294,12 +294,13 @@ MAX_INCIDENCE_DEG = 80.0
 # view, agrees with it where that view's depth at the pixel it falls on (nearest) is within a relative tolerance of
 # the point's depth there; the point is kept where enough other views agree. COLMAP's defaults, for multi-view
 # stereo depth, are 4 other views (min_num_pixels = 5: the pixel and 4 others) within 1% (max_depth_error = 0.01).
-# ours: 3 other views within 1%, chosen with the scale field (below) on benchmarks/cloud.py's validation rooms 5
-# and 6: once each keyframe's depth follows COLMAP's points, views of a wall agree within 1% where the network is
-# right, and the check drops where it is not (2 views within 2%, the setting without the field: 0.8-3.4 cm worse,
-# 4-6 points more complete; COLMAP's 4 views: 0.2-0.7 cm better, 2-4 points less complete).
+# ours: 3 other views within 0.5%, chosen with the scale field (below) on benchmarks/cloud.py's validation rooms 5,
+# 6, 8 and 9: once each keyframe's depth follows COLMAP's points, views of a wall agree within a fraction of a
+# percent where the network is right, and the check drops where it is not. A stricter check trades completeness
+# for accuracy; of 12 checks (3-6 views, 0.5-1.5%, 5-20 neighbours) this was among the most accurate (mean 3.5 cm
+# against 4.4 cm at 1%) that kept 65% or more of every validation room's surface (67-83% against 73-86% at 1%).
 MIN_CONSISTENT_VIEWS = 3
-DEPTH_TOLERANCE = 0.01  # |d_j(q) - z_j| / z_j
+DEPTH_TOLERANCE = 0.005  # |d_j(q) - z_j| / z_j
 # ours: the views checked are the keyframes nearest along the path, 10 on each side (COLMAP checks the 50 images
 # sharing most sparse points, check_num_images = 50, of a photo collection; a clip's overlap is its neighbours)
 CHECK_NEIGHBOURS = 10
@@ -573,7 +574,7 @@ def fuse_depths(views, voxel_fraction=VOXEL_FRACTION, max_incidence_deg=MAX_INCI
         edge_kept, consistent_kept = edge_kept + int(edge.sum()), consistent_kept + int(agree.sum())
     if not kept:
         raise InputError(f"no pixel of the {len(views)} frames is seen by {min_views} of its neighbouring frames "
-                         f"within {tolerance:.0%} of its depth (a sequence needs {min_views + 1} frames or more "
+                         f"within {100 * tolerance:g}% of its depth (a sequence needs {min_views + 1} frames or more "
                          f"that overlap); fuse with a smaller min_views (0: no multi-view check)")
     points, colours, weights = (np.concatenate(arrays) for arrays in zip(*parts))
     points, colours, _ = voxel_thin(points, colours, voxel, weights)

@@ -2326,7 +2326,7 @@ def cloud_report(cloud):
         scale += (f", per pixel x {cloud.field_range[0]:.3g} to {cloud.field_range[1]:.3g} of it (5th-95th "
                   f"percentile; the ratios of the points near it, a Gaussian of sigma 1/{1 / cloud.scale_sigma:.0f} "
                   f"of the width)")
-    check = (f"{cloud.consistent_kept / cloud.pixels:.1%} seen at their depth (within {cloud.tolerance:.0%}) by "
+    check = (f"{cloud.consistent_kept / cloud.pixels:.1%} seen at their depth (within {100 * cloud.tolerance:g}%) by "
              f"{cloud.min_views} or more of the keyframes {cloud.neighbours} or fewer away along the path"
              if cloud.min_views else "no multi-view check")
     return scale, (f"cloud: of {cloud.pixels} pixels, {check}; {cloud.edge_kept / cloud.pixels:.1%} away from depth "

@@ -38,7 +38,8 @@ CLIP_SEED = 7  # --clip: the room rendered
 CLIP_UNIT = 2.5  # --clip: units per metre of the GT poses standing in for COLMAP's (an arbitrary unit)
 CLIP_POINTS = 400  # --clip: COLMAP-like points per frame (COLMAP triangulated 60-90 per 128x192 frame here)
 # the rows below the command's: its depth maps fused otherwise (poses.fuse_depths' options; the rest as the command)
-VARIANTS = {"trained, no scale field": dict(scale_sigma=None),
+VARIANTS = {"trained, 3 views within 1% (the check before)": dict(tolerance=0.01),
+            "trained, no scale field": dict(scale_sigma=None),
             "trained, 2 views within 2%": dict(min_views=2, tolerance=0.02),
             "trained, neither (a scale per keyframe, 2 views within 2%)": dict(scale_sigma=None, min_views=2,
                                                                               tolerance=0.02),

@@ -384,12 +384,13 @@ def test_a_frame_without_a_pose_is_skipped_with_a_note_naming_it(room, weights, 
     assert "1 of 5 frames have no COLMAP pose and are skipped: 000002.jpg" in printed
     assert "points from 4 frames; depth x " in printed and " per keyframe (" in printed and "s the fusion)" in printed
     assert " MB beyond the " in printed and " MB the process held before" in printed
-    check = (f"cloud: of {4 * H * W} pixels, ", f" seen at their depth (within {poses.DEPTH_TOLERANCE:.0%}) by "
+    check = (f"cloud: of {4 * H * W} pixels, ", f" seen at their depth (within {100 * poses.DEPTH_TOLERANCE:g}%) by "
              f"{poses.MIN_CONSISTENT_VIEWS} or more of the keyframes {poses.CHECK_NEIGHBOURS} or fewer away along the "
              f"path; ", " away from depth edges; ", " both, fused\n")
     assert all(part in printed for part in check), printed
     points, colours = poses.read_ply(cloud)
-    assert len(points) > 1000 and colours.dtype == np.uint8 and os.path.getsize(picture) > 10_000
+    assert f"cloud: {len(points)} points from 4 frames" in printed  # the file holds what the run says it fused
+    assert len(points) > 100 and colours.dtype == np.uint8 and os.path.getsize(picture) > 10_000
 
 
 def test_the_command_fuses_with_a_scale_field_per_keyframe(room, weights, tmp_path):
